@@ -1,0 +1,24 @@
+# Setup installs torch==2.13.0 (the CPU build) before anything that could pull another torch.
+VENV ?= .venv
+BIN := $(VENV)/bin
+
+.PHONY: setup serve test lint
+
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	python3 -m venv $(VENV)
+	$(BIN)/pip install --quiet torch==2.13.0
+	$(BIN)/pip install --quiet -e '.[dev]'
+	touch $@
+
+serve: setup
+	$(BIN)/fastadapt serve
+
+test: setup
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest
+
+lint: setup
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .

@@ -1,0 +1,179 @@
+"""Vectorized roll-out of every trial of a population at once (one numpy lane per trial)."""
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from airhockey import table as T
+from airhockey.physics import collide_mallet, collide_rim, damp
+from airhockey.policies import clamp_to_half, intend, mirror, planner_tactic
+from airhockey.users import UserParams, sample_opponents, sample_users
+
+NOISE_FLOOR_FORCE = 0.05  # N, motor noise SD at zero force
+NOISE_CORRELATION = 0.03  # s, motor noise is low-pass (not white) like muscle force noise
+HAPTIC_DELAY = 0.06  # s, long-latency reflex: how late the user answers the guidance force
+
+
+@dataclass
+class Population:
+    """The data contract's arrays (see DESIGN.md) plus the truth behind them."""
+
+    state: np.ndarray  # (N, 12) user paddle pos, vel; opponent pos, vel; puck pos, vel (table, m)
+    robot: np.ndarray  # (N, 2) guidance force on the handle (N)
+    human: np.ndarray  # (N, 2) handle position (m, device frame)
+    next_human: np.ndarray  # (N, 2) handle position one step later
+    user: np.ndarray  # (N,)
+    episode: np.ndarray  # (N,) trial index within the user
+    users: UserParams
+    seed: int
+    noise_floor_mse: np.ndarray  # (N, 2) variance of next_human caused by motor noise alone
+
+
+def handle_to_table(h: np.ndarray) -> np.ndarray:
+    return np.asarray(T.HANDLE_ORIGIN) + T.HANDLE_SCALE * h
+
+
+def table_to_handle(p: np.ndarray) -> np.ndarray:
+    return (p - np.asarray(T.HANDLE_ORIGIN)) / T.HANDLE_SCALE
+
+
+def clip_norm(v: np.ndarray, limit: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v, axis=1, keepdims=True)
+    return v * np.minimum(1.0, limit[:, None] / np.maximum(n, 1e-12))
+
+
+def simulate_population(
+    n_users: int = 20,
+    seed: int = 0,
+    trials: tuple[int, int] = (80, 88),
+    steps_mean: float = 905.0,
+    steps_sd: float = 40.0,
+    progress: Callable | None = None,
+) -> Population:
+    """Simulate n_users, each with a uniform number of trials in `trials` (inclusive).
+
+    `progress`, if given, wraps the time loop (e.g. tqdm).
+    """
+    rng = np.random.default_rng(seed)
+    users = sample_users(n_users, rng)
+    n_trials = rng.integers(trials[0], trials[1] + 1, n_users)
+    lane_user = np.repeat(np.arange(n_users), n_trials)
+    lane_episode = np.concatenate([np.arange(k) for k in n_trials])
+    n = len(lane_user)
+    length = np.clip(rng.normal(steps_mean, steps_sd, n).round().astype(int), 100, None)
+    t_max = int(length.max())
+
+    up = users  # per-lane views of the user's parameters
+    mass, stiff, damp_u = up.arm_mass[lane_user], up.stiffness[lane_user], up.damping[lane_user]
+    vigor, comp, gain = up.vigor_time[lane_user], up.compliance[lane_user], up.noise_gain[lane_user]
+    delay = np.round(up.reaction_delay[lane_user] / T.DT).astype(int)
+    haptic_delay = round(HAPTIC_DELAY / T.DT)
+    tactic = up.tactic(lane_user)
+    opp = sample_opponents(n, rng)
+    opp_delay = np.round(opp.reaction_delay / T.DT).astype(int)
+    guide = planner_tactic(n)
+    puck_damping = rng.uniform(*T.PUCK_DAMPING, n)
+    h_lo = table_to_handle(np.array([-T.LENGTH / 2 + T.MALLET_RADIUS, -T.WIDTH / 2 + T.MALLET_RADIUS]))
+    h_hi = table_to_handle(np.array([-T.MALLET_RADIUS, T.WIDTH / 2 - T.MALLET_RADIUS]))
+
+    # Initial conditions.
+    h = table_to_handle(np.stack([-T.LENGTH / 2 + tactic.home_x, tactic.home_y], 1))
+    hv = np.zeros((n, 2))
+    eq = h.copy()  # the user's moving equilibrium point (handle frame)
+    o_pos = mirror(np.stack([-T.LENGTH / 2 + opp.tactic.home_x, opp.tactic.home_y], 1))
+    o_vel = np.zeros((n, 2))
+    p_pos, p_vel = _serve(rng, n, np.zeros(n))
+    noise = np.zeros((n, 2))
+    slow_time = np.zeros(n)
+    a_noise = np.exp(-T.DT / NOISE_CORRELATION)
+
+    rows = np.arange(n)
+    puck_hist = np.zeros((t_max, n, 4))
+    force_hist = np.zeros((t_max, n, 2))
+    out = np.zeros((t_max, n, 18), dtype=np.float32)
+    noise_var = np.zeros((t_max, n, 2), dtype=np.float32)
+
+    steps = range(t_max)
+    for t in progress(steps) if progress else steps:
+        paddle, paddle_v = handle_to_table(h), T.HANDLE_SCALE * hv
+        puck_hist[t] = np.concatenate([p_pos, p_vel], 1)
+
+        # Robot guidance: spring-damper toward the planner's reference, saturated.
+        ref = table_to_handle(intend(p_pos, p_vel, paddle, guide))
+        f_robot = clip_norm(T.GUIDE_STIFFNESS * (ref - h) - T.GUIDE_DAMPING * hv, np.full(n, T.GUIDE_FORCE_LIMIT))
+        force_hist[t] = f_robot
+
+        out[t, :, :12] = np.concatenate([paddle, paddle_v, o_pos, o_vel, p_pos, p_vel], 1)
+        out[t, :, 12:14] = f_robot
+        out[t, :, 14:16] = h
+
+        # The user sees the puck `delay` steps late and answers the guidance after a reflex delay.
+        seen = puck_hist[np.maximum(t - delay, 0), rows]
+        # People offset their own delay by extrapolating what they saw (a forward model); this
+        # fails only when the puck bounced in the meantime.
+        guess = seen[:, :2] + seen[:, 2:] * (delay * T.DT)[:, None]
+        goal = table_to_handle(intend(guess, seen[:, 2:], paddle, tactic))
+        eq += (goal - eq) * (T.DT / vigor)[:, None]
+        felt = force_hist[max(t - haptic_delay, 0)]
+        f_intent = stiff[:, None] * (eq - h) - damp_u[:, None] * hv - (1 - comp)[:, None] * felt
+        sd = gain[:, None] * np.abs(f_intent) + NOISE_FLOOR_FORCE
+        noise = a_noise * noise + np.sqrt(1 - a_noise**2) * sd * rng.standard_normal((n, 2))
+        acc = (f_intent + noise + f_robot - T.DEVICE_DAMPING * hv) / mass[:, None]
+        # Variance the fresh part of the noise adds to the next position (semi-implicit Euler).
+        noise_var[t] = (1 - a_noise**2) * (sd * T.DT**2 / mass[:, None]) ** 2
+        hv = hv + acc * T.DT
+        h = h + hv * T.DT
+        hit_wall = (h < h_lo) | (h > h_hi)
+        h = np.clip(h, h_lo, h_hi)
+        hv = np.where(hit_wall, 0.0, hv)
+        out[t, :, 16:18] = h
+
+        # Opponent: speed- and acceleration-limited approach to its own (mirrored) target.
+        o_seen = puck_hist[np.maximum(t - opp_delay, 0), rows]
+        o_target = mirror(intend(mirror(o_seen[:, :2]), mirror(o_seen[:, 2:]), mirror(o_pos), opp.tactic))
+        v_des = clip_norm(opp.gain[:, None] * (o_target - o_pos), opp.max_speed)
+        o_vel = o_vel + clip_norm(v_des - o_vel, opp.max_accel * T.DT)
+        o_pos = mirror(clamp_to_half(mirror(o_pos + o_vel * T.DT)))
+
+        # Puck: glide, hit mallets, bounce off rims, score or get stuck.
+        p_vel = damp(p_vel, puck_damping, T.DT)
+        p_pos = p_pos + p_vel * T.DT
+        new_paddle, new_paddle_v = handle_to_table(h), T.HANDLE_SCALE * hv
+        p_pos, p_vel, _ = collide_mallet(p_pos, p_vel, new_paddle, new_paddle_v)
+        p_pos, p_vel, _ = collide_mallet(p_pos, p_vel, o_pos, o_vel)
+        p_pos, p_vel, scored = collide_rim(p_pos, p_vel)
+        slow_time = np.where(np.linalg.norm(p_vel, axis=1) < T.STUCK_SPEED, slow_time + T.DT, 0.0)
+        reset = (scored != 0) | (slow_time > T.STUCK_TIME)
+        if reset.any():
+            # After a goal the conceding side gets the puck; a stuck puck is served from the centre.
+            side = np.where(scored != 0, scored.astype(float), 0.0)
+            new_pos, new_vel = _serve(rng, n, side)
+            p_pos = np.where(reset[:, None], new_pos, p_pos)
+            p_vel = np.where(reset[:, None], new_vel, p_vel)
+            slow_time[reset] = 0.0
+
+    valid = np.arange(t_max)[None, :] < length[:, None]  # (n, t_max), lanes in (user, episode) order
+    flat = out.transpose(1, 0, 2)[valid]
+    return Population(
+        state=flat[:, :12],
+        robot=flat[:, 12:14],
+        human=flat[:, 14:16],
+        next_human=flat[:, 16:18],
+        user=np.repeat(lane_user, length),
+        episode=np.repeat(lane_episode, length),
+        users=users,
+        seed=seed,
+        noise_floor_mse=noise_var.transpose(1, 0, 2)[valid],
+    )
+
+
+def _serve(rng: np.random.Generator, n: int, side: np.ndarray):
+    """Puck positions and velocities for a serve. side -1/+1: placed resting in that player's
+    half (the player who conceded); 0: from the centre toward a random side."""
+    y = rng.uniform(-0.3, 0.3, n)
+    pos = np.stack([side * 0.45, y], 1)
+    speed = rng.uniform(0.5, 2.0, n)
+    angle = rng.uniform(-0.5, 0.5, n) + np.where(rng.random(n) < 0.5, 0.0, np.pi)
+    vel = np.where((side == 0)[:, None], speed[:, None] * np.stack([np.cos(angle), np.sin(angle)], 1), 0.0)
+    return pos, vel

@@ -1,0 +1,1 @@
+"""Dataset format, the paper's networks, user adaptation, meta-learning methods and evaluation."""

@@ -1,0 +1,37 @@
+"""Dataset generation from the air-hockey simulator (the one place models/ imports airhockey)."""
+
+import numpy as np
+
+from airhockey import simulate_population
+from airhockey import table as T
+from models.data import Dataset
+
+STATE_NAMES = [f"{obj}_{q}_{ax}" for obj in ("paddle", "opponent", "puck") for q in ("pos", "vel") for ax in "xy"]
+
+
+def simulate_dataset(n_users=20, seed=0, trials=(80, 88), progress=None) -> Dataset:
+    pop = simulate_population(n_users=n_users, seed=seed, trials=trials, progress=progress)
+    noise = [pop.noise_floor_mse[pop.user == u].mean(0).tolist() for u in range(n_users)]
+    meta = {
+        "source": "airhockey simulator",
+        "seed": seed,
+        "sampling_rate_hz": 1 / T.DT,
+        "groups": {
+            "state": {"names": STATE_NAMES, "units": "m (table frame), m/s"},
+            "robot": {"names": ["force_x", "force_y"], "units": "N on the handle"},
+            "human": {"names": ["handle_x", "handle_y"], "units": "m (device frame)"},
+            "next_human": {"names": ["handle_x", "handle_y"], "units": "m, one timestep later"},
+        },
+        # The truth behind each simulated person: for the oracle and the analysis, never for methods.
+        "true_user_params": pop.users.to_records(),
+        "noise_floor_mse": noise,
+    }
+    return Dataset(
+        state=pop.state,
+        robot=pop.robot,
+        human=pop.human,
+        next_human=pop.next_human,
+        user=pop.user.astype(np.int64),
+        episode=pop.episode.astype(np.int64),
+        meta=meta,
+    )

@@ -1,0 +1,78 @@
+import numpy as np
+
+from airhockey import simulate_population
+from airhockey import table as T
+from airhockey.physics import collide_mallet, collide_rim, crossing_y, damp
+
+
+def test_puck_stays_on_table_in_a_whole_population():
+    pop = simulate_population(n_users=3, seed=5, trials=(3, 3))
+    puck = pop.state[:, 8:10]
+    assert np.all(np.abs(puck[:, 0]) <= T.LENGTH / 2 + 1e-6)
+    assert np.all(np.abs(puck[:, 1]) <= T.WIDTH / 2 - T.PUCK_RADIUS + 1e-6)
+    # Mallets stay in their own halves.
+    assert np.all(pop.state[:, 0] <= -T.MALLET_RADIUS + 1e-6)
+    assert np.all(pop.state[:, 4] >= T.MALLET_RADIUS - 1e-6)
+
+
+def test_speed_decays_between_contacts():
+    rng = np.random.default_rng(0)
+    vel = rng.normal(size=(100, 2))
+    rate = rng.uniform(*T.PUCK_DAMPING, 100)
+    slower = damp(vel, rate, T.DT)
+    assert np.all(np.linalg.norm(slower, axis=1) < np.linalg.norm(vel, axis=1))
+
+
+def test_rim_collisions_never_add_energy():
+    rng = np.random.default_rng(1)
+    pos = rng.uniform([-1.2, -0.7], [1.2, 0.7], size=(2000, 2))
+    vel = rng.normal(scale=3, size=(2000, 2))
+    new_pos, new_vel, goal = collide_rim(pos, vel)
+    assert np.all(np.linalg.norm(new_vel, axis=1) <= np.linalg.norm(vel, axis=1) + 1e-12)
+    on_table = goal == 0
+    assert np.all(np.abs(new_pos[on_table, 1]) <= T.WIDTH / 2 - T.PUCK_RADIUS + 1e-12)
+    # Goals only through the mouth.
+    assert np.all(np.abs(pos[goal != 0, 1]) < T.GOAL_WIDTH / 2)
+
+
+def test_mallet_collisions_never_add_energy_in_the_mallets_frame():
+    rng = np.random.default_rng(2)
+    m_pos = rng.uniform(-0.5, 0.5, size=(2000, 2))
+    offset = rng.normal(size=(2000, 2))
+    offset *= (0.07 / np.linalg.norm(offset, axis=1))[:, None]
+    pos = m_pos + offset  # overlapping: closer than the two radii
+    vel, m_vel = rng.normal(scale=3, size=(2000, 2)), rng.normal(scale=2, size=(2000, 2))
+    new_pos, new_vel, hit = collide_mallet(pos, vel, m_pos, m_vel)
+    assert hit.any()
+    rel_before = np.linalg.norm(vel - m_vel, axis=1)
+    rel_after = np.linalg.norm(new_vel - m_vel, axis=1)
+    assert np.all(rel_after <= rel_before + 1e-12)
+    # After the hit the puck separates from the mallet and no longer overlaps it.
+    assert np.all(np.sum((new_vel - m_vel)[hit] * (new_pos - m_pos)[hit], axis=1) >= -1e-12)
+    assert np.allclose(np.linalg.norm(new_pos - m_pos, axis=1), T.PUCK_RADIUS + T.MALLET_RADIUS)
+
+
+def test_crossing_prediction_folds_at_the_rims():
+    lim = T.WIDTH / 2 - T.PUCK_RADIUS
+    pos = np.array([[0.0, 0.0], [0.0, 0.0]])
+    vel = np.array([[-1.0, 0.0], [-1.0, 2 * lim]])  # straight; one full rim-to-rim width per second
+    y = crossing_y(pos, vel, -1.0)
+    assert np.isclose(y[0], 0.0)
+    assert np.isclose(y[1], 0.0, atol=1e-9)  # up to the top rim and back down to the centre line
+
+
+def test_simulation_is_deterministic_for_a_seed_and_differs_across_seeds():
+    a = simulate_population(n_users=2, seed=7, trials=(2, 2))
+    b = simulate_population(n_users=2, seed=7, trials=(2, 2))
+    c = simulate_population(n_users=2, seed=8, trials=(2, 2))
+    assert np.array_equal(a.state, b.state) and np.array_equal(a.next_human, b.next_human)
+    assert len(a.state) != len(c.state) or not np.array_equal(a.state, c.state)
+
+
+def test_next_human_is_the_following_handle_position_within_a_trial():
+    pop = simulate_population(n_users=2, seed=3, trials=(2, 2))
+    same = (pop.user[1:] == pop.user[:-1]) & (pop.episode[1:] == pop.episode[:-1])
+    assert np.array_equal(pop.next_human[:-1][same], pop.human[1:][same])
+    # Episode lengths near the paper's ~905 timesteps.
+    _, counts = np.unique(pop.user * 1000 + pop.episode, return_counts=True)
+    assert np.all((counts > 700) & (counts < 1100))
