@@ -46,6 +46,52 @@ def _sim_report(a):
         Path(a.json).write_text(json.dumps(r, indent=2))
 
 
+def _train(a):
+    import torch
+
+    from models.adaptation import AdaptConfig
+    from models.data import load_npz
+    from models.methods import METHODS, MethodConfig
+    from models.training import train
+
+    torch.set_num_threads(a.threads)
+    if a.method not in METHODS:
+        raise SystemExit(f"unknown method {a.method!r}; choose from {sorted(METHODS)}")
+    d = load_npz(a.data)
+    val = [int(u) for u in a.val_users.split(",")] if a.val_users else []
+    unknown = sorted(set(val) - set(d.users.tolist()))
+    if unknown:
+        raise SystemExit(f"--val-users {unknown} are not in {a.data}")
+    cfg = MethodConfig(
+        k_users=a.k_users,
+        n_support=a.n_support,
+        n_query=a.n_query,
+        outer_lr=a.outer_lr,
+        adapt=AdaptConfig(steps=a.inner_steps, lr=a.inner_lr, decay=a.decay),
+        lambda_init=a.lambda_init,
+        lambda_bias=a.lambda_bias,
+    )
+    net_kwargs = {"hidden": a.hidden, "embedding_dim": a.embedding_dim}
+    _, _, info, version = train(
+        d,
+        METHODS[a.method](cfg),
+        a.steps,
+        seed=a.seed,
+        val_users=val,
+        val_every=a.val_every,
+        net_kwargs=net_kwargs,
+        target=a.target,
+        out=a.out,
+        log_path=a.log,
+        data_name=str(a.data),
+    )
+    t = info["training"]
+    print(
+        f"wrote {a.out}.safetensors/.json: model version {version}, {t['steps']} meta-updates "
+        f"in {t['seconds']} s ({t['meta_updates_per_second']}/s)"
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="fastadapt", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -68,6 +114,30 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--data", required=True)
     s.add_argument("--json", help="also write the numbers as JSON")
     s.set_defaults(run=_sim_report)
+
+    s = sub.add_parser("train", help="meta-train a method and write a checkpoint")
+    s.add_argument("--data", required=True)
+    s.add_argument("--method", default="ours")
+    s.add_argument("--steps", type=int, default=20000, help="meta-updates")
+    s.add_argument("--out", required=True, help="checkpoint path without suffix: DIR/NAME")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--val-users", default="", help="comma-separated user ids held out for validation")
+    s.add_argument("--val-every", type=int, default=2000)
+    s.add_argument("--log", help="append validation rows (JSON lines) to this file")
+    s.add_argument("--k-users", type=int, default=5)
+    s.add_argument("--n-support", type=int, default=200)
+    s.add_argument("--n-query", type=int, default=200)
+    s.add_argument("--outer-lr", type=float, default=1e-3)
+    s.add_argument("--inner-steps", type=int, default=5)
+    s.add_argument("--inner-lr", type=float, default=0.05)
+    s.add_argument("--decay", type=float, default=0.9)
+    s.add_argument("--lambda-init", type=float, default=1.0)
+    s.add_argument("--lambda-bias", type=float, default=0.1)
+    s.add_argument("--hidden", type=int, default=128)
+    s.add_argument("--embedding-dim", type=int, default=32)
+    s.add_argument("--target", choices=["residual", "position"], default="residual")
+    s.add_argument("--threads", type=int, default=2, help="torch threads")
+    s.set_defaults(run=_train)
 
     for register in _EXTRA:
         register(sub)

@@ -13,3 +13,27 @@ def small_dataset():
 @pytest.fixture(scope="session")
 def rng():
     return np.random.default_rng(0)
+
+
+@pytest.fixture(scope="session")
+def trained(small_dataset, tmp_path_factory):
+    """A real (small) model of ours, meta-trained for a few seconds; returns its checkpoint stem."""
+    import torch
+
+    from models.methods.ours import Ours
+    from models.training import train
+
+    torch.set_num_threads(2)
+    stem = tmp_path_factory.mktemp("ckpt") / "small"
+    train(
+        small_dataset,
+        Ours(),
+        steps=300,
+        seed=0,
+        val_users=[5],
+        val_every=300,
+        out=stem,
+        progress=False,
+        net_kwargs={"hidden": 64},
+    )
+    return stem

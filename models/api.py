@@ -1,0 +1,110 @@
+"""The Python API the service and researchers use: load a checkpoint, adapt to a user, predict.
+
+Raw units in and out. A zero embedding gives the population prediction.
+"""
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from models import checkpoint
+from models.adaptation import adapt_embedding
+
+SHIPPED = Path(__file__).parent / "checkpoints" / "default"
+
+
+@dataclass
+class AdaptReport:
+    support_mse_before: float  # population prediction (φ = 0), normalized position units
+    support_mse_after: float  # with the adapted φ
+    n_support: int
+
+
+class Model:
+    def __init__(self, stem: str | Path = SHIPPED):
+        self.net, self.norm, self.adapt_cfg, self.info = checkpoint.load(stem)
+        p = self.net.predictor
+        if not p.embedding_dim:
+            raise checkpoint.CheckpointError(f"{stem}: method {self.info['method']!r} has no user embedding")
+        self.version: str = self.info["model_version"]
+        self.dims = {"state": p.config.state_dim, "robot": p.config.robot_dim, "human": p.config.human_dim}
+        self.embedding_dim = p.embedding_dim
+        self._scale = self.norm.target_to_position_scale()
+
+    def zero_embedding(self) -> np.ndarray:
+        return np.zeros(self.embedding_dim, dtype=np.float32)
+
+    def adapt(self, state, robot, human, next_human) -> tuple[np.ndarray, AdaptReport]:
+        """UE initialization from the support batch, then the checkpoint's SGD steps on φ."""
+        b = self.norm.batch(state, robot, human, next_human)
+        p = self.net.predictor
+        with torch.no_grad():
+            f = p.features(b.xs, b.xr, b.xh)
+            h = p.trunk_from_features(f)
+            phi0 = self.net.initial_embedding(f, b.y)
+            before = self._mse(p.head(h, torch.zeros_like(phi0)), b.target)
+        with torch.enable_grad():
+            phi = adapt_embedding(p.head, h, b.target, phi0, self.adapt_cfg)
+        with torch.no_grad():
+            after = self._mse(p.head(h, phi), b.target)
+        return phi.detach().reshape(-1).numpy(), AdaptReport(before, after, len(b.target))
+
+    def predict(self, phi, state, robot, human) -> np.ndarray:
+        """Next position for each row (state (N, ds), ...) under embedding phi (E,)."""
+        xs, xr, xh = self.norm.inputs(state, robot, human)
+        with torch.no_grad():
+            out = self.net.predictor(xs, xr, xh, torch.as_tensor(phi, dtype=torch.float32).reshape(1, -1))
+        return self.norm.to_position(human, out)
+
+    def _mse(self, pred, target) -> float:
+        return float((((pred - target) * self._scale) ** 2).mean())
+
+    def folded(self) -> "FoldedPredictor":
+        return FoldedPredictor(self)
+
+
+class FoldedPredictor:
+    """Numpy inference for the serving hot path.
+
+    The second integrating layer is W [h; φ] + b = W_h h + (W_φ φ + b): a user's embedding folds
+    into one bias vector computed once per adaptation, so a prediction is a few small matmuls.
+    """
+
+    def __init__(self, model: Model):
+        p = model.net.predictor
+        sd = {k: v.detach().numpy().astype(np.float32) for k, v in p.state_dict().items()}
+        self._blocks = [
+            [(sd[f"{name}.{i}.weight"].T.copy(), sd[f"{name}.{i}.bias"]) for i in (0, 2)]
+            for name in ("state_block", "robot_block", "human_block")
+        ]
+        self._w1, self._b1 = sd["integrate1.weight"].T.copy(), sd["integrate1.bias"]
+        hidden = p.config.hidden
+        w2 = sd["integrate2.weight"]
+        self._w2h, self._w2phi, self._b2 = w2[:, :hidden].T.copy(), w2[:, hidden:], sd["integrate2.bias"]
+        self._wo, self._bo = sd["out.weight"].T.copy(), sd["out.bias"]
+        n = model.norm
+        f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
+        self._mean = [f32(n.mean[k]) for k in ("state", "robot", "human")]
+        self._inv_std = [f32(1 / n.std[k]) for k in ("state", "robot", "human")]
+        self._residual = n.target == "residual"
+        key = "step" if self._residual else "human"
+        self._out_mean, self._out_std = f32(n.mean[key]), f32(n.std[key])
+
+    def bias_for(self, phi: np.ndarray) -> np.ndarray:
+        return (self._w2phi @ np.asarray(phi, np.float32) + self._b2).astype(np.float32)
+
+    def predict(self, bias: np.ndarray, state, robot, human) -> np.ndarray:
+        """Rows (N, ·) or single rows (·) in raw units → next position, same leading shape."""
+        human = np.asarray(human, np.float32)
+        feats = []
+        for x, m, s, layers in zip((state, robot, human), self._mean, self._inv_std, self._blocks, strict=True):
+            z = (np.asarray(x, np.float32) - m) * s
+            for w, b in layers:
+                z = np.maximum(z @ w + b, 0.0)
+            feats.append(z)
+        h = np.maximum(np.concatenate(feats, -1) @ self._w1 + self._b1, 0.0)
+        h = np.maximum(h @ self._w2h + bias, 0.0)
+        out = (h @ self._wo + self._bo) * self._out_std + self._out_mean
+        return human + out if self._residual else out

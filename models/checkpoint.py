@@ -1,0 +1,96 @@
+"""Checkpoints: NAME.safetensors (tensors only) + NAME.json (everything to rebuild and use the
+model). The model version is a digest of the weights file. Nothing is ever unpickled."""
+
+import hashlib
+import json
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from models.adaptation import AdaptConfig
+from models.networks import FastAdaptNet, NetConfig
+from models.normalization import Normalizer
+
+FORMAT = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, corrupted, truncated or does not match its description."""
+
+
+def paths(stem: str | Path) -> tuple[Path, Path]:
+    stem = Path(stem)
+    if stem.suffix in (".json", ".safetensors"):
+        stem = stem.with_suffix("")
+    return stem.with_suffix(".safetensors"), stem.with_suffix(".json")
+
+
+def digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def save(stem, net: FastAdaptNet, norm: Normalizer, adapt: AdaptConfig, method: str, info: dict) -> str:
+    """Write both files; returns the model version."""
+    weights, meta = paths(stem)
+    weights.parent.mkdir(parents=True, exist_ok=True)
+    save_file({k: v.detach().contiguous() for k, v in net.state_dict().items()}, str(weights))
+    sha = digest(weights)
+    doc = {
+        "format": FORMAT,
+        "model_version": sha[:16],
+        "weights_sha256": sha,
+        "method": method,
+        "net": net.config.to_dict(),
+        "uses_embedding": net.predictor.embedding_dim > 0,
+        "uses_init_net": net.init_net is not None,
+        "adaptation": adapt.to_dict(),
+        "normalization": norm.to_dict(),
+        **info,
+    }
+    meta.write_text(json.dumps(doc, indent=2))
+    return doc["model_version"]
+
+
+def update_info(stem, **fields) -> None:
+    """Add fields (e.g. an evaluation) to the JSON; the weights and so the version are unchanged."""
+    _, meta = paths(stem)
+    doc = json.loads(meta.read_text())
+    doc.update(fields)
+    meta.write_text(json.dumps(doc, indent=2))
+
+
+def load(stem) -> tuple[FastAdaptNet, Normalizer, AdaptConfig, dict]:
+    weights, meta = paths(stem)
+    for p in (weights, meta):
+        if not p.exists():
+            raise CheckpointError(f"{p}: no such file (a checkpoint is NAME.safetensors + NAME.json)")
+    try:
+        doc = json.loads(meta.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{meta}: not valid JSON ({e})") from e
+    if doc.get("format") != FORMAT:
+        raise CheckpointError(f"{meta}: format {doc.get('format')!r}, this code reads format {FORMAT}")
+    sha = digest(weights)
+    if sha != doc.get("weights_sha256"):
+        raise CheckpointError(
+            f"{weights}: digest {sha[:16]} does not match {doc.get('weights_sha256', '?')[:16]} in {meta.name}; "
+            "the weights are corrupted, truncated or from another checkpoint"
+        )
+    try:
+        tensors = load_file(str(weights))
+        net = FastAdaptNet(NetConfig(**doc["net"]), doc["uses_embedding"], doc["uses_init_net"])
+        net.load_state_dict(tensors, strict=True)
+        norm = Normalizer.from_dict(doc["normalization"])
+        adapt = AdaptConfig(**doc["adaptation"])
+    except (SafetensorError, RuntimeError, KeyError, TypeError) as e:
+        raise CheckpointError(f"{weights}: does not match the network described in {meta.name} ({e})") from e
+    net.eval()
+    for p in net.parameters():
+        p.requires_grad_(False)
+    return net, norm, adapt, doc
+
+
+def count_parameters(net: torch.nn.Module) -> int:
+    return sum(p.numel() for p in net.parameters())

@@ -1,0 +1,45 @@
+"""What every method provides to training and evaluation."""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from models.adaptation import AdaptConfig
+from models.networks import FastAdaptNet, NetConfig
+from models.normalization import Batch
+from models.sampling import UserBatches
+
+
+@dataclass
+class MethodConfig:
+    k_users: int = 5  # users per meta-update
+    n_support: int = 200  # support samples per user in a meta-update
+    n_query: int = 200
+    outer_lr: float = 1e-3
+    adapt: AdaptConfig = field(default_factory=AdaptConfig)
+    lambda_init: float = 1.0  # λ1: pulls the initialization network toward the adapted φ′
+    lambda_bias: float = 0.1  # λ2: pushes the mean adapted φ′ toward zero
+
+
+class Method:
+    name = "base"
+    uses_embedding = True
+    uses_init_net = True
+
+    def __init__(self, cfg: MethodConfig | None = None):
+        self.cfg = cfg or MethodConfig()
+
+    def build(self, net_cfg: NetConfig) -> FastAdaptNet:
+        return FastAdaptNet(net_cfg, use_embedding=self.uses_embedding, use_init_net=self.uses_init_net)
+
+    def sample(self, data: UserBatches, users: np.ndarray, rng: np.random.Generator) -> tuple[Batch, Batch]:
+        chosen = rng.choice(users, self.cfg.k_users, replace=False)
+        return data.random_pairs(chosen, self.cfg.n_support, self.cfg.n_query, rng)
+
+    def meta_loss(self, net: FastAdaptNet, support: Batch, query: Batch) -> tuple[torch.Tensor, dict]:
+        raise NotImplementedError
+
+    def predict_adapted(self, net: FastAdaptNet, support: Batch, query: Batch) -> torch.Tensor:
+        """Adapt on one user's support (B, ·) and predict their query, in target units."""
+        raise NotImplementedError

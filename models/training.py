@@ -1,0 +1,111 @@
+"""Meta-training loop shared by every method: sample users, meta-loss, Adam, periodic validation."""
+
+import json
+import subprocess
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from models import checkpoint
+from models.data import Dataset
+from models.methods.base import Method
+from models.networks import NetConfig
+from models.normalization import Normalizer
+from models.protocol import evaluate_users
+from models.sampling import UserBatches
+
+
+def code_revision() -> str:
+    try:
+        return subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            cwd=Path(__file__).parent,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def train(
+    d: Dataset,
+    method: Method,
+    steps: int,
+    seed: int = 0,
+    val_users: list[int] | None = None,
+    val_every: int = 1000,
+    net_kwargs: dict | None = None,
+    target: str = "residual",
+    out: str | Path | None = None,
+    log_path: str | Path | None = None,
+    progress: bool = True,
+    data_name: str = "",
+):
+    """Meta-train `method` on the users of `d` (minus `val_users`, kept for validation)."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    val_users = list(val_users or [])
+    train_users = np.array([u for u in d.users if u not in val_users])
+    norm = Normalizer.fit(d.of_users(train_users), target)
+    data = UserBatches(d, norm)
+    net = method.build(NetConfig(d.dims["state"], d.dims["robot"], d.dims["human"], **(net_kwargs or {})))
+    opt = torch.optim.Adam(net.parameters(), lr=method.cfg.outer_lr)
+    log = open(log_path, "a") if log_path else None  # noqa: SIM115
+    history = []
+    t0 = time.perf_counter()
+    bar = tqdm(range(1, steps + 1), desc=f"train {method.name}", disable=not progress, mininterval=2)
+    for step in bar:
+        support, query = method.sample(data, train_users, rng)
+        loss, stats = method.meta_loss(net, support, query)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if hasattr(method, "after_step"):
+            method.after_step(net, step)
+        if step % 50 == 0:
+            bar.set_postfix(loss=f"{loss.item():.4f}")
+        if val_users and (step % val_every == 0 or step == steps):
+            net.eval()
+            v = evaluate_users(method, net, norm, data, val_users, np.random.default_rng(seed + 1), repeats=3)
+            net.train()
+            row = {
+                "step": step,
+                "seconds": round(time.perf_counter() - t0, 1),
+                "loss": loss.item(),
+                **stats,
+                "val_adapted_mse": v["adapted_mse"],
+                "val_population_mse": v["population_mse"],
+                "val_zero_velocity_mse": v["zero_velocity_mse"],
+            }
+            history.append(row)
+            msg = json.dumps(row)
+            tqdm.write(msg) if progress else None
+            if log:
+                log.write(msg + "\n")
+                log.flush()
+    elapsed = time.perf_counter() - t0
+    if log:
+        log.close()
+    net.eval()
+    info = {
+        "training": {
+            "data": data_name,
+            "train_users": [int(u) for u in train_users],
+            "val_users": [int(u) for u in val_users],
+            "steps": steps,
+            "seed": seed,
+            "seconds": round(elapsed, 1),
+            "meta_updates_per_second": round(steps / elapsed, 2),
+            "method_config": {k: v for k, v in asdict(method.cfg).items() if k != "adapt"},
+            "code_revision": code_revision(),
+            "torch": torch.__version__,
+            "history": history,
+        }
+    }
+    version = checkpoint.save(out, net, norm, method.cfg.adapt, method.name, info) if out else None
+    return net, norm, info, version
