@@ -92,6 +92,40 @@ def _train(a):
     )
 
 
+def _serve(a):
+    import uvicorn
+
+    from service.app import create_app
+    from service.settings import Settings
+
+    overrides = {
+        k: v
+        for k, v in (("host", a.host), ("port", a.port), ("database_url", a.database_url), ("checkpoint", a.checkpoint))
+        if v is not None
+    }
+    settings = Settings(**overrides)
+    # One worker: the embedding cache lives in the process (see README, "Scaling out").
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=a.log_level)
+
+
+def _openapi(a):
+    from service.app import create_app
+    from service.settings import Settings
+
+    spec = json.dumps(create_app(Settings.model_construct()).openapi(), indent=2) + "\n"
+    if a.out == "-":
+        sys.stdout.write(spec)
+    else:
+        Path(a.out).write_text(spec)
+        print(f"wrote {a.out}")
+
+
+def _demo(a):
+    from service.demo import run
+
+    run(a.url, seed=a.seed, steps=a.steps)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="fastadapt", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -138,6 +172,24 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--target", choices=["residual", "position"], default="residual")
     s.add_argument("--threads", type=int, default=2, help="torch threads")
     s.set_defaults(run=_train)
+
+    s = sub.add_parser("serve", help="run the HTTP service (settings from FASTADAPT_* variables)")
+    s.add_argument("--host")
+    s.add_argument("--port", type=int)
+    s.add_argument("--database-url")
+    s.add_argument("--checkpoint")
+    s.add_argument("--log-level", default="info")
+    s.set_defaults(run=_serve)
+
+    s = sub.add_parser("openapi", help="write the service's OpenAPI document")
+    s.add_argument("--out", default="openapi.json")
+    s.set_defaults(run=_openapi)
+
+    s = sub.add_parser("demo", help="adapt an unseen simulated user on a running service and replay a trial")
+    s.add_argument("--url", default="http://127.0.0.1:8000")
+    s.add_argument("--seed", type=int, default=2026)
+    s.add_argument("--steps", type=int, default=600, help="timesteps of the trial to replay")
+    s.set_defaults(run=_demo)
 
     for register in _EXTRA:
         register(sub)

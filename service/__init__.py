@@ -1,0 +1,1 @@
+"""The HTTP service: /adapt stores a user's embedding, /predict serves next positions."""

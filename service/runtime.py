@@ -1,0 +1,72 @@
+"""What lives in memory: the model, loaded once, and every user's current embedding folded into
+its bias vector, so /predict reads no database."""
+
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from models.api import Model
+from service.errors import BadInput, StaleEmbedding, UnknownUser
+from service.orm import Embedding
+
+
+@dataclass(frozen=True)
+class CachedUser:
+    bias: np.ndarray
+    embedding_version: int
+    model_version: str
+
+
+class Runtime:
+    def __init__(self, model: Model, torch_threads: int):
+        torch.set_num_threads(torch_threads)
+        self.model = model
+        self.folded = model.folded()
+        self._users: dict[str, CachedUser] = {}
+        self._lock = threading.Lock()  # orders cache updates of concurrent adapts by version
+
+    # The cache -----------------------------------------------------------------------------
+    def remember(self, row: Embedding) -> None:
+        bias = self.folded.bias_for(np.asarray(row.vector, np.float32))
+        with self._lock:
+            old = self._users.get(row.user_id)
+            if old is None or old.embedding_version < row.version:
+                self._users[row.user_id] = CachedUser(bias, row.version, row.model_version)
+
+    def forget(self, user_id: str) -> None:
+        with self._lock:
+            self._users.pop(user_id, None)
+
+    def cached(self, user_id: str) -> CachedUser:
+        user = self._users.get(user_id)
+        if user is None:
+            raise UnknownUser(user_id)
+        if user.model_version != self.model.version:
+            raise StaleEmbedding(user_id, user.model_version, self.model.version)
+        return user
+
+    # The math ------------------------------------------------------------------------------
+    def adapt(self, support: dict[str, np.ndarray]):
+        return self.model.adapt(support["state"], support["robot"], support["human"], support["next_human"])
+
+    def predict(self, user_id: str, state, robot, human) -> tuple[np.ndarray, CachedUser]:
+        user = self.cached(user_id)
+        return self.folded.predict(user.bias, state, robot, human), user
+
+    # Input checks shared by the routes -----------------------------------------------------------
+    def rows(self, field: str, values, group: str, n_rows: int | None = None, single: bool = False) -> np.ndarray:
+        """A JSON array as float32 rows of the model's width for `group`, or a 422 naming the field."""
+        width = self.model.dims["human" if group == "next_human" else group]
+        try:
+            a = np.asarray(values, dtype=np.float32)
+        except (ValueError, TypeError):
+            raise BadInput(field, "must be a rectangular array of numbers") from None
+        want = (width,) if single else (n_rows if n_rows is not None else a.shape[0] if a.ndim else 0, width)
+        if a.shape != want:
+            shape = f"[{width}]" if single else f"[{'N' if n_rows is None else n_rows}, {width}]"
+            raise BadInput(field, f"expected shape {shape}, got {list(a.shape)}")
+        if not np.all(np.isfinite(a)):
+            raise BadInput(field, "contains a non-finite number (NaN or infinity)")
+        return a

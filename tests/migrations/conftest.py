@@ -1,0 +1,1 @@
+from tests.service.conftest import client, make_client, support  # noqa: F401

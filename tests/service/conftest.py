@@ -1,0 +1,39 @@
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.settings import Settings
+
+
+@pytest.fixture
+def make_client(trained, tmp_path):
+    """Start the real app (lifespan included) on a SQLite file; call again to 'restart' it."""
+    clients = []
+
+    def start(**overrides):
+        options = {"checkpoint": trained, "database_url": f"sqlite:///{tmp_path / 'store.db'}", **overrides}
+        settings = Settings(**options)
+        client = TestClient(create_app(settings))
+        client.__enter__()
+        clients.append(client)
+        return client
+
+    yield start
+    for c in clients:
+        c.__exit__(None, None, None)
+
+
+@pytest.fixture
+def client(make_client):
+    return make_client()
+
+
+def support_of(d, user, n=300, offset=0):
+    rows = np.flatnonzero(d.user == user)[offset : offset + n]
+    return {k: getattr(d, k)[rows].tolist() for k in ("state", "robot", "human", "next_human")}
+
+
+@pytest.fixture
+def support(small_dataset):
+    return support_of(small_dataset, 5)
