@@ -126,6 +126,29 @@ def _demo(a):
     run(a.url, seed=a.seed, steps=a.steps)
 
 
+def _evaluate(a):
+    from dataclasses import replace
+
+    from models.evaluation import PRESETS, all_rows, evaluate
+
+    proto = PRESETS[a.config]
+    for k in ("folds", "steps", "seeds", "repeats", "jobs"):
+        if getattr(a, k) is not None:
+            proto = replace(proto, **{k: getattr(a, k)})
+    methods = all_rows() if a.methods == "all" else a.methods.split(",")
+    unknown = sorted(set(methods) - set(all_rows()))
+    if unknown:
+        raise SystemExit(f"unknown methods {unknown}; choose from {all_rows()}")
+    result = evaluate(a.data, a.out, methods, proto)
+    print((Path(a.out) / "table.md").read_text())
+    if a.analysis:
+        from models.analysis import data_needs, embedding_analysis
+
+        print(data_needs(a.data, a.out, proto))
+        print(embedding_analysis(a.data, a.out, proto))
+    return result
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="fastadapt", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -190,6 +213,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=2026)
     s.add_argument("--steps", type=int, default=600, help="timesteps of the trial to replay")
     s.set_defaults(run=_demo)
+
+    s = sub.add_parser("evaluate", help="cross-validated comparison of methods (the paper's Table I)")
+    s.add_argument("--data", required=True)
+    s.add_argument("--methods", default="all", help="'all' or comma-separated names")
+    s.add_argument("--config", choices=["cpu", "paper", "test"], default="cpu", help="preset protocol")
+    s.add_argument("--folds", type=int)
+    s.add_argument("--steps", type=int, help="meta-updates per model")
+    s.add_argument("--seeds", type=int)
+    s.add_argument("--repeats", type=int, help="support/query draws per test user")
+    s.add_argument("--jobs", type=int, help="cells trained in parallel (one torch thread each)")
+    s.add_argument("--analysis", action="store_true", help="also the data-needs sweep and the embedding analysis")
+    s.add_argument("--out", required=True)
+    s.set_defaults(run=_evaluate)
 
     for register in _EXTRA:
         register(sub)

@@ -41,7 +41,7 @@ def evaluate_users(
 def evaluate_one(method, net, data: UserBatches, user, rng, n_support, n_query, scale) -> dict:
     s_idx, q_idx = data.episode_split(user, n_support, n_query, rng)
     support, query = data.data.index(s_idx), data.data.index(q_idx)
-    adapted = method.predict_adapted(net, support, query)
+    adapted = method.predict_adapted(net, support, query, user=user)
     pop = population_prediction(net, query)
     err = lambda pred: float((((pred - query.target) * scale) ** 2).mean())  # noqa: E731
     d = data.raw

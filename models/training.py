@@ -53,6 +53,7 @@ def train(
     train_users = np.array([u for u in d.users if u not in val_users])
     norm = Normalizer.fit(d.of_users(train_users), target)
     data = UserBatches(d, norm)
+    method.prepare(data)
     net = method.build(NetConfig(d.dims["state"], d.dims["robot"], d.dims["human"], **(net_kwargs or {})))
     opt = torch.optim.Adam(net.parameters(), lr=method.cfg.outer_lr)
     log = open(log_path, "a") if log_path else None  # noqa: SIM115

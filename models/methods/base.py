@@ -33,13 +33,16 @@ class Method:
     def build(self, net_cfg: NetConfig) -> FastAdaptNet:
         return FastAdaptNet(net_cfg, use_embedding=self.uses_embedding, use_init_net=self.uses_init_net)
 
+    def prepare(self, data: UserBatches) -> None:
+        """Hook before training or evaluation on `data` (the oracle reads the true parameters)."""
+
     def sample(self, data: UserBatches, users: np.ndarray, rng: np.random.Generator) -> tuple[Batch, Batch]:
-        chosen = rng.choice(users, self.cfg.k_users, replace=False)
+        chosen = rng.choice(users, min(self.cfg.k_users, len(users)), replace=False)
         return data.random_pairs(chosen, self.cfg.n_support, self.cfg.n_query, rng)
 
     def meta_loss(self, net: FastAdaptNet, support: Batch, query: Batch) -> tuple[torch.Tensor, dict]:
         raise NotImplementedError
 
-    def predict_adapted(self, net: FastAdaptNet, support: Batch, query: Batch) -> torch.Tensor:
+    def predict_adapted(self, net: FastAdaptNet, support: Batch, query: Batch, user: int | None = None) -> torch.Tensor:
         """Adapt on one user's support (B, ·) and predict their query, in target units."""
         raise NotImplementedError

@@ -32,7 +32,7 @@ class Ours(Method):
             loss = loss + self.cfg.lambda_bias * (phi.mean(0) ** 2).sum()
         return loss, {"query_loss": query_loss.item(), "phi_norm": phi.detach().norm(dim=-1).mean().item()}
 
-    def predict_adapted(self, net, support, query):
+    def predict_adapted(self, net, support, query, user=None):
         with torch.enable_grad():
             _, phi = self.embed(net, support, create_graph=False)
         with torch.no_grad():

@@ -1,0 +1,238 @@
+"""Cross-validated comparison of every method (the paper's Table I, §IV-B).
+
+Folds over users; for each (method, fold, seed) cell a model is trained on the fold's training
+users and evaluated on its test users, support and query from different episodes. Each finished
+cell is a JSON file, so an interrupted run resumes where it stopped.
+"""
+
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from models import checkpoint
+from models.data import Dataset, load_npz
+from models.methods import METHODS, make
+from models.normalization import Normalizer
+from models.protocol import evaluate_users
+from models.sampling import UserBatches
+from models.training import train
+
+# The paper's Table I (MSE, normalized units), for the ratio column.
+PAPER_MSE = {
+    "zero_velocity": 3.127e-3,
+    "supervised_fixed": 1.295e-5,
+    "supervised_finetuned": 1.268e-5,
+    "maml": 1.194e-5,
+    "reptile": 1.175e-5,
+    "maml_mrn": 1.188e-5,
+    "anil": 1.221e-5,
+    "cavia": 1.115e-5,
+    "ours_no_ue_init": 1.064e-5,
+    "ours_no_bias_reduction": 1.090e-5,
+    "ours": 1.045e-5,
+}
+LABELS = {
+    "zero_velocity": "Zero-velocity",
+    "supervised_fixed": "Supervised, fixed",
+    "supervised_finetuned": "Supervised, fine-tuned",
+    "maml": "MAML",
+    "reptile": "Reptile",
+    "maml_mrn": "MAML + MRN (PAML)",
+    "anil": "ANIL",
+    "cavia": "CAVIA",
+    "ours_no_ue_init": "Ours w/o UE initialization",
+    "ours_no_bias_reduction": "Ours w/o UE bias reduction",
+    "ours": "**Ours**",
+    "oracle": "Oracle (true user parameters)",
+    "noise_floor": "Simulator noise floor",
+}
+# Trained once, evaluated as several rows.
+SHARED_TRAINING = {"supervised_finetuned": "supervised_fixed"}
+KEEP_CHECKPOINTS = {"ours", "cavia", "supervised_fixed"}  # reused by the data-needs sweep and Fig. 5
+
+
+@dataclass
+class Protocol:
+    folds: int = 5
+    steps: int = 3000
+    seeds: int = 1
+    repeats: int = 3  # support/query draws per test user
+    n_support: int = 1000
+    n_query: int = 1000
+    hidden: int = 128
+    jobs: int = 2
+
+
+PRESETS = {
+    "cpu": Protocol(),
+    "paper": Protocol(steps=500_000, seeds=3, repeats=5, jobs=1),
+    "test": Protocol(folds=2, steps=20, repeats=1, n_support=200, n_query=200, hidden=32, jobs=1),
+}
+
+
+def folds_of(users: np.ndarray, n_folds: int) -> list[np.ndarray]:
+    """Deterministic split of the users into n_folds test groups."""
+    return [np.sort(f) for f in np.array_split(np.random.default_rng(0).permutation(np.sort(users)), n_folds)]
+
+
+def cell_path(out: Path, method: str, fold: int, seed: int) -> Path:
+    return out / "cells" / f"{method}_f{fold}_s{seed}.json"
+
+
+def run_cell(data_path: str, out: str, method: str, fold: int, seed: int, proto: Protocol) -> dict:
+    torch.set_num_threads(1)
+    out = Path(out)
+    d = load_npz(data_path)
+    test = folds_of(d.users, proto.folds)[fold]
+    train_users = np.setdiff1d(d.users, test)
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(1000 * fold + seed)
+    if method in ("zero_velocity", "noise_floor"):
+        norm = Normalizer.fit(d.of_users(train_users))
+        rows = reference_rows(d, norm, test, method, rng, proto)
+    else:
+        m = make(method)
+        trained_as = SHARED_TRAINING.get(method, method)
+        stem = out / "checkpoints" / f"{trained_as}_f{fold}_s{seed}"
+        if stem.with_suffix(".json").exists():
+            net, norm, _, _ = checkpoint.load(stem)
+        else:
+            keep = stem if trained_as in KEEP_CHECKPOINTS else None
+            net, norm, _, _ = train(
+                d.of_users(train_users),
+                make(trained_as),
+                proto.steps,
+                seed=seed,
+                net_kwargs={"hidden": proto.hidden},
+                out=keep,
+                progress=False,
+                data_name=data_path,
+            )
+        data = UserBatches(d.of_users(test), norm)
+        m.prepare(data)
+        res = evaluate_users(m, net, norm, data, test, rng, proto.n_support, proto.n_query, proto.repeats)
+        rows = {r["user"]: r["adapted_mse"] for r in res["per_user"]}
+    cell = {
+        "method": method,
+        "fold": fold,
+        "seed": seed,
+        "test_users": test.tolist(),
+        "per_user": {str(k): v for k, v in rows.items()},
+        "mse": float(np.mean(list(rows.values()))),
+        "seconds": round(time.perf_counter() - t0, 1),
+        "protocol": asdict(proto),
+    }
+    path = cell_path(out, method, fold, seed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.with_suffix(".tmp").write_text(json.dumps(cell, indent=1))
+    path.with_suffix(".tmp").rename(path)  # a cell is there whole or not at all
+    return cell
+
+
+def reference_rows(d: Dataset, norm: Normalizer, test, method, rng, proto) -> dict:
+    sd2 = norm.std["human"] ** 2
+    if method == "noise_floor":
+        floor = d.meta.get("noise_floor_mse")
+        if floor is None:
+            return {}
+        return {int(u): float(np.mean(np.asarray(floor[int(u)]) / sd2)) for u in test}
+    data = UserBatches(d.of_users(test), norm)
+    out = {}
+    for u in test:
+        vals = []
+        for _ in range(proto.repeats):
+            _, q = data.episode_split(u, proto.n_support, proto.n_query, rng)
+            vals.append(float(np.mean((data.raw.next_human[q] - data.raw.human[q]) ** 2 / sd2)))
+        out[int(u)] = float(np.mean(vals))
+    return out
+
+
+def evaluate(data_path: str, out: str, methods: list[str], proto: Protocol, log=print) -> dict:
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    todo = [
+        (m, f, s)
+        for f in range(proto.folds)
+        for s in range(proto.seeds)
+        for m in methods
+        if not cell_path(out_dir, m, f, s).exists()
+    ]
+    done = len(methods) * proto.folds * proto.seeds - len(todo)
+    log(f"{done} cells done, {len(todo)} to run with {proto.jobs} jobs")
+    # Cells that share a training run go in the same order, after the run they reuse.
+    todo.sort(key=lambda c: (c[1], c[2], c[0] in SHARED_TRAINING))
+    if proto.jobs > 1:
+        with ProcessPoolExecutor(proto.jobs) as pool:
+            futures = [
+                pool.submit(run_cell, data_path, out, m, f, s, proto) for m, f, s in todo if m not in SHARED_TRAINING
+            ]
+            for fut in futures:
+                c = fut.result()
+                log(f"{c['method']} fold {c['fold']} seed {c['seed']}: {c['mse']:.3e} ({c['seconds']} s)")
+        todo = [c for c in todo if c[0] in SHARED_TRAINING]
+    for m, f, s in todo:
+        c = run_cell(data_path, out, m, f, s, proto)
+        log(f"{c['method']} fold {c['fold']} seed {c['seed']}: {c['mse']:.3e} ({c['seconds']} s)")
+    return summarize(out_dir, methods, proto)
+
+
+def summarize(out_dir: Path, methods: list[str], proto: Protocol) -> dict:
+    rows = {}
+    for m in methods:
+        cells = [
+            json.loads(cell_path(out_dir, m, f, s).read_text())
+            for f in range(proto.folds)
+            for s in range(proto.seeds)
+            if cell_path(out_dir, m, f, s).exists()
+        ]
+        if not cells:
+            continue
+        fold_means = [c["mse"] for c in cells]
+        rows[m] = {
+            "mse": float(np.mean(fold_means)),
+            "sd": float(np.std(fold_means, ddof=1)) if len(cells) > 1 else 0.0,
+            "min": float(np.min(fold_means)),
+            "max": float(np.max(fold_means)),
+            "cells": len(cells),
+        }
+    ours = rows.get("ours", {}).get("mse")
+    for m, r in rows.items():
+        r["ratio_to_ours"] = r["mse"] / ours if ours else None
+        r["paper_mse"] = PAPER_MSE.get(m)
+        r["paper_ratio_to_ours"] = PAPER_MSE[m] / PAPER_MSE["ours"] if m in PAPER_MSE else None
+    result = {"protocol": asdict(proto), "rows": rows}
+    (out_dir / "results.json").write_text(json.dumps(result, indent=2))
+    (out_dir / "table.md").write_text(markdown(result))
+    return result
+
+
+def markdown(result: dict) -> str:
+    p = result["protocol"]
+    lines = [
+        f"MSE of the next position (normalized units), mean ± sd over {p['folds']} folds × {p['seeds']} seed(s); "
+        f"{p['steps']:,} meta-updates per model; support and query {p['n_support']}/{p['n_query']} samples from "
+        f"different episodes, {p['repeats']} draws per test user.",
+        "",
+        "| method | MSE | ± sd | ratio to ours | paper MSE | paper ratio |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for m, r in result["rows"].items():
+        ratio = f"{r['ratio_to_ours']:.3f}" if r["ratio_to_ours"] else "–"
+        paper = f"{r['paper_mse']:.3e}" if r["paper_mse"] else "–"
+        pratio = f"{r['paper_ratio_to_ours']:.3f}" if r["paper_ratio_to_ours"] else "–"
+        lines.append(f"| {LABELS.get(m, m)} | {r['mse']:.3e} | {r['sd']:.1e} | {ratio} | {paper} | {pratio} |")
+    return "\n".join(lines) + "\n"
+
+
+def all_rows() -> list[str]:
+    from models.methods import TABLE_I
+
+    return list(TABLE_I)
+
+
+__all__ = ["METHODS", "PRESETS", "Protocol", "evaluate", "folds_of", "summarize"]

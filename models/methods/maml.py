@@ -1,0 +1,44 @@
+"""MAML (Finn et al. 2017): adapt every weight of the network with a few SGD steps; the
+meta-gradient flows through those steps (second order). ANIL (Raghu et al. 2020) adapts only the
+last layer. Paper settings: inner rate 0.003 in training, 0.01 at evaluation."""
+
+import torch
+
+from models.adaptation import mse
+from models.methods.base import Method
+from models.methods.functional import live_params, predict_with, sgd_steps
+
+
+class MAML(Method):
+    name = "maml"
+    uses_embedding = False
+    train_lr = 0.003
+    eval_lr = 0.01
+
+    def adapted_names(self, params: dict) -> list[str]:
+        return list(params)
+
+    def adapt(self, net, support, lr, create_graph):
+        p = net.predictor
+        params = live_params(p)
+        return sgd_steps(p, params, self.adapted_names(params), support, self.cfg.adapt.steps, lr, create_graph)
+
+    def meta_loss(self, net, support, query):
+        # One user per meta-update: batches arrive as (1, B, ·).
+        s, q = support.index(0), query.index(0)
+        params = self.adapt(net, s, self.train_lr, create_graph=True)
+        loss = mse(predict_with(net.predictor, params, q), q.target).mean()
+        return loss, {}
+
+    def predict_adapted(self, net, support, query, user=None):
+        with torch.enable_grad():
+            params = self.adapt(net, support, self.eval_lr, create_graph=False)
+        with torch.no_grad():
+            return predict_with(net.predictor, {k: v.detach() for k, v in params.items()}, query)
+
+
+class ANIL(MAML):
+    name = "anil"
+
+    def adapted_names(self, params):
+        return [n for n in params if n.startswith("out.")]
