@@ -149,6 +149,51 @@ def _evaluate(a):
     return result
 
 
+def _assess(a):
+    import numpy as np
+    import torch
+
+    from models import checkpoint
+    from models.data import load_npz
+    from models.methods import make
+    from models.protocol import evaluate_users
+    from models.sampling import UserBatches
+
+    torch.set_num_threads(a.threads)
+    net, norm, adapt, doc = checkpoint.load(a.checkpoint)
+    method = make(doc["method"])
+    method.cfg.adapt = adapt
+    d = load_npz(a.data)
+    data = UserBatches(d, norm)
+    method.prepare(data)
+    r = evaluate_users(method, net, norm, data, d.users, np.random.default_rng(a.seed), repeats=a.repeats)
+    print("| user | adapted | population (φ = 0) | zero-velocity | adapted vs population |")
+    print("|---:|---:|---:|---:|---:|")
+    for u in r["per_user"]:
+        gain = 1 - u["adapted_mse"] / u["population_mse"]
+        print(
+            f"| {u['user']} | {u['adapted_mse']:.3e} | {u['population_mse']:.3e} | {u['zero_velocity_mse']:.3e} | "
+            f"{gain:.1%} |"
+        )
+    gains = np.array([1 - u["adapted_mse"] / u["population_mse"] for u in r["per_user"]])
+    sd = {
+        k: np.std([u[k] for u in r["per_user"]], ddof=1) for k in ("adapted_mse", "population_mse", "zero_velocity_mse")
+    }
+    print(
+        f"| mean ± sd | {r['adapted_mse']:.3e} ± {sd['adapted_mse']:.1e} | {r['population_mse']:.3e} ± "
+        f"{sd['population_mse']:.1e} | {r['zero_velocity_mse']:.3e} ± {sd['zero_velocity_mse']:.1e} | "
+        f"{gains.mean():.1%} ± {gains.std(ddof=1):.1%} |"
+    )
+    print(f"users better adapted than population: {int((gains > 0).sum())} of {len(gains)}")
+    if a.record:
+        summary = {k: r[k] for k in ("adapted_mse", "population_mse", "zero_velocity_mse")}
+        checkpoint.update_info(
+            a.checkpoint,
+            evaluation={"data": a.data, "repeats": a.repeats, "seed": a.seed, "users": len(gains), **summary},
+        )
+        print(f"recorded in {a.checkpoint}.json")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="fastadapt", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -226,6 +271,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--analysis", action="store_true", help="also the data-needs sweep and the embedding analysis")
     s.add_argument("--out", required=True)
     s.set_defaults(run=_evaluate)
+
+    s = sub.add_parser("assess", help="adapted vs population vs zero-velocity MSE of a checkpoint on a dataset")
+    s.add_argument("--checkpoint", required=True)
+    s.add_argument("--data", required=True)
+    s.add_argument("--repeats", type=int, default=5, help="support/query draws per user")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--threads", type=int, default=2)
+    s.add_argument("--record", action="store_true", help="write the summary into the checkpoint's JSON")
+    s.set_defaults(run=_assess)
 
     for register in _EXTRA:
         register(sub)

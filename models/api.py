@@ -69,42 +69,55 @@ class FoldedPredictor:
     """Numpy inference for the serving hot path.
 
     The second integrating layer is W [h; φ] + b = W_h h + (W_φ φ + b): a user's embedding folds
-    into one bias vector computed once per adaptation, so a prediction is a few small matmuls.
+    into one bias vector computed once per adaptation. The three input blocks become one
+    block-diagonal network with the input normalization folded into its first layer, so a
+    prediction is five small matmuls.
     """
 
     def __init__(self, model: Model):
         p = model.net.predictor
-        sd = {k: v.detach().numpy().astype(np.float32) for k, v in p.state_dict().items()}
-        self._blocks = [
-            [(sd[f"{name}.{i}.weight"].T.copy(), sd[f"{name}.{i}.bias"]) for i in (0, 2)]
-            for name in ("state_block", "robot_block", "human_block")
+        sd = {k: v.detach().numpy().astype(np.float64) for k, v in p.state_dict().items()}
+        n = model.norm
+        blocks = ("state_block", "robot_block", "human_block")
+        mean = np.concatenate([n.mean[k] for k in ("state", "robot", "human")])
+        inv_std = 1 / np.concatenate([n.std[k] for k in ("state", "robot", "human")])
+        w1 = _block_diag([sd[f"{b}.0.weight"].T for b in blocks])
+        b1 = np.concatenate([sd[f"{b}.0.bias"] for b in blocks])
+        # ((x - mean) * inv_std) @ w1 + b1 == x @ (inv_std[:, None] * w1) + (b1 - (mean * inv_std) @ w1)
+        self._layers = [
+            (inv_std[:, None] * w1, b1 - (mean * inv_std) @ w1),
+            (_block_diag([sd[f"{b}.2.weight"].T for b in blocks]), np.concatenate([sd[f"{b}.2.bias"] for b in blocks])),
+            (sd["integrate1.weight"].T, sd["integrate1.bias"]),
         ]
-        self._w1, self._b1 = sd["integrate1.weight"].T.copy(), sd["integrate1.bias"]
+        self._layers = [(w.astype(np.float32), b.astype(np.float32)) for w, b in self._layers]
         hidden = p.config.hidden
         w2 = sd["integrate2.weight"]
-        self._w2h, self._w2phi, self._b2 = w2[:, :hidden].T.copy(), w2[:, hidden:], sd["integrate2.bias"]
-        self._wo, self._bo = sd["out.weight"].T.copy(), sd["out.bias"]
-        n = model.norm
-        f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
-        self._mean = [f32(n.mean[k]) for k in ("state", "robot", "human")]
-        self._inv_std = [f32(1 / n.std[k]) for k in ("state", "robot", "human")]
+        self._w2h = w2[:, :hidden].T.astype(np.float32).copy()
+        self._w2phi, self._b2 = w2[:, hidden:], sd["integrate2.bias"]
         self._residual = n.target == "residual"
         key = "step" if self._residual else "human"
-        self._out_mean, self._out_std = f32(n.mean[key]), f32(n.std[key])
+        # Output de-normalization folded into the last layer.
+        self._wo = (sd["out.weight"].T * n.std[key]).astype(np.float32)
+        self._bo = (sd["out.bias"] * n.std[key] + n.mean[key]).astype(np.float32)
 
     def bias_for(self, phi: np.ndarray) -> np.ndarray:
-        return (self._w2phi @ np.asarray(phi, np.float32) + self._b2).astype(np.float32)
+        return (self._w2phi @ np.asarray(phi, np.float64) + self._b2).astype(np.float32)
 
     def predict(self, bias: np.ndarray, state, robot, human) -> np.ndarray:
         """Rows (N, ·) or single rows (·) in raw units → next position, same leading shape."""
         human = np.asarray(human, np.float32)
-        feats = []
-        for x, m, s, layers in zip((state, robot, human), self._mean, self._inv_std, self._blocks, strict=True):
-            z = (np.asarray(x, np.float32) - m) * s
-            for w, b in layers:
-                z = np.maximum(z @ w + b, 0.0)
-            feats.append(z)
-        h = np.maximum(np.concatenate(feats, -1) @ self._w1 + self._b1, 0.0)
-        h = np.maximum(h @ self._w2h + bias, 0.0)
-        out = (h @ self._wo + self._bo) * self._out_std + self._out_mean
+        z = np.concatenate([np.asarray(state, np.float32), np.asarray(robot, np.float32), human], -1)
+        for w, b in self._layers:
+            z = np.maximum(z @ w + b, 0.0)
+        z = np.maximum(z @ self._w2h + bias, 0.0)
+        out = z @ self._wo + self._bo
         return human + out if self._residual else out
+
+
+def _block_diag(mats: list[np.ndarray]) -> np.ndarray:
+    out = np.zeros((sum(m.shape[0] for m in mats), sum(m.shape[1] for m in mats)))
+    r = c = 0
+    for m in mats:
+        out[r : r + m.shape[0], c : c + m.shape[1]] = m
+        r, c = r + m.shape[0], c + m.shape[1]
+    return out
