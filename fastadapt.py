@@ -129,16 +129,17 @@ def _demo(a):
 def _evaluate(a):
     from dataclasses import replace
 
-    from models.evaluation import PRESETS, all_rows, evaluate
+    from models.evaluation import PRESETS, evaluate
+    from models.methods import TABLE_I
 
     proto = PRESETS[a.config]
     for k in ("folds", "steps", "seeds", "repeats", "jobs"):
         if getattr(a, k) is not None:
             proto = replace(proto, **{k: getattr(a, k)})
-    methods = all_rows() if a.methods == "all" else a.methods.split(",")
-    unknown = sorted(set(methods) - set(all_rows()))
+    methods = list(TABLE_I) if a.methods == "all" else a.methods.split(",")
+    unknown = sorted(set(methods) - set(TABLE_I))
     if unknown:
-        raise SystemExit(f"unknown methods {unknown}; choose from {all_rows()}")
+        raise SystemExit(f"unknown methods {unknown}; choose from {list(TABLE_I)}")
     result = evaluate(a.data, a.out, methods, proto)
     print((Path(a.out) / "table.md").read_text())
     if a.analysis:
@@ -281,12 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--record", action="store_true", help="write the summary into the checkpoint's JSON")
     s.set_defaults(run=_assess)
 
-    for register in _EXTRA:
-        register(sub)
     return p
-
-
-_EXTRA = []  # later parts add their subcommands here
 
 
 def main(argv=None) -> int:

@@ -16,7 +16,7 @@ import torch
 
 from models import checkpoint
 from models.data import Dataset, load_npz
-from models.methods import METHODS, make
+from models.methods import make
 from models.normalization import Normalizer
 from models.protocol import evaluate_users
 from models.sampling import UserBatches
@@ -59,7 +59,7 @@ KEEP_CHECKPOINTS = {"ours", "cavia", "supervised_fixed"}  # reused by the data-n
 @dataclass
 class Protocol:
     folds: int = 5
-    steps: int = 3000
+    steps: int = 2000
     seeds: int = 1
     repeats: int = 3  # support/query draws per test user
     n_support: int = 1000
@@ -182,29 +182,29 @@ def evaluate(data_path: str, out: str, methods: list[str], proto: Protocol, log=
 
 
 def summarize(out_dir: Path, methods: list[str], proto: Protocol) -> dict:
+    cells = {}
+    for m in methods:
+        for f in range(proto.folds):
+            for s in range(proto.seeds):
+                if cell_path(out_dir, m, f, s).exists():
+                    cells[m, f, s] = json.loads(cell_path(out_dir, m, f, s).read_text())["mse"]
     rows = {}
     for m in methods:
-        cells = [
-            json.loads(cell_path(out_dir, m, f, s).read_text())
-            for f in range(proto.folds)
-            for s in range(proto.seeds)
-            if cell_path(out_dir, m, f, s).exists()
-        ]
-        if not cells:
+        keys = [(f, s) for (mm, f, s) in cells if mm == m]
+        if not keys:
             continue
-        fold_means = [c["mse"] for c in cells]
+        v = np.array([cells[m, f, s] for f, s in keys])
+        # Paired with ours on the same fold and seed, so how hard a fold is cancels out.
+        paired = np.array([cells[m, f, s] / cells["ours", f, s] for f, s in keys if ("ours", f, s) in cells])
         rows[m] = {
-            "mse": float(np.mean(fold_means)),
-            "sd": float(np.std(fold_means, ddof=1)) if len(cells) > 1 else 0.0,
-            "min": float(np.min(fold_means)),
-            "max": float(np.max(fold_means)),
-            "cells": len(cells),
+            "mse": float(v.mean()),
+            "sd": float(v.std(ddof=1)) if len(v) > 1 else 0.0,
+            "cells": len(v),
+            "ratio_to_ours": float(paired.mean()) if len(paired) else None,
+            "ratio_to_ours_sd": float(paired.std(ddof=1)) if len(paired) > 1 else 0.0,
+            "paper_mse": PAPER_MSE.get(m),
+            "paper_ratio_to_ours": PAPER_MSE[m] / PAPER_MSE["ours"] if m in PAPER_MSE else None,
         }
-    ours = rows.get("ours", {}).get("mse")
-    for m, r in rows.items():
-        r["ratio_to_ours"] = r["mse"] / ours if ours else None
-        r["paper_mse"] = PAPER_MSE.get(m)
-        r["paper_ratio_to_ours"] = PAPER_MSE[m] / PAPER_MSE["ours"] if m in PAPER_MSE else None
     result = {"protocol": asdict(proto), "rows": rows}
     (out_dir / "results.json").write_text(json.dumps(result, indent=2))
     (out_dir / "table.md").write_text(markdown(result))
@@ -218,21 +218,14 @@ def markdown(result: dict) -> str:
         f"{p['steps']:,} meta-updates per model; support and query {p['n_support']}/{p['n_query']} samples from "
         f"different episodes, {p['repeats']} draws per test user.",
         "",
+        "Ratio to ours: per fold and seed, then mean ± sd.",
+        "",
         "| method | MSE | ± sd | ratio to ours | paper MSE | paper ratio |",
         "|---|---:|---:|---:|---:|---:|",
     ]
     for m, r in result["rows"].items():
-        ratio = f"{r['ratio_to_ours']:.3f}" if r["ratio_to_ours"] else "–"
+        ratio = f"{r['ratio_to_ours']:.3f} ± {r['ratio_to_ours_sd']:.3f}" if r["ratio_to_ours"] else "–"
         paper = f"{r['paper_mse']:.3e}" if r["paper_mse"] else "–"
         pratio = f"{r['paper_ratio_to_ours']:.3f}" if r["paper_ratio_to_ours"] else "–"
         lines.append(f"| {LABELS.get(m, m)} | {r['mse']:.3e} | {r['sd']:.1e} | {ratio} | {paper} | {pratio} |")
     return "\n".join(lines) + "\n"
-
-
-def all_rows() -> list[str]:
-    from models.methods import TABLE_I
-
-    return list(TABLE_I)
-
-
-__all__ = ["METHODS", "PRESETS", "Protocol", "evaluate", "folds_of", "summarize"]
