@@ -5,7 +5,6 @@ import hashlib
 import json
 from pathlib import Path
 
-import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
@@ -90,7 +89,3 @@ def load(stem) -> tuple[FastAdaptNet, Normalizer, AdaptConfig, dict]:
     for p in net.parameters():
         p.requires_grad_(False)
     return net, norm, adapt, doc
-
-
-def count_parameters(net: torch.nn.Module) -> int:
-    return sum(p.numel() for p in net.parameters())

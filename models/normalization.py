@@ -87,11 +87,6 @@ class Normalizer:
         s = self.std["step"] / self.std["human"] if self.target == "residual" else np.ones_like(self.std["human"])
         return torch.as_tensor(s, dtype=torch.float32)
 
-    def position_mse(self, next_pred, next_true) -> float:
-        """The paper's metric: MSE of the next position in normalized units."""
-        e = (np.asarray(next_pred, np.float64) - np.asarray(next_true, np.float64)) / self.std["human"]
-        return float(np.mean(e**2))
-
 
 def normalize_dataset(norm: Normalizer, d: Dataset) -> Batch:
     return norm.batch(d.state, d.robot, d.human, d.next_human)

@@ -45,9 +45,5 @@ def evaluate_one(method, net, data: UserBatches, user, rng, n_support, n_query, 
     pop = population_prediction(net, query)
     err = lambda pred: float((((pred - query.target) * scale) ** 2).mean())  # noqa: E731
     d = data.raw
-    zv = np.mean(((d.next_human[q_idx] - d.human[q_idx]) / data_std(data)) ** 2)
+    zv = np.mean(((d.next_human[q_idx] - d.human[q_idx]) / data.norm.std["human"]) ** 2)
     return {"adapted_mse": err(adapted), "population_mse": err(pop), "zero_velocity_mse": float(zv)}
-
-
-def data_std(data: UserBatches) -> np.ndarray:
-    return data.norm.std["human"]
