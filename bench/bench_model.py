@@ -62,6 +62,8 @@ def main():
     print("| method | meta-updates/s, 1 thread | 2 threads |")
     print("|---|---:|---:|")
     for name in METHODS:
+        if getattr(METHODS[name], "checkpoint_of", None):
+            continue  # trains exactly as the method it names
         rates = []
         for threads in (1, 2):
             torch.set_num_threads(threads)

@@ -10,11 +10,13 @@ from service.runtime import Runtime
 from service.settings import Settings
 
 
-def get_runtime(request: Request) -> Runtime:
+# async although they do no I/O: FastAPI runs a sync dependency in the thread pool, and that hop
+# would cost /predict more than its model arithmetic.
+async def get_runtime(request: Request) -> Runtime:
     return request.app.state.runtime
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
