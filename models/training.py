@@ -66,8 +66,6 @@ def train(
         opt.zero_grad()
         loss.backward()
         opt.step()
-        if hasattr(method, "after_step"):
-            method.after_step(net, step)
         if step % 50 == 0:
             bar.set_postfix(loss=f"{loss.item():.4f}")
         if val_users and (step % val_every == 0 or step == steps):
@@ -85,7 +83,8 @@ def train(
             }
             history.append(row)
             msg = json.dumps(row)
-            tqdm.write(msg) if progress else None
+            if progress:
+                tqdm.write(msg)
             if log:
                 log.write(msg + "\n")
                 log.flush()
