@@ -21,8 +21,15 @@ class Batch:
     y: torch.Tensor  # next position, normalized like `human` (what θh encodes)
     target: torch.Tensor  # what the network outputs: normalized step or normalized position
 
+    def fields(self) -> tuple[torch.Tensor, ...]:
+        return (self.xs, self.xr, self.xh, self.y, self.target)
+
     def index(self, idx) -> "Batch":
-        return Batch(*(t[idx] for t in (self.xs, self.xr, self.xh, self.y, self.target)))
+        return Batch(*(t[idx] for t in self.fields()))
+
+    def concat(self, other: "Batch") -> "Batch":
+        """The samples of both batches together (along the sample axis)."""
+        return Batch(*(torch.cat([a, b], -2) for a, b in zip(self.fields(), other.fields(), strict=True)))
 
 
 @dataclass

@@ -11,7 +11,6 @@ from models.adaptation import mse
 from models.methods.functional import live_params, predict_with, sgd_steps
 from models.methods.maml import MAML
 from models.networks import FastAdaptNet, NetConfig
-from models.normalization import Batch
 
 MRN_WEIGHT = 1.0  # weight of the regression loss beside the query loss
 
@@ -47,13 +46,7 @@ class MAMLMRN(MAML):
         base = live_params(p)
         few = sgd_steps(p, base, list(base), s, self.cfg.adapt.steps, self.train_lr, create_graph=True)
         regressed = self.regress(net, base, few)
-        both = Batch(
-            *(
-                torch.cat([a, b])
-                for a, b in zip((s.xs, s.xr, s.xh, s.y, s.target), (q.xs, q.xr, q.xh, q.y, q.target), strict=True)
-            )
-        )
-        many = sgd_steps(p, base, list(base), both, self.cfg.adapt.steps, self.train_lr, create_graph=False)
+        many = sgd_steps(p, base, list(base), s.concat(q), self.cfg.adapt.steps, self.train_lr, create_graph=False)
         reg = sum(((regressed[n] - many[n].detach()) ** 2).sum() for n in ("out.weight", "out.bias"))
         query_loss = mse(predict_with(p, regressed, q), q.target).mean()
         return query_loss + MRN_WEIGHT * reg, {"query_loss": query_loss.item()}

@@ -25,7 +25,7 @@ class Oracle(Method):
         self._table = {u: torch.as_tensor(table[u], dtype=torch.float32).reshape(1, -1) for u in range(len(table))}
 
     def build(self, net_cfg: NetConfig) -> FastAdaptNet:
-        cfg = NetConfig(**{**net_cfg.to_dict(), "embedding_dim": 11})
+        cfg = NetConfig(**{**net_cfg.to_dict(), "embedding_dim": next(iter(self._table.values())).shape[-1]})
         return FastAdaptNet(cfg, use_embedding=True, use_init_net=False)
 
     def sample(self, data, users, rng) -> tuple[Batch, Batch]:

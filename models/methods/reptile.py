@@ -5,7 +5,6 @@ import torch
 
 from models.methods.functional import live_params, sgd_steps
 from models.methods.maml import MAML
-from models.normalization import Batch
 
 
 class Reptile(MAML):
@@ -18,14 +17,10 @@ class Reptile(MAML):
         moves = {n: torch.zeros_like(v) for n, v in theta.items()}
         k = support.xs.shape[0]
         for i in range(k):  # 5 users of 200 samples; each user's batch is support and query together
-            b = Batch(*(torch.cat([a[i], c[i]]) for a, c in zip(_fields(support), _fields(query), strict=True)))
+            b = support.index(i).concat(query.index(i))
             adapted = sgd_steps(p, live_params(p), list(theta), b, self.cfg.adapt.steps, self.train_lr, False)
             for n in theta:
                 moves[n] += (theta[n].detach() - adapted[n].detach()) / k
         # A surrogate whose gradient in θ equals the Reptile move.
         loss = sum((theta[n] * moves[n]).sum() for n in theta)
         return loss, {"move": float(sum(m.norm() ** 2 for m in moves.values()) ** 0.5)}
-
-
-def _fields(b: Batch):
-    return (b.xs, b.xr, b.xh, b.y, b.target)
