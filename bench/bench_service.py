@@ -1,22 +1,28 @@
 """Service benchmark on loopback: /predict against a bare constant endpoint, /predict/batch, /adapt.
 
-    python bench/bench_service.py [--requests 3000] [--duration 10]
+    python bench/bench_service.py [--requests 3000] [--duration 30] [--rounds 5]
 
-Starts both servers itself (uvicorn, one worker each), prints a markdown table.
+Starts both servers itself (uvicorn, one worker each) and prints a markdown table.
+Latency: one client on one keep-alive connection sending prebuilt HTTP/1.1 requests over a raw
+socket, so the client adds little; the same requests through httpx show what a Python client adds.
+Throughput: `wrk -t1 -c8`, alternating between the two servers for `rounds` rounds (each
+duration/rounds seconds), so a slow spell of the machine hits both; also the server's CPU time
+per request, from /proc.
 """
 
 import argparse
 import json
 import os
 import platform
+import re
 import shutil
 import socket
-import statistics
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+from urllib.parse import urlparse
 
 import httpx
 import numpy as np
@@ -25,6 +31,37 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from models.simulated import simulate_dataset  # noqa: E402
+
+
+class RawClient:
+    """HTTP/1.1 keep-alive POSTs on one socket; just enough HTTP to read uvicorn's answers."""
+
+    def __init__(self, url: str):
+        u = urlparse(url)
+        self.host = u.hostname
+        self.sock = socket.create_connection((u.hostname, u.port))
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.buf = b""
+
+    def request(self, path: str, payload: bytes) -> bytes:
+        return (
+            f"POST {path} HTTP/1.1\r\nHost: {self.host}\r\nContent-Type: application/json\r\n"
+            f"Content-Length: {len(payload)}\r\n\r\n"
+        ).encode() + payload
+
+    def send(self, request: bytes) -> tuple[int, bytes]:
+        self.sock.sendall(request)
+        while b"\r\n\r\n" not in self.buf:
+            self.buf += self.sock.recv(1 << 16)
+        head, _, rest = self.buf.partition(b"\r\n\r\n")
+        length = int(re.search(rb"(?i)\r\ncontent-length: *(\d+)", head).group(1))
+        while len(rest) < length:
+            rest += self.sock.recv(1 << 16)
+        self.buf = rest[length:]
+        return int(head.split(b" ", 2)[1]), rest[:length]
+
+    def close(self):
+        self.sock.close()
 
 
 def free_port() -> int:
@@ -41,7 +78,7 @@ def start(app: str, env: dict) -> tuple[subprocess.Popen, str]:
         env={**os.environ, **env, "PYTHONPATH": f"{ROOT}:{ROOT / 'bench'}"},
     )
     url = f"http://127.0.0.1:{port}"
-    for _ in range(300):
+    for _ in range(600):
         try:
             if httpx.get(url + "/docs", timeout=1).status_code == 200:
                 return proc, url
@@ -51,37 +88,59 @@ def start(app: str, env: dict) -> tuple[subprocess.Popen, str]:
     raise RuntimeError(f"{app} did not start")
 
 
-def latencies(client: httpx.Client, path: str, body: dict, n: int) -> np.ndarray:
-    payload = json.dumps(body).encode()
-    headers = {"content-type": "application/json"}
-    for _ in range(min(200, n)):  # warm-up
-        client.post(path, content=payload, headers=headers)
-    out = np.empty(n)
-    for i in range(n):
-        t = time.perf_counter()
-        r = client.post(path, content=payload, headers=headers)
-        out[i] = time.perf_counter() - t
-        assert r.status_code == 200, r.text
+def latencies(url: str, path: str, body: dict, n: int) -> np.ndarray:
+    """Milliseconds per round trip from the raw client, after a warm-up."""
+    client = RawClient(url)
+    request = client.request(path, json.dumps(body).encode())
+    try:
+        for _ in range(min(200, n)):
+            client.send(request)
+        out = np.empty(n)
+        for i in range(n):
+            t = time.perf_counter()
+            status, answer = client.send(request)
+            out[i] = time.perf_counter() - t
+            assert status == 200, answer
+    finally:
+        client.close()
     return out * 1e3
 
 
-def wrk_throughput(url: str, body: dict, duration: int, connections: int = 8) -> float | None:
-    if not shutil.which("wrk"):
+def httpx_latencies(url: str, path: str, body: dict, n: int) -> np.ndarray:
+    payload, headers = json.dumps(body).encode(), {"content-type": "application/json"}
+    with httpx.Client(base_url=url) as client:
+        for _ in range(min(200, n)):
+            client.post(path, content=payload, headers=headers)
+        out = np.empty(n)
+        for i in range(n):
+            t = time.perf_counter()
+            assert client.post(path, content=payload, headers=headers).status_code == 200
+            out[i] = time.perf_counter() - t
+    return out * 1e3
+
+
+def cpu_seconds(pid: int) -> float | None:
+    stat = Path(f"/proc/{pid}/stat")
+    if not stat.exists():
         return None
-    with tempfile.NamedTemporaryFile("w", suffix=".lua", delete=False) as f:
-        f.write(
-            f'wrk.method = "POST"\nwrk.body = {json.dumps(json.dumps(body))}\n'
-            'wrk.headers["Content-Type"] = "application/json"\n'
-        )
+    fields = stat.read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
+
+
+def wrk(url: str, script: str, seconds: float, pid: int) -> tuple[float, float | None]:
+    """Requests/s with 8 connections, and the server's CPU microseconds per request."""
+    before = cpu_seconds(pid)
     out = subprocess.run(
-        ["wrk", "-t2", f"-c{connections}", f"-d{duration}s", "-s", f.name, url + "/predict"],
+        ["wrk", "-t1", "-c8", f"-d{seconds:g}s", "-s", script, url + "/predict"],
         capture_output=True,
         text=True,
         check=True,
     ).stdout
-    non2xx = [line for line in out.splitlines() if "Non-2xx" in line]
-    assert not non2xx, out
-    return float(next(line for line in out.splitlines() if line.startswith("Requests/sec")).split()[1])
+    after = cpu_seconds(pid)
+    assert "Non-2xx" not in out, out
+    n = int(re.search(r"(\d+) requests in", out).group(1))
+    rate = float(re.search(r"Requests/sec:\s*([\d.]+)", out).group(1))
+    return rate, (after - before) / n * 1e6 if before is not None else None
 
 
 def pct(a: np.ndarray) -> str:
@@ -91,7 +150,8 @@ def pct(a: np.ndarray) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--requests", type=int, default=3000)
-    ap.add_argument("--duration", type=int, default=10, help="seconds of wrk load per server")
+    ap.add_argument("--duration", type=float, default=30, help="seconds of wrk load per server, all rounds")
+    ap.add_argument("--rounds", type=int, default=5)
     a = ap.parse_args()
 
     d = simulate_dataset(n_users=2, seed=123, trials=(8, 8))
@@ -101,29 +161,38 @@ def main() -> None:
         r = rows[:n]
         return {k: getattr(d, k)[r].tolist() for k in ("state", "robot", "human", "next_human")}
 
-    one = {
-        "user_id": "bench",
-        "state": d.state[rows[5]].tolist(),
-        "robot": d.robot[rows[5]].tolist(),
-        "human": d.human[rows[5]].tolist(),
-    }
+    one = {"user_id": "bench", **{k: getattr(d, k)[rows[5]].tolist() for k in ("state", "robot", "human")}}
     batch = {"user_id": "bench", **{k: getattr(d, k)[rows[:1000]].tolist() for k in ("state", "robot", "human")}}
 
     tmp = tempfile.mkdtemp()
     svc, svc_url = start("sync_variant:app", {"FASTADAPT_DATABASE_URL": f"sqlite:///{tmp}/bench.db"})
     bare, bare_url = start("bare_app:app", {})
     try:
-        with httpx.Client(base_url=svc_url) as c, httpx.Client(base_url=bare_url) as b:
-            assert c.post("/adapt", json={"user_id": "bench", "support": support(1000)}).status_code == 200
-            lat_bare = latencies(b, "/predict", one, a.requests)
-            lat_async = latencies(c, "/predict", one, a.requests)
-            lat_sync = latencies(c, "/predict_sync", one, a.requests)
-            lat_batch = latencies(c, "/predict/batch", batch, 200)
-            adapt = {
-                n: latencies(c, "/adapt", {"user_id": f"a{n}", "support": support(n)}, 30) for n in (100, 1000, 5000)
-            }
-        tp_bare = wrk_throughput(bare_url, one, a.duration)
-        tp_svc = wrk_throughput(svc_url, one, a.duration)
+        assert httpx.post(svc_url + "/adapt", json={"user_id": "bench", "support": support(1000)}).status_code == 200
+        lat = {
+            "bare constant endpoint": latencies(bare_url, "/predict", one, a.requests),
+            "/predict (async handler)": latencies(svc_url, "/predict", one, a.requests),
+            "/predict, its work in the thread pool (as a sync handler)": latencies(
+                svc_url, "/predict_sync", one, a.requests
+            ),
+            "bare constant endpoint, httpx client": httpx_latencies(bare_url, "/predict", one, a.requests),
+            "/predict, httpx client": httpx_latencies(svc_url, "/predict", one, a.requests),
+            "/predict/batch, 1,000 rows": latencies(svc_url, "/predict/batch", batch, 200),
+        }
+        for n in (100, 1000, 5000):
+            body = {"user_id": f"a{n}", "support": support(n)}
+            lat[f"/adapt, {n:,} samples"] = latencies(svc_url, "/adapt", body, 30)
+        load = None
+        if shutil.which("wrk"):
+            with tempfile.NamedTemporaryFile("w", suffix=".lua", delete=False) as f:
+                f.write(
+                    f'wrk.method = "POST"\nwrk.body = {json.dumps(json.dumps(one))}\n'
+                    'wrk.headers["Content-Type"] = "application/json"\n'
+                )
+            each = a.duration / a.rounds
+            load = [
+                (wrk(bare_url, f.name, each, bare.pid), wrk(svc_url, f.name, each, svc.pid)) for _ in range(a.rounds)
+            ]
     finally:
         for p in (svc, bare):
             p.terminate()
@@ -131,23 +200,29 @@ def main() -> None:
         shutil.rmtree(tmp)
 
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
-    print(f"command: python bench/bench_service.py --requests {a.requests} --duration {a.duration}\n")
-    print("| request | p50 ms | p99 ms |")
+    args = f"--requests {a.requests} --duration {a.duration:g} --rounds {a.rounds}"
+    print(f"command: python bench/bench_service.py {args}\n")
+    print("| request, one client | p50 ms | p99 ms |")
     print("|---|---:|---:|")
-    print(f"| bare constant endpoint, one client | {pct(lat_bare)} |")
-    print(f"| /predict (async handler), one client | {pct(lat_async)} |")
-    print(f"| /predict as a sync handler, one client | {pct(lat_sync)} |")
-    print(f"| /predict/batch, 1,000 rows | {pct(lat_batch)} |")
-    for n, lat in adapt.items():
-        print(f"| /adapt, {n:,} samples | {pct(lat)} |")
-    if tp_bare:
-        print(
-            f"\nThroughput, wrk -t2 -c8 -d{a.duration}s: bare {tp_bare:,.0f} req/s, /predict {tp_svc:,.0f} req/s "
-            f"({tp_svc / tp_bare:.0%} of bare)"
-        )
-    else:
+    for name, ms in lat.items():
+        print(f"| {name} | {pct(ms)} |")
+    if load is None:
         print("\n(wrk not installed: throughput skipped; apt-get install wrk)")
-    print(f"\nmedians: /adapt 1,000 = {statistics.median(adapt[1000]):.1f} ms")
+        return
+    bare_rate = np.array([b[0] for b, _ in load])
+    svc_rate = np.array([s[0] for _, s in load])
+    ratio = svc_rate / bare_rate
+    print(f"\nThroughput, wrk -t1 -c8, {a.rounds} alternating rounds of {a.duration / a.rounds:g} s:\n")
+    print("| server | req/s, median (min–max) | server CPU µs a request, median |")
+    print("|---|---:|---:|")
+    for name, rate, cpu in (
+        ("bare constant endpoint", bare_rate, [b[1] for b, _ in load]),
+        ("/predict", svc_rate, [s[1] for _, s in load]),
+    ):
+        cpu_text = f"{np.median(cpu):.0f}" if None not in cpu else "n/a"
+        print(f"| {name} | {np.median(rate):,.0f} ({rate.min():,.0f}–{rate.max():,.0f}) | {cpu_text} |")
+    print(f"\n/predict / bare, per round: median {np.median(ratio):.0%} (min {ratio.min():.0%}, max {ratio.max():.0%})")
+    print(f"medians: /adapt 1,000 = {np.median(lat['/adapt, 1,000 samples']):.1f} ms")
 
 
 if __name__ == "__main__":

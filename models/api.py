@@ -95,6 +95,7 @@ class FoldedPredictor:
         self._w2h = w2[:, :hidden].T.astype(np.float32).copy()
         self._w2phi, self._b2 = w2[:, hidden:], sd["integrate2.bias"]
         self._residual = n.target == "residual"
+        self._human_dim = p.config.human_dim
         key = "step" if self._residual else "human"
         # Output de-normalization folded into the last layer.
         self._wo = (sd["out.weight"].T * n.std[key]).astype(np.float32)
@@ -105,13 +106,17 @@ class FoldedPredictor:
 
     def predict(self, bias: np.ndarray, state, robot, human) -> np.ndarray:
         """Rows (N, ·) or single rows (·) in raw units → next position, same leading shape."""
-        human = np.asarray(human, np.float32)
-        z = np.concatenate([np.asarray(state, np.float32), np.asarray(robot, np.float32), human], -1)
+        parts = [np.asarray(v, np.float32) for v in (state, robot, human)]
+        return self.predict_joined(bias, np.concatenate(parts, -1))
+
+    def predict_joined(self, bias: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """The same from float32 rows [state, robot, human] already joined (the serving path)."""
+        z = x
         for w, b in self._layers:
             z = np.maximum(z @ w + b, 0.0)
         z = np.maximum(z @ self._w2h + bias, 0.0)
         out = z @ self._wo + self._bo
-        return human + out if self._residual else out
+        return x[..., -self._human_dim :] + out if self._residual else out
 
 
 def _block_diag(mats: list[np.ndarray]) -> np.ndarray:

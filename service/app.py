@@ -3,6 +3,7 @@
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
+from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
@@ -57,9 +58,15 @@ class _TooLarge(Exception):
 
 async def _validation_error(_request, exc: RequestValidationError):
     first = exc.errors()[0]
-    field = ".".join(str(p) for p in first["loc"] if p != "body")
+    loc = first["loc"][1:] if first["loc"][:1] == ("body",) else first["loc"]
+    field = ".".join(str(p) for p in loc) or "body"  # a body that is not JSON at all has no location
     return JSONResponse(
-        {"error": "bad_input", "field": field, "message": f"{field}: {first['msg']}", "errors": exc.errors()},
+        {
+            "error": "bad_input",
+            "field": field,
+            "message": f"{field}: {first['msg']}",
+            "errors": jsonable_encoder(exc.errors()),
+        },
         status_code=422,
     )
 
@@ -71,7 +78,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI):
         engine = make_engine(settings.database_url)
         upgrade_to_head(engine)
-        runtime = Runtime(Model(settings.checkpoint), settings.torch_threads)
+        runtime = Runtime(Model(settings.checkpoint), settings.torch_threads, settings.blas_threads)
         app.state.settings, app.state.engine, app.state.runtime = settings, engine, runtime
         app.state.read_sessions = session_factory(engine)
         app.state.write_sessions = session_factory(engine, write=True)
@@ -89,7 +96,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.add_exception_handler(ServiceError, handle)
     app.add_exception_handler(RequestValidationError, _validation_error)
-    for r in (adapt.router, predict.router, users.router, health.router):
+    # /predict first: routers are matched in order, and every router tried costs the hot path.
+    for r in (predict.router, adapt.router, users.router, health.router):
         app.include_router(r)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     return app

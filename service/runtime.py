@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from threadpoolctl import threadpool_limits
 
 from models.api import Model
 from service.errors import BadInput, StaleEmbedding, UnknownUser
@@ -20,8 +21,11 @@ class CachedUser:
 
 
 class Runtime:
-    def __init__(self, model: Model, torch_threads: int):
+    def __init__(self, model: Model, torch_threads: int, blas_threads: int):
         torch.set_num_threads(torch_threads)
+        # OpenBLAS splits even a 128 x 128 matrix-vector product across its threads; waking them
+        # cost a lone /predict about 0.2 ms (docs/BENCHMARKS.md).
+        threadpool_limits(blas_threads, user_api="blas")
         self.model = model
         self.folded = model.folded()
         self._users: dict[str, CachedUser] = {}
@@ -55,17 +59,30 @@ class Runtime:
         user = self.cached(user_id)
         return self.folded.predict(user.bias, state, robot, human), user
 
+    def predict_one(self, user_id: str, state: list, robot: list, human: list) -> tuple[np.ndarray, CachedUser]:
+        """/predict's path: three lists of floats checked and joined into one row in one go."""
+        groups = (("state", state), ("robot", robot), ("human", human))
+        for field, values in groups:
+            if len(values) != self.model.dims[field]:
+                raise BadInput(field, f"expected shape [{self.model.dims[field]}], got [{len(values)}]")
+        x = np.array(state + robot + human, np.float32)
+        if not np.isfinite(x).all():
+            field = next(f for f, v in groups if not np.isfinite(v).all())
+            raise BadInput(field, "contains a non-finite number (NaN or infinity)")
+        user = self.cached(user_id)
+        return self.folded.predict_joined(user.bias, x), user
+
     # Input checks shared by the routes -----------------------------------------------------------
-    def rows(self, field: str, values, group: str, n_rows: int | None = None, single: bool = False) -> np.ndarray:
+    def rows(self, field: str, values, group: str, n_rows: int | None = None) -> np.ndarray:
         """A JSON array as float32 rows of the model's width for `group`, or a 422 naming the field."""
         width = self.model.dims["human" if group == "next_human" else group]
         try:
             a = np.asarray(values, dtype=np.float32)
         except (ValueError, TypeError):
             raise BadInput(field, "must be a rectangular array of numbers") from None
-        want = (width,) if single else (n_rows if n_rows is not None else a.shape[0] if a.ndim else 0, width)
+        want = (n_rows if n_rows is not None else a.shape[0] if a.ndim else 0, width)
         if a.shape != want:
-            shape = f"[{width}]" if single else f"[{'N' if n_rows is None else n_rows}, {width}]"
+            shape = f"[{'N' if n_rows is None else n_rows}, {width}]"
             raise BadInput(field, f"expected shape {shape}, got {list(a.shape)}")
         if not np.all(np.isfinite(a)):
             raise BadInput(field, "contains a non-finite number (NaN or infinity)")

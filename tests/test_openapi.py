@@ -22,3 +22,14 @@ def test_openapi_json_matches_the_app(tmp_path):
         "/healthz",
         "/readyz",
     } <= set(committed["paths"])
+
+
+def test_every_post_documents_its_body_and_answer():
+    spec = json.loads((ROOT / "openapi.json").read_text())
+    for path in ("/adapt", "/predict", "/predict/batch"):
+        post = spec["paths"][path]["post"]
+        body = post["requestBody"]["content"]["application/json"]["schema"]
+        if "$ref" in body:
+            body = spec["components"]["schemas"][body["$ref"].rsplit("/", 1)[1]]
+        assert {"user_id"} <= set(body["required"]), path
+        assert "schema" in post["responses"]["200"]["content"]["application/json"], path

@@ -66,6 +66,20 @@ def test_predict_shape_and_finiteness_errors(client, support):
     assert r.status_code == 422 and r.json()["field"] == "user_id"
 
 
+def test_predict_bodies_that_are_not_the_contract_are_422_naming_the_field(client, support):
+    client.post("/adapt", json={"user_id": "y", "support": support})
+    for path in ("/predict", "/predict/batch"):
+        r = client.post(path, content=b'{"user_id": "y", "state": [', headers={"content-type": "application/json"})
+        assert r.status_code == 422 and r.json()["field"] == "body" and "Invalid JSON" in r.json()["message"]
+    r = client.post("/predict", json={**_predict_body("y"), "state": ["fast"] + [0.0] * 11})
+    assert r.status_code == 422 and r.json()["field"] == "state.0"
+    r = client.post("/predict", json={"user_id": "y", "state": [0.0] * 12})
+    assert r.status_code == 422 and r.json()["field"] in ("robot", "human") and "required" in r.json()["message"]
+    r = client.post("/predict", json={**_predict_body(), "user_id": "no spaces allowed"})
+    assert r.status_code == 422 and r.json()["field"] == "user_id"
+    assert client.post("/predict", json=_predict_body("y")).status_code == 200
+
+
 def test_oversized_batch_is_422(make_client, support):
     client = make_client(max_batch=10)
     client.post("/adapt", json={"user_id": "y", "support": support})
