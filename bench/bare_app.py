@@ -1,7 +1,10 @@
-"""The yardstick: a FastAPI endpoint that parses the same body as /predict and returns a constant."""
+"""The yardsticks. /predict: a plain FastAPI endpoint that parses the same body as /predict and
+returns a constant. /predict_raw: the same on a RawRoute, as the service's /predict is built, so
+the difference to the service is the model's own work."""
 
-from fastapi import FastAPI
+from fastapi import APIRouter, FastAPI, Request, Response
 
+from service.routes.raw import RawRoute, parse_body
 from service.schemas import PredictRequest, PredictResponse
 
 app = FastAPI()
@@ -11,3 +14,15 @@ CONSTANT = PredictResponse(next_human=[0.0, 0.0], embedding_version=1, model_ver
 @app.post("/predict", response_model=PredictResponse)
 async def predict(body: PredictRequest):
     return CONSTANT
+
+
+raw = APIRouter(route_class=RawRoute)
+
+
+@raw.post("/predict_raw")
+async def predict_raw(request: Request) -> Response:
+    await parse_body(request, PredictRequest)
+    return Response(CONSTANT.model_dump_json(), media_type="application/json")
+
+
+app.include_router(raw)

@@ -1,13 +1,15 @@
-"""Service benchmark on loopback: /predict against a bare constant endpoint, /predict/batch, /adapt.
+"""Service benchmark on loopback: /predict against bare constant endpoints, /predict/batch, /adapt.
 
     python bench/bench_service.py [--requests 3000] [--duration 30] [--rounds 5]
 
 Starts both servers itself (uvicorn, one worker each) and prints a markdown table.
 Latency: one client on one keep-alive connection sending prebuilt HTTP/1.1 requests over a raw
 socket, so the client adds little; the same requests through httpx show what a Python client adds.
-Throughput: `wrk -t1 -c8`, alternating between the two servers for `rounds` rounds (each
-duration/rounds seconds), so a slow spell of the machine hits both; also the server's CPU time
-per request, from /proc.
+Two yardsticks in one bare app (bench/bare_app.py): a plain FastAPI endpoint, and the same on
+the RawRoute that /predict is built on, so the gap to the second is the model's own work.
+Throughput: `wrk -t1 -c8`, alternating between the endpoints for `rounds` rounds (each
+duration/rounds seconds), so a slow spell of the machine hits all of them; also the server's CPU
+time per request, from /proc.
 """
 
 import argparse
@@ -131,7 +133,7 @@ def wrk(url: str, script: str, seconds: float, pid: int) -> tuple[float, float |
     """Requests/s with 8 connections, and the server's CPU microseconds per request."""
     before = cpu_seconds(pid)
     out = subprocess.run(
-        ["wrk", "-t1", "-c8", f"-d{seconds:g}s", "-s", script, url + "/predict"],
+        ["wrk", "-t1", "-c8", f"-d{seconds:g}s", "-s", script, url],
         capture_output=True,
         text=True,
         check=True,
@@ -170,12 +172,13 @@ def main() -> None:
     try:
         assert httpx.post(svc_url + "/adapt", json={"user_id": "bench", "support": support(1000)}).status_code == 200
         lat = {
-            "bare constant endpoint": latencies(bare_url, "/predict", one, a.requests),
+            "bare FastAPI endpoint (constant)": latencies(bare_url, "/predict", one, a.requests),
+            "bare RawRoute endpoint (constant)": latencies(bare_url, "/predict_raw", one, a.requests),
             "/predict (async handler)": latencies(svc_url, "/predict", one, a.requests),
             "/predict, its work in the thread pool (as a sync handler)": latencies(
                 svc_url, "/predict_sync", one, a.requests
             ),
-            "bare constant endpoint, httpx client": httpx_latencies(bare_url, "/predict", one, a.requests),
+            "bare FastAPI endpoint, httpx client": httpx_latencies(bare_url, "/predict", one, a.requests),
             "/predict, httpx client": httpx_latencies(svc_url, "/predict", one, a.requests),
             "/predict/batch, 1,000 rows": latencies(svc_url, "/predict/batch", batch, 200),
         }
@@ -189,10 +192,16 @@ def main() -> None:
                     f'wrk.method = "POST"\nwrk.body = {json.dumps(json.dumps(one))}\n'
                     'wrk.headers["Content-Type"] = "application/json"\n'
                 )
+            targets = {
+                "bare FastAPI endpoint": (bare_url + "/predict", bare.pid),
+                "bare RawRoute endpoint": (bare_url + "/predict_raw", bare.pid),
+                "/predict": (svc_url + "/predict", svc.pid),
+            }
             each = a.duration / a.rounds
-            load = [
-                (wrk(bare_url, f.name, each, bare.pid), wrk(svc_url, f.name, each, svc.pid)) for _ in range(a.rounds)
-            ]
+            load = {name: [] for name in targets}
+            for _ in range(a.rounds):
+                for name, (url, pid) in targets.items():
+                    load[name].append(wrk(url, f.name, each, pid))
     finally:
         for p in (svc, bare):
             p.terminate()
@@ -209,19 +218,22 @@ def main() -> None:
     if load is None:
         print("\n(wrk not installed: throughput skipped; apt-get install wrk)")
         return
-    bare_rate = np.array([b[0] for b, _ in load])
-    svc_rate = np.array([s[0] for _, s in load])
-    ratio = svc_rate / bare_rate
     print(f"\nThroughput, wrk -t1 -c8, {a.rounds} alternating rounds of {a.duration / a.rounds:g} s:\n")
-    print("| server | req/s, median (min–max) | server CPU µs a request, median |")
+    print("| endpoint | req/s, median (min–max) | server CPU µs a request, median |")
     print("|---|---:|---:|")
-    for name, rate, cpu in (
-        ("bare constant endpoint", bare_rate, [b[1] for b, _ in load]),
-        ("/predict", svc_rate, [s[1] for _, s in load]),
-    ):
+    rate = {name: np.array([r for r, _ in runs]) for name, runs in load.items()}
+    for name, runs in load.items():
+        cpu = [c for _, c in runs]
         cpu_text = f"{np.median(cpu):.0f}" if None not in cpu else "n/a"
-        print(f"| {name} | {np.median(rate):,.0f} ({rate.min():,.0f}–{rate.max():,.0f}) | {cpu_text} |")
-    print(f"\n/predict / bare, per round: median {np.median(ratio):.0%} (min {ratio.min():.0%}, max {ratio.max():.0%})")
+        r = rate[name]
+        print(f"| {name} | {np.median(r):,.0f} ({r.min():,.0f}–{r.max():,.0f}) | {cpu_text} |")
+    print()
+    for yardstick in ("bare FastAPI endpoint", "bare RawRoute endpoint"):
+        ratio = rate["/predict"] / rate[yardstick]
+        print(
+            f"/predict / {yardstick}, per round: median {np.median(ratio):.0%} "
+            f"(min {ratio.min():.0%}, max {ratio.max():.0%})"
+        )
     print(f"medians: /adapt 1,000 = {np.median(lat['/adapt, 1,000 samples']):.1f} ms")
 
 
