@@ -1,5 +1,6 @@
 """The FastAPI application: start-up loads the model once, migrates the store, warms the cache."""
 
+import gc
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
@@ -85,6 +86,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         with app.state.read_sessions() as session:
             for row in store.all_current(session):
                 runtime.remember(row)
+        # Everything loaded so far lives as long as the process. Freezing it keeps the collector's
+        # full passes from walking torch's and the model's objects: they cost /adapt 150 ms spikes.
+        gc.freeze()
         yield
         engine.dispose()
 

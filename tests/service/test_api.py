@@ -146,3 +146,10 @@ def test_the_server_holds_numpy_blas_to_its_configured_threads(make_client):
     make_client(blas_threads=1)
     blas = [p for p in threadpool_info() if p["user_api"] == "blas"]
     assert blas and all(p["num_threads"] == 1 for p in blas)
+
+
+def test_start_up_freezes_what_it_loaded_out_of_the_collectors_way(make_client):
+    import gc
+
+    make_client()
+    assert gc.get_freeze_count() > 10_000  # torch, the model and the libraries
