@@ -1,7 +1,7 @@
 """Routes that skip FastAPI's per-request parameter solving, for the hot path.
 
 A RawRoute endpoint takes the Request and returns a Response itself. On this machine that saves
-about 30 µs a request, more than the model's arithmetic (docs/BENCHMARKS.md). OpenAPI still comes
+about 80 µs a request, several times the model's arithmetic (docs/BENCHMARKS.md). OpenAPI still comes
 from `response_model` and `openapi_extra=documented_body(...)`; errors raised inside go through the
 app's exception handlers as usual.
 """

@@ -95,6 +95,9 @@ def test_body_over_the_limit_is_413_and_stores_nothing(make_client, support):
     r = client.post("/adapt", json={"user_id": "big", "support": support})
     assert r.status_code == 413 and r.json()["error"] == "body_too_large"
     assert client.get("/users").json()["total"] == 0
+    big_batch = {"user_id": "big", **{k: support[k] for k in ("state", "robot", "human")}}
+    r = client.post("/predict/batch", json=big_batch)  # the hot path reads its body itself
+    assert r.status_code == 413 and r.json()["error"] == "body_too_large"
 
 
 def test_embedding_from_another_model_version_is_409(make_client, trained, tmp_path, support):
