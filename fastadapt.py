@@ -40,8 +40,19 @@ def _sim_report(a):
     from models.data import load_npz
     from models.sim_report import markdown, report
 
-    r = report(load_npz(a.data))
+    d = load_npz(a.data)
+    r = report(d)
     print(markdown(r))
+    if a.hidden_intent:
+        from models.simulated import hidden_intent
+
+        h = report(d, extra=hidden_intent(d))
+        r["with_hidden_intent"] = h
+        print(
+            f"\nWith each row's hidden equilibrium-point offset as two more inputs (truth no method sees): "
+            f"own-data gain {h['own_gain_mean']:.1%} ± {h['own_gain_sd']:.1%}, "
+            f"fit on other users {h['pooled_mse']:.3e}, on own episodes {h['own_mse']:.3e}"
+        )
     if a.json:
         Path(a.json).write_text(json.dumps(r, indent=2))
 
@@ -216,6 +227,11 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("sim-report", help="predictability and individual differences of a dataset")
     s.add_argument("--data", required=True)
     s.add_argument("--json", help="also write the numbers as JSON")
+    s.add_argument(
+        "--hidden-intent",
+        action="store_true",
+        help="simulate the dataset again from its seed and also fit with the users' hidden intent",
+    )
     s.set_defaults(run=_sim_report)
 
     s = sub.add_parser("train", help="meta-train a method and write a checkpoint")

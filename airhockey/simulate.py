@@ -28,6 +28,7 @@ class Population:
     users: UserParams
     seed: int
     noise_floor_mse: np.ndarray  # (N, 2) variance of next_human caused by motor noise alone
+    intent_offset: np.ndarray  # (N, 2) equilibrium point minus handle: the hidden part of the push
 
 
 def handle_to_table(h: np.ndarray) -> np.ndarray:
@@ -91,7 +92,7 @@ def simulate_population(
     rows = np.arange(n)
     puck_hist = np.zeros((t_max, n, 4))
     force_hist = np.zeros((t_max, n, 2))
-    out = np.zeros((t_max, n, 18), dtype=np.float32)
+    out = np.zeros((t_max, n, 20), dtype=np.float32)
     noise_var = np.zeros((t_max, n, 2), dtype=np.float32)
 
     steps = range(t_max)
@@ -116,6 +117,7 @@ def simulate_population(
         goal = table_to_handle(intend(guess, seen[:, 2:], paddle, tactic))
         eq += (goal - eq) * (T.DT / vigor)[:, None]
         felt = force_hist[max(t - haptic_delay, 0)]
+        out[t, :, 18:20] = eq - h
         f_intent = stiff[:, None] * (eq - h) - damp_u[:, None] * hv - (1 - comp)[:, None] * felt
         sd = gain[:, None] * np.abs(f_intent) + NOISE_FLOOR_FORCE
         noise = a_noise * noise + np.sqrt(1 - a_noise**2) * sd * rng.standard_normal((n, 2))
@@ -165,6 +167,7 @@ def simulate_population(
         users=users,
         seed=seed,
         noise_floor_mse=noise_var.transpose(1, 0, 2)[valid],
+        intent_offset=flat[:, 18:20],
     )
 
 

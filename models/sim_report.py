@@ -9,8 +9,8 @@ import numpy as np
 from models.data import Dataset
 
 
-def _features(d: Dataset) -> np.ndarray:
-    x = np.concatenate([d.state, d.robot, d.human], 1).astype(np.float64)
+def _features(d: Dataset, extra: np.ndarray | None) -> np.ndarray:
+    x = np.concatenate([d.state, d.robot, d.human] + ([] if extra is None else [extra]), 1).astype(np.float64)
     return np.concatenate([x, np.ones((len(x), 1))], 1)
 
 
@@ -26,8 +26,9 @@ def _mse(x, y, sd, w) -> float:
     return float(np.mean(((x @ w - y) / sd) ** 2))
 
 
-def report(d: Dataset) -> dict:
-    x, step = _features(d), (d.next_human - d.human).astype(np.float64)
+def report(d: Dataset, extra: np.ndarray | None = None) -> dict:
+    """`extra`: more input columns, one row per timestep (e.g. hidden truth, to see what it explains)."""
+    x, step = _features(d, extra), (d.next_human - d.human).astype(np.float64)
     sd = d.human.std(0).astype(np.float64)
     per_user = []
     for u in d.users:

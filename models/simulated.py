@@ -15,6 +15,7 @@ def simulate_dataset(n_users=20, seed=0, trials=(80, 88), progress=None) -> Data
     meta = {
         "source": "airhockey simulator",
         "seed": seed,
+        "trials": list(trials),
         "sampling_rate_hz": 1 / T.DT,
         "groups": {
             "state": {"names": STATE_NAMES, "units": "m (table frame), m/s"},
@@ -35,3 +36,15 @@ def simulate_dataset(n_users=20, seed=0, trials=(80, 88), progress=None) -> Data
         episode=pop.episode.astype(np.int64),
         meta=meta,
     )
+
+
+def hidden_intent(d: Dataset) -> np.ndarray:
+    """Each row's hidden equilibrium-point offset (equilibrium point minus handle, device frame),
+    which no method sees: the simulated dataset is simulated again from its seed."""
+    if "true_user_params" not in d.meta:
+        raise ValueError("not a simulated dataset: it has no true_user_params")
+    trials = tuple(d.meta.get("trials", (80, 88)))  # datasets from before `trials` was recorded used the default
+    pop = simulate_population(n_users=len(d.meta["true_user_params"]), seed=d.meta["seed"], trials=trials)
+    if not np.array_equal(pop.human, d.human):
+        raise ValueError("simulating the dataset's seed again does not reproduce it (other trial counts?)")
+    return pop.intent_offset
