@@ -1,4 +1,9 @@
+import dataclasses
+
+import pytest
+
 from models.sim_report import report
+from models.simulated import hidden_intent
 
 
 def test_simulated_users_are_predictable_and_differ(small_dataset):
@@ -10,12 +15,6 @@ def test_simulated_users_are_predictable_and_differ(small_dataset):
 
 
 def test_the_users_hidden_intent_is_what_the_inputs_miss(small_dataset):
-    import dataclasses
-
-    import pytest
-
-    from models.simulated import hidden_intent
-
     seen, told = report(small_dataset), report(small_dataset, extra=hidden_intent(small_dataset))
     # Given the equilibrium point no method sees, a fit on the user's own trials explains far more,
     # and each user's own body (stiffness, damping, mass) sets far more of the answer.
