@@ -111,12 +111,24 @@ def _serve(a):
 
     overrides = {
         k: v
-        for k, v in (("host", a.host), ("port", a.port), ("database_url", a.database_url), ("checkpoint", a.checkpoint))
+        for k, v in (
+            ("host", a.host),
+            ("port", a.port),
+            ("database_url", a.database_url),
+            ("checkpoint", a.checkpoint),
+            ("access_log", a.access_log or None),
+        )
         if v is not None
     }
     settings = Settings(**overrides)
     # One worker: the embedding cache lives in the process (see README, "Scaling out").
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=a.log_level)
+    uvicorn.run(
+        create_app(settings),
+        host=settings.host,
+        port=settings.port,
+        log_level=a.log_level,
+        access_log=settings.access_log,
+    )
 
 
 def _openapi(a):
@@ -264,6 +276,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--database-url")
     s.add_argument("--checkpoint")
     s.add_argument("--log-level", default="info")
+    s.add_argument("--access-log", action="store_true", help="log every request (off by default: see README)")
     s.set_defaults(run=_serve)
 
     s = sub.add_parser("openapi", help="write the service's OpenAPI document")

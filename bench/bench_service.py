@@ -7,7 +7,8 @@ Latency: one client on one keep-alive connection sending prebuilt HTTP/1.1 reque
 socket, so the client adds little; the same requests through httpx show what a Python client adds.
 Two yardsticks in one bare app (bench/bare_app.py): a plain FastAPI endpoint, and the same on
 the RawRoute that /predict is built on, so the gap to the second is the model's own work.
-Throughput: `wrk -t1 -c8`, alternating between the endpoints for `rounds` rounds (each
+Throughput: `wrk -t1 -c8`, alternating between the endpoints (and a second service with
+uvicorn's access log on) for `rounds` rounds (each
 duration/rounds seconds), so a slow spell of the machine hits all of them; also the server's CPU
 time per request, from /proc.
 """
@@ -72,12 +73,16 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start(app: str, env: dict) -> tuple[subprocess.Popen, str]:
+def start(app: str, env: dict, access_log: bool = False) -> tuple[subprocess.Popen, str]:
+    """Serve `app` on a free port; with `access_log`, uvicorn logs every request (to nowhere)."""
     port = free_port()
+    level = "info" if access_log else "warning"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "uvicorn", app, "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"],
+        [sys.executable, "-m", "uvicorn", app, "--host", "127.0.0.1", "--port", str(port), "--log-level", level],
         cwd=ROOT,
         env={**os.environ, **env, "PYTHONPATH": f"{ROOT}:{ROOT / 'bench'}"},
+        stdout=subprocess.DEVNULL if access_log else None,
+        stderr=subprocess.DEVNULL if access_log else None,
     )
     url = f"http://127.0.0.1:{port}"
     for _ in range(600):
@@ -169,8 +174,10 @@ def main() -> None:
     tmp = tempfile.mkdtemp()
     svc, svc_url = start("sync_variant:app", {"FASTADAPT_DATABASE_URL": f"sqlite:///{tmp}/bench.db"})
     bare, bare_url = start("bare_app:app", {})
+    logged, logged_url = start("sync_variant:app", {"FASTADAPT_DATABASE_URL": f"sqlite:///{tmp}/logged.db"}, True)
     try:
-        assert httpx.post(svc_url + "/adapt", json={"user_id": "bench", "support": support(1000)}).status_code == 200
+        for url in (svc_url, logged_url):
+            assert httpx.post(url + "/adapt", json={"user_id": "bench", "support": support(1000)}).status_code == 200
         lat = {
             "bare FastAPI endpoint (constant)": latencies(bare_url, "/predict", one, a.requests),
             "bare RawRoute endpoint (constant)": latencies(bare_url, "/predict_raw", one, a.requests),
@@ -196,6 +203,7 @@ def main() -> None:
                 "bare FastAPI endpoint": (bare_url + "/predict", bare.pid),
                 "bare RawRoute endpoint": (bare_url + "/predict_raw", bare.pid),
                 "/predict": (svc_url + "/predict", svc.pid),
+                "/predict, access log on": (logged_url + "/predict", logged.pid),
             }
             each = a.duration / a.rounds
             load = {name: [] for name in targets}
@@ -203,7 +211,7 @@ def main() -> None:
                 for name, (url, pid) in targets.items():
                     load[name].append(wrk(url, f.name, each, pid))
     finally:
-        for p in (svc, bare):
+        for p in (svc, bare, logged):
             p.terminate()
             p.wait()
         shutil.rmtree(tmp)

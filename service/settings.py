@@ -26,6 +26,8 @@ class Settings(BaseSettings):
         1, ge=1, le=64, description="numpy BLAS threads for /predict (more wake idle threads for each lone prediction)"
     )
 
+    access_log: bool = Field(False, description="log every request; costs /predict about a quarter of its throughput")
+
     @field_validator("database_url")
     @classmethod
     def _url_parses(cls, v: str) -> str:
