@@ -23,6 +23,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from urllib.parse import urlparse
@@ -113,6 +114,30 @@ def latencies(url: str, path: str, body: dict, n: int) -> np.ndarray:
     return out * 1e3
 
 
+WHILE_ADAPTING = "/predict while a second client adapts (1,000 samples) in a loop"
+
+
+def while_adapting(url: str, one: dict, adapt_body: dict, n: int) -> np.ndarray:
+    """/predict latencies while another connection keeps POSTing /adapt: what a control loop sees
+    while an operator registers someone."""
+    stop = threading.Event()
+
+    def adapt_forever():
+        client = RawClient(url)
+        request = client.request("/adapt", json.dumps(adapt_body).encode())
+        while not stop.is_set():
+            client.send(request)
+        client.close()
+
+    worker = threading.Thread(target=adapt_forever)
+    worker.start()
+    try:
+        return latencies(url, "/predict", one, n)
+    finally:
+        stop.set()
+        worker.join()
+
+
 def httpx_latencies(url: str, path: str, body: dict, n: int) -> np.ndarray:
     payload, headers = json.dumps(body).encode(), {"content-type": "application/json"}
     with httpx.Client(base_url=url) as client:
@@ -192,6 +217,7 @@ def main() -> None:
         for n in (100, 1000, 5000):
             body = {"user_id": f"a{n}", "support": support(n)}
             lat[f"/adapt, {n:,} samples"] = latencies(svc_url, "/adapt", body, 30)
+        lat[WHILE_ADAPTING] = while_adapting(svc_url, one, {"user_id": "other", "support": support(1000)}, a.requests)
         load = None
         if shutil.which("wrk"):
             with tempfile.NamedTemporaryFile("w", suffix=".lua", delete=False) as f:
@@ -223,6 +249,7 @@ def main() -> None:
     print("|---|---:|---:|")
     for name, ms in lat.items():
         print(f"| {name} | {pct(ms)} |")
+    print(f"\n(/predict while adapting: worst {lat[WHILE_ADAPTING].max():.1f} ms)")
     if load is None:
         print("\n(wrk not installed: throughput skipped; apt-get install wrk)")
         return

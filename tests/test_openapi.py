@@ -1,4 +1,5 @@
 import json
+import re
 from pathlib import Path
 
 from fastadapt import main
@@ -33,3 +34,11 @@ def test_every_post_documents_its_body_and_answer():
             body = spec["components"]["schemas"][body["$ref"].rsplit("/", 1)[1]]
         assert {"user_id"} <= set(body["required"]), path
         assert "schema" in post["responses"]["200"]["content"]["application/json"], path
+
+
+def test_every_reference_in_the_document_resolves():
+    spec = json.loads((ROOT / "openapi.json").read_text())
+    refs = re.findall(r'"\$ref": "([^"]+)"', json.dumps(spec))
+    assert refs
+    for ref in refs:
+        assert ref.startswith("#/components/schemas/") and ref.rsplit("/", 1)[1] in spec["components"]["schemas"], ref
