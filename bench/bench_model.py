@@ -62,7 +62,7 @@ def main():
     print("| method | meta-updates/s, 1 thread | 2 threads |")
     print("|---|---:|---:|")
     for name in METHODS:
-        if getattr(METHODS[name], "checkpoint_of", None):
+        if METHODS[name].checkpoint_of:
             continue  # trains exactly as the method it names
         rates = []
         for threads in (1, 2):

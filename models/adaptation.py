@@ -36,3 +36,16 @@ def adapt_embedding(head, h, target, phi, cfg: AdaptConfig, create_graph: bool =
         phi = phi - lr * grad
         lr *= cfg.decay
     return phi
+
+
+def embed(net, support, cfg: AdaptConfig, create_graph: bool = False):
+    """UE initialization, then UE adaptation, on a support batch of a FastAdaptNet.
+
+    Returns the support's trunk h (φ-independent), φ from the initialization network and the
+    adapted φ′.
+    """
+    p = net.predictor
+    f = p.features(support.xs, support.xr, support.xh)
+    h = p.trunk_from_features(f)
+    phi0 = net.initial_embedding(f, support.y)
+    return h, phi0, adapt_embedding(p.head, h, support.target, phi0, cfg, create_graph=create_graph)

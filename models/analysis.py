@@ -13,20 +13,20 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from models import checkpoint  # noqa: E402
-from models.adaptation import AdaptConfig  # noqa: E402
+from models.adaptation import embed  # noqa: E402
 from models.data import load_npz  # noqa: E402
-from models.evaluation import Protocol, folds_of  # noqa: E402
+from models.evaluation import Protocol, checkpoint_stem, folds_of  # noqa: E402
 from models.methods import make  # noqa: E402
 from models.protocol import evaluate_users  # noqa: E402
 from models.sampling import UserBatches  # noqa: E402
 
 SUPPORT_SIZES = (10, 50, 200, 1000)
 INNER_STEPS = tuple(range(11))
-SWEEP_METHODS = {"ours": "ours", "cavia": "cavia", "supervised_finetuned": "supervised_fixed"}
+SWEEP_METHODS = ("ours", "cavia", "supervised_finetuned")
 
 
-def _fold_model(out: Path, trained_as: str, fold: int):
-    stem = out / "checkpoints" / f"{trained_as}_f{fold}_s0"
+def _fold_model(out: Path, method: str, fold: int):
+    stem = checkpoint_stem(out, method, fold, seed=0)
     return checkpoint.load(stem) if stem.with_suffix(".json").exists() else None
 
 
@@ -37,11 +37,11 @@ def data_needs(data_path: str, out: str, proto: Protocol) -> str:
     d = load_npz(data_path)
     folds = folds_of(d.users, proto.folds)
     res = {m: {"support": {}, "steps": {}} for m in SWEEP_METHODS}
-    for m, trained_as in SWEEP_METHODS.items():
+    for m in SWEEP_METHODS:
         base = make(m)
         by_size, by_steps = {n: [] for n in SUPPORT_SIZES}, {k: [] for k in INNER_STEPS}
         for f, test in enumerate(folds):
-            loaded = _fold_model(out, trained_as, f)
+            loaded = _fold_model(out, m, f)
             if loaded is None:
                 continue
             net, norm, _, _ = loaded
@@ -127,15 +127,13 @@ def embedding_analysis(
     net, norm, adapt, _ = loaded
     unseen = set(folds_of(d.users, proto.folds)[fold].tolist())
     data = UserBatches(d, norm)
-    method = make("ours")
-    method.cfg.adapt = AdaptConfig(**adapt.to_dict())
     rng = np.random.default_rng(0)
     emb, who = [], []
     for u in d.users:
         for _ in range(batches):
             b = data.data.index(rng.choice(data.rows[int(u)], batch_size, replace=False))
             with torch.enable_grad():
-                _, phi = method.embed(net, b, create_graph=False)
+                _, _, phi = embed(net, b, adapt)
             emb.append(phi.detach().reshape(-1).numpy())
             who.append(int(u))
     emb, who = np.array(emb), np.array(who)

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from models import checkpoint
-from models.adaptation import adapt_embedding
+from models.adaptation import embed
 
 SHIPPED = Path(__file__).parent / "checkpoints" / "default"
 
@@ -39,16 +39,12 @@ class Model:
     def adapt(self, state, robot, human, next_human) -> tuple[np.ndarray, AdaptReport]:
         """UE initialization from the support batch, then the checkpoint's SGD steps on φ."""
         b = self.norm.batch(state, robot, human, next_human)
-        p = self.net.predictor
+        with torch.enable_grad():  # the weights are frozen: only φ gets a gradient
+            h, phi0, phi = embed(self.net, b, self.adapt_cfg)
+        head = self.net.predictor.head
         with torch.no_grad():
-            f = p.features(b.xs, b.xr, b.xh)
-            h = p.trunk_from_features(f)
-            phi0 = self.net.initial_embedding(f, b.y)
-            before = self._mse(p.head(h, torch.zeros_like(phi0)), b.target)
-        with torch.enable_grad():
-            phi = adapt_embedding(p.head, h, b.target, phi0, self.adapt_cfg)
-        with torch.no_grad():
-            after = self._mse(p.head(h, phi), b.target)
+            before = self._mse(head(h, torch.zeros_like(phi0)), b.target)
+            after = self._mse(head(h, phi), b.target)
         return phi.detach().reshape(-1).numpy(), AdaptReport(before, after, len(b.target))
 
     def predict(self, phi, state, robot, human) -> np.ndarray:

@@ -16,7 +16,7 @@ import torch
 
 from models import checkpoint
 from models.data import Dataset, load_npz
-from models.methods import make
+from models.methods import METHODS, REFERENCE_ROWS, make, trained_as
 from models.normalization import Normalizer
 from models.protocol import evaluate_users
 from models.sampling import UserBatches
@@ -52,7 +52,7 @@ LABELS = {
     "noise_floor": "Simulator noise floor",
 }
 # Trained once, evaluated as several rows.
-SHARED_TRAINING = {"supervised_finetuned": "supervised_fixed"}
+SHARED_TRAINING = {name for name, m in METHODS.items() if m.checkpoint_of}
 KEEP_CHECKPOINTS = {"ours", "cavia", "supervised_fixed"}  # reused by the data-needs sweep and Fig. 5
 
 
@@ -84,6 +84,11 @@ def cell_path(out: Path, method: str, fold: int, seed: int) -> Path:
     return out / "cells" / f"{method}_f{fold}_s{seed}.json"
 
 
+def checkpoint_stem(out: Path, method: str, fold: int, seed: int) -> Path:
+    """Where a cell's trained model is kept (for the methods in KEEP_CHECKPOINTS)."""
+    return out / "checkpoints" / f"{trained_as(method)}_f{fold}_s{seed}"
+
+
 def run_cell(data_path: str, out: str, method: str, fold: int, seed: int, proto: Protocol) -> dict:
     torch.set_num_threads(1)
     out = Path(out)
@@ -92,20 +97,19 @@ def run_cell(data_path: str, out: str, method: str, fold: int, seed: int, proto:
     train_users = np.setdiff1d(d.users, test)
     t0 = time.perf_counter()
     rng = np.random.default_rng(1000 * fold + seed)
-    if method in ("zero_velocity", "noise_floor"):
+    if method in REFERENCE_ROWS:
         norm = Normalizer.fit(d.of_users(train_users))
         rows = reference_rows(d, norm, test, method, rng, proto)
     else:
         m = make(method)
-        trained_as = SHARED_TRAINING.get(method, method)
-        stem = out / "checkpoints" / f"{trained_as}_f{fold}_s{seed}"
+        stem = checkpoint_stem(out, method, fold, seed)
         if stem.with_suffix(".json").exists():
             net, norm, _, _ = checkpoint.load(stem)
         else:
-            keep = stem if trained_as in KEEP_CHECKPOINTS else None
+            keep = stem if trained_as(method) in KEEP_CHECKPOINTS else None
             net, norm, _, _ = train(
                 d.of_users(train_users),
-                make(trained_as),
+                make(trained_as(method)),
                 proto.steps,
                 seed=seed,
                 net_kwargs={"hidden": proto.hidden},

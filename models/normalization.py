@@ -44,10 +44,9 @@ class Normalizer:
             raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
         groups = {"state": d.state, "robot": d.robot, "human": d.human, "step": d.next_human - d.human}
         mean = {k: v.mean(0, dtype=np.float64) for k, v in groups.items()}
+        std = {k: v.std(0, dtype=np.float64) for k, v in groups.items()}
         # A constant column (std 0) is passed through centred rather than divided by zero.
-        std = {
-            k: np.where(v.std(0, dtype=np.float64) > 1e-12, v.std(0, dtype=np.float64), 1.0) for k, v in groups.items()
-        }
+        std = {k: np.where(v > 1e-12, v, 1.0) for k, v in std.items()}
         return cls(mean, std, target)
 
     def to_dict(self) -> dict:

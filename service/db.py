@@ -2,8 +2,6 @@
 take the write lock up front (BEGIN IMMEDIATE), so concurrent adapts queue instead of one failing
 on a lock upgrade, while reads stay concurrent."""
 
-from collections.abc import Iterator
-
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -35,8 +33,3 @@ def make_engine(url: str) -> Engine:
 def session_factory(engine: Engine, write: bool = False) -> sessionmaker[Session]:
     bind = engine.execution_options(**{WRITE: True}) if write else engine
     return sessionmaker(bind, expire_on_commit=False)
-
-
-def sessions(factory: sessionmaker[Session]) -> Iterator[Session]:
-    with factory() as session:
-        yield session

@@ -73,17 +73,15 @@ class Runtime:
         return self.folded.predict_joined(user.bias, x), user
 
     # Input checks shared by the routes -----------------------------------------------------------
-    def rows(self, field: str, values, group: str, n_rows: int | None = None) -> np.ndarray:
-        """A JSON array as float32 rows of the model's width for `group`, or a 422 naming the field."""
+    def rows(self, field: str, values, group: str, n_rows: int) -> np.ndarray:
+        """A JSON array as n_rows float32 rows of the model's width for `group`, or a 422 naming the field."""
         width = self.model.dims["human" if group == "next_human" else group]
         try:
             a = np.asarray(values, dtype=np.float32)
         except (ValueError, TypeError):
             raise BadInput(field, "must be a rectangular array of numbers") from None
-        want = (n_rows if n_rows is not None else a.shape[0] if a.ndim else 0, width)
-        if a.shape != want:
-            shape = f"[{'N' if n_rows is None else n_rows}, {width}]"
-            raise BadInput(field, f"expected shape {shape}, got {list(a.shape)}")
+        if a.shape != (n_rows, width):
+            raise BadInput(field, f"expected shape [{n_rows}, {width}], got {list(a.shape)}")
         if not np.all(np.isfinite(a)):
             raise BadInput(field, "contains a non-finite number (NaN or infinity)")
         return a

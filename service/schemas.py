@@ -87,8 +87,3 @@ class ModelInfo(BaseModel):
     adaptation: dict
     target: str
     training: dict
-
-
-class ErrorOut(BaseModel):
-    error: str
-    message: str

@@ -7,6 +7,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError
 
+from models import checkpoint
 from models.api import SHIPPED
 
 
@@ -41,12 +42,7 @@ class Settings(BaseSettings):
     def _limits_consistent(self):
         if self.min_support > self.max_support:
             raise ValueError(f"min_support ({self.min_support}) exceeds max_support ({self.max_support})")
-        for suffix in (".safetensors", ".json"):
-            stem = (
-                self.checkpoint.with_suffix("")
-                if self.checkpoint.suffix in (".json", ".safetensors")
-                else self.checkpoint
-            )
-            if not stem.with_suffix(suffix).exists():
-                raise ValueError(f"checkpoint file {stem.with_suffix(suffix)} does not exist")
+        for path in checkpoint.paths(self.checkpoint):
+            if not path.exists():
+                raise ValueError(f"checkpoint file {path} does not exist")
         return self

@@ -36,10 +36,15 @@ def config_for(name: str, **overrides) -> MethodConfig:
     return MethodConfig(**{**cfg, **overrides})
 
 
+def trained_as(name: str) -> str:
+    """The method whose training run `name` uses (fine-tuning evaluates the fixed model)."""
+    return METHODS[name].checkpoint_of or name
+
+
 def make(name: str, **overrides) -> Method:
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}; choose from {sorted(METHODS)}")
     return METHODS[name](config_for(name, **overrides))
 
 
-__all__ = ["METHODS", "REFERENCE_ROWS", "TABLE_I", "Method", "MethodConfig", "config_for", "make"]
+__all__ = ["METHODS", "REFERENCE_ROWS", "TABLE_I", "Method", "MethodConfig", "config_for", "make", "trained_as"]

@@ -26,6 +26,7 @@ class Method:
     name = "base"
     uses_embedding = True
     uses_init_net = True
+    checkpoint_of: str | None = None  # another method whose trained model this one evaluates
 
     def __init__(self, cfg: MethodConfig | None = None):
         self.cfg = cfg or MethodConfig()

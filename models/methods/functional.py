@@ -25,3 +25,11 @@ def sgd_steps(module, params: dict, names: list[str], b: Batch, steps: int, lr: 
 def live_params(module) -> dict:
     """The module's parameters, made differentiable even when the module is frozen for serving."""
     return {n: (p if p.requires_grad else p.detach().requires_grad_(True)) for n, p in module.named_parameters()}
+
+
+def fine_tuned_prediction(module, names: list[str], support: Batch, query: Batch, steps: int, lr: float):
+    """Take `steps` SGD steps on the support, then predict the query (no graph kept)."""
+    with torch.enable_grad():
+        params = sgd_steps(module, live_params(module), names, support, steps, lr, create_graph=False)
+    with torch.no_grad():
+        return predict_with(module, {k: v.detach() for k, v in params.items()}, query)

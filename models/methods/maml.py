@@ -2,11 +2,9 @@
 meta-gradient flows through those steps (second order). ANIL (Raghu et al. 2020) adapts only the
 last layer. Paper settings: inner rate 0.003 in training, 0.01 at evaluation."""
 
-import torch
-
 from models.adaptation import mse
 from models.methods.base import Method
-from models.methods.functional import live_params, predict_with, sgd_steps
+from models.methods.functional import fine_tuned_prediction, live_params, predict_with, sgd_steps
 
 
 class MAML(Method):
@@ -31,10 +29,9 @@ class MAML(Method):
         return loss, {}
 
     def predict_adapted(self, net, support, query, user=None):
-        with torch.enable_grad():
-            params = self.adapt(net, support, self.eval_lr, create_graph=False)
-        with torch.no_grad():
-            return predict_with(net.predictor, {k: v.detach() for k, v in params.items()}, query)
+        p = net.predictor
+        names = self.adapted_names(dict(p.named_parameters()))
+        return fine_tuned_prediction(p, names, support, query, self.cfg.adapt.steps, self.eval_lr)
 
 
 class ANIL(MAML):

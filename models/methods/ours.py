@@ -3,27 +3,16 @@ with λ1 (initialization) and λ2 (bias reduction) terms. Its ablations are swit
 
 import torch
 
-from models.adaptation import adapt_embedding, mse
+from models.adaptation import embed, mse
 from models.methods.base import Method
-from models.networks import FastAdaptNet
-from models.normalization import Batch
 
 
 class Ours(Method):
     name = "ours"
     bias_reduction = True
 
-    def embed(self, net: FastAdaptNet, support: Batch, create_graph: bool):
-        """UE initialization then adaptation; returns (φ from the initialization, adapted φ′)."""
-        p = net.predictor
-        f = p.features(support.xs, support.xr, support.xh)
-        h = p.trunk_from_features(f)
-        phi0 = net.initial_embedding(f, support.y)
-        phi = adapt_embedding(p.head, h, support.target, phi0, self.cfg.adapt, create_graph=create_graph)
-        return phi0, phi
-
     def meta_loss(self, net, support, query):
-        phi0, phi = self.embed(net, support, create_graph=True)
+        _, phi0, phi = embed(net, support, self.cfg.adapt, create_graph=True)
         query_loss = mse(net.predictor(query.xs, query.xr, query.xh, phi), query.target).mean()
         loss = query_loss
         if net.init_net is not None:
@@ -34,6 +23,6 @@ class Ours(Method):
 
     def predict_adapted(self, net, support, query, user=None):
         with torch.enable_grad():
-            _, phi = self.embed(net, support, create_graph=False)
+            _, _, phi = embed(net, support, self.cfg.adapt)
         with torch.no_grad():
             return net.predictor(query.xs, query.xr, query.xh, phi.detach())

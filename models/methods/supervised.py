@@ -6,7 +6,7 @@ import torch
 
 from models.adaptation import mse
 from models.methods.base import Method
-from models.methods.functional import live_params, predict_with, sgd_steps
+from models.methods.functional import fine_tuned_prediction
 
 
 class Fixed(Method):
@@ -38,8 +38,5 @@ class FineTuned(Fixed):
 
     def predict_adapted(self, net, support, query, user=None):
         p = net.predictor
-        with torch.enable_grad():
-            params = live_params(p)
-            params = sgd_steps(p, params, list(params), support, self.cfg.adapt.steps, self.eval_lr, False)
-        with torch.no_grad():
-            return predict_with(p, {k: v.detach() for k, v in params.items()}, query)
+        names = [n for n, _ in p.named_parameters()]
+        return fine_tuned_prediction(p, names, support, query, self.cfg.adapt.steps, self.eval_lr)
