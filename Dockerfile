@@ -7,10 +7,12 @@ ARG TORCH_INDEX_URL=
 RUN pip install ${TORCH_INDEX_URL:+--index-url $TORCH_INDEX_URL} torch==2.13.0
 WORKDIR /app
 COPY pyproject.toml README.md fastadapt.py ./
-COPY airhockey airhockey
+# Only the serving part: the core, the service, its migrations and the client library. The research
+# code and the simulator stay out of the image (they are the `research` extra).
 COPY models models
 COPY service service
 COPY migrations migrations
+COPY clients clients
 RUN pip install . && useradd --create-home --uid 10001 fastadapt && mkdir /data && chown fastadapt /data
 USER fastadapt
 ENV FASTADAPT_HOST=0.0.0.0 FASTADAPT_PORT=8000 FASTADAPT_DATABASE_URL=sqlite:////data/fastadapt.db

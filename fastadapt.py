@@ -6,11 +6,15 @@ import sys
 from pathlib import Path
 
 
+class UsageError(Exception):
+    """A bad argument or setting: main prints the message on one line and exits with 2."""
+
+
 def _simulate(a):
     from tqdm import tqdm
 
-    from models.data import save_npz
-    from models.simulated import simulate_dataset
+    from research.data import save_npz
+    from research.simulated import simulate_dataset
 
     d = simulate_dataset(
         a.users,
@@ -22,14 +26,14 @@ def _simulate(a):
     trials = len(set(zip(d.user, d.episode, strict=True)))
     print(f"wrote {a.out}: {len(d)} timesteps, {len(d.users)} users, {trials} trials")
     if a.plot:
-        from models.figures import plot_population
+        from research.figures import plot_population
 
         for p in plot_population(d, a.plot):
             print(f"wrote {p}")
 
 
 def _import_csv(a):
-    from models.data import import_csv, save_npz
+    from research.data import import_csv, save_npz
 
     d = import_csv(a.file)
     save_npz(d, a.out)
@@ -37,61 +41,69 @@ def _import_csv(a):
 
 
 def _sim_report(a):
-    from models.data import load_npz
-    from models.sim_report import markdown, report
+    from research.data import load_npz
+    from research.sim_report import hidden_intent_line, markdown, report
 
     d = load_npz(a.data)
     r = report(d)
     print(markdown(r))
     if a.hidden_intent:
-        from models.simulated import hidden_intent
+        from research.simulated import hidden_intent
 
-        h = report(d, extra=hidden_intent(d))
-        r["with_hidden_intent"] = h
-        print(
-            f"\nWith each row's hidden equilibrium-point offset as two more inputs (truth no method sees): "
-            f"own-data gain {h['own_gain_mean']:.1%} ± {h['own_gain_sd']:.1%}, "
-            f"fit on other users {h['pooled_mse']:.3e}, on own episodes {h['own_mse']:.3e}"
-        )
+        r["with_hidden_intent"] = report(d, extra=hidden_intent(d))
+        print("\n" + hidden_intent_line(r["with_hidden_intent"]))
     if a.json:
         Path(a.json).write_text(json.dumps(r, indent=2))
+
+
+# `train` flags that override a method's settings (research.methods.config.OVERRIDES), with types.
+SETTING_FLAGS = {
+    "k_users": int,
+    "n_support": int,
+    "n_query": int,
+    "outer_lr": float,
+    "lambda_init": float,
+    "lambda_bias": float,
+    "target": str,
+    "inner_steps": int,
+    "decay": float,
+    "inner_lr": float,
+    "train_inner_lr": float,
+    "embedding_dim": int,
+    "state_width": int,
+    "robot_width": int,
+    "human_width": int,
+    "hidden": int,
+    "encoder_hidden": int,
+}
 
 
 def _train(a):
     import torch
 
-    from models.adaptation import AdaptConfig
-    from models.data import load_npz
-    from models.methods import METHODS, MethodConfig
-    from models.training import train
+    from research.data import load_npz
+    from research.methods import config_for, make
+    from research.training import train
 
     torch.set_num_threads(a.threads)
-    if a.method not in METHODS:
-        raise SystemExit(f"unknown method {a.method!r}; choose from {sorted(METHODS)}")
+    overrides = {k: getattr(a, k) for k in SETTING_FLAGS if getattr(a, k) is not None}
+    try:
+        cfg = config_for(a.method, **overrides)
+        method = make(a.method, cfg)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
     d = load_npz(a.data)
     val = [int(u) for u in a.val_users.split(",")] if a.val_users else []
     unknown = sorted(set(val) - set(d.users.tolist()))
     if unknown:
-        raise SystemExit(f"--val-users {unknown} are not in {a.data}")
-    cfg = MethodConfig(
-        k_users=a.k_users,
-        n_support=a.n_support,
-        n_query=a.n_query,
-        outer_lr=a.outer_lr,
-        adapt=AdaptConfig(steps=a.inner_steps, lr=a.inner_lr, decay=a.decay),
-        lambda_init=a.lambda_init,
-        lambda_bias=a.lambda_bias,
-    )
-    net_kwargs = {"hidden": a.hidden, "embedding_dim": a.embedding_dim}
+        raise UsageError(f"--val-users {unknown} are not in {a.data}")
     _, _, info, version = train(
         d,
-        METHODS[a.method](cfg),
+        method,
         a.steps,
         seed=a.seed,
         val_users=val,
         val_every=a.val_every,
-        net_kwargs=net_kwargs,
-        target=a.target,
         out=a.out,
         log_path=a.log,
         data_name=str(a.data),
@@ -107,7 +119,6 @@ def _serve(a):
     import uvicorn
 
     from service.app import create_app
-    from service.settings import Settings
 
     overrides = {
         k: v
@@ -120,7 +131,7 @@ def _serve(a):
         )
         if v is not None
     }
-    settings = Settings(**overrides)
+    settings = settings_or_exit(overrides)
     # One worker: the embedding cache lives in the process (see README, "Scaling out").
     uvicorn.run(
         create_app(settings),
@@ -129,6 +140,22 @@ def _serve(a):
         log_level=a.log_level,
         access_log=settings.access_log,
     )
+
+
+def settings_or_exit(overrides: dict):
+    """Validated settings, or a UsageError naming each bad setting by its variable."""
+    from pydantic import ValidationError
+
+    from service.settings import Settings
+
+    try:
+        return Settings(**overrides)
+    except ValidationError as e:
+        bad = [
+            f"FASTADAPT_{'_'.join(str(p) for p in err['loc']).upper() or 'SETTINGS'}: {err['msg']}"
+            for err in e.errors()
+        ]
+        raise UsageError("; ".join(bad)) from None
 
 
 def _openapi(a):
@@ -144,7 +171,7 @@ def _openapi(a):
 
 
 def _demo(a):
-    from service.demo import run
+    from clients.demo import run
 
     run(a.url, seed=a.seed, steps=a.steps)
 
@@ -152,8 +179,8 @@ def _demo(a):
 def _evaluate(a):
     from dataclasses import replace
 
-    from models.evaluation import PRESETS, evaluate
-    from models.methods import TABLE_I
+    from research.evaluation import PRESETS, evaluate
+    from research.methods import TABLE_I
 
     proto = PRESETS[a.config]
     for k in ("folds", "steps", "seeds", "repeats", "jobs"):
@@ -162,11 +189,11 @@ def _evaluate(a):
     methods = list(TABLE_I) if a.methods == "all" else a.methods.split(",")
     unknown = sorted(set(methods) - set(TABLE_I))
     if unknown:
-        raise SystemExit(f"unknown methods {unknown}; choose from {list(TABLE_I)}")
+        raise UsageError(f"unknown methods {unknown}; choose from {list(TABLE_I)}")
     result = evaluate(a.data, a.out, methods, proto)
     print((Path(a.out) / "table.md").read_text())
     if a.analysis:
-        from models.analysis import data_needs, embedding_analysis
+        from research.analysis import data_needs, embedding_analysis
 
         print(data_needs(a.data, a.out, proto))
         print(embedding_analysis(a.data, a.out, proto))
@@ -174,47 +201,16 @@ def _evaluate(a):
 
 
 def _assess(a):
-    import numpy as np
     import torch
 
     from models import checkpoint
-    from models.data import load_npz
-    from models.methods import make
-    from models.protocol import evaluate_users
-    from models.sampling import UserBatches
+    from research.assess import assess, markdown, summary
 
     torch.set_num_threads(a.threads)
-    net, norm, adapt, doc = checkpoint.load(a.checkpoint)
-    method = make(doc["method"])
-    method.cfg.adapt = adapt
-    d = load_npz(a.data)
-    data = UserBatches(d, norm)
-    method.prepare(data)
-    r = evaluate_users(method, net, norm, data, d.users, np.random.default_rng(a.seed), repeats=a.repeats)
-    print("| user | adapted | population (φ = 0) | zero-velocity | adapted vs population |")
-    print("|---:|---:|---:|---:|---:|")
-    for u in r["per_user"]:
-        gain = 1 - u["adapted_mse"] / u["population_mse"]
-        print(
-            f"| {u['user']} | {u['adapted_mse']:.3e} | {u['population_mse']:.3e} | {u['zero_velocity_mse']:.3e} | "
-            f"{gain:.1%} |"
-        )
-    gains = np.array([1 - u["adapted_mse"] / u["population_mse"] for u in r["per_user"]])
-    sd = {
-        k: np.std([u[k] for u in r["per_user"]], ddof=1) for k in ("adapted_mse", "population_mse", "zero_velocity_mse")
-    }
-    print(
-        f"| mean ± sd | {r['adapted_mse']:.3e} ± {sd['adapted_mse']:.1e} | {r['population_mse']:.3e} ± "
-        f"{sd['population_mse']:.1e} | {r['zero_velocity_mse']:.3e} ± {sd['zero_velocity_mse']:.1e} | "
-        f"{gains.mean():.1%} ± {gains.std(ddof=1):.1%} |"
-    )
-    print(f"users better adapted than population: {int((gains > 0).sum())} of {len(gains)}")
+    r = assess(a.checkpoint, a.data, repeats=a.repeats, seed=a.seed)
+    print(markdown(r))
     if a.record:
-        summary = {k: r[k] for k in ("adapted_mse", "population_mse", "zero_velocity_mse")}
-        checkpoint.update_info(
-            a.checkpoint,
-            evaluation={"data": a.data, "repeats": a.repeats, "seed": a.seed, "users": len(gains), **summary},
-        )
+        checkpoint.update_info(a.checkpoint, evaluation=summary(r, a.data, a.repeats, a.seed))
         print(f"recorded in {a.checkpoint}.json")
 
 
@@ -248,25 +244,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("train", help="meta-train a method and write a checkpoint")
     s.add_argument("--data", required=True)
-    s.add_argument("--method", default="ours")
+    s.add_argument("--method", default="ours", help="a row of Table I (research/methods)")
     s.add_argument("--steps", type=int, default=20000, help="meta-updates")
     s.add_argument("--out", required=True, help="checkpoint path without suffix: DIR/NAME")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--val-users", default="", help="comma-separated user ids held out for validation")
     s.add_argument("--val-every", type=int, default=2000)
     s.add_argument("--log", help="append validation rows (JSON lines) to this file")
-    s.add_argument("--k-users", type=int, default=5)
-    s.add_argument("--n-support", type=int, default=200)
-    s.add_argument("--n-query", type=int, default=200)
-    s.add_argument("--outer-lr", type=float, default=1e-3)
-    s.add_argument("--inner-steps", type=int, default=5)
-    s.add_argument("--inner-lr", type=float, default=0.05)
-    s.add_argument("--decay", type=float, default=0.9)
-    s.add_argument("--lambda-init", type=float, default=1.0)
-    s.add_argument("--lambda-bias", type=float, default=0.1)
-    s.add_argument("--hidden", type=int, default=128)
-    s.add_argument("--embedding-dim", type=int, default=32)
-    s.add_argument("--target", choices=["residual", "position"], default="residual")
+    for name, kind in SETTING_FLAGS.items():
+        flag = "--" + name.replace("_", "-")
+        s.add_argument(flag, type=kind, help="override the method's setting (research/methods/config.py)")
     s.add_argument("--threads", type=int, default=2, help="torch threads")
     s.set_defaults(run=_train)
 
@@ -314,14 +301,22 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+RESEARCH_MODULES = {"research", "airhockey", "matplotlib", "sklearn", "tqdm"}
+
+
 def main(argv=None) -> int:
-    from models.data import DataError
+    from models.contract import ContractError
 
     args = build_parser().parse_args(argv)
     try:
         args.run(args)
-    except DataError as e:
+    except (ContractError, OSError, UsageError) as e:  # bad data, checkpoint, path or setting: one line
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as e:
+        if (e.name or "").split(".")[0] not in RESEARCH_MODULES:
+            raise
+        print(f"error: `fastadapt {args.command}` needs the research extra: pip install '.[research]'", file=sys.stderr)
         return 2
     return 0
 

@@ -17,7 +17,7 @@ HAPTIC_DELAY = 0.06  # s, long-latency reflex: how late the user answers the gui
 
 @dataclass
 class Population:
-    """The data contract's arrays (see DESIGN.md) plus the truth behind them."""
+    """The data contract's arrays (models/contract.py) plus the truth behind them."""
 
     state: np.ndarray  # (N, 12) user paddle pos, vel; opponent pos, vel; puck pos, vel (table, m)
     robot: np.ndarray  # (N, 2) guidance force on the handle (N)

@@ -21,7 +21,7 @@ sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 
 import bare_app  # noqa: E402
 
-from models.simulated import simulate_dataset  # noqa: E402
+from research.simulated import simulate_dataset  # noqa: E402
 from service.app import create_app  # noqa: E402
 from service.settings import Settings  # noqa: E402
 

@@ -15,11 +15,10 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from models.api import SHIPPED, Model  # noqa: E402
-from models.methods import METHODS, make  # noqa: E402
-from models.networks import NetConfig  # noqa: E402
 from models.normalization import Normalizer  # noqa: E402
-from models.sampling import UserBatches  # noqa: E402
-from models.simulated import simulate_dataset  # noqa: E402
+from research.methods import METHODS, make  # noqa: E402
+from research.sampling import UserBatches  # noqa: E402
+from research.simulated import simulate_dataset  # noqa: E402
 
 
 def timed(fn, n: int, warmup: int = 5) -> np.ndarray:
@@ -36,7 +35,7 @@ def timed(fn, n: int, warmup: int = 5) -> np.ndarray:
 def meta_update_rate(name: str, data: UserBatches, users, n: int) -> float:
     m = make(name)
     m.prepare(data)
-    net = m.build(NetConfig(12, 2, 2))
+    net = m.build(m.cfg.widths.net_config(data.raw.dims))
     opt = torch.optim.Adam(net.parameters(), 1e-3)
     rng = np.random.default_rng(0)
 

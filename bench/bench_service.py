@@ -34,7 +34,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from models.simulated import simulate_dataset  # noqa: E402
+from research.simulated import simulate_dataset  # noqa: E402
 
 
 class RawClient:

@@ -1,1 +1,2 @@
-"""Dataset format, the paper's networks, user adaptation, meta-learning methods and evaluation."""
+"""The serving core: networks, normalization, user adaptation, checkpoints, the Python API and the
+folded predictor. It imports torch and numpy (and safetensors), nothing else of ours."""

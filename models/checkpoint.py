@@ -9,13 +9,14 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from models.adaptation import AdaptConfig
+from models.contract import ContractError
 from models.networks import FastAdaptNet, NetConfig
 from models.normalization import Normalizer
 
 FORMAT = 1
 
 
-class CheckpointError(ValueError):
+class CheckpointError(ContractError):
     """A checkpoint that is missing, corrupted, truncated or does not match its description."""
 
 

@@ -6,8 +6,6 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from models.data import Dataset
-
 TARGETS = ("residual", "position")
 
 
@@ -20,6 +18,9 @@ class Batch:
     xh: torch.Tensor
     y: torch.Tensor  # next position, normalized like `human` (what θh encodes)
     target: torch.Tensor  # what the network outputs: normalized step or normalized position
+    # A known embedding per user (K, 1, E) that replaces adaptation: the oracle's true parameters.
+    # Not a per-sample field, so `index` and `concat` leave it out.
+    phi: torch.Tensor | None = None
 
     def fields(self) -> tuple[torch.Tensor, ...]:
         return (self.xs, self.xr, self.xh, self.y, self.target)
@@ -39,7 +40,8 @@ class Normalizer:
     target: str = "residual"  # predict the step y - human (better conditioned) or y itself
 
     @classmethod
-    def fit(cls, d: Dataset, target: str = "residual") -> "Normalizer":
+    def fit(cls, d, target: str = "residual") -> "Normalizer":
+        """Statistics of `d`'s state, robot, human and step (next_human - human) arrays."""
         if target not in TARGETS:
             raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
         groups = {"state": d.state, "robot": d.robot, "human": d.human, "step": d.next_human - d.human}
@@ -92,7 +94,3 @@ class Normalizer:
         """Factor turning an error in target units into one in normalized position units."""
         s = self.std["step"] / self.std["human"] if self.target == "residual" else np.ones_like(self.std["human"])
         return torch.as_tensor(s, dtype=torch.float32)
-
-
-def normalize_dataset(norm: Normalizer, d: Dataset) -> Batch:
-    return norm.batch(d.state, d.robot, d.human, d.next_human)

@@ -9,6 +9,7 @@ import torch
 from threadpoolctl import threadpool_limits
 
 from models.api import Model
+from models.contract import width_of
 from service.errors import BadInput, StaleEmbedding, UnknownUser
 from service.orm import Embedding
 
@@ -75,7 +76,7 @@ class Runtime:
     # Input checks shared by the routes -----------------------------------------------------------
     def rows(self, field: str, values, group: str, n_rows: int) -> np.ndarray:
         """A JSON array as n_rows float32 rows of the model's width for `group`, or a 422 naming the field."""
-        width = self.model.dims["human" if group == "next_human" else group]
+        width = width_of(group, self.model.dims)
         try:
             a = np.asarray(values, dtype=np.float32)
         except (ValueError, TypeError):

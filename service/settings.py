@@ -38,11 +38,16 @@ class Settings(BaseSettings):
             raise ValueError(f"not a SQLAlchemy URL: {v!r}") from e
         return v
 
+    @field_validator("checkpoint")
+    @classmethod
+    def _checkpoint_exists(cls, v: Path) -> Path:
+        for path in checkpoint.paths(v):
+            if not path.exists():
+                raise ValueError(f"checkpoint file {path} does not exist")
+        return v
+
     @model_validator(mode="after")
     def _limits_consistent(self):
         if self.min_support > self.max_support:
             raise ValueError(f"min_support ({self.min_support}) exceeds max_support ({self.max_support})")
-        for path in checkpoint.paths(self.checkpoint):
-            if not path.exists():
-                raise ValueError(f"checkpoint file {path} does not exist")
         return self

@@ -7,6 +7,7 @@ from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from models.contract import GROUPS, INPUTS, width_of
 from service.orm import Embedding, User, utcnow
 
 
@@ -38,7 +39,7 @@ def add_embedding(session: Session, user_id: str, new: NewEmbedding) -> Embeddin
                     support_mse_before=new.support_mse_before,
                     support_mse_after=new.support_mse_after,
                     n_support=len(new.support["state"]),
-                    support_dims={k: int(new.support[k].shape[1]) for k in ("state", "robot", "human")},
+                    support_dims={k: int(new.support[k].shape[1]) for k in INPUTS},
                     support=pack_support(new.support),
                 )
                 session.add(row)
@@ -52,17 +53,15 @@ def add_embedding(session: Session, user_id: str, new: NewEmbedding) -> Embeddin
 
 
 def pack_support(s: dict[str, np.ndarray]) -> bytes:
-    cols = [np.asarray(s[k], np.float32) for k in ("state", "robot", "human", "next_human")]
+    cols = [np.asarray(s[k], np.float32) for k in GROUPS]
     return np.concatenate(cols, 1).tobytes()
 
 
 def unpack_support(row: Embedding) -> dict[str, np.ndarray]:
-    d = row.support_dims
-    widths = [d["state"], d["robot"], d["human"], d["human"]]
+    widths = [width_of(k, row.support_dims) for k in GROUPS]
     flat = np.frombuffer(row.support, np.float32).reshape(row.n_support, sum(widths))
     edges = np.cumsum([0, *widths])
-    names = ("state", "robot", "human", "next_human")
-    return {k: flat[:, edges[i] : edges[i + 1]] for i, k in enumerate(names)}
+    return {k: flat[:, edges[i] : edges[i + 1]] for i, k in enumerate(GROUPS)}
 
 
 def get_user(session: Session, user_id: str) -> User | None:

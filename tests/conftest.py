@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from models.simulated import simulate_dataset
+from research.simulated import simulate_dataset
 
 
 @pytest.fixture(scope="session")
@@ -20,20 +20,19 @@ def trained(small_dataset, tmp_path_factory):
     """A real (small) model of ours, meta-trained for a few seconds; returns its checkpoint stem."""
     import torch
 
-    from models.methods.ours import Ours
-    from models.training import train
+    from research.methods import make
+    from research.training import train
 
     torch.set_num_threads(2)
     stem = tmp_path_factory.mktemp("ckpt") / "small"
     train(
         small_dataset,
-        Ours(),
+        make("ours", hidden=64),
         steps=300,
         seed=0,
         val_users=[5],
         val_every=300,
         out=stem,
         progress=False,
-        net_kwargs={"hidden": 64},
     )
     return stem

@@ -2,6 +2,7 @@ from fastapi import APIRouter, Request
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
+from models.contract import GROUPS
 from service.deps import RuntimeDep, SettingsDep, WriteSessionDep
 from service.errors import BadInput
 from service.routes.convert import embedding_out
@@ -30,10 +31,7 @@ def _adapt(raw: bytes, runtime: Runtime, settings: Settings, session: Session):
     n = len(body.support.state)
     if not settings.min_support <= n <= settings.max_support:
         raise BadInput("support.state", f"needs {settings.min_support} to {settings.max_support} rows, got {n}")
-    support = {
-        k: runtime.rows(f"support.{k}", getattr(body.support, k), k, n_rows=n)
-        for k in ("state", "robot", "human", "next_human")
-    }
+    support = {k: runtime.rows(f"support.{k}", getattr(body.support, k), k, n_rows=n) for k in GROUPS}
     phi, report = runtime.adapt(support)
     row = add_embedding(
         session,

@@ -1,6 +1,7 @@
 import orjson
 from fastapi import APIRouter, Request, Response
 
+from models.contract import INPUTS
 from service.errors import BadInput
 from service.routes.raw import RawRoute, documented_body, parse_body
 from service.runtime import Runtime
@@ -43,7 +44,7 @@ async def predict_batch(request: Request) -> Response:
     n = len(body.state)
     if not 1 <= n <= max_batch:
         raise BadInput("state", f"needs 1 to {max_batch} rows, got {n}")
-    rows = {k: runtime.rows(k, getattr(body, k), k, n_rows=n) for k in ("state", "robot", "human")}
+    rows = {k: runtime.rows(k, getattr(body, k), k, n_rows=n) for k in INPUTS}
     nxt, user = runtime.predict(body.user_id, rows["state"], rows["robot"], rows["human"])
     return answer(nxt, user)
 

@@ -3,7 +3,6 @@ import torch
 
 from models.adaptation import AdaptConfig, adapt_embedding, mse
 from models.api import Model
-from models.methods.ours import Ours
 from models.networks import FastAdaptNet, NetConfig
 from models.normalization import Batch
 
@@ -36,13 +35,12 @@ def _tiny(seed=0):
 
 
 def _meta_loss(net, support, query, first_order=False):
-    m = Ours()
-    m.cfg.adapt = AdaptConfig(steps=3, lr=0.3, decay=0.8)
+    cfg = AdaptConfig(steps=3, lr=0.3, decay=0.8)
     p = net.predictor
     f = p.features(support.xs, support.xr, support.xh)
     h = p.trunk_from_features(f)
     phi0 = net.initial_embedding(f, support.y)
-    phi = adapt_embedding(p.head, h, support.target, phi0, m.cfg.adapt, create_graph=not first_order)
+    phi = adapt_embedding(p.head, h, support.target, phi0, cfg, create_graph=not first_order)
     return mse(p(query.xs, query.xr, query.xh, phi), query.target).mean()
 
 

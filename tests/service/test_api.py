@@ -138,18 +138,3 @@ def test_nan_in_json_is_refused(client, support):
     assert r.status_code == 422
     assert r.json()["field"] == "support.robot" and "non-finite" in r.json()["message"]
     assert client.get("/users").json()["total"] == 0
-
-
-def test_the_server_holds_numpy_blas_to_its_configured_threads(make_client):
-    from threadpoolctl import threadpool_info
-
-    make_client(blas_threads=1)
-    blas = [p for p in threadpool_info() if p["user_api"] == "blas"]
-    assert blas and all(p["num_threads"] == 1 for p in blas)
-
-
-def test_start_up_freezes_what_it_loaded_out_of_the_collectors_way(make_client):
-    import gc
-
-    make_client()
-    assert gc.get_freeze_count() > 10_000  # torch, the model and the libraries

@@ -5,8 +5,8 @@ import time
 import httpx
 import uvicorn
 
+from clients.demo import run
 from service.app import create_app
-from service.demo import run
 from service.settings import Settings
 
 

@@ -1,25 +1,12 @@
 """What every method provides to training and evaluation."""
 
-from dataclasses import dataclass, field
-
 import numpy as np
 import torch
 
-from models.adaptation import AdaptConfig
 from models.networks import FastAdaptNet, NetConfig
 from models.normalization import Batch
-from models.sampling import UserBatches
-
-
-@dataclass
-class MethodConfig:
-    k_users: int = 5  # users per meta-update
-    n_support: int = 200  # support samples per user in a meta-update
-    n_query: int = 200
-    outer_lr: float = 1e-3
-    adapt: AdaptConfig = field(default_factory=AdaptConfig)
-    lambda_init: float = 1.0  # λ1: pulls the initialization network toward the adapted φ′
-    lambda_bias: float = 0.1  # λ2: pushes the mean adapted φ′ toward zero
+from research.methods.config import MethodConfig
+from research.sampling import UserBatches
 
 
 class Method:
@@ -28,8 +15,8 @@ class Method:
     uses_init_net = True
     checkpoint_of: str | None = None  # another method whose trained model this one evaluates
 
-    def __init__(self, cfg: MethodConfig | None = None):
-        self.cfg = cfg or MethodConfig()
+    def __init__(self, cfg: MethodConfig):
+        self.cfg = cfg
 
     def build(self, net_cfg: NetConfig) -> FastAdaptNet:
         return FastAdaptNet(net_cfg, use_embedding=self.uses_embedding, use_init_net=self.uses_init_net)

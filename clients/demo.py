@@ -6,9 +6,8 @@ import httpx
 import numpy as np
 
 from models.api import SHIPPED, Model
-from models.simulated import simulate_dataset
-
-GROUPS = ("state", "robot", "human", "next_human")
+from models.contract import GROUPS
+from research.simulated import simulate_dataset
 
 
 def run(url: str, seed: int = 2026, n_support: int = 1000, steps: int = 600, out=print) -> dict:

@@ -5,8 +5,8 @@ import numpy as np
 import torch
 
 from models.adaptation import mse
-from models.methods.base import Method
-from models.methods.functional import fine_tuned_prediction
+from research.methods.base import Method
+from research.methods.functional import fine_tuned_prediction
 
 
 class Fixed(Method):
@@ -34,9 +34,8 @@ class Fixed(Method):
 class FineTuned(Fixed):
     name = "supervised_finetuned"
     checkpoint_of = "supervised_fixed"  # same training; only the evaluation differs
-    eval_lr = 0.01
 
     def predict_adapted(self, net, support, query, user=None):
         p = net.predictor
         names = [n for n, _ in p.named_parameters()]
-        return fine_tuned_prediction(p, names, support, query, self.cfg.adapt.steps, self.eval_lr)
+        return fine_tuned_prediction(p, names, support, query, self.cfg.adapt.steps, self.cfg.adapt.lr)

@@ -8,9 +8,9 @@ import torch
 from torch import nn
 
 from models.adaptation import mse
-from models.methods.functional import live_params, predict_with, sgd_steps
-from models.methods.maml import MAML
 from models.networks import FastAdaptNet, NetConfig
+from research.methods.functional import live_params, predict_with, sgd_steps
+from research.methods.maml import MAML
 
 MRN_WEIGHT = 1.0  # weight of the regression loss beside the query loss
 
@@ -42,20 +42,20 @@ class MAMLMRN(MAML):
 
     def meta_loss(self, net, support, query):
         s, q = support.index(0), query.index(0)
-        p = net.predictor
+        p, a = net.predictor, self.cfg.train_adapt
         base = live_params(p)
-        few = sgd_steps(p, base, list(base), s, self.cfg.adapt.steps, self.train_lr, create_graph=True)
+        few = sgd_steps(p, base, list(base), s, a.steps, a.lr, create_graph=True)
         regressed = self.regress(net, base, few)
-        many = sgd_steps(p, base, list(base), s.concat(q), self.cfg.adapt.steps, self.train_lr, create_graph=False)
+        many = sgd_steps(p, base, list(base), s.concat(q), a.steps, a.lr, create_graph=False)
         reg = sum(((regressed[n] - many[n].detach()) ** 2).sum() for n in ("out.weight", "out.bias"))
         query_loss = mse(predict_with(p, regressed, q), q.target).mean()
         return query_loss + MRN_WEIGHT * reg, {"query_loss": query_loss.item()}
 
     def predict_adapted(self, net, support, query, user=None):
-        p = net.predictor
+        p, a = net.predictor, self.cfg.adapt
         with torch.enable_grad():
             base = live_params(p)
-            few = sgd_steps(p, base, list(base), support, self.cfg.adapt.steps, self.eval_lr, create_graph=False)
+            few = sgd_steps(p, base, list(base), support, a.steps, a.lr, create_graph=False)
         with torch.no_grad():
             regressed = self.regress(
                 net, {k: v.detach() for k, v in base.items()}, {k: v.detach() for k, v in few.items()}

@@ -9,7 +9,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from airhockey import table as T  # noqa: E402
-from models.data import Dataset  # noqa: E402
+from research.data import Dataset  # noqa: E402
 
 
 def _draw_table(ax):

@@ -4,7 +4,7 @@ with λ1 (initialization) and λ2 (bias reduction) terms. Its ablations are swit
 import torch
 
 from models.adaptation import embed, mse
-from models.methods.base import Method
+from research.methods.base import Method
 
 
 class Ours(Method):
@@ -12,7 +12,7 @@ class Ours(Method):
     bias_reduction = True
 
     def meta_loss(self, net, support, query):
-        _, phi0, phi = embed(net, support, self.cfg.adapt, create_graph=True)
+        _, phi0, phi = embed(net, support, self.cfg.train_adapt, create_graph=True)
         query_loss = mse(net.predictor(query.xs, query.xr, query.xh, phi), query.target).mean()
         loss = query_loss
         if net.init_net is not None:

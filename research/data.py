@@ -1,4 +1,4 @@
-"""The data contract (DESIGN.md): arrays of (x, y) timesteps with user and episode ids, in one .npz."""
+"""The data contract: arrays of (x, y) timesteps with user and episode ids, in one .npz."""
 
 import json
 from dataclasses import dataclass, field
@@ -6,11 +6,12 @@ from pathlib import Path
 
 import numpy as np
 
-GROUPS = ("state", "robot", "human", "next_human")
+from models.contract import GROUPS, INPUTS, TARGET, ContractError
+
 ARRAYS = (*GROUPS, "user", "episode")
 
 
-class DataError(ValueError):
+class DataError(ContractError):
     """A dataset that breaks the data contract; the message says what is wrong."""
 
 
@@ -146,9 +147,9 @@ def import_csv(path: str | Path) -> Dataset:
 
 
 def _group_of(col: str) -> str | None:
-    if col.startswith("next_human_"):
-        return "next_human"
-    for g in ("state", "robot", "human"):
+    if col.startswith(TARGET + "_"):
+        return TARGET
+    for g in INPUTS:
         if col.startswith(g + "_"):
             return g
     return None

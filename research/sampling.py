@@ -3,8 +3,8 @@ for evaluation (the paper's realistic protocol, §IV-B)."""
 
 import numpy as np
 
-from models.data import Dataset
-from models.normalization import Batch, Normalizer, normalize_dataset
+from models.normalization import Batch, Normalizer
+from research.data import Dataset
 
 
 class UserBatches:
@@ -12,7 +12,7 @@ class UserBatches:
 
     def __init__(self, d: Dataset, norm: Normalizer):
         self.norm = norm
-        self.data = normalize_dataset(norm, d)
+        self.data = norm.batch(d.state, d.robot, d.human, d.next_human)
         self.raw = d
         self.user_ids = d.users
         self.rows = {int(u): np.flatnonzero(d.user == u) for u in self.user_ids}

@@ -3,22 +3,21 @@ adapted weights. The move θ − mean(θ′) is handed to Adam as the gradient (
 
 import torch
 
-from models.methods.functional import live_params, sgd_steps
-from models.methods.maml import MAML
+from research.methods.functional import live_params, sgd_steps
+from research.methods.maml import MAML
 
 
 class Reptile(MAML):
     name = "reptile"
-    train_lr = 0.01
 
     def meta_loss(self, net, support, query):
         p = net.predictor
         theta = dict(p.named_parameters())
         moves = {n: torch.zeros_like(v) for n, v in theta.items()}
-        k = support.xs.shape[0]
+        k, a = support.xs.shape[0], self.cfg.train_adapt
         for i in range(k):  # 5 users of 200 samples; each user's batch is support and query together
             b = support.index(i).concat(query.index(i))
-            adapted = sgd_steps(p, live_params(p), list(theta), b, self.cfg.adapt.steps, self.train_lr, False)
+            adapted = sgd_steps(p, live_params(p), list(theta), b, a.steps, a.lr, False)
             for n in theta:
                 moves[n] += (theta[n].detach() - adapted[n].detach()) / k
         # A surrogate whose gradient in θ equals the Reptile move.

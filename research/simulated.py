@@ -4,7 +4,7 @@ import numpy as np
 
 from airhockey import simulate_population
 from airhockey import table as T
-from models.data import Dataset
+from research.data import Dataset
 
 STATE_NAMES = [f"{obj}_{q}_{ax}" for obj in ("paddle", "opponent", "puck") for q in ("pos", "vel") for ax in "xy"]
 

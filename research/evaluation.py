@@ -15,12 +15,13 @@ import numpy as np
 import torch
 
 from models import checkpoint
-from models.data import Dataset, load_npz
-from models.methods import METHODS, REFERENCE_ROWS, make, trained_as
+from models.metrics import zero_velocity_mse
 from models.normalization import Normalizer
-from models.protocol import evaluate_users
-from models.sampling import UserBatches
-from models.training import train
+from research.data import Dataset, load_npz
+from research.methods import METHODS, REFERENCE_ROWS, make, trained_as
+from research.protocol import evaluate_users
+from research.sampling import UserBatches
+from research.training import train
 
 # The paper's Table I (MSE, normalized units), for the ratio column.
 PAPER_MSE = {
@@ -109,10 +110,9 @@ def run_cell(data_path: str, out: str, method: str, fold: int, seed: int, proto:
             keep = stem if trained_as(method) in KEEP_CHECKPOINTS else None
             net, norm, _, _ = train(
                 d.of_users(train_users),
-                make(trained_as(method)),
+                make(trained_as(method), hidden=proto.hidden),
                 proto.steps,
                 seed=seed,
-                net_kwargs={"hidden": proto.hidden},
                 out=keep,
                 progress=False,
                 data_name=data_path,
@@ -151,7 +151,7 @@ def reference_rows(d: Dataset, norm: Normalizer, test, method, rng, proto) -> di
         vals = []
         for _ in range(proto.repeats):
             _, q = data.episode_split(u, proto.n_support, proto.n_query, rng)
-            vals.append(float(np.mean((data.raw.next_human[q] - data.raw.human[q]) ** 2 / sd2)))
+            vals.append(zero_velocity_mse(data.raw.human[q], data.raw.next_human[q], norm.std["human"]))
         out[int(u)] = float(np.mean(vals))
     return out
 

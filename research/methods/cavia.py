@@ -2,7 +2,7 @@
 the network's middle layer; θ is meta-learned through the inner steps. It is ours without the
 initialization network and without the bias-reduction term, one user per meta-update."""
 
-from models.methods.ours import Ours
+from research.methods.ours import Ours
 
 
 class CAVIA(Ours):

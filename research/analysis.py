@@ -14,11 +14,11 @@ import torch  # noqa: E402
 
 from models import checkpoint  # noqa: E402
 from models.adaptation import embed  # noqa: E402
-from models.data import load_npz  # noqa: E402
-from models.evaluation import Protocol, checkpoint_stem, folds_of  # noqa: E402
-from models.methods import make  # noqa: E402
-from models.protocol import evaluate_users  # noqa: E402
-from models.sampling import UserBatches  # noqa: E402
+from research.data import load_npz  # noqa: E402
+from research.evaluation import Protocol, checkpoint_stem, folds_of  # noqa: E402
+from research.methods import make  # noqa: E402
+from research.protocol import evaluate_users  # noqa: E402
+from research.sampling import UserBatches  # noqa: E402
 
 SUPPORT_SIZES = (10, 50, 200, 1000)
 INNER_STEPS = tuple(range(11))
@@ -52,8 +52,7 @@ def data_needs(data_path: str, out: str, proto: Protocol) -> str:
                 )
                 by_size[n].append(r["adapted_mse"])
             for k in INNER_STEPS:
-                meth = make(m)
-                meth.cfg.adapt = replace(base.cfg.adapt, steps=k)
+                meth = make(m, replace(base.cfg, adapt=replace(base.cfg.adapt, steps=k)))
                 r = evaluate_users(
                     meth, net, norm, data, test, np.random.default_rng(f), proto.n_support, proto.n_query, proto.repeats
                 )

@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 
 from fastadapt import main
-from models.data import save_npz
-from models.evaluation import folds_of
-from models.methods import TABLE_I
 from models.normalization import Normalizer
-from models.sampling import UserBatches
+from research.data import save_npz
+from research.evaluation import folds_of
+from research.methods import TABLE_I
+from research.sampling import UserBatches
 
 
 def test_folds_partition_the_users_without_overlap():
@@ -53,12 +53,31 @@ def test_every_method_runs_under_the_protocol(evaluated, small_dataset):
         if name not in ("zero_velocity", "noise_floor"):
             assert rows[name]["mse"] < rows["zero_velocity"]["mse"], name
             assert rows[name]["mse"] > rows["noise_floor"]["mse"], name
-    assert rows["ours"]["ratio_to_ours"] == 1.0
+    # The ratio column pairs each method with ours on the same fold and seed.
+    cells = {
+        (m, f): json.loads((evaluated / "run" / "cells" / f"{m}_f{f}_s0.json").read_text())["mse"]
+        for m in ("cavia", "ours")
+        for f in (0, 1)
+    }
+    ratios = [cells["cavia", f] / cells["ours", f] for f in (0, 1)]
+    assert rows["cavia"]["ratio_to_ours"] == pytest.approx(np.mean(ratios))
+    assert rows["cavia"]["ratio_to_ours_sd"] == pytest.approx(np.std(ratios, ddof=1))
     table = (evaluated / "run" / "table.md").read_text()
     assert "| **Ours** |" in table and "paper ratio" in table
     # Test users of each cell are the fold's, and never the training users.
     cell = json.loads((evaluated / "run" / "cells" / "ours_f0_s0.json").read_text())
     assert sorted(int(u) for u in cell["per_user"]) == cell["test_users"]
+
+
+def test_the_analysis_runs_on_the_kept_checkpoints(evaluated, capsys):
+    run = evaluated / "run"
+    assert (
+        main(["evaluate", "--data", str(evaluated / "d.npz"), "--config", "test", "--out", str(run), "--analysis"]) == 0
+    )
+    out = capsys.readouterr().out
+    assert "| inner steps (1,000 support) | ours | cavia | supervised_finetuned |" in out
+    assert "User identification from one batch's embedding" in out
+    assert (run / "data_needs.json").exists() and (run / "embeddings.json").exists()
 
 
 def test_a_run_resumes_where_it_stopped(evaluated):

@@ -4,9 +4,10 @@ episodes, MSE of the next position in normalized units."""
 import numpy as np
 import torch
 
+from models.metrics import target_mse, zero_velocity_mse
 from models.networks import FastAdaptNet
 from models.normalization import Normalizer
-from models.sampling import UserBatches
+from research.sampling import UserBatches
 
 
 def population_prediction(net: FastAdaptNet, query) -> torch.Tensor:
@@ -43,7 +44,9 @@ def evaluate_one(method, net, data: UserBatches, user, rng, n_support, n_query, 
     support, query = data.data.index(s_idx), data.data.index(q_idx)
     adapted = method.predict_adapted(net, support, query, user=user)
     pop = population_prediction(net, query)
-    err = lambda pred: float((((pred - query.target) * scale) ** 2).mean())  # noqa: E731
     d = data.raw
-    zv = np.mean(((d.next_human[q_idx] - d.human[q_idx]) / data.norm.std["human"]) ** 2)
-    return {"adapted_mse": err(adapted), "population_mse": err(pop), "zero_velocity_mse": float(zv)}
+    return {
+        "adapted_mse": target_mse(adapted, query.target, scale),
+        "population_mse": target_mse(pop, query.target, scale),
+        "zero_velocity_mse": zero_velocity_mse(d.human[q_idx], d.next_human[q_idx], data.norm.std["human"]),
+    }

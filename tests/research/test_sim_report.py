@@ -2,8 +2,8 @@ import dataclasses
 
 import pytest
 
-from models.sim_report import report
-from models.simulated import hidden_intent
+from research.sim_report import report
+from research.simulated import hidden_intent
 
 
 def test_simulated_users_are_predictable_and_differ(small_dataset):

@@ -3,7 +3,6 @@
 import json
 import subprocess
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -11,12 +10,11 @@ import torch
 from tqdm import tqdm
 
 from models import checkpoint
-from models.data import Dataset
-from models.methods.base import Method
-from models.networks import NetConfig
 from models.normalization import Normalizer
-from models.protocol import evaluate_users
-from models.sampling import UserBatches
+from research.data import Dataset
+from research.methods.base import Method
+from research.protocol import evaluate_users
+from research.sampling import UserBatches
 
 
 def code_revision() -> str:
@@ -39,22 +37,21 @@ def train(
     seed: int = 0,
     val_users: list[int] | None = None,
     val_every: int = 1000,
-    net_kwargs: dict | None = None,
-    target: str = "residual",
     out: str | Path | None = None,
     log_path: str | Path | None = None,
     progress: bool = True,
     data_name: str = "",
 ):
-    """Meta-train `method` on the users of `d` (minus `val_users`, kept for validation)."""
+    """Meta-train `method` with its settings (`method.cfg`) on the users of `d` (minus `val_users`,
+    kept for validation). The checkpoint records those settings whole."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     val_users = list(val_users or [])
     train_users = np.array([u for u in d.users if u not in val_users])
-    norm = Normalizer.fit(d.of_users(train_users), target)
+    norm = Normalizer.fit(d.of_users(train_users), method.cfg.target)
     data = UserBatches(d, norm)
     method.prepare(data)
-    net = method.build(NetConfig(d.dims["state"], d.dims["robot"], d.dims["human"], **(net_kwargs or {})))
+    net = method.build(method.cfg.widths.net_config(d.dims))
     opt = torch.optim.Adam(net.parameters(), lr=method.cfg.outer_lr)
     log = open(log_path, "a") if log_path else None  # noqa: SIM115
     history = []
@@ -101,7 +98,7 @@ def train(
             "seed": seed,
             "seconds": round(elapsed, 1),
             "meta_updates_per_second": round(steps / elapsed, 2),
-            "method_config": {k: v for k, v in asdict(method.cfg).items() if k != "adapt"},
+            "method_config": method.cfg.to_dict(),
             "code_revision": code_revision(),
             "torch": torch.__version__,
             "history": history,

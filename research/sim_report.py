@@ -6,7 +6,7 @@ inputs. MSE is of the next position in normalized units (divided by the std of `
 
 import numpy as np
 
-from models.data import Dataset
+from research.data import Dataset
 
 
 def _features(d: Dataset, extra: np.ndarray | None) -> np.ndarray:
@@ -73,3 +73,12 @@ def markdown(r: dict) -> str:
     lines.append("")
     lines.append(f"Zero-velocity MSE / learned (other users) MSE: {r['zero_velocity_over_learned']:.0f}×")
     return "\n".join(lines)
+
+
+def hidden_intent_line(h: dict) -> str:
+    """One line on the report computed with the users' hidden intent as extra inputs."""
+    return (
+        f"With each row's hidden equilibrium-point offset as two more inputs (truth no method sees): "
+        f"own-data gain {h['own_gain_mean']:.1%} ± {h['own_gain_sd']:.1%}, "
+        f"fit on other users {h['pooled_mse']:.3e}, on own episodes {h['own_mse']:.3e}"
+    )

@@ -5,9 +5,9 @@ import numpy as np
 import torch
 
 from models.adaptation import mse
-from models.methods.base import Method
 from models.networks import FastAdaptNet, NetConfig
 from models.normalization import Batch
+from research.methods.base import Method
 
 
 class Oracle(Method):

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from fastadapt import main
-from models.data import DataError, Dataset, import_csv, load_npz, save_npz
+from research.data import DataError, Dataset, import_csv, load_npz, save_npz
 
 
 def test_npz_round_trip_keeps_arrays_and_meta(small_dataset, tmp_path):

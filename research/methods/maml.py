@@ -1,37 +1,36 @@
 """MAML (Finn et al. 2017): adapt every weight of the network with a few SGD steps; the
 meta-gradient flows through those steps (second order). ANIL (Raghu et al. 2020) adapts only the
-last layer. Paper settings: inner rate 0.003 in training, 0.01 at evaluation."""
+last layer. Inner rates (train_adapt, adapt) come from config.config_for."""
 
 from models.adaptation import mse
-from models.methods.base import Method
-from models.methods.functional import fine_tuned_prediction, live_params, predict_with, sgd_steps
+from research.methods.base import Method
+from research.methods.functional import fine_tuned_prediction, live_params, predict_with, sgd_steps
 
 
 class MAML(Method):
     name = "maml"
     uses_embedding = False
-    train_lr = 0.003
-    eval_lr = 0.01
 
     def adapted_names(self, params: dict) -> list[str]:
         return list(params)
 
-    def adapt(self, net, support, lr, create_graph):
-        p = net.predictor
+    def adapt(self, net, support, create_graph):
+        """The training inner loop: SGD on the adapted weights, graph kept for the meta-gradient."""
+        p, a = net.predictor, self.cfg.train_adapt
         params = live_params(p)
-        return sgd_steps(p, params, self.adapted_names(params), support, self.cfg.adapt.steps, lr, create_graph)
+        return sgd_steps(p, params, self.adapted_names(params), support, a.steps, a.lr, create_graph)
 
     def meta_loss(self, net, support, query):
         # One user per meta-update: batches arrive as (1, B, ·).
         s, q = support.index(0), query.index(0)
-        params = self.adapt(net, s, self.train_lr, create_graph=True)
+        params = self.adapt(net, s, create_graph=True)
         loss = mse(predict_with(net.predictor, params, q), q.target).mean()
         return loss, {}
 
     def predict_adapted(self, net, support, query, user=None):
         p = net.predictor
         names = self.adapted_names(dict(p.named_parameters()))
-        return fine_tuned_prediction(p, names, support, query, self.cfg.adapt.steps, self.eval_lr)
+        return fine_tuned_prediction(p, names, support, query, self.cfg.adapt.steps, self.cfg.adapt.lr)
 
 
 class ANIL(MAML):

@@ -1,0 +1,68 @@
+"""The folded predictor: the trained prediction network as plain numpy arrays."""
+
+import numpy as np
+
+from models.contract import INPUTS
+from models.networks import PredictionNet
+from models.normalization import Normalizer
+
+
+class FoldedPredictor:
+    """Numpy inference for the serving hot path.
+
+    The second integrating layer is W [h; φ] + b = W_h h + (W_φ φ + b): a user's embedding folds
+    into one bias vector computed once per adaptation. The three input blocks become one
+    block-diagonal network with the input normalization folded into its first layer, so a
+    prediction is five small matmuls.
+    """
+
+    def __init__(self, p: PredictionNet, n: Normalizer):
+        sd = {k: v.detach().numpy().astype(np.float64) for k, v in p.state_dict().items()}
+        blocks = ("state_block", "robot_block", "human_block")
+        mean = np.concatenate([n.mean[k] for k in INPUTS])
+        inv_std = 1 / np.concatenate([n.std[k] for k in INPUTS])
+        w1 = _block_diag([sd[f"{b}.0.weight"].T for b in blocks])
+        b1 = np.concatenate([sd[f"{b}.0.bias"] for b in blocks])
+        # ((x - mean) * inv_std) @ w1 + b1 == x @ (inv_std[:, None] * w1) + (b1 - (mean * inv_std) @ w1)
+        self._layers = [
+            (inv_std[:, None] * w1, b1 - (mean * inv_std) @ w1),
+            (_block_diag([sd[f"{b}.2.weight"].T for b in blocks]), np.concatenate([sd[f"{b}.2.bias"] for b in blocks])),
+            (sd["integrate1.weight"].T, sd["integrate1.bias"]),
+        ]
+        self._layers = [(w.astype(np.float32), b.astype(np.float32)) for w, b in self._layers]
+        hidden = p.config.hidden
+        w2 = sd["integrate2.weight"]
+        self._w2h = w2[:, :hidden].T.astype(np.float32).copy()
+        self._w2phi, self._b2 = w2[:, hidden:], sd["integrate2.bias"]
+        self._residual = n.target == "residual"
+        self._human_dim = p.config.human_dim
+        key = "step" if self._residual else "human"
+        # Output de-normalization folded into the last layer.
+        self._wo = (sd["out.weight"].T * n.std[key]).astype(np.float32)
+        self._bo = (sd["out.bias"] * n.std[key] + n.mean[key]).astype(np.float32)
+
+    def bias_for(self, phi: np.ndarray) -> np.ndarray:
+        return (self._w2phi @ np.asarray(phi, np.float64) + self._b2).astype(np.float32)
+
+    def predict(self, bias: np.ndarray, state, robot, human) -> np.ndarray:
+        """Rows (N, ·) or single rows (·) in raw units → next position, same leading shape."""
+        parts = [np.asarray(v, np.float32) for v in (state, robot, human)]
+        return self.predict_joined(bias, np.concatenate(parts, -1))
+
+    def predict_joined(self, bias: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """The same from float32 rows [state, robot, human] already joined (the serving path)."""
+        z = x
+        for w, b in self._layers:
+            z = np.maximum(z @ w + b, 0.0)
+        z = np.maximum(z @ self._w2h + bias, 0.0)
+        out = z @ self._wo + self._bo
+        return x[..., -self._human_dim :] + out if self._residual else out
+
+
+def _block_diag(mats: list[np.ndarray]) -> np.ndarray:
+    out = np.zeros((sum(m.shape[0] for m in mats), sum(m.shape[1] for m in mats)))
+    r = c = 0
+    for m in mats:
+        out[r : r + m.shape[0], c : c + m.shape[1]] = m
+        r, c = r + m.shape[0], c + m.shape[1]
+    return out

@@ -1,0 +1,102 @@
+"""Every method's settings, in one place: train, evaluate, assess, the benchmarks and the
+checkpoint's JSON all read `config_for`. Paper §IV-B, "Implementation details", unless noted."""
+
+from dataclasses import asdict, dataclass, field, fields, replace
+
+from models.adaptation import AdaptConfig
+from models.networks import NetConfig
+from models.normalization import TARGETS
+
+# Not given by the paper; chosen on training users only (docs/RESULTS.md, "Choosing λ1, λ2 and d").
+LAMBDA_INIT, LAMBDA_BIAS, DECAY = 1.0, 1.0, 0.9
+
+
+@dataclass(frozen=True)
+class Widths:
+    """The network's layer sizes (NetConfig less the data's dims). φ has 32 entries (paper)."""
+
+    embedding_dim: int = 32
+    state_width: int = 64
+    robot_width: int = 32
+    human_width: int = 32
+    hidden: int = 128
+    encoder_hidden: int = 128
+
+    def net_config(self, dims: dict[str, int]) -> NetConfig:
+        return NetConfig(dims["state"], dims["robot"], dims["human"], **asdict(self))
+
+
+@dataclass(frozen=True)
+class MethodConfig:
+    k_users: int  # users per meta-update
+    n_support: int  # support samples per user in a meta-update
+    n_query: int
+    train_adapt: AdaptConfig  # the inner loop during meta-training
+    adapt: AdaptConfig  # the inner loop at evaluation and serving: the checkpoint's "adaptation"
+    outer_lr: float = 1e-3
+    lambda_init: float = LAMBDA_INIT  # λ1: pulls the initialization network toward the adapted φ′
+    lambda_bias: float = LAMBDA_BIAS  # λ2: pushes the mean adapted φ′ toward zero
+    target: str = "residual"  # or "position"; the step y − human measured better (docs/RESULTS.md)
+    widths: Widths = field(default_factory=Widths)
+
+    def __post_init__(self):
+        if self.target not in TARGETS:
+            raise ValueError(f"target must be one of {TARGETS}, got {self.target!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "MethodConfig":
+        d = dict(d)
+        d["train_adapt"], d["adapt"] = AdaptConfig(**d["train_adapt"]), AdaptConfig(**d["adapt"])
+        d["widths"] = Widths(**d["widths"])
+        return cls(**d)
+
+
+# Methods that adapt φ take 0.05 in both phases, with decay; those that adapt layer weights take
+# 0.01, except that MAML and ANIL train with 0.003. MAML + MRN (PAML) is not in that exception.
+_PHI = {"cavia", "ours", "ours_no_ue_init", "ours_no_bias_reduction"}
+_SLOW_TRAINING = {"maml", "anil"}
+# Methods that use several users per meta-update take 200 samples from each of 5 users; the other
+# meta-learners one user's 1,000, and the supervised baselines 1,000 pooled rows.
+_SEVERAL_USERS = {"reptile", "ours", "ours_no_ue_init", "oracle"}
+
+# The names a caller (the CLI's flags) may override, and what each sets.
+OVERRIDES = (
+    "k_users",
+    "n_support",
+    "n_query",
+    "outer_lr",
+    "lambda_init",
+    "lambda_bias",
+    "target",
+    "inner_steps",  # both inner loops
+    "decay",  # both inner loops
+    "inner_lr",  # evaluation and serving
+    "train_inner_lr",  # meta-training
+    *(f.name for f in fields(Widths)),
+)
+
+
+def config_for(name: str, **overrides) -> MethodConfig:
+    """The settings of method `name`, with `overrides` (names from OVERRIDES) applied."""
+    k, n = (5, 200) if name in _SEVERAL_USERS else (1, 1000)
+    lr = 0.05 if name in _PHI else 0.01
+    decay = DECAY if name in _PHI else 1.0
+    adapt = AdaptConfig(steps=5, lr=lr, decay=decay)
+    train_adapt = replace(adapt, lr=0.003) if name in _SLOW_TRAINING else adapt
+    return override(MethodConfig(k, n, n, train_adapt, adapt), **overrides)
+
+
+def override(cfg: MethodConfig, **overrides) -> MethodConfig:
+    unknown = sorted(set(overrides) - set(OVERRIDES))
+    if unknown:
+        raise ValueError(f"unknown settings {unknown}; choose from {list(OVERRIDES)}")
+    o = dict(overrides)
+    both = {k: o.pop(k) for k in ("inner_steps", "decay") if k in o}
+    both = {"steps" if k == "inner_steps" else k: v for k, v in both.items()}
+    adapt = replace(cfg.adapt, **both, **({"lr": o.pop("inner_lr")} if "inner_lr" in o else {}))
+    train_adapt = replace(cfg.train_adapt, **both, **({"lr": o.pop("train_inner_lr")} if "train_inner_lr" in o else {}))
+    widths = replace(cfg.widths, **{k: o.pop(k) for k in list(o) if k in {f.name for f in fields(Widths)}})
+    return replace(cfg, **o, adapt=adapt, train_adapt=train_adapt, widths=widths)

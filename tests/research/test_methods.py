@@ -1,0 +1,111 @@
+"""Per-method checks in the style of learn2learn's tests: each method does what its paper says."""
+
+import copy
+
+import numpy as np
+import torch
+
+from models.adaptation import mse
+from models.networks import FastAdaptNet, NetConfig
+from models.normalization import Batch, Normalizer
+from research.methods import make
+from research.methods.functional import live_params, predict_with
+from research.methods.mrn import MRNNet
+from research.sampling import UserBatches
+
+CFG = NetConfig(3, 2, 2, embedding_dim=4, state_width=5, robot_width=3, human_width=3, hidden=6, encoder_hidden=6)
+
+
+def _batch(k, b, seed):
+    g = torch.Generator().manual_seed(seed)
+    t = lambda d: torch.randn(k, b, d, generator=g, dtype=torch.float64)  # noqa: E731
+    return Batch(t(3), t(2), t(2), t(2), t(2))
+
+
+def _net(cls=FastAdaptNet, **kw):
+    torch.manual_seed(0)
+    return cls(CFG, **kw).double()
+
+
+def test_anil_adapts_only_the_last_layer():
+    net, anil = _net(use_embedding=False), make("anil")
+    before = {n: p.detach().clone() for n, p in net.predictor.named_parameters()}
+    after = anil.adapt(net, _batch(1, 9, 1).index(0), create_graph=False)
+    for n, p in after.items():
+        moved = not torch.equal(p.detach(), before[n])
+        assert moved == n.startswith("out."), n
+
+
+def test_reptile_hands_adam_exactly_its_move():
+    net, reptile = _net(use_embedding=False), make("reptile")
+    support, query = _batch(3, 8, 2), _batch(3, 8, 3)
+    loss, _ = reptile.meta_loss(net, support, query)
+    loss.backward()
+    a = reptile.cfg.train_adapt
+    moves = {n: torch.zeros_like(p) for n, p in net.predictor.named_parameters()}
+    for i in range(3):  # plain SGD on each user's batch, written out independently
+        user = copy.deepcopy(net.predictor)
+        opt = torch.optim.SGD(user.parameters(), lr=a.lr)
+        b = support.index(i).concat(query.index(i))
+        for _ in range(a.steps):
+            opt.zero_grad()
+            mse(user(b.xs, b.xr, b.xh), b.target).mean().backward()
+            opt.step()
+        for (n, p), q in zip(net.predictor.named_parameters(), user.parameters(), strict=True):
+            moves[n] += (p.detach() - q.detach()) / 3
+    for n, p in net.predictor.named_parameters():
+        assert torch.allclose(p.grad, moves[n], atol=1e-12), n
+
+
+def test_maml_mrn_is_the_identity_at_its_initialization():
+    net, paml = _net(MRNNet), make("maml_mrn")
+    base = live_params(net.predictor)
+    adapted = {n: p + 0.1 * torch.randn_like(p) for n, p in base.items()}
+    regressed = paml.regress(net, base, adapted)
+    for n in adapted:
+        assert torch.equal(regressed[n], adapted[n]), n
+
+
+def _maml_loss(net, maml, support, query, first_order=False):
+    p = net.predictor
+    params = maml.adapt(net, support, create_graph=not first_order)
+    if first_order:
+        params = {n: v.detach().requires_grad_(True) for n, v in params.items()}
+    return mse(predict_with(p, params, query), query.target).mean(), params
+
+
+def test_maml_differentiates_through_its_inner_steps():
+    net, maml = _net(use_embedding=False), make("maml")
+    s, q = _batch(1, 9, 4).index(0), _batch(1, 9, 5).index(0)
+    w = net.predictor.integrate1.weight
+    (auto,) = torch.autograd.grad(_maml_loss(net, maml, s, q)[0], w)
+    eps = 1e-6
+    largest = auto.abs().flatten().argsort()[-3:].tolist()  # entries a dead ReLU does not zero
+    picked = [np.unravel_index(j, w.shape) for j in largest]
+    for idx in picked:
+        w.data[idx] += eps
+        up = _maml_loss(net, maml, s, q)[0].item()
+        w.data[idx] -= 2 * eps
+        down = _maml_loss(net, maml, s, q)[0].item()
+        w.data[idx] += eps
+        assert abs(auto[idx] - (up - down) / (2 * eps)) < 1e-7
+    # The first-order gradient (at the adapted weights, no path through the steps) differs.
+    loss, params = _maml_loss(net, maml, s, q, first_order=True)
+    (first,) = torch.autograd.grad(loss, params["integrate1.weight"])
+    assert (first - auto).abs().max() > 1e-6
+
+
+def test_the_oracle_is_given_each_users_true_parameters(small_dataset):
+    oracle = make("oracle")
+    data = UserBatches(small_dataset, Normalizer.fit(small_dataset))
+    oracle.prepare(data)
+    records = small_dataset.meta["true_user_params"]
+    users = small_dataset.users
+    _, query = oracle.sample(data, users, np.random.default_rng(0))
+    assert query.phi.shape == (oracle.cfg.k_users, 1, len(records[0]))
+    net = oracle.build(NetConfig(12, 2, 2, hidden=16))
+    q = data.data.index(np.flatnonzero(small_dataset.user == 0)[:20])
+    a = oracle.predict_adapted(net, None, q, user=0)
+    b = oracle.predict_adapted(net, None, q, user=1)
+    assert not torch.allclose(a, b)  # the user's parameters, not the data, tell them apart
+    assert torch.equal(a, net.predictor(q.xs, q.xr, q.xh, oracle._table[0]))

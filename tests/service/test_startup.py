@@ -1,0 +1,67 @@
+"""What a start-up does to its own process, observed in a fresh interpreter each time (an earlier
+test in this one may already have frozen the heap or set the BLAS threads)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).parent.parent.parent
+
+PROBE = """
+import gc, json, sys
+from threadpoolctl import threadpool_info
+from fastapi.testclient import TestClient
+from service.app import create_app
+from service.settings import Settings
+
+blas = lambda: sorted({p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"})
+before = {"frozen": gc.get_freeze_count(), "blas": blas()}
+with TestClient(create_app(Settings(database_url=sys.argv[1], blas_threads=1))) as c:
+    ready = c.get("/readyz").json()
+    after = {"frozen": gc.get_freeze_count(), "blas": blas()}
+research = sorted(m for m in sys.modules if m.split(".")[0] in BLOCKED)
+print(json.dumps({"before": before, "after": after, "ready": ready, "research": research}))
+"""
+
+# A serving install has none of these: importing one fails as it would there.
+BLOCK = """
+import sys
+BLOCKED = {"research", "airhockey", "matplotlib", "sklearn", "tqdm"}
+class _Block:
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in BLOCKED:
+            raise ModuleNotFoundError(f"No module named {name!r} (blocked: not in a serving install)", name=name)
+sys.meta_path.insert(0, _Block())
+"""
+
+
+@pytest.fixture(scope="module")
+def probe(tmp_path_factory) -> dict:
+    tmp_path = tmp_path_factory.mktemp("startup")
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "2"}
+    out = subprocess.run(
+        [sys.executable, "-c", BLOCK + PROBE, f"sqlite:///{tmp_path / 's.db'}"],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_start_up_freezes_its_heap_and_holds_blas_to_its_setting(probe):
+    r = probe
+    assert r["before"] == {"frozen": 0, "blas": [2]}
+    assert r["after"]["frozen"] > 10_000  # torch, the model and the libraries
+    assert r["after"]["blas"] == [1]
+
+
+def test_the_service_serves_without_the_research_code(probe):
+    r = probe
+    assert r["ready"]["status"] == "ready" and r["research"] == []
