@@ -132,6 +132,7 @@ def _serve(a):
         if v is not None
     }
     settings = settings_or_exit(overrides)
+    preflight(settings)
     # One worker: the embedding cache lives in the process (see README, "Scaling out").
     uvicorn.run(
         create_app(settings),
@@ -158,6 +159,67 @@ def settings_or_exit(overrides: dict):
         raise UsageError("; ".join(bad)) from None
 
 
+def preflight(settings) -> None:
+    """Fail before the server starts, with one line, on a checkpoint or database it cannot use."""
+    from sqlalchemy import text
+    from sqlalchemy.exc import SQLAlchemyError
+
+    from models.api import Model
+    from service.db import make_engine
+
+    Model(settings.checkpoint)  # a CheckpointError names the file
+    engine = make_engine(settings.database_url)
+    try:
+        with engine.connect() as conn:
+            conn.execute(text("SELECT 1"))
+    except SQLAlchemyError as e:
+        reason = str(e.orig if getattr(e, "orig", None) is not None else e).splitlines()[0][:200]
+        raise UsageError(f"FASTADAPT_DATABASE_URL: cannot open the database ({type(e).__name__}: {reason})") from None
+    finally:
+        engine.dispose()
+
+
+def _store_sessions(a):
+    """Write sessions on the store named by the settings (migrated to this code's schema)."""
+    from service.db import make_engine, session_factory
+    from service.migrate import upgrade_to_head
+
+    overrides = {"database_url": a.database_url} if a.database_url else {}
+    settings = settings_or_exit(overrides)
+    engine = make_engine(settings.database_url)
+    upgrade_to_head(engine)
+    return session_factory(engine, write=True)
+
+
+def _actor() -> str:
+    import getpass
+
+    return f"cli:{getpass.getuser()}"
+
+
+def _keys(a):
+    from service import store
+
+    sessions = _store_sessions(a)
+    with sessions() as session:
+        if a.keys_command == "create":
+            try:
+                key = store.create_key(session, a.name, a.role, _actor())
+            except ValueError as e:
+                raise UsageError(str(e)) from None
+            print(key)
+            print(f"made key {a.name!r} (role {a.role}); it is shown once: store it now", file=sys.stderr)
+        elif a.keys_command == "list":
+            print("| name | role | created | revoked |\n|---|---|---|---|")
+            for k in store.list_keys(session):
+                revoked = k.revoked_at.isoformat(timespec="seconds") if k.revoked_at else ""
+                print(f"| {k.name} | {k.role} | {k.created_at.isoformat(timespec='seconds')} | {revoked} |")
+        elif not store.revoke_key(session, a.name, _actor()):
+            raise UsageError(f"no active key named {a.name!r}")
+        else:
+            print(f"revoked key {a.name!r}")
+
+
 def _openapi(a):
     from service.app import create_app
     from service.settings import Settings
@@ -171,9 +233,9 @@ def _openapi(a):
 
 
 def _demo(a):
-    from clients.demo import run
+    from clients.demo import api_key, run
 
-    run(a.url, seed=a.seed, steps=a.steps)
+    run(a.url, api_key(a.key, a.key_file), seed=a.seed, steps=a.steps)
 
 
 def _evaluate(a):
@@ -274,7 +336,20 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--url", default="http://127.0.0.1:8000")
     s.add_argument("--seed", type=int, default=2026)
     s.add_argument("--steps", type=int, default=600, help="timesteps of the trial to replay")
+    s.add_argument("--key", help="an operator key (default: $FASTADAPT_API_KEY, else the key file)")
+    s.add_argument("--key-file", default="fastadapt.keys.json", help="the key file a first start wrote")
     s.set_defaults(run=_demo)
+
+    s = sub.add_parser("keys", help="API keys: create, list, revoke (on the store of FASTADAPT_DATABASE_URL)")
+    s.add_argument("--database-url")
+    ks = s.add_subparsers(dest="keys_command", required=True)
+    k = ks.add_parser("create", help="make a key and print it once")
+    k.add_argument("--role", required=True, choices=["robot", "dashboard", "operator"])
+    k.add_argument("--name", required=True)
+    ks.add_parser("list", help="names, roles and dates (never the keys)")
+    k = ks.add_parser("revoke", help="revoke a key by name (every server stops accepting it)")
+    k.add_argument("name")
+    s.set_defaults(run=_keys)
 
     s = sub.add_parser("evaluate", help="cross-validated comparison of methods (the paper's Table I)")
     s.add_argument("--data", required=True)

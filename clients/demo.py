@@ -1,6 +1,9 @@
 """`fastadapt demo`: play an operator and a robot controller against a running service."""
 
+import json
+import os
 import time
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -10,7 +13,19 @@ from models.contract import GROUPS
 from research.simulated import simulate_dataset
 
 
-def run(url: str, seed: int = 2026, n_support: int = 1000, steps: int = 600, out=print) -> dict:
+def api_key(key: str | None, key_file: str | Path) -> str:
+    """The key to call with: given, else $FASTADAPT_API_KEY, else the operator key of the key file
+    that a server's first start wrote."""
+    key = key or os.environ.get("FASTADAPT_API_KEY")
+    if key:
+        return key
+    try:
+        return json.loads(Path(key_file).read_text())["operator"]
+    except (OSError, ValueError, KeyError) as e:
+        raise OSError(f"no API key: pass --key, set FASTADAPT_API_KEY or point --key-file at the key file ({e})") from e
+
+
+def run(url: str, key: str, seed: int = 2026, n_support: int = 1000, steps: int = 600, out=print) -> dict:
     # A person training never saw: a fresh population seed, one user.
     d = simulate_dataset(n_users=1, seed=seed, trials=(6, 6))
     episodes = np.unique(d.episode)
@@ -19,7 +34,7 @@ def run(url: str, seed: int = 2026, n_support: int = 1000, steps: int = 600, out
     replay = np.flatnonzero(d.episode == episodes[-1])[:steps]
     user = f"demo-{seed}"
 
-    with httpx.Client(base_url=url, timeout=30) as c:
+    with httpx.Client(base_url=url, timeout=30, headers={"Authorization": f"Bearer {key}"}) as c:
         info = c.get("/model").raise_for_status().json()
         out(f"service at {url}: model {info['model_version']} ({info['method']})")
         body = {"user_id": user, "support": {k: getattr(d, k)[support_rows].tolist() for k in GROUPS}}

@@ -61,7 +61,8 @@ def update_info(stem, **fields) -> None:
     meta.write_text(json.dumps(doc, indent=2))
 
 
-def load(stem) -> tuple[FastAdaptNet, Normalizer, AdaptConfig, dict]:
+def describe(stem) -> dict:
+    """The checkpoint's JSON (dims, normalization, settings), without reading the weights."""
     weights, meta = paths(stem)
     for p in (weights, meta):
         if not p.exists():
@@ -70,8 +71,15 @@ def load(stem) -> tuple[FastAdaptNet, Normalizer, AdaptConfig, dict]:
         doc = json.loads(meta.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CheckpointError(f"{meta}: not valid JSON ({e})") from e
-    if doc.get("format") != FORMAT:
-        raise CheckpointError(f"{meta}: format {doc.get('format')!r}, this code reads format {FORMAT}")
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        got = doc.get("format") if isinstance(doc, dict) else None
+        raise CheckpointError(f"{meta}: format {got!r}, this code reads format {FORMAT}")
+    return doc
+
+
+def load(stem) -> tuple[FastAdaptNet, Normalizer, AdaptConfig, dict]:
+    weights, meta = paths(stem)
+    doc = describe(stem)
     sha = digest(weights)
     if sha != doc.get("weights_sha256"):
         raise CheckpointError(

@@ -1,21 +1,41 @@
-"""The FastAPI application: start-up loads the model once, migrates the store, warms the cache."""
+"""The FastAPI application: start-up loads the model once, migrates the store, loads the keys and
+the cache, and starts the change feed that keeps them in step with other processes."""
 
 import gc
+import json
+import logging
+import os
 from contextlib import asynccontextmanager
+from pathlib import Path
 
-from fastapi import FastAPI
+from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.middleware.trustedhost import TrustedHostMiddleware
+from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
+from sqlalchemy.exc import DisconnectionError, InterfaceError, OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeout
+from starlette.exceptions import HTTPException
+from starlette.routing import Match
 
+from models import checkpoint
 from models.api import Model
 from service import store
+from service.access import ROLES, SCHEME, KeyRing
 from service.db import make_engine, session_factory
-from service.errors import ServiceError, handle
-from service.migrate import upgrade_to_head
-from service.routes import adapt, health, predict, users
+from service.errors import ServiceError, StoreUnavailable, handle
+from service.feed import ChangeFeed
+from service.inputs import InputContract
+from service.migrate import head_revision, upgrade_to_head
+from service.routes import adapt, audit, health, predict, users
 from service.runtime import Runtime
 from service.settings import Settings
+
+log = logging.getLogger("fastadapt")
+STORE_DOWN = (OperationalError, InterfaceError, DisconnectionError, PoolTimeout)
+BODIES = {"/adapt": "adapt", "/predict": "row", "/predict/batch": "batch"}
 
 
 class BodyLimit:
@@ -59,37 +79,89 @@ class _TooLarge(Exception):
 
 async def _validation_error(_request, exc: RequestValidationError):
     first = exc.errors()[0]
-    loc = first["loc"][1:] if first["loc"][:1] == ("body",) else first["loc"]
+    loc = first["loc"][1:] if first["loc"][:1] in (("body",), ("query",), ("path",), ("header",)) else first["loc"]
     field = ".".join(str(p) for p in loc) or "body"  # a body that is not JSON at all has no location
+    errors = [{k: v for k, v in e.items() if k != "input"} for e in exc.errors()]  # never echo the input
     return JSONResponse(
         {
             "error": "bad_input",
             "field": field,
             "message": f"{field}: {first['msg']}",
-            "errors": jsonable_encoder(exc.errors()),
+            "errors": jsonable_encoder(errors),
         },
         status_code=422,
     )
 
 
+async def _http_error(request: Request, exc: HTTPException):
+    """The router's own 404 and 405 in the documented {error, message} form; a 405's Allow header
+    lists the methods of every route on the path, not only of the first one matched."""
+    headers = dict(exc.headers or {})
+    if exc.status_code == 405:
+        methods = set()
+        for route in request.app.router.routes:
+            if route.matches(request.scope)[0] != Match.NONE:
+                methods |= getattr(route, "methods", None) or set()
+        headers["Allow"] = ", ".join(sorted(methods))
+        body = {
+            "error": "method_not_allowed",
+            "message": f"{request.method} is not allowed here: use {headers['Allow']}",
+        }
+    elif exc.status_code == 404:
+        body = {"error": "not_found", "message": f"no route {request.method} {request.url.path}"}
+    else:
+        body = {"error": "http_error", "message": str(exc.detail)}
+    return JSONResponse(body, status_code=exc.status_code, headers=headers)
+
+
+async def _store_down(request: Request, exc: Exception):
+    log.warning("store unavailable on %s %s (%s)", request.method, request.url.path, type(exc).__name__)
+    return await handle(request, StoreUnavailable())
+
+
+def write_key_file(path: Path, keys: dict[str, str]) -> None:
+    """The first start's keys, readable by the owner only (the file is written whole or not at all)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        json.dump(keys, f, indent=2)
+    os.chmod(tmp, 0o600)
+    os.replace(tmp, path)
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
+    doc = checkpoint.describe(settings.checkpoint)  # what the contract documents; the weights load at start-up
+    n = doc["net"]
+    dims = {"state": n["state_dim"], "robot": n["robot_dim"], "human": n["human_dim"]}
+    contract = InputContract.of(doc["normalization"], dims, settings)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         engine = make_engine(settings.database_url)
         upgrade_to_head(engine)
         runtime = Runtime(Model(settings.checkpoint), settings.torch_threads, settings.blas_threads)
-        app.state.settings, app.state.engine, app.state.runtime = settings, engine, runtime
+        app.state.runtime, app.state.engine = runtime, engine
         app.state.read_sessions = session_factory(engine)
         app.state.write_sessions = session_factory(engine, write=True)
-        with app.state.read_sessions() as session:
-            for row in store.all_current(session):
-                runtime.remember(row)
+        app.state.keys = KeyRing(enabled=settings.auth)
+        if settings.auth:
+            with app.state.write_sessions() as session:
+                first = store.create_first_keys(session, ROLES, actor="first-start")
+            if first:
+                path = settings.resolved_key_file()
+                write_key_file(path, first)
+                log.warning("no API keys in the store: made one per role; they are in %s (mode 0600)", path)
+        feed = ChangeFeed(app.state.read_sessions, runtime, app.state.keys, settings.sync_interval_s)
+        feed.load()
+        feed.start()
+        app.state.feed = feed
         # Everything loaded so far lives as long as the process. Freezing it keeps the collector's
         # full passes from walking torch's and the model's objects: they cost /adapt 150 ms spikes.
         gc.freeze()
         yield
+        feed.stop()
         engine.dispose()
 
     app = FastAPI(
@@ -97,11 +169,37 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version="0.1.0",
         summary="Next-position prediction for physical human-robot interaction, adapted to each user.",
         lifespan=lifespan,
+        docs_url=None,  # Swagger UI and ReDoc load from a CDN; the contract is /openapi.json
+        redoc_url=None,
     )
+    app.state.settings, app.state.contract, app.state.schema_head = settings, contract, head_revision()
     app.add_exception_handler(ServiceError, handle)
     app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(HTTPException, _http_error)
+    for exc in STORE_DOWN:
+        app.add_exception_handler(exc, _store_down)
     # /predict first: routers are matched in order, and every router tried costs the hot path.
-    for r in (predict.router, adapt.router, users.router, health.router):
+    for r in (predict.router, adapt.router, users.router, audit.router, health.router):
         app.include_router(r)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["GET", "POST", "DELETE"],
+            allow_headers=["Authorization", "Content-Type", "Idempotency-Key", "X-Request-ID"],
+        )
+    if settings.trusted_hosts != ["*"]:
+        app.add_middleware(TrustedHostMiddleware, allowed_hosts=settings.trusted_hosts)
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            spec = get_openapi(title=app.title, version=app.version, summary=app.summary, routes=app.routes)
+            spec.setdefault("components", {})["securitySchemes"] = {
+                SCHEME: {"type": "http", "scheme": "bearer", "description": "an API key; x-roles lists who may call"}
+            }
+            app.openapi_schema = contract.document(spec, BODIES)
+        return app.openapi_schema
+
+    app.openapi = openapi
     return app

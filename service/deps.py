@@ -6,6 +6,7 @@ from typing import Annotated
 from fastapi import Depends, Request
 from sqlalchemy.orm import Session
 
+from service.access import Caller, get_caller
 from service.runtime import Runtime
 from service.settings import Settings
 
@@ -34,3 +35,4 @@ RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 SessionDep = Annotated[Session, Depends(get_session)]
 WriteSessionDep = Annotated[Session, Depends(get_write_session)]
+CallerDep = Annotated[Caller, Depends(get_caller)]  # set by the route's access.allowed(...) check

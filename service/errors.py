@@ -7,6 +7,7 @@ from fastapi.responses import JSONResponse
 class ServiceError(Exception):
     status = 400
     code = "error"
+    headers: dict[str, str] | None = None
 
     def __init__(self, message: str, **detail):
         super().__init__(message)
@@ -40,5 +41,61 @@ class StaleEmbedding(ServiceError):
         )
 
 
+class Unauthorized(ServiceError):
+    status, code = 401, "unauthorized"
+    headers = {"WWW-Authenticate": "Bearer"}
+
+
+class Forbidden(ServiceError):
+    status, code = 403, "forbidden"
+
+    def __init__(self, roles: list[str], key_name: str, key_role: str):
+        super().__init__(
+            f"this route needs a key of role {' or '.join(roles)}; key {key_name!r} has role {key_role}",
+            required_roles=roles,
+        )
+
+
+class UnsupportedMediaType(ServiceError):
+    status, code = 415, "unsupported_media_type"
+
+    def __init__(self, got: str):
+        super().__init__(f"the body must be JSON: send content-type application/json (got {got or 'none'!r})")
+
+
+class IdempotencyConflict(ServiceError):
+    status, code = 409, "idempotency_conflict"
+
+    def __init__(self, key: str):
+        super().__init__(f"Idempotency-Key {key!r} was used before with another body: use a new key for a new request")
+
+
+class StoreUnavailable(ServiceError):
+    status, code = 503, "store_unavailable"
+
+    def __init__(self):
+        super().__init__("the database cannot be reached; nothing was stored: retry later")
+
+
+DESCRIPTIONS = {
+    401: "no, unknown or revoked API key",
+    403: "a key of a role this route does not admit",
+    404: "unknown user (adapt first) or no such route",
+    409: "embedding from another model version, or an Idempotency-Key reused with another body",
+    413: "body over the size limit",
+    415: "the body is not application/json",
+    422: "bad input; `field` names it",
+    503: "the database cannot be reached; nothing was stored",
+}
+
+
+def documented(*codes: int) -> dict:
+    """`responses` for routes that can answer these error statuses, all in the ErrorOut form."""
+    from service.schemas import ErrorOut
+
+    return {c: {"model": ErrorOut, "description": DESCRIPTIONS[c]} for c in codes}
+
+
 async def handle(_request: Request, exc: ServiceError) -> JSONResponse:
-    return JSONResponse({"error": exc.code, "message": exc.message, **exc.detail}, status_code=exc.status)
+    body = {"error": exc.code, "message": exc.message, **exc.detail}
+    return JSONResponse(body, status_code=exc.status, headers=exc.headers)

@@ -9,8 +9,7 @@ import torch
 from threadpoolctl import threadpool_limits
 
 from models.api import Model
-from models.contract import width_of
-from service.errors import BadInput, StaleEmbedding, UnknownUser
+from service.errors import StaleEmbedding, UnknownUser
 from service.orm import Embedding
 
 
@@ -30,19 +29,26 @@ class Runtime:
         self.model = model
         self.folded = model.folded()
         self._users: dict[str, CachedUser] = {}
-        self._lock = threading.Lock()  # orders cache updates of concurrent adapts by version
+        # The last version of each deleted user: an embedding at or below it is never served again,
+        # whichever order a delete and an adapt of the same person reach the cache in.
+        self._deleted: dict[str, int] = {}
+        self._lock = threading.Lock()
 
     # The cache -----------------------------------------------------------------------------
     def remember(self, row: Embedding) -> None:
         bias = self.folded.bias_for(np.asarray(row.vector, np.float32))
         with self._lock:
             old = self._users.get(row.user_id)
-            if old is None or old.embedding_version < row.version:
+            newer = old is None or old.embedding_version < row.version
+            if newer and row.version > self._deleted.get(row.user_id, 0):
                 self._users[row.user_id] = CachedUser(bias, row.version, row.model_version)
 
-    def forget(self, user_id: str) -> None:
+    def forget(self, user_id: str, up_to_version: int) -> None:
         with self._lock:
-            self._users.pop(user_id, None)
+            self._deleted[user_id] = max(up_to_version, self._deleted.get(user_id, 0))
+            old = self._users.get(user_id)
+            if old is not None and old.embedding_version <= up_to_version:
+                del self._users[user_id]
 
     def cached(self, user_id: str) -> CachedUser:
         user = self._users.get(user_id)
@@ -52,6 +58,9 @@ class Runtime:
             raise StaleEmbedding(user_id, user.model_version, self.model.version)
         return user
 
+    def __len__(self) -> int:
+        return len(self._users)
+
     # The math ------------------------------------------------------------------------------
     def adapt(self, support: dict[str, np.ndarray]):
         return self.model.adapt(support["state"], support["robot"], support["human"], support["next_human"])
@@ -60,29 +69,7 @@ class Runtime:
         user = self.cached(user_id)
         return self.folded.predict(user.bias, state, robot, human), user
 
-    def predict_one(self, user_id: str, state: list, robot: list, human: list) -> tuple[np.ndarray, CachedUser]:
-        """/predict's path: three lists of floats checked and joined into one row in one go."""
-        groups = (("state", state), ("robot", robot), ("human", human))
-        for field, values in groups:
-            if len(values) != self.model.dims[field]:
-                raise BadInput(field, f"expected shape [{self.model.dims[field]}], got [{len(values)}]")
-        x = np.array(state + robot + human, np.float32)
-        if not np.isfinite(x).all():
-            field = next(f for f, v in groups if not np.isfinite(v).all())
-            raise BadInput(field, "contains a non-finite number (NaN or infinity)")
+    def predict_row(self, user_id: str, x: np.ndarray) -> tuple[np.ndarray, CachedUser]:
+        """/predict's path: one joined, checked float32 row [state, robot, human]."""
         user = self.cached(user_id)
         return self.folded.predict_joined(user.bias, x), user
-
-    # Input checks shared by the routes -----------------------------------------------------------
-    def rows(self, field: str, values, group: str, n_rows: int) -> np.ndarray:
-        """A JSON array as n_rows float32 rows of the model's width for `group`, or a 422 naming the field."""
-        width = width_of(group, self.model.dims)
-        try:
-            a = np.asarray(values, dtype=np.float32)
-        except (ValueError, TypeError):
-            raise BadInput(field, "must be a rectangular array of numbers") from None
-        if a.shape != (n_rows, width):
-            raise BadInput(field, f"expected shape [{n_rows}, {width}], got {list(a.shape)}")
-        if not np.all(np.isfinite(a)):
-            raise BadInput(field, "contains a non-finite number (NaN or infinity)")
-        return a

@@ -1,20 +1,32 @@
-"""Request and response bodies (the API contract). Arrays are raw units, rows of floats."""
+"""Request and response bodies (the API contract). Arrays are raw units, rows of numbers.
+
+Numbers are strict (a string or a boolean is not a number) and finite; unknown keys are refused.
+Widths, row counts and ranges come from the model and the settings: service/inputs.py checks them
+and writes them into the OpenAPI document.
+"""
 
 from datetime import datetime
+from typing import Annotated
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 UserId = Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.@-]+$", examples=["alice"])
+Num = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+Row = list[Num]
 
 
-class Support(BaseModel):
-    state: list[list[float]]
-    robot: list[list[float]]
-    human: list[list[float]]
-    next_human: list[list[float]]
+class Body(BaseModel):
+    model_config = ConfigDict(extra="forbid")
 
 
-class AdaptRequest(BaseModel):
+class Support(Body):
+    state: list[Row]
+    robot: list[Row]
+    human: list[Row]
+    next_human: list[Row]
+
+
+class AdaptRequest(Body):
     user_id: str = UserId
     support: Support
 
@@ -28,13 +40,14 @@ class EmbeddingOut(BaseModel):
     support_mse_after: float = Field(description="support MSE with the adapted embedding")
     n_support: int
     created_at: datetime
+    created_by: str | None = Field(description="the name of the API key that made this version")
 
 
-class PredictRequest(BaseModel):
+class PredictRequest(Body):
     user_id: str = UserId
-    state: list[float]
-    robot: list[float]
-    human: list[float]
+    state: Row
+    robot: Row
+    human: Row
 
 
 class PredictResponse(BaseModel):
@@ -43,11 +56,11 @@ class PredictResponse(BaseModel):
     model_version: str
 
 
-class PredictBatchRequest(BaseModel):
+class PredictBatchRequest(Body):
     user_id: str = UserId
-    state: list[list[float]]
-    robot: list[list[float]]
-    human: list[list[float]]
+    state: list[Row]
+    robot: list[Row]
+    human: list[Row]
 
 
 class PredictBatchResponse(BaseModel):
@@ -75,8 +88,32 @@ class UserDetail(UserSummary):
 
 
 class History(BaseModel):
+    """A page of a user's versions, oldest first; `total` counts the versions kept."""
+
     user_id: str
     embeddings: list[EmbeddingOut]
+    total: int
+    offset: int
+    limit: int
+
+
+class AuditEventOut(BaseModel):
+    id: int
+    at: datetime
+    actor: str = Field(description="the API key's name (cli:USER for the command line)")
+    action: str
+    target: str
+    outcome: str
+    detail: dict | None
+
+
+class AuditPage(BaseModel):
+    """Newest first."""
+
+    events: list[AuditEventOut]
+    total: int
+    offset: int
+    limit: int
 
 
 class ModelInfo(BaseModel):
@@ -86,4 +123,16 @@ class ModelInfo(BaseModel):
     embedding_dim: int
     adaptation: dict
     target: str
+    input_bounds: dict[str, float] = Field(
+        description="each group's values must lie within ± this bound: |mean| + 1000 sd of the model's normalization"
+    )
     training: dict
+
+
+class ErrorOut(BaseModel):
+    """Every error: a code to branch on and a message that says what to do; some carry more fields
+    (`field` for bad input, both versions for a stale embedding, `required_roles` for 403)."""
+
+    model_config = ConfigDict(extra="allow")
+    error: str
+    message: str

@@ -1,5 +1,6 @@
 """Settings, validated once at start-up (environment variables prefixed FASTADAPT_)."""
 
+import ipaddress
 from pathlib import Path
 
 from pydantic import Field, field_validator, model_validator
@@ -9,6 +10,15 @@ from sqlalchemy.exc import ArgumentError
 
 from models import checkpoint
 from models.api import SHIPPED
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
 
 
 class Settings(BaseSettings):
@@ -26,8 +36,18 @@ class Settings(BaseSettings):
     blas_threads: int = Field(
         1, ge=1, le=64, description="numpy BLAS threads for /predict (more wake idle threads for each lone prediction)"
     )
-
     access_log: bool = Field(False, description="log every request; costs /predict about a quarter of its throughput")
+
+    auth: bool = Field(True, description="require API keys; false is accepted only on a loopback host")
+    key_file: Path | None = Field(
+        None, description="where the first start writes its keys (default: beside the SQLite file, else ./)"
+    )
+    keep_versions: int = Field(100, ge=1, le=1_000_000, description="versions (and support sets) kept per person")
+    trusted_hosts: list[str] = Field(["*"], description="Host header values accepted; '*' accepts any")
+    cors_origins: list[str] = Field([], description="browser origins allowed to call the API (CORS); none by default")
+    sync_interval_s: float = Field(
+        0.2, gt=0, le=60, description="how often the change feed is read (the backstop interval on PostgreSQL)"
+    )
 
     @field_validator("database_url")
     @classmethod
@@ -47,7 +67,18 @@ class Settings(BaseSettings):
         return v
 
     @model_validator(mode="after")
-    def _limits_consistent(self):
+    def _consistent(self):
         if self.min_support > self.max_support:
             raise ValueError(f"min_support ({self.min_support}) exceeds max_support ({self.max_support})")
+        if not self.auth and not is_loopback(self.host):
+            raise ValueError(f"auth can be turned off only on a loopback host, not {self.host!r}")
         return self
+
+    def resolved_key_file(self) -> Path:
+        if self.key_file is not None:
+            return self.key_file
+        url = make_url(self.database_url)
+        if url.get_backend_name() == "sqlite" and url.database and url.database != ":memory:":
+            db = Path(url.database)
+            return db.with_name(db.stem + ".keys.json")
+        return Path("fastadapt.keys.json")

@@ -1,14 +1,28 @@
-"""Every query of the embedding store."""
+"""Every query of the embedding store.
 
+Each write is one transaction that also appends to the audit trail and to the change feed, so a
+write, its record and its notice to the other processes commit together or not at all. On
+PostgreSQL the writes take one advisory lock, so change sequence numbers commit in order (a reader
+that has seen number n has seen every number below it).
+"""
+
+import logging
+import re
 from dataclasses import dataclass
 
 import numpy as np
-from sqlalchemy import func, select
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy import delete, func, select, text
+from sqlalchemy.exc import IntegrityError, SQLAlchemyError
 from sqlalchemy.orm import Session
 
 from models.contract import GROUPS, INPUTS, width_of
-from service.orm import Embedding, User, utcnow
+from service.access import Caller, key_hash, new_key
+from service.errors import IdempotencyConflict
+from service.orm import ApiKey, AuditEvent, Change, Embedding, IdempotentAnswer, User, utcnow
+
+log = logging.getLogger("fastadapt.store")
+_WRITE_LOCK = 7_241_001
+KEY_NAME = re.compile(r"^[A-Za-z0-9_.@-]{1,64}$")  # any constant: the advisory lock id of the store's writers
 
 
 @dataclass
@@ -20,17 +34,76 @@ class NewEmbedding:
     support: dict[str, np.ndarray]  # state, robot, human, next_human in raw units
 
 
-def add_embedding(session: Session, user_id: str, new: NewEmbedding) -> Embedding:
-    """Store the next version of a user's embedding with its support set, in one transaction."""
+@dataclass
+class Idempotency:
+    key: str
+    request_sha256: str
+
+
+def _serialize(session: Session) -> None:
+    if session.get_bind().dialect.name == "postgresql":
+        session.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": _WRITE_LOCK})
+
+
+def _change(session: Session, kind: str, subject: str, version: int | None = None) -> None:
+    session.add(Change(kind=kind, subject=subject, version=version))
+
+
+def audit(session: Session, actor: str, action: str, target: str, outcome: str, detail: dict | None = None):
+    session.add(AuditEvent(actor=actor, action=action, target=target, outcome=outcome, detail=detail))
+
+
+def record_refusal(session: Session, caller: Caller, action: str, target: str, outcome: str) -> None:
+    """A write that was refused (bad input, unknown user) still leaves its trace, where the store
+    can take it: the caller gets the refusal either way."""
+    try:
+        with session.begin():
+            audit(session, caller.name, action, target, outcome)
+    except SQLAlchemyError as e:
+        log.warning("audit: could not record a refused %s (%s)", action, type(e).__name__)
+
+
+def stored_answer(session: Session, caller: Caller, idem: Idempotency) -> dict | None:
+    """The answer an earlier request with this Idempotency-Key got, if any."""
+    found = session.get(IdempotentAnswer, (caller.name, idem.key))
+    if found is None:
+        return None
+    if found.request_sha256 != idem.request_sha256:
+        raise IdempotencyConflict(idem.key)
+    return found.response
+
+
+def add_embedding(
+    session: Session,
+    user_id: str,
+    new: NewEmbedding,
+    caller: Caller,
+    keep_versions: int,
+    answer,
+    idem: Idempotency | None = None,
+    action: str = "adapt",
+) -> tuple[Embedding | None, dict]:
+    """Store the next version of a user's embedding with its support set, in one transaction, and
+    keep at most `keep_versions` of theirs. `answer(row)` gives the response body, which an
+    Idempotency-Key stores with it. Returns (row, body); row is None when a retry got the stored
+    answer of an earlier request."""
     for attempt in range(3):
         try:
             with session.begin():
+                _serialize(session)
+                if idem is not None:
+                    earlier = stored_answer(session, caller, idem)
+                    if earlier is not None:
+                        return None, earlier
+                now = utcnow()
                 user = session.scalars(select(User).where(User.id == user_id).with_for_update()).one_or_none()
                 if user is None:
-                    user = User(id=user_id, current_version=0)
+                    user = User(id=user_id, current_version=0, created_at=now)
                     session.add(user)
+                elif user.deleted_at is not None:  # registered again after a delete: versions go on
+                    user.created_at, user.deleted_at = now, None
                 version = user.current_version + 1
-                user.current_version, user.updated_at = version, utcnow()
+                user.current_version, user.updated_at = version, now
                 row = Embedding(
                     user_id=user_id,
                     version=version,
@@ -41,12 +114,27 @@ def add_embedding(session: Session, user_id: str, new: NewEmbedding) -> Embeddin
                     n_support=len(new.support["state"]),
                     support_dims={k: int(new.support[k].shape[1]) for k in INPUTS},
                     support=pack_support(new.support),
+                    created_at=now,
+                    created_by=caller.name,
                 )
                 session.add(row)
-            return row
+                session.flush()
+                session.execute(
+                    delete(Embedding).where(Embedding.user_id == user_id, Embedding.version <= version - keep_versions)
+                )
+                body = answer(row)
+                if idem is not None:
+                    session.add(
+                        IdempotentAnswer(
+                            actor=caller.name, key=idem.key, request_sha256=idem.request_sha256, response=body
+                        )
+                    )
+                audit(session, caller.name, action, user_id, "ok", {"version": version})
+                _change(session, "embedding", user_id, version)
+            return row, body
         except IntegrityError:
-            # Another writer created this user or version first (servers without row locks on
-            # absent rows); the transaction rolled back whole, so try again on the new state.
+            # Another writer created this user, version or idempotent answer first (servers without
+            # row locks on absent rows); the transaction rolled back whole, so try again on the new state.
             if attempt == 2:
                 raise
     raise AssertionError("unreachable")
@@ -65,34 +153,130 @@ def unpack_support(row: Embedding) -> dict[str, np.ndarray]:
 
 
 def get_user(session: Session, user_id: str) -> User | None:
-    return session.get(User, user_id)
+    user = session.get(User, user_id)
+    return user if user is not None and user.deleted_at is None else None
 
 
 def current_embedding(session: Session, user_id: str) -> Embedding | None:
     return session.scalars(
-        select(Embedding).join(User).where(User.id == user_id, Embedding.version == User.current_version)
+        select(Embedding)
+        .join(User)
+        .where(User.id == user_id, User.deleted_at.is_(None), Embedding.version == User.current_version)
     ).one_or_none()
 
 
-def history(session: Session, user_id: str) -> list[Embedding]:
-    return list(session.scalars(select(Embedding).where(Embedding.user_id == user_id).order_by(Embedding.version)))
+def history(session: Session, user_id: str, offset: int, limit: int) -> tuple[list[Embedding], int]:
+    where = Embedding.user_id == user_id
+    total = session.scalar(select(func.count()).select_from(Embedding).where(where))
+    rows = session.scalars(select(Embedding).where(where).order_by(Embedding.version).offset(offset).limit(limit))
+    return list(rows), int(total or 0)
 
 
 def list_users(session: Session, offset: int, limit: int) -> tuple[list[User], int]:
-    total = session.scalar(select(func.count()).select_from(User))
-    users = session.scalars(select(User).order_by(User.id).offset(offset).limit(limit))
+    live = User.deleted_at.is_(None)
+    total = session.scalar(select(func.count()).select_from(User).where(live))
+    users = session.scalars(select(User).where(live).order_by(User.id).offset(offset).limit(limit))
     return list(users), int(total or 0)
 
 
-def all_current(session: Session) -> list[Embedding]:
-    """Every user's current embedding: what the in-memory cache holds."""
-    return list(session.scalars(select(Embedding).join(User).where(Embedding.version == User.current_version)))
+def all_current(session: Session, user_ids: list[str] | None = None) -> list[Embedding]:
+    """Every user's current embedding (or those of `user_ids`): what the in-memory cache holds."""
+    q = select(Embedding).join(User).where(Embedding.version == User.current_version, User.deleted_at.is_(None))
+    if user_ids is not None:
+        q = q.where(User.id.in_(user_ids))
+    return list(session.scalars(q))
 
 
-def delete_user(session: Session, user_id: str) -> bool:
+def delete_user(session: Session, user_id: str, caller: Caller) -> int | None:
+    """Remove every version and support set; the user stays as a tombstone that keeps their last
+    version number. Returns that number, or None for an unknown user."""
     with session.begin():
-        user = session.get(User, user_id)
-        if user is None:
+        _serialize(session)
+        user = session.scalars(select(User).where(User.id == user_id).with_for_update()).one_or_none()
+        if user is None or user.deleted_at is not None:
+            audit(session, caller.name, "delete", user_id, "unknown_user")
+            return None
+        session.execute(delete(Embedding).where(Embedding.user_id == user_id))
+        user.deleted_at = user.updated_at = utcnow()
+        audit(session, caller.name, "delete", user_id, "ok", {"version": user.current_version})
+        _change(session, "delete", user_id, user.current_version)
+        return user.current_version
+
+
+def audit_page(session: Session, offset: int, limit: int) -> tuple[list[AuditEvent], int]:
+    total = session.scalar(select(func.count()).select_from(AuditEvent))
+    rows = session.scalars(select(AuditEvent).order_by(AuditEvent.id.desc()).offset(offset).limit(limit))
+    return list(rows), int(total or 0)
+
+
+# Keys ------------------------------------------------------------------------------------------
+def active_keys(session: Session) -> dict[str, Caller]:
+    rows = session.scalars(select(ApiKey).where(ApiKey.revoked_at.is_(None)))
+    return {k.key_hash: Caller(k.name, k.role) for k in rows}
+
+
+def create_key(session: Session, name: str, role: str, actor: str) -> str:
+    """A new key; the secret is returned once and only its hash is stored."""
+    if not KEY_NAME.match(name):
+        raise ValueError(f"a key name is 1 to 64 of A-Z a-z 0-9 _ . @ -, not {name!r}")
+    key = new_key()
+    with session.begin():
+        _serialize(session)
+        if session.scalar(select(ApiKey).where(ApiKey.name == name)) is not None:
+            raise ValueError(f"a key named {name!r} exists already (revoked keys keep their names)")
+        session.add(ApiKey(name=name, role=role, key_hash=key_hash(key)))
+        audit(session, actor, "key_create", name, "ok", {"role": role})
+        _change(session, "key", name)
+    return key
+
+
+def create_first_keys(session: Session, roles, actor: str) -> dict[str, str] | None:
+    """One key per role, named after it, when the store has no key at all; None otherwise (also
+    when another process made them first)."""
+    try:
+        with session.begin():
+            _serialize(session)
+            if session.scalar(select(func.count()).select_from(ApiKey)):
+                return None
+            keys = {role: new_key() for role in roles}
+            for role, key in keys.items():
+                session.add(ApiKey(name=role, role=role, key_hash=key_hash(key)))
+                audit(session, actor, "key_create", role, "ok", {"role": role, "first_start": True})
+                _change(session, "key", role)
+        return keys
+    except IntegrityError:
+        return None
+
+
+def list_keys(session: Session) -> list[ApiKey]:
+    return list(session.scalars(select(ApiKey).order_by(ApiKey.created_at, ApiKey.id)))
+
+
+def revoke_key(session: Session, name: str, actor: str) -> bool:
+    with session.begin():
+        _serialize(session)
+        key = session.scalar(select(ApiKey).where(ApiKey.name == name, ApiKey.revoked_at.is_(None)))
+        if key is None:
             return False
-        session.delete(user)
+        key.revoked_at = utcnow()
+        audit(session, actor, "key_revoke", name, "ok", {"role": key.role})
+        _change(session, "key", name)
     return True
+
+
+# The change feed -------------------------------------------------------------------------------
+def changes_after(session: Session, seq: int, limit: int = 10_000) -> list[Change]:
+    return list(session.scalars(select(Change).where(Change.seq > seq).order_by(Change.seq).limit(limit)))
+
+
+def last_change(session: Session) -> int:
+    return int(session.scalar(select(func.max(Change.seq))) or 0)
+
+
+def schema_revision(session: Session) -> str | None:
+    """The Alembic revision the database is at, or None where it has no schema (e.g. a new file)."""
+    try:
+        return session.execute(text("SELECT version_num FROM alembic_version")).scalar()
+    except Exception:  # the table does not exist
+        session.rollback()
+        return None

@@ -1,7 +1,9 @@
 """ORM rows to response bodies."""
 
-from service.orm import Embedding, User
-from service.schemas import EmbeddingOut, UserSummary
+from fastapi.encoders import jsonable_encoder
+
+from service.orm import AuditEvent, Embedding, User
+from service.schemas import AuditEventOut, EmbeddingOut, UserSummary
 
 
 def embedding_out(row: Embedding) -> EmbeddingOut:
@@ -14,10 +16,22 @@ def embedding_out(row: Embedding) -> EmbeddingOut:
         support_mse_after=row.support_mse_after,
         n_support=row.n_support,
         created_at=row.created_at,
+        created_by=row.created_by,
     )
+
+
+def embedding_json(row: Embedding) -> dict:
+    """The /adapt answer as plain JSON, as an Idempotency-Key stores it."""
+    return jsonable_encoder(embedding_out(row))
 
 
 def user_summary(u: User) -> UserSummary:
     return UserSummary(
         user_id=u.id, current_version=u.current_version, created_at=u.created_at, updated_at=u.updated_at
+    )
+
+
+def audit_out(e: AuditEvent) -> AuditEventOut:
+    return AuditEventOut(
+        id=e.id, at=e.at, actor=e.actor, action=e.action, target=e.target, outcome=e.outcome, detail=e.detail
     )

@@ -1,30 +1,41 @@
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
-from sqlalchemy import text
+from sqlalchemy.exc import SQLAlchemyError
 
+from service import store
+from service.access import allowed, open_to_all
 from service.deps import RuntimeDep, SessionDep
 from service.schemas import ModelInfo
 
 router = APIRouter(tags=["health"])
 
 
-@router.get("/healthz")
+@router.get("/healthz", **open_to_all())
 async def healthz():
     return {"status": "alive"}
 
 
-@router.get("/readyz")
-def readyz(runtime: RuntimeDep, session: SessionDep):
-    """Ready when the model is loaded and the database answers."""
+@router.get("/readyz", **open_to_all(), responses={503: {"description": "not ready; `reason` says why"}})
+def readyz(request: Request, runtime: RuntimeDep, session: SessionDep):
+    """Ready when the model is loaded and the database answers with this code's schema. The reason
+    for not being ready never carries the driver's message (it may name hosts and users)."""
     try:
-        session.execute(text("SELECT 1"))
-    except Exception as e:  # any driver error means not ready
-        return JSONResponse({"status": "unavailable", "database": str(e)}, status_code=503)
+        revision = store.schema_revision(session)
+    except SQLAlchemyError:
+        return _unready("the database does not answer")
+    if revision != request.app.state.schema_head:
+        return _unready(f"the database schema is at {revision or 'nothing'}, not {request.app.state.schema_head}")
+    if not request.app.state.feed.healthy:
+        return _unready("the change feed cannot read the database")
     return {"status": "ready", "model_version": runtime.model.version}
 
 
-@router.get("/model", response_model=ModelInfo)
-async def model_info(runtime: RuntimeDep):
+def _unready(reason: str) -> JSONResponse:
+    return JSONResponse({"status": "unavailable", "reason": reason}, status_code=503)
+
+
+@router.get("/model", response_model=ModelInfo, **allowed("dashboard"))
+async def model_info(request: Request, runtime: RuntimeDep):
     m = runtime.model
     return ModelInfo(
         model_version=m.version,
@@ -33,5 +44,6 @@ async def model_info(runtime: RuntimeDep):
         embedding_dim=m.embedding_dim,
         adaptation=m.adapt_cfg.to_dict(),
         target=m.norm.target,
+        input_bounds=request.app.state.contract.bounds,
         training={k: v for k, v in m.info.get("training", {}).items() if k != "history"},
     )

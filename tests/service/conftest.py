@@ -1,3 +1,5 @@
+import json
+
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
@@ -8,7 +10,10 @@ from service.settings import Settings
 
 @pytest.fixture
 def make_client(trained, tmp_path):
-    """Start the real app (lifespan included) on a SQLite file; call again to 'restart' it."""
+    """Start the real app (lifespan included) on a SQLite file; call again to 'restart' it.
+
+    The client sends the operator key of the key file that the first start wrote; `client.keys`
+    holds all three (robot, dashboard, operator)."""
     clients = []
 
     def start(**overrides):
@@ -17,6 +22,10 @@ def make_client(trained, tmp_path):
         client = TestClient(create_app(settings))
         client.__enter__()
         clients.append(client)
+        key_file = settings.resolved_key_file()
+        client.keys = json.loads(key_file.read_text()) if key_file.exists() else {}
+        if "operator" in client.keys:
+            client.headers["Authorization"] = f"Bearer {client.keys['operator']}"
         return client
 
     yield start

@@ -136,5 +136,5 @@ def test_nan_in_json_is_refused(client, support):
         "/adapt", content=json.dumps({"user_id": "nan", "support": bad}), headers={"content-type": "application/json"}
     )
     assert r.status_code == 422
-    assert r.json()["field"] == "support.robot" and "non-finite" in r.json()["message"]
+    assert r.json()["field"] == "support.robot.3.1" and "finite" in r.json()["message"]
     assert client.get("/users").json()["total"] == 0

@@ -5,7 +5,7 @@ import time
 import httpx
 import uvicorn
 
-from clients.demo import run
+from clients.demo import api_key, run
 from service.app import create_app
 from service.settings import Settings
 
@@ -27,7 +27,8 @@ def test_demo_against_a_real_server_on_loopback(trained, tmp_path):
             except httpx.HTTPError:
                 time.sleep(0.1)
         lines = []
-        result = run(url, seed=7, steps=100, out=lines.append)
+        key = api_key(None, tmp_path / "demo.keys.json")  # the key file the first start wrote
+        result = run(url, key, seed=7, steps=100, out=lines.append)
     finally:
         server.should_exit = True
         thread.join(10)

@@ -54,7 +54,7 @@ def test_predict_shape_and_finiteness_errors(client, support):
     assert r.status_code == 422 and r.json()["field"] == "state" and "[12]" in r.json()["message"]
     body = json.dumps(_predict_body("y")).replace('"robot": [0.0, 0.0]', '"robot": [Infinity, 0.0]')
     r = client.post("/predict", content=body, headers={"content-type": "application/json"})
-    assert r.status_code == 422 and r.json()["field"] == "robot"
+    assert r.status_code == 422 and r.json()["field"] == "robot.0"
     r = client.post("/predict/batch", json={"user_id": "y", "state": [], "robot": [], "human": []})
     assert r.status_code == 422 and "got 0" in r.json()["message"]
     r = client.post(

@@ -1,0 +1,103 @@
+"""API keys by role. A robot controller predicts; a dashboard reads; an operator may do both and
+also writes. Every route declares its role with `allowed(...)` (enforced and written into the
+OpenAPI document); /healthz and /readyz are `open_to_all()`.
+
+The check is a dictionary lookup of the key's SHA-256 in memory (no database on the hot path); the
+process reloads its key ring from the store whenever the change feed reports a key change.
+"""
+
+import hashlib
+import secrets
+from dataclasses import dataclass
+
+from fastapi import Depends, Request
+
+from service.errors import Forbidden, Unauthorized, documented
+
+ROLES = ("robot", "dashboard", "operator")
+SCHEME = "ApiKey"  # the name of the security scheme in the OpenAPI document
+KEY_PREFIX = "fa_"
+
+
+@dataclass(frozen=True)
+class Caller:
+    name: str  # the key's name, as the audit trail records it
+    role: str
+
+
+ANONYMOUS = Caller("anonymous", "operator")  # every caller when auth is off (loopback only)
+
+
+def new_key() -> str:
+    """256 random bits, URL-safe."""
+    return KEY_PREFIX + secrets.token_urlsafe(32)
+
+
+def key_hash(key: str) -> str:
+    return hashlib.sha256(key.encode()).hexdigest()
+
+
+def roles_for(role: str) -> list[str]:
+    """The roles that may call a route of `role`: itself, and operators, who may do everything."""
+    if role not in ROLES:
+        raise ValueError(f"unknown role {role!r}")
+    return [role] if role == "operator" else [role, "operator"]
+
+
+class KeyRing:
+    """The active keys of the store, by hash. Replaced whole, so readers never see half a reload."""
+
+    def __init__(self, enabled: bool = True):
+        self.enabled = enabled
+        self._by_hash: dict[str, Caller] = {}
+
+    def replace(self, by_hash: dict[str, Caller]) -> None:
+        self._by_hash = by_hash
+
+    def caller(self, headers) -> Caller:
+        """The caller named by an `Authorization: Bearer <key>` header among the raw ASGI headers."""
+        if not self.enabled:
+            return ANONYMOUS
+        value = next((v for k, v in headers if k == b"authorization"), None)
+        if value is None:
+            raise Unauthorized("send an API key: Authorization: Bearer <key>")
+        scheme, _, key = value.decode("latin-1").partition(" ")
+        if scheme.lower() != "bearer" or not key.strip():
+            raise Unauthorized("the Authorization header must be: Bearer <key>")
+        found = self._by_hash.get(key_hash(key.strip()))
+        if found is None:
+            raise Unauthorized("unknown or revoked API key")
+        return found
+
+    def check(self, request: Request, roles: list[str]) -> Caller:
+        caller = self.caller(request.scope["headers"])
+        if caller.role not in roles:
+            raise Forbidden(roles, caller.name, caller.role)
+        return caller
+
+
+class _Require:
+    def __init__(self, roles: list[str]):
+        self.roles = roles
+
+    async def __call__(self, request: Request) -> None:
+        request.state.caller = request.app.state.keys.check(request, self.roles)
+
+
+def allowed(role: str, openapi_extra: dict | None = None, errors: tuple[int, ...] = ()) -> dict:
+    """Route keyword arguments for a route of `role`: the check, and its documentation (with more
+    `openapi_extra` and error `responses` of the route's own)."""
+    roles = roles_for(role)
+    return {
+        "dependencies": [Depends(_Require(roles))],
+        "openapi_extra": {"x-roles": roles, "security": [{SCHEME: []}], **(openapi_extra or {})},
+        "responses": documented(401, 403, 422, 503, *(errors or ())),
+    }
+
+
+def open_to_all() -> dict:
+    return {"openapi_extra": {"x-roles": [], "security": []}}
+
+
+async def get_caller(request: Request) -> Caller:
+    return request.state.caller
