@@ -35,6 +35,7 @@ from service.settings import Settings
 
 log = logging.getLogger("fastadapt")
 STORE_DOWN = (OperationalError, InterfaceError, DisconnectionError, PoolTimeout)
+METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
 BODIES = {"/adapt": "adapt", "/predict": "row", "/predict/batch": "batch"}
 
 
@@ -98,11 +99,11 @@ async def _http_error(request: Request, exc: HTTPException):
     lists the methods of every route on the path, not only of the first one matched."""
     headers = dict(exc.headers or {})
     if exc.status_code == 405:
-        methods = set()
-        for route in request.app.router.routes:
-            if route.matches(request.scope)[0] != Match.NONE:
-                methods |= getattr(route, "methods", None) or set()
-        headers["Allow"] = ", ".join(sorted(methods))
+        routes = request.app.router.routes
+        methods = [
+            m for m in METHODS if any(r.matches({**request.scope, "method": m})[0] == Match.FULL for r in routes)
+        ]
+        headers["Allow"] = ", ".join(methods)
         body = {
             "error": "method_not_allowed",
             "message": f"{request.method} is not allowed here: use {headers['Allow']}",

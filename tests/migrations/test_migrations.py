@@ -1,3 +1,6 @@
+import json
+
+from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
 from alembic.script import ScriptDirectory
@@ -20,20 +23,49 @@ def test_upgrading_an_empty_database_gives_the_orm_schema(tmp_path):
         assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == head
 
 
-def test_an_existing_database_keeps_its_rows_through_an_upgrade(make_client, support, tmp_path):
-    client = make_client()
-    for user in ("a", "b"):
-        client.post("/adapt", json={"user_id": user, "support": support})
-    client.post("/adapt", json={"user_id": "a", "support": support})
-    client.__exit__(None, None, None)
+def _upgrade_to(engine, revision: str) -> None:
+    cfg = alembic_config()
+    with engine.begin() as conn:
+        cfg.attributes["connection"] = conn
+        command.upgrade(cfg, revision)
+
+
+def test_a_database_of_the_first_revision_keeps_its_rows_through_the_upgrade(make_client, support, tmp_path):
+    import numpy as np
+
+    from service.store import pack_support
 
     engine = make_engine(f"sqlite:///{tmp_path / 'store.db'}")
-    upgrade_to_head(engine)  # the upgrade every start-up runs
-    with engine.connect() as conn:
-        assert conn.execute(text("SELECT count(*) FROM embeddings")).scalar() == 3
-    again = make_client()
-    assert again.get("/users/a").json()["current_version"] == 2
-    assert len(again.get("/users/a/embeddings").json()["embeddings"]) == 2
+    _upgrade_to(engine, "0001")
+    arrays = {k: np.asarray(v, np.float32) for k, v in support.items()}
+    with engine.begin() as conn:
+        conn.execute(text("INSERT INTO users VALUES ('old', 2, '2026-01-01 10:00:00', '2026-01-02 10:00:00')"))
+        for v in (1, 2):
+            conn.execute(
+                text(
+                    "INSERT INTO embeddings (user_id, version, model_version, vector, support_mse_before, "
+                    "support_mse_after, n_support, support_dims, support, created_at) VALUES "
+                    "('old', :v, :mv, :vec, 1e-5, 5e-6, 300, :dims, :blob, '2026-01-02 10:00:00')"
+                ),
+                {
+                    "v": v,
+                    "mv": "m",
+                    "vec": json.dumps([0.01 * v] * 32),
+                    "dims": json.dumps({"state": 12, "robot": 2, "human": 2}),
+                    "blob": pack_support(arrays),
+                },
+            )
+    engine.dispose()
+    client = make_client()  # the start-up upgrades 0001 -> head
+    with make_engine(f"sqlite:///{tmp_path / 'store.db'}").connect() as conn:
+        head = ScriptDirectory.from_config(alembic_config()).get_current_head()
+        assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == head
+        assert conn.execute(text("SELECT count(*) FROM embeddings")).scalar() == 2
+    user = client.get("/users/old").json()
+    assert user["current_version"] == 2 and user["current"]["embedding"] == [0.02] * 32
+    assert user["current"]["created_by"] is None and user["created_at"] == "2026-01-01T10:00:00Z"
+    assert client.get("/users/old/embeddings").json()["total"] == 2
+    assert client.post("/adapt", json={"user_id": "old", "support": support}).json()["version"] == 3
 
 
 def test_sqlite_runs_in_wal_mode_with_foreign_keys(tmp_path):

@@ -1,0 +1,45 @@
+"""A real server on loopback (uvicorn in a thread of the test process), for tests over HTTP."""
+
+import json
+import socket
+import threading
+import time
+from contextlib import contextmanager
+
+import httpx
+import uvicorn
+
+from service.app import create_app
+from service.settings import Settings
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextmanager
+def live_server(log_level: str = "warning", **settings):
+    """Yields (url, keys) of a running server; `keys` are the first start's, by role."""
+    port = free_port()
+    s = Settings(port=port, **settings)
+    server = uvicorn.Server(
+        uvicorn.Config(create_app(s), host="127.0.0.1", port=port, log_level=log_level, log_config=None)
+    )
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            try:
+                if httpx.get(url + "/readyz").status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.05)
+        path = s.resolved_key_file()
+        yield url, json.loads(path.read_text()) if path.exists() else {}
+    finally:
+        server.should_exit = True
+        thread.join(10)

@@ -1,0 +1,154 @@
+"""Who may do what: every operation of the OpenAPI document against every kind of key."""
+
+import json
+import os
+import stat
+
+import pytest
+
+from fastadapt import main
+from service import store
+from service.db import make_engine, session_factory
+from service.settings import Settings
+
+KINDS = ("none", "unknown", "revoked", "robot", "dashboard", "operator")
+
+
+def _request(client, method, path, key):
+    headers = {"content-type": "application/json"}
+    if key is not None:
+        headers["Authorization"] = f"Bearer {key}"
+    url = path.replace("{user_id}", "nobody")
+    body = b"{}" if method in ("post", "put", "patch") else None
+    client.headers.pop("Authorization", None)
+    return client.request(method.upper(), url, content=body, headers=headers)
+
+
+@pytest.fixture
+def keyed(make_client, tmp_path):
+    client = make_client()
+    sessions = session_factory(make_engine(f"sqlite:///{tmp_path / 'store.db'}"), write=True)
+    with sessions() as s:
+        revoked = store.create_key(s, "old-robot", "robot", "test")
+    with sessions() as s:
+        assert store.revoke_key(s, "old-robot", "test")
+    client.app.state.feed.catch_up()  # what the feed thread does within its interval
+    keys = {**client.keys, "none": None, "unknown": "fa_" + "x" * 43, "revoked": revoked}
+    return client, keys
+
+
+def test_every_operation_answers_as_its_roles_promise(keyed):
+    client, keys = keyed
+    spec = client.app.openapi()
+    checked = 0
+    for path, ops in spec["paths"].items():
+        for method, op in ops.items():
+            assert "x-roles" in op, f"{method.upper()} {path} declares no roles"
+            roles = op["x-roles"]
+            for kind in KINDS:
+                r = _request(client, method, path, keys[kind])
+                where = f"{method.upper()} {path} with {kind} key: {r.status_code} {r.text[:200]}"
+                if not roles:
+                    assert r.status_code not in (401, 403), where
+                elif kind in ("none", "unknown", "revoked"):
+                    assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer", where
+                    assert r.json()["error"] == "unauthorized" and (keys[kind] or "@@") not in r.text, where
+                elif kind in roles:
+                    assert r.status_code not in (401, 403), where
+                else:
+                    assert r.status_code == 403 and kind in r.json()["message"], where
+                    assert r.json()["required_roles"] == roles, where
+                checked += 1
+    assert checked >= 10 * len(KINDS)
+
+
+def test_the_first_start_writes_one_key_per_role_readable_by_the_owner_only(make_client, tmp_path, caplog):
+    make_client()
+    path = tmp_path / "store.keys.json"
+    assert stat.S_IMODE(os.stat(path).st_mode) == 0o600
+    keys = json.loads(path.read_text())
+    assert set(keys) == {"robot", "dashboard", "operator"}
+    assert all(k.startswith("fa_") and len(k) >= 46 for k in keys.values())  # 32 random bytes, base64
+    assert str(path) in caplog.text and not any(k in caplog.text for k in keys.values())
+    again = make_client()  # a restart makes no new keys
+    assert again.keys == keys
+
+
+def test_keys_cli_creates_lists_and_revokes(make_client, tmp_path, capsys):
+    client = make_client()
+    url = f"sqlite:///{tmp_path / 'store.db'}"
+    assert main(["keys", "--database-url", url, "create", "--role", "dashboard", "--name", "wall"]) == 0
+    key = capsys.readouterr().out.strip()
+    client.app.state.feed.catch_up()
+    assert client.get("/users", headers={"Authorization": f"Bearer {key}"}).status_code == 200
+    assert main(["keys", "--database-url", url, "list"]) == 0
+    listing = capsys.readouterr().out
+    assert "| wall | dashboard |" in listing and key not in listing
+    assert main(["keys", "--database-url", url, "create", "--role", "robot", "--name", "wall"]) == 2
+    assert main(["keys", "--database-url", url, "revoke", "wall"]) == 0
+    client.app.state.feed.catch_up()
+    assert client.get("/users", headers={"Authorization": f"Bearer {key}"}).status_code == 401
+    assert main(["keys", "--database-url", url, "revoke", "wall"]) == 2  # already revoked
+    trail = client.get("/audit").json()["events"]
+    assert [(e["action"], e["target"]) for e in trail[:2]] == [("key_revoke", "wall"), ("key_create", "wall")]
+    assert all(key not in json.dumps(e) for e in trail)
+
+
+def test_a_revoked_key_stops_working_in_a_running_server_within_the_feed_interval(make_client, tmp_path):
+    import time
+
+    client = make_client(sync_interval_s=0.05)
+    sessions = session_factory(make_engine(f"sqlite:///{tmp_path / 'store.db'}"), write=True)
+    with sessions() as s:
+        key = store.create_key(s, "cell-3", "robot", "test")
+    auth = {"Authorization": f"Bearer {key}"}
+    deadline = time.monotonic() + 5
+    while client.post("/predict", json={}, headers=auth).status_code == 401 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert client.post("/predict", json={}, headers=auth).status_code == 422  # admitted, then bad input
+    with sessions() as s:
+        store.revoke_key(s, "cell-3", "test")
+    while client.post("/predict", json={}, headers=auth).status_code != 401 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert client.post("/predict", json={}, headers=auth).status_code == 401
+
+
+def test_auth_can_be_off_only_on_loopback(trained, tmp_path):
+    db = f"sqlite:///{tmp_path / 'x.db'}"
+    Settings(checkpoint=trained, database_url=db, auth=False, host="127.0.0.1")
+    Settings(checkpoint=trained, database_url=db, auth=False, host="::1")
+    with pytest.raises(ValueError, match="loopback"):
+        Settings(checkpoint=trained, database_url=db, auth=False, host="0.0.0.0")
+
+
+def test_with_auth_off_on_loopback_no_key_is_needed(make_client, support):
+    client = make_client(auth=False)
+    assert not client.keys
+    r = client.post("/adapt", json={"user_id": "open", "support": support})
+    assert r.status_code == 200 and r.json()["created_by"] == "anonymous"
+
+
+def test_no_key_reaches_a_log_line(trained, tmp_path, support, caplog):
+    import logging
+
+    import httpx
+
+    from tests.service.live import live_server
+
+    caplog.set_level(logging.DEBUG)
+    db = f"sqlite:///{tmp_path / 'logs.db'}"
+    with live_server(log_level="debug", checkpoint=trained, database_url=db) as (url, keys):
+        spec = httpx.get(url + "/openapi.json").json()
+        with httpx.Client(base_url=url) as c:
+            op = {"Authorization": f"Bearer {keys['operator']}"}
+            c.post("/adapt", json={"user_id": "u", "support": support}, headers=op)
+            for path, ops in spec["paths"].items():
+                for method in ops:
+                    for key in (*keys.values(), "fa_wrong-key-xyz"):
+                        body = b"{}" if method == "post" else None
+                        headers = {"Authorization": f"Bearer {key}", "content-type": "application/json"}
+                        c.request(method.upper(), path.replace("{user_id}", "u"), content=body, headers=headers)
+            c.delete("/users/u", headers=op)
+    assert "POST /adapt" in caplog.text  # the access log was on
+    for key in (*keys.values(), "fa_wrong-key-xyz"):
+        assert key not in caplog.text
