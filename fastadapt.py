@@ -116,6 +116,8 @@ def _train(a):
 
 
 def _serve(a):
+    import os
+
     import uvicorn
 
     from service.app import create_app
@@ -133,14 +135,14 @@ def _serve(a):
     }
     settings = settings_or_exit(overrides)
     preflight(settings)
-    # One worker: the embedding cache lives in the process (see README, "Scaling out").
-    uvicorn.run(
-        create_app(settings),
-        host=settings.host,
-        port=settings.port,
-        log_level=a.log_level,
-        access_log=settings.access_log,
-    )
+    run = {"host": settings.host, "port": settings.port, "log_level": a.log_level, "access_log": settings.access_log}
+    if a.workers == 1:
+        uvicorn.run(create_app(settings), **run)
+        return
+    # Several processes on one port: each builds its app from the same FASTADAPT_* settings and keeps
+    # its cache in step with the others through the store's change feed.
+    os.environ.update({f"FASTADAPT_{k.upper()}": str(v) for k, v in overrides.items()})
+    uvicorn.run("service.app:create_app", factory=True, workers=a.workers, **run)
 
 
 def settings_or_exit(overrides: dict):
@@ -152,10 +154,8 @@ def settings_or_exit(overrides: dict):
     try:
         return Settings(**overrides)
     except ValidationError as e:
-        bad = [
-            f"FASTADAPT_{'_'.join(str(p) for p in err['loc']).upper() or 'SETTINGS'}: {err['msg']}"
-            for err in e.errors()
-        ]
+        name = lambda err: "FASTADAPT_" + ("_".join(str(p) for p in err["loc"]).upper() or "SETTINGS")  # noqa: E731
+        bad = [f"{name(err)}: {err['msg']}" for err in e.errors()]
         raise UsageError("; ".join(bad)) from None
 
 
@@ -166,12 +166,14 @@ def preflight(settings) -> None:
 
     from models.api import Model
     from service.db import make_engine
+    from service.migrate import upgrade_to_head
 
     Model(settings.checkpoint)  # a CheckpointError names the file
     engine = make_engine(settings.database_url)
     try:
         with engine.connect() as conn:
             conn.execute(text("SELECT 1"))
+        upgrade_to_head(engine)
     except SQLAlchemyError as e:
         reason = str(e.orig if getattr(e, "orig", None) is not None else e).splitlines()[0][:200]
         raise UsageError(f"FASTADAPT_DATABASE_URL: cannot open the database ({type(e).__name__}: {reason})") from None
@@ -326,6 +328,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--checkpoint")
     s.add_argument("--log-level", default="info")
     s.add_argument("--access-log", action="store_true", help="log every request (off by default: see README)")
+    s.add_argument("--workers", type=int, default=1, help="server processes on the port (they share the store)")
     s.set_defaults(run=_serve)
 
     s = sub.add_parser("openapi", help="write the service's OpenAPI document")

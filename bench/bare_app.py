@@ -4,7 +4,9 @@ the difference to the service is the model's own work."""
 
 from fastapi import APIRouter, FastAPI, Request, Response
 
-from service.routes.raw import RawRoute, parse_body
+from service.access import open_to_all
+from service.inputs import parse_body
+from service.routes.raw import RawRoute
 from service.schemas import PredictRequest, PredictResponse
 
 app = FastAPI()
@@ -19,10 +21,15 @@ async def predict(body: PredictRequest):
 raw = APIRouter(route_class=RawRoute)
 
 
-@raw.post("/predict_raw")
+@raw.post("/predict_raw", **open_to_all())
 async def predict_raw(request: Request) -> Response:
     await parse_body(request, PredictRequest)
     return Response(CONSTANT.model_dump_json(), media_type="application/json")
 
 
 app.include_router(raw)
+
+
+@app.get("/readyz")
+async def readyz():
+    return {"status": "ready"}

@@ -26,7 +26,7 @@ from service.app import create_app  # noqa: E402
 from service.settings import Settings  # noqa: E402
 
 
-async def call(app, path: str, body: bytes) -> int:
+async def call(app, path: str, body: bytes, key: str | None = None) -> int:
     scope = {
         "type": "http",
         "asgi": {"version": "3.0"},
@@ -41,6 +41,7 @@ async def call(app, path: str, body: bytes) -> int:
             (b"host", b"bench"),
             (b"content-type", b"application/json"),
             (b"content-length", b"%d" % len(body)),
+            *([(b"authorization", f"Bearer {key}".encode())] if key else []),
         ],
         "client": ("127.0.0.1", 1),
         "server": ("127.0.0.1", 80),
@@ -58,10 +59,10 @@ async def call(app, path: str, body: bytes) -> int:
     return sent[0]["status"]
 
 
-async def per_request_us(app, path: str, body: bytes, n: int) -> float:
+async def per_request_us(app, path: str, body: bytes, n: int, key: str | None) -> float:
     t = time.perf_counter()
     for _ in range(n):
-        await call(app, path, body)
+        await call(app, path, body, key)
     return (time.perf_counter() - t) / n * 1e6
 
 
@@ -73,8 +74,12 @@ async def main(a) -> None:
     one_bytes = json.dumps(one).encode()
     with tempfile.TemporaryDirectory() as tmp:
         svc = create_app(Settings(database_url=f"sqlite:///{tmp}/bench.db"))
-        async with svc.router.lifespan_context(svc):
-            assert await call(svc, "/adapt", json.dumps({"user_id": "bench", "support": support}).encode()) == 200
+        open_svc = create_app(Settings(database_url=f"sqlite:///{tmp}/open.db", auth=False))
+        adapt = json.dumps({"user_id": "bench", "support": support}).encode()
+        async with svc.router.lifespan_context(svc), open_svc.router.lifespan_context(open_svc):
+            key = json.loads(Path(f"{tmp}/bench.keys.json").read_text())["operator"]
+            assert await call(svc, "/adapt", adapt, key) == 200
+            assert await call(open_svc, "/adapt", adapt) == 200
             gc.unfreeze()
             tracked = len(gc.get_objects())
             t = time.perf_counter()
@@ -86,17 +91,18 @@ async def main(a) -> None:
             frozen_ms = (time.perf_counter() - t) * 1e3
 
             targets = {
-                "bare FastAPI endpoint (constant)": (bare_app.app, "/predict"),
-                "bare RawRoute endpoint (constant)": (bare_app.app, "/predict_raw"),
-                "/predict": (svc, "/predict"),
+                "bare FastAPI endpoint (constant)": (bare_app.app, "/predict", None),
+                "bare RawRoute endpoint (constant)": (bare_app.app, "/predict_raw", None),
+                "/predict": (svc, "/predict", key),
+                "/predict, auth off": (open_svc, "/predict", None),
             }
-            for app, path in targets.values():
+            for app, path, k in targets.values():
                 for _ in range(200):
-                    assert await call(app, path, one_bytes) == 200
+                    assert await call(app, path, one_bytes, k) == 200
             times = {name: [] for name in targets}
             for _ in range(a.rounds):
-                for name, (app, path) in targets.items():
-                    times[name].append(await per_request_us(app, path, one_bytes, a.requests))
+                for name, (app, path, k) in targets.items():
+                    times[name].append(await per_request_us(app, path, one_bytes, a.requests, k))
 
     folded = svc.state.runtime.folded
     bias = folded.bias_for(np.zeros(folded._w2phi.shape[1], np.float32))

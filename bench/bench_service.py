@@ -40,8 +40,9 @@ from research.simulated import simulate_dataset  # noqa: E402
 class RawClient:
     """HTTP/1.1 keep-alive POSTs on one socket; just enough HTTP to read uvicorn's answers."""
 
-    def __init__(self, url: str):
+    def __init__(self, url: str, key: str | None = None):
         u = urlparse(url)
+        self.auth = f"Authorization: Bearer {key}\r\n" if key else ""
         self.host = u.hostname
         self.sock = socket.create_connection((u.hostname, u.port))
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
@@ -49,7 +50,7 @@ class RawClient:
 
     def request(self, path: str, payload: bytes) -> bytes:
         return (
-            f"POST {path} HTTP/1.1\r\nHost: {self.host}\r\nContent-Type: application/json\r\n"
+            f"POST {path} HTTP/1.1\r\nHost: {self.host}\r\nContent-Type: application/json\r\n{self.auth}"
             f"Content-Length: {len(payload)}\r\n\r\n"
         ).encode() + payload
 
@@ -88,7 +89,7 @@ def start(app: str, env: dict, access_log: bool = False) -> tuple[subprocess.Pop
     url = f"http://127.0.0.1:{port}"
     for _ in range(600):
         try:
-            if httpx.get(url + "/docs", timeout=1).status_code == 200:
+            if httpx.get(url + "/readyz", timeout=1).status_code == 200:
                 return proc, url
         except httpx.HTTPError:
             time.sleep(0.1)
@@ -96,9 +97,9 @@ def start(app: str, env: dict, access_log: bool = False) -> tuple[subprocess.Pop
     raise RuntimeError(f"{app} did not start")
 
 
-def latencies(url: str, path: str, body: dict, n: int) -> np.ndarray:
+def latencies(url: str, path: str, body: dict, n: int, key: str | None = None) -> np.ndarray:
     """Milliseconds per round trip from the raw client, after a warm-up."""
-    client = RawClient(url)
+    client = RawClient(url, key)
     request = client.request(path, json.dumps(body).encode())
     try:
         for _ in range(min(200, n)):
@@ -117,13 +118,13 @@ def latencies(url: str, path: str, body: dict, n: int) -> np.ndarray:
 WHILE_ADAPTING = "/predict while a second client adapts (1,000 samples) in a loop"
 
 
-def while_adapting(url: str, one: dict, adapt_body: dict, n: int) -> np.ndarray:
+def while_adapting(url: str, one: dict, adapt_body: dict, n: int, key: str) -> np.ndarray:
     """/predict latencies while another connection keeps POSTing /adapt: what a control loop sees
     while an operator registers someone."""
     stop = threading.Event()
 
     def adapt_forever():
-        client = RawClient(url)
+        client = RawClient(url, key)
         request = client.request("/adapt", json.dumps(adapt_body).encode())
         while not stop.is_set():
             client.send(request)
@@ -132,14 +133,16 @@ def while_adapting(url: str, one: dict, adapt_body: dict, n: int) -> np.ndarray:
     worker = threading.Thread(target=adapt_forever)
     worker.start()
     try:
-        return latencies(url, "/predict", one, n)
+        return latencies(url, "/predict", one, n, key)
     finally:
         stop.set()
         worker.join()
 
 
-def httpx_latencies(url: str, path: str, body: dict, n: int) -> np.ndarray:
+def httpx_latencies(url: str, path: str, body: dict, n: int, key: str | None = None) -> np.ndarray:
     payload, headers = json.dumps(body).encode(), {"content-type": "application/json"}
+    if key:
+        headers["authorization"] = f"Bearer {key}"
     with httpx.Client(base_url=url) as client:
         for _ in range(min(200, n)):
             client.post(path, content=payload, headers=headers)
@@ -198,46 +201,60 @@ def main() -> None:
 
     tmp = tempfile.mkdtemp()
     svc, svc_url = start("sync_variant:app", {"FASTADAPT_DATABASE_URL": f"sqlite:///{tmp}/bench.db"})
+    key = json.loads(Path(f"{tmp}/bench.keys.json").read_text())["operator"]
+    open_svc, open_url = start(
+        "sync_variant:app", {"FASTADAPT_DATABASE_URL": f"sqlite:///{tmp}/open.db", "FASTADAPT_AUTH": "false"}
+    )
     bare, bare_url = start("bare_app:app", {})
     logged, logged_url = start("sync_variant:app", {"FASTADAPT_DATABASE_URL": f"sqlite:///{tmp}/logged.db"}, True)
+    logged_key = json.loads(Path(f"{tmp}/logged.keys.json").read_text())["operator"]
     try:
-        for url in (svc_url, logged_url):
-            assert httpx.post(url + "/adapt", json={"user_id": "bench", "support": support(1000)}).status_code == 200
+        for url, k in ((svc_url, key), (logged_url, logged_key), (open_url, None)):
+            headers = {"authorization": f"Bearer {k}"} if k else {}
+            body = {"user_id": "bench", "support": support(1000)}
+            assert httpx.post(url + "/adapt", json=body, headers=headers).status_code == 200
         lat = {
             "bare FastAPI endpoint (constant)": latencies(bare_url, "/predict", one, a.requests),
             "bare RawRoute endpoint (constant)": latencies(bare_url, "/predict_raw", one, a.requests),
-            "/predict (async handler)": latencies(svc_url, "/predict", one, a.requests),
+            "/predict (async handler)": latencies(svc_url, "/predict", one, a.requests, key),
+            "/predict, auth off": latencies(open_url, "/predict", one, a.requests),
             "/predict, its work in the thread pool (as a sync handler)": latencies(
-                svc_url, "/predict_sync", one, a.requests
+                svc_url, "/predict_sync", one, a.requests, key
             ),
             "bare FastAPI endpoint, httpx client": httpx_latencies(bare_url, "/predict", one, a.requests),
-            "/predict, httpx client": httpx_latencies(svc_url, "/predict", one, a.requests),
-            "/predict/batch, 1,000 rows": latencies(svc_url, "/predict/batch", batch, 200),
+            "/predict, httpx client": httpx_latencies(svc_url, "/predict", one, a.requests, key),
+            "/predict/batch, 1,000 rows": latencies(svc_url, "/predict/batch", batch, 200, key),
         }
         for n in (100, 1000, 5000):
             body = {"user_id": f"a{n}", "support": support(n)}
-            lat[f"/adapt, {n:,} samples"] = latencies(svc_url, "/adapt", body, 30)
-        lat[WHILE_ADAPTING] = while_adapting(svc_url, one, {"user_id": "other", "support": support(1000)}, a.requests)
+            lat[f"/adapt, {n:,} samples"] = latencies(svc_url, "/adapt", body, 30, key)
+        other = {"user_id": "other", "support": support(1000)}
+        lat[WHILE_ADAPTING] = while_adapting(svc_url, one, other, a.requests, key)
         load = None
         if shutil.which("wrk"):
-            with tempfile.NamedTemporaryFile("w", suffix=".lua", delete=False) as f:
-                f.write(
-                    f'wrk.method = "POST"\nwrk.body = {json.dumps(json.dumps(one))}\n'
-                    'wrk.headers["Content-Type"] = "application/json"\n'
-                )
+            scripts = {}
+            for name, k in (("auth", key), ("open", None), ("logged", logged_key)):
+                with tempfile.NamedTemporaryFile("w", suffix=".lua", delete=False) as f:
+                    f.write(
+                        f'wrk.method = "POST"\nwrk.body = {json.dumps(json.dumps(one))}\n'
+                        'wrk.headers["Content-Type"] = "application/json"\n'
+                        + (f'wrk.headers["Authorization"] = "Bearer {k}"\n' if k else "")
+                    )
+                scripts[name] = f.name
             targets = {
-                "bare FastAPI endpoint": (bare_url + "/predict", bare.pid),
-                "bare RawRoute endpoint": (bare_url + "/predict_raw", bare.pid),
-                "/predict": (svc_url + "/predict", svc.pid),
-                "/predict, access log on": (logged_url + "/predict", logged.pid),
+                "bare FastAPI endpoint": (bare_url + "/predict", bare.pid, "open"),
+                "bare RawRoute endpoint": (bare_url + "/predict_raw", bare.pid, "open"),
+                "/predict": (svc_url + "/predict", svc.pid, "auth"),
+                "/predict, auth off": (open_url + "/predict", open_svc.pid, "open"),
+                "/predict, access log on": (logged_url + "/predict", logged.pid, "logged"),
             }
             each = a.duration / a.rounds
             load = {name: [] for name in targets}
             for _ in range(a.rounds):
-                for name, (url, pid) in targets.items():
-                    load[name].append(wrk(url, f.name, each, pid))
+                for name, (url, pid, script) in targets.items():
+                    load[name].append(wrk(url, scripts[script], each, pid))
     finally:
-        for p in (svc, bare, logged):
+        for p in (svc, open_svc, bare, logged):
             p.terminate()
             p.wait()
         shutil.rmtree(tmp)
@@ -263,12 +280,14 @@ def main() -> None:
         r = rate[name]
         print(f"| {name} | {np.median(r):,.0f} ({r.min():,.0f}–{r.max():,.0f}) | {cpu_text} |")
     print()
-    for yardstick in ("bare FastAPI endpoint", "bare RawRoute endpoint"):
+    for yardstick in ("bare FastAPI endpoint", "bare RawRoute endpoint", "/predict, auth off"):
         ratio = rate["/predict"] / rate[yardstick]
         print(
             f"/predict / {yardstick}, per round: median {np.median(ratio):.0%} "
             f"(min {ratio.min():.0%}, max {ratio.max():.0%})"
         )
+    p99 = {k: np.percentile(lat[k], 99) for k in ("/predict (async handler)", "/predict, auth off")}
+    print(f"/predict p99, auth on - auth off: {p99['/predict (async handler)'] - p99['/predict, auth off']:+.3f} ms")
     print(f"medians: /adapt 1,000 = {np.median(lat['/adapt, 1,000 samples']):.1f} ms")
 
 

@@ -4,20 +4,22 @@ handler, to measure which handler style the hot path should use."""
 from fastapi import APIRouter, Request
 from starlette.concurrency import run_in_threadpool
 
+from service.access import allowed
 from service.app import create_app
+from service.inputs import parse_body
 from service.routes.predict import answer
-from service.routes.raw import RawRoute, parse_body
+from service.routes.raw import RawRoute
 from service.schemas import PredictRequest
 
 app = create_app()
 router = APIRouter(route_class=RawRoute)
 
 
-@router.post("/predict_sync")
+@router.post("/predict_sync", **allowed("robot"))
 async def predict_sync(request: Request):
     body = await parse_body(request, PredictRequest)
-    predict_one = request.app.state.runtime.predict_one
-    nxt, user = await run_in_threadpool(predict_one, body.user_id, body.state, body.robot, body.human)
+    x = request.app.state.contract.row(body.state, body.robot, body.human)
+    nxt, user = await run_in_threadpool(request.app.state.runtime.predict_row, body.user_id, x)
     return answer(nxt, user)
 
 

@@ -154,7 +154,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 path = settings.resolved_key_file()
                 write_key_file(path, first)
                 log.warning("no API keys in the store: made one per role; they are in %s (mode 0600)", path)
-        feed = ChangeFeed(app.state.read_sessions, runtime, app.state.keys, settings.sync_interval_s)
+        listen = engine.url.set(drivername="postgresql") if engine.dialect.name == "postgresql" else None
+        listen_url = listen.render_as_string(hide_password=False) if listen is not None else None
+        feed = ChangeFeed(app.state.read_sessions, runtime, app.state.keys, settings.sync_interval_s, listen_url)
         feed.load()
         feed.start()
         app.state.feed = feed

@@ -15,15 +15,24 @@ from sqlalchemy.orm import Session, sessionmaker
 from service import store
 from service.access import KeyRing
 from service.runtime import Runtime
+from service.store import CHANNEL
 
 log = logging.getLogger("fastadapt.feed")
-CHANNEL = "fastadapt_changes"
 _MANY = 500  # above this many users changed at once, reload every current embedding
 
 
 class ChangeFeed:
-    def __init__(self, sessions: sessionmaker[Session], runtime: Runtime, keys: KeyRing, interval_s: float):
+    def __init__(
+        self,
+        sessions: sessionmaker[Session],
+        runtime: Runtime,
+        keys: KeyRing,
+        interval_s: float,
+        listen_url: str | None = None,
+    ):
+        """`listen_url`: a libpq URL to LISTEN on (PostgreSQL); None polls only."""
         self.sessions, self.runtime, self.keys, self.interval_s = sessions, runtime, keys, interval_s
+        self.listen_url = listen_url
         self.seq = 0
         self.healthy = True  # False while the store cannot be read
         self._wake = threading.Event()
@@ -69,23 +78,54 @@ class ChangeFeed:
         if self._thread is not None:
             self._thread.join(5)
 
-    def notify(self) -> None:
-        """Wake the thread now (a NOTIFY arrived)."""
-        self._wake.set()
-
     def _run(self) -> None:
+        if self.listen_url:
+            self._listen()
+        else:
+            self._poll()
+
+    def _poll(self) -> None:
         backoff = self.interval_s
         while not self._stop.is_set():
             self._wake.wait(backoff)
             self._wake.clear()
-            if self._stop.is_set():
-                return
+            if not self._stop.is_set():
+                backoff = self.interval_s if self._safe_catch_up() else min(max(2 * backoff, 0.5), 5.0)
+
+    def _listen(self) -> None:
+        """Wait on NOTIFY; read the feed at each one, and every interval in any case. A dropped
+        connection is opened again (with back-off), followed by a catch-up: nothing is missed,
+        because the feed, not the notification, says what changed."""
+        import psycopg
+
+        backoff = self.interval_s
+        while not self._stop.is_set():
             try:
-                self.catch_up()
-                if not self.healthy:
-                    log.warning("change feed: the store answers again")
-                self.healthy, backoff = True, self.interval_s
-            except Exception as e:  # the store went away: keep serving from memory, retry slower
-                if self.healthy:
-                    log.warning("change feed: cannot read the store (%s); retrying", type(e).__name__)
-                self.healthy, backoff = False, min(max(backoff * 2, self.interval_s), 5.0)
+                with psycopg.connect(self.listen_url, autocommit=True, connect_timeout=5) as conn:
+                    conn.execute(f"LISTEN {CHANNEL}")
+                    backoff = self.interval_s
+                    self._safe_catch_up()
+                    while not self._stop.is_set():
+                        for _ in conn.notifies(timeout=self.interval_s, stop_after=1):
+                            pass
+                        self._safe_catch_up()
+            except psycopg.Error as e:
+                self._unhealthy(e)
+                self._stop.wait(backoff)
+                backoff = min(max(2 * backoff, 0.5), 5.0)
+
+    def _safe_catch_up(self) -> bool:
+        try:
+            self.catch_up()
+        except Exception as e:  # the store went away: keep serving from memory, retry
+            self._unhealthy(e)
+            return False
+        if not self.healthy:
+            log.warning("change feed: the store answers again")
+        self.healthy = True
+        return True
+
+    def _unhealthy(self, e: Exception) -> None:
+        if self.healthy:
+            log.warning("change feed: cannot read the store (%s); retrying", type(e).__name__)
+        self.healthy = False

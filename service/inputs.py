@@ -61,7 +61,7 @@ class InputContract:
         for group, values in zip(INPUTS, (state, robot, human), strict=True):
             if len(values) != self.dims[group]:
                 raise BadInput(group, f"expected shape [{self.dims[group]}], got [{len(values)}]")
-        x = np.array(state + robot + human, np.float64)
+        x = np.array(state + robot + human)  # float64: checked before the cast can overflow
         if not (np.abs(x) <= self.joined_bound).all():
             for group, values in zip(INPUTS, (state, robot, human), strict=True):
                 self._in_range(group, group, np.asarray(values))

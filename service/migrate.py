@@ -4,9 +4,12 @@ from pathlib import Path
 
 from alembic import command
 from alembic.config import Config
-from sqlalchemy import Engine
+from sqlalchemy import Engine, text
 
 import migrations
+from service.db import WRITE
+
+MIGRATION_LOCK = 7_241_002
 
 SCRIPTS = Path(migrations.__file__).parent
 
@@ -20,8 +23,13 @@ def alembic_config(url: str | None = None) -> Config:
 
 
 def upgrade_to_head(engine: Engine) -> None:
+    """Migrate, one process at a time: several workers or replicas starting together queue here
+    (SQLite's write lock taken up front; an advisory lock on PostgreSQL) and the later ones find
+    the schema at head already."""
     cfg = alembic_config()
-    with engine.begin() as conn:
+    with engine.execution_options(**{WRITE: True}).begin() as conn:
+        if engine.dialect.name == "postgresql":
+            conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": MIGRATION_LOCK})
         cfg.attributes["connection"] = conn
         command.upgrade(cfg, "head")
 

@@ -22,6 +22,7 @@ from service.orm import ApiKey, AuditEvent, Change, Embedding, IdempotentAnswer,
 
 log = logging.getLogger("fastadapt.store")
 _WRITE_LOCK = 7_241_001
+CHANNEL = "fastadapt_changes"  # PostgreSQL NOTIFY channel of the change feed
 KEY_NAME = re.compile(r"^[A-Za-z0-9_.@-]{1,64}$")  # any constant: the advisory lock id of the store's writers
 
 
@@ -47,6 +48,8 @@ def _serialize(session: Session) -> None:
 
 def _change(session: Session, kind: str, subject: str, version: int | None = None) -> None:
     session.add(Change(kind=kind, subject=subject, version=version))
+    if session.get_bind().dialect.name == "postgresql":  # delivered to the listeners at commit
+        session.execute(text("SELECT pg_notify(:channel, '')"), {"channel": CHANNEL})
 
 
 def audit(session: Session, actor: str, action: str, target: str, outcome: str, detail: dict | None = None):

@@ -1,3 +1,6 @@
+import os
+import uuid
+
 import numpy as np
 import pytest
 
@@ -36,3 +39,47 @@ def trained(small_dataset, tmp_path_factory):
         progress=False,
     )
     return stem
+
+
+# PostgreSQL: the real server of every machine of this project (127.0.0.1:5432, trust, database
+# `test`). Each test run makes a database of its own and each test a schema in it.
+PG_ADMIN = os.environ.get("FASTADAPT_TEST_PG", "postgresql://postgres@127.0.0.1:5432/test")
+PG_START = "pg_ctlcluster --skip-systemctl-redirect $(ls /etc/postgresql) main start"
+
+
+@pytest.fixture(scope="session")
+def pg_database():
+    """A fresh database for this test run (dropped at the end), as a SQLAlchemy URL."""
+    import psycopg
+
+    name = f"fastadapt_test_{os.getpid()}_{uuid.uuid4().hex[:8]}"
+    try:
+        with psycopg.connect(PG_ADMIN, autocommit=True, connect_timeout=3) as conn:
+            conn.execute(f'CREATE DATABASE "{name}"')
+    except psycopg.OperationalError as e:
+        reason = f"PostgreSQL is not reachable at {PG_ADMIN} ({str(e).strip()[:120]}); start it with: {PG_START}"
+        if os.environ.get("CI") == "true":
+            pytest.fail(reason)
+        pytest.skip(reason)
+    admin = psycopg.conninfo.conninfo_to_dict(PG_ADMIN)
+    yield f"postgresql+psycopg://{admin.get('user', 'postgres')}@{admin['host']}:{admin.get('port', 5432)}/{name}"
+    with psycopg.connect(PG_ADMIN, autocommit=True) as conn:
+        conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+def pg_schema_url(database_url: str) -> str:
+    """A new, empty schema of the test database; the URL makes it the only one on the search path."""
+    import psycopg
+
+    schema = f"t_{uuid.uuid4().hex[:12]}"
+    with psycopg.connect(database_url.replace("+psycopg", ""), autocommit=True) as conn:
+        conn.execute(f"CREATE SCHEMA {schema}")
+    return f"{database_url}?options=-csearch_path%3D{schema}"
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def store_url(request, tmp_path):
+    """The store every service test runs against: a SQLite file, and a real PostgreSQL server."""
+    if request.param == "sqlite":
+        return f"sqlite:///{tmp_path / 'store.db'}"
+    return pg_schema_url(request.getfixturevalue("pg_database"))

@@ -11,8 +11,8 @@ from service.migrate import alembic_config, upgrade_to_head
 from service.orm import Base
 
 
-def test_upgrading_an_empty_database_gives_the_orm_schema(tmp_path):
-    engine = make_engine(f"sqlite:///{tmp_path / 'empty.db'}")
+def test_upgrading_an_empty_database_gives_the_orm_schema(store_url):
+    engine = make_engine(store_url)
     upgrade_to_head(engine)
     with engine.connect() as conn:
         diff = compare_metadata(MigrationContext.configure(conn), Base.metadata)
@@ -30,22 +30,24 @@ def _upgrade_to(engine, revision: str) -> None:
         command.upgrade(cfg, revision)
 
 
-def test_a_database_of_the_first_revision_keeps_its_rows_through_the_upgrade(make_client, support, tmp_path):
+def test_a_database_of_the_first_revision_keeps_its_rows_through_the_upgrade(make_client, support, store_url):
     import numpy as np
 
     from service.store import pack_support
 
-    engine = make_engine(f"sqlite:///{tmp_path / 'store.db'}")
+    engine = make_engine(store_url)
     _upgrade_to(engine, "0001")
+    zone = "+00" if engine.dialect.name == "postgresql" else ""  # SQLite keeps the naive text as it is
     arrays = {k: np.asarray(v, np.float32) for k, v in support.items()}
     with engine.begin() as conn:
-        conn.execute(text("INSERT INTO users VALUES ('old', 2, '2026-01-01 10:00:00', '2026-01-02 10:00:00')"))
+        stamps = {"c": f"2026-01-01 10:00:00{zone}", "u": f"2026-01-02 10:00:00{zone}"}
+        conn.execute(text("INSERT INTO users VALUES ('old', 2, :c, :u)"), stamps)
         for v in (1, 2):
             conn.execute(
                 text(
                     "INSERT INTO embeddings (user_id, version, model_version, vector, support_mse_before, "
                     "support_mse_after, n_support, support_dims, support, created_at) VALUES "
-                    "('old', :v, :mv, :vec, 1e-5, 5e-6, 300, :dims, :blob, '2026-01-02 10:00:00')"
+                    "('old', :v, :mv, :vec, 1e-5, 5e-6, 300, :dims, :blob, :u)"
                 ),
                 {
                     "v": v,
@@ -53,11 +55,12 @@ def test_a_database_of_the_first_revision_keeps_its_rows_through_the_upgrade(mak
                     "vec": json.dumps([0.01 * v] * 32),
                     "dims": json.dumps({"state": 12, "robot": 2, "human": 2}),
                     "blob": pack_support(arrays),
+                    "u": stamps["u"],
                 },
             )
     engine.dispose()
     client = make_client()  # the start-up upgrades 0001 -> head
-    with make_engine(f"sqlite:///{tmp_path / 'store.db'}").connect() as conn:
+    with make_engine(store_url).connect() as conn:
         head = ScriptDirectory.from_config(alembic_config()).get_current_head()
         assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == head
         assert conn.execute(text("SELECT count(*) FROM embeddings")).scalar() == 2

@@ -9,15 +9,21 @@ from service.settings import Settings
 
 
 @pytest.fixture
-def make_client(trained, tmp_path):
-    """Start the real app (lifespan included) on a SQLite file; call again to 'restart' it.
+def make_client(trained, tmp_path, store_url):
+    """Start the real app (lifespan included) on the store (a SQLite file, a PostgreSQL schema);
+    call again to 'restart' it.
 
     The client sends the operator key of the key file that the first start wrote; `client.keys`
     holds all three (robot, dashboard, operator)."""
     clients = []
 
     def start(**overrides):
-        options = {"checkpoint": trained, "database_url": f"sqlite:///{tmp_path / 'store.db'}", **overrides}
+        options = {
+            "checkpoint": trained,
+            "database_url": store_url,
+            "key_file": tmp_path / "store.keys.json",
+            **overrides,
+        }
         settings = Settings(**options)
         client = TestClient(create_app(settings))
         client.__enter__()

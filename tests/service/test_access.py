@@ -25,9 +25,9 @@ def _request(client, method, path, key):
 
 
 @pytest.fixture
-def keyed(make_client, tmp_path):
+def keyed(make_client, store_url):
     client = make_client()
-    sessions = session_factory(make_engine(f"sqlite:///{tmp_path / 'store.db'}"), write=True)
+    sessions = session_factory(make_engine(store_url), write=True)
     with sessions() as s:
         revoked = store.create_key(s, "old-robot", "robot", "test")
     with sessions() as s:
@@ -74,9 +74,9 @@ def test_the_first_start_writes_one_key_per_role_readable_by_the_owner_only(make
     assert again.keys == keys
 
 
-def test_keys_cli_creates_lists_and_revokes(make_client, tmp_path, capsys):
+def test_keys_cli_creates_lists_and_revokes(make_client, store_url, capsys):
     client = make_client()
-    url = f"sqlite:///{tmp_path / 'store.db'}"
+    url = store_url
     assert main(["keys", "--database-url", url, "create", "--role", "dashboard", "--name", "wall"]) == 0
     key = capsys.readouterr().out.strip()
     client.app.state.feed.catch_up()
@@ -94,11 +94,11 @@ def test_keys_cli_creates_lists_and_revokes(make_client, tmp_path, capsys):
     assert all(key not in json.dumps(e) for e in trail)
 
 
-def test_a_revoked_key_stops_working_in_a_running_server_within_the_feed_interval(make_client, tmp_path):
+def test_a_revoked_key_stops_working_in_a_running_server_within_the_feed_interval(make_client, store_url):
     import time
 
     client = make_client(sync_interval_s=0.05)
-    sessions = session_factory(make_engine(f"sqlite:///{tmp_path / 'store.db'}"), write=True)
+    sessions = session_factory(make_engine(store_url), write=True)
     with sessions() as s:
         key = store.create_key(s, "cell-3", "robot", "test")
     auth = {"Authorization": f"Bearer {key}"}

@@ -146,14 +146,14 @@ def test_corrupted_checkpoint_stops_start_up(make_client, trained, tmp_path):
         make_client(checkpoint=bad)
 
 
-def test_support_set_is_kept_exactly(client, support, tmp_path):
+def test_support_set_is_kept_exactly(client, support, store_url):
     from sqlalchemy import create_engine
     from sqlalchemy.orm import Session
 
     from service import store
 
     client.post("/adapt", json={"user_id": "kept", "support": support})
-    engine = create_engine(f"sqlite:///{tmp_path / 'store.db'}")
+    engine = create_engine(store_url)
     with Session(engine) as s:
         row = store.current_embedding(s, "kept")
         back = store.unpack_support(row)

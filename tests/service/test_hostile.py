@@ -150,7 +150,9 @@ def test_the_schema_states_what_the_server_enforces(client):
     assert body["additionalProperties"] is False
 
 
-def test_readyz_names_no_driver_detail_and_sees_a_deleted_database(client, tmp_path):
+def test_readyz_names_no_driver_detail_and_sees_a_deleted_database(client, tmp_path, store_url):
+    if not store_url.startswith("sqlite"):
+        pytest.skip("deleting the database file is a SQLite case; PostgreSQL's outage test is test_outage.py")
     assert client.get("/readyz").json()["status"] == "ready"
     client.app.state.engine.dispose()
     for suffix in ("", "-wal", "-shm"):

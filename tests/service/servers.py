@@ -1,0 +1,66 @@
+"""Real server processes (`fastadapt serve`) on loopback, for tests of several processes."""
+
+import json
+import os
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import httpx
+
+from tests.service.live import free_port
+
+ROOT = Path(__file__).parent.parent.parent
+
+
+@contextmanager
+def server_processes(n: int, store_url: str, checkpoint, key_file, workers: int = 1, **settings):
+    """Start n `fastadapt serve` processes on one store, one after another (the first makes the
+    keys); yields (urls, keys)."""
+    env = {
+        **os.environ,
+        "FASTADAPT_DATABASE_URL": store_url,
+        "FASTADAPT_CHECKPOINT": str(checkpoint),
+        "FASTADAPT_KEY_FILE": str(key_file),
+        **{f"FASTADAPT_{k.upper()}": str(v) for k, v in settings.items()},
+    }
+    procs, urls = [], []
+    try:
+        for _ in range(n):
+            port = free_port()
+            cmd = [sys.executable, "fastadapt.py", "serve", "--port", str(port), "--log-level", "warning"]
+            procs.append(subprocess.Popen([*cmd, "--workers", str(workers)], cwd=ROOT, env=env))
+            urls.append(f"http://127.0.0.1:{port}")
+            wait_ready(urls[-1], procs[-1])
+        yield urls, json.loads(Path(key_file).read_text())
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.wait(20)
+
+
+def wait_ready(url: str, proc: subprocess.Popen, timeout: float = 60) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"server exited with {proc.returncode}")
+        try:
+            if httpx.get(url + "/readyz", timeout=1).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.1)
+    raise RuntimeError(f"{url} not ready after {timeout} s")
+
+
+def until(check, timeout: float = 10.0, every: float = 0.01) -> float:
+    """Seconds until check() is true (fails the test after `timeout`)."""
+    t0 = time.monotonic()
+    while not check():
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError(f"not true after {timeout} s")
+        time.sleep(every)
+    return time.monotonic() - t0
