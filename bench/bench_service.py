@@ -59,7 +59,8 @@ class RawClient:
         while b"\r\n\r\n" not in self.buf:
             self.buf += self.sock.recv(1 << 16)
         head, _, rest = self.buf.partition(b"\r\n\r\n")
-        length = int(re.search(rb"(?i)\r\ncontent-length: *(\d+)", head).group(1))
+        found = re.search(rb"(?i)\r\ncontent-length: *(\d+)", head)
+        length = int(found.group(1)) if found else 0  # a 204 has no body
         while len(rest) < length:
             rest += self.sock.recv(1 << 16)
         self.buf = rest[length:]

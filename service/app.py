@@ -140,7 +140,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        engine = make_engine(settings.database_url)
+        engine = make_engine(
+            settings.database_url, settings.db_pool_size, settings.db_pool_timeout_s, settings.db_connect_timeout_s
+        )
         upgrade_to_head(engine)
         runtime = Runtime(Model(settings.checkpoint), settings.torch_threads, settings.blas_threads)
         app.state.runtime, app.state.engine = runtime, engine

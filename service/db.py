@@ -9,9 +9,17 @@ SQLITE_BUSY_TIMEOUT_MS = 10_000
 WRITE = "fastadapt_write"
 
 
-def make_engine(url: str) -> Engine:
+def make_engine(url: str, pool_size: int = 5, pool_timeout_s: float = 10, connect_timeout_s: int = 5) -> Engine:
     if not url.startswith("sqlite"):
-        return create_engine(url, pool_pre_ping=True, hide_parameters=True)
+        return create_engine(
+            url,
+            pool_pre_ping=True,  # a connection the server dropped (restart, outage) is replaced, not used
+            pool_size=pool_size,
+            max_overflow=pool_size,
+            pool_timeout=pool_timeout_s,
+            connect_args={"connect_timeout": connect_timeout_s},
+            hide_parameters=True,  # tracebacks must not print user ids or embeddings
+        )
     engine = create_engine(
         url,
         connect_args={"check_same_thread": False, "timeout": SQLITE_BUSY_TIMEOUT_MS / 1000},

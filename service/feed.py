@@ -45,7 +45,7 @@ class ChangeFeed:
         this loads is applied again by the next catch-up rather than missed."""
         with self.sessions() as s:
             self.seq = store.last_change(s)
-            for row in store.all_current(s):
+            for row in store.serving_rows(s, self.runtime.model.version):
                 self.runtime.remember(row)
             self.keys.replace(store.active_keys(s))
 
@@ -56,7 +56,7 @@ class ChangeFeed:
             if not changes:
                 return 0
             changed = {c.subject for c in changes if c.kind == "embedding"}
-            rows = store.all_current(s, None if len(changed) > _MANY else list(changed))
+            rows = store.serving_rows(s, self.runtime.model.version, None if len(changed) > _MANY else list(changed))
             for c in changes:
                 if c.kind == "delete":
                     self.runtime.forget(c.subject, c.version)

@@ -15,7 +15,7 @@ from service.orm import Embedding
 
 @dataclass(frozen=True)
 class CachedUser:
-    bias: np.ndarray
+    bias: np.ndarray | None  # None: the person has embeddings of other models only (409 until re-adapted)
     embedding_version: int
     model_version: str
 
@@ -36,11 +36,19 @@ class Runtime:
 
     # The cache -----------------------------------------------------------------------------
     def remember(self, row: Embedding) -> None:
-        bias = self.folded.bias_for(np.asarray(row.vector, np.float32))
+        """Serve the newest embedding of this server's model; a person who has embeddings of other
+        models only is remembered as such (their newest), to answer 409 with both versions."""
+        ours = row.model_version == self.model.version
+        bias = self.folded.bias_for(np.asarray(row.vector, np.float32)) if ours else None
         with self._lock:
+            if row.version <= self._deleted.get(row.user_id, 0):
+                return
             old = self._users.get(row.user_id)
-            newer = old is None or old.embedding_version < row.version
-            if newer and row.version > self._deleted.get(row.user_id, 0):
+            if ours:
+                newer = old is None or old.bias is None or old.embedding_version < row.version
+            else:
+                newer = old is None or (old.bias is None and old.embedding_version < row.version)
+            if newer:
                 self._users[row.user_id] = CachedUser(bias, row.version, row.model_version)
 
     def forget(self, user_id: str, up_to_version: int) -> None:
@@ -54,7 +62,7 @@ class Runtime:
         user = self._users.get(user_id)
         if user is None:
             raise UnknownUser(user_id)
-        if user.model_version != self.model.version:
+        if user.bias is None:
             raise StaleEmbedding(user_id, user.model_version, self.model.version)
         return user
 

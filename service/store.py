@@ -182,12 +182,26 @@ def list_users(session: Session, offset: int, limit: int) -> tuple[list[User], i
     return list(users), int(total or 0)
 
 
-def all_current(session: Session, user_ids: list[str] | None = None) -> list[Embedding]:
-    """Every user's current embedding (or those of `user_ids`): what the in-memory cache holds."""
-    q = select(Embedding).join(User).where(Embedding.version == User.current_version, User.deleted_at.is_(None))
+def serving_rows(session: Session, model_version: str, user_ids: list[str] | None = None) -> list[Embedding]:
+    """What a server of `model_version` holds in memory, for every live user (or those of
+    `user_ids`): their newest embedding of that model, and, for a user who has none, their newest
+    of any model (to say which one they have)."""
+    ours = (
+        select(Embedding.user_id, func.max(Embedding.version).label("v"))
+        .where(Embedding.model_version == model_version)
+        .group_by(Embedding.user_id)
+    )
     if user_ids is not None:
-        q = q.where(User.id.in_(user_ids))
-    return list(session.scalars(q))
+        ours = ours.where(Embedding.user_id.in_(user_ids))
+    ours = ours.subquery()
+    live = User.deleted_at.is_(None)
+    q = select(Embedding).join(User).join(ours, (ours.c.user_id == Embedding.user_id) & (ours.c.v == Embedding.version))
+    rows = list(session.scalars(q.where(live)))
+    have = {r.user_id for r in rows}
+    latest = select(Embedding).join(User).where(Embedding.version == User.current_version, live)
+    if user_ids is not None:
+        latest = latest.where(User.id.in_(user_ids))
+    return rows + [r for r in session.scalars(latest) if r.user_id not in have]
 
 
 def delete_user(session: Session, user_id: str, caller: Caller) -> int | None:
