@@ -222,6 +222,28 @@ def _keys(a):
             print(f"revoked key {a.name!r}")
 
 
+def _readapt(a):
+    import torch
+
+    from models.api import Model
+    from service.access import Caller
+    from service.readapt import ProgressBar, readapt_all
+
+    overrides = {k: v for k, v in (("database_url", a.database_url), ("checkpoint", a.checkpoint)) if v}
+    settings = settings_or_exit(overrides)
+    torch.set_num_threads(a.threads)
+    model = Model(settings.checkpoint)
+    sessions = _store_sessions(a)
+    print(f"re-adapting everyone whose newest embedding is not of model {model.version}", file=sys.stderr)
+    r = readapt_all(sessions, model, Caller(_actor(), "operator"), settings.keep_versions, ProgressBar("readapt"))
+    print(f"re-adapted {len(r.done)} people to model {model.version}")
+    for user, why in sorted(r.failed.items()):
+        print(f"could not re-adapt {user}: {why}")
+    if r.changed:
+        print(f"{len(r.changed)} people changed while this ran ({', '.join(r.changed[:10])}…): run it again")
+    return 1 if r.failed else 0
+
+
 def _openapi(a):
     from service.app import create_app
     from service.settings import Settings
@@ -343,6 +365,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--key-file", default="fastadapt.keys.json", help="the key file a first start wrote")
     s.set_defaults(run=_demo)
 
+    s = sub.add_parser("readapt", help="re-adapt every stored person to a checkpoint (resumable, runs beside servers)")
+    s.add_argument("--checkpoint", required=True, help="the new checkpoint stem")
+    s.add_argument("--database-url")
+    s.add_argument("--threads", type=int, default=1, help="torch threads")
+    s.set_defaults(run=_readapt)
+
     s = sub.add_parser("keys", help="API keys: create, list, revoke (on the store of FASTADAPT_DATABASE_URL)")
     s.add_argument("--database-url")
     ks = s.add_subparsers(dest="keys_command", required=True)
@@ -387,7 +415,7 @@ def main(argv=None) -> int:
 
     args = build_parser().parse_args(argv)
     try:
-        args.run(args)
+        code = args.run(args)
     except (ContractError, OSError, UsageError) as e:  # bad data, checkpoint, path or setting: one line
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -396,7 +424,7 @@ def main(argv=None) -> int:
             raise
         print(f"error: `fastadapt {args.command}` needs the research extra: pip install '.[research]'", file=sys.stderr)
         return 2
-    return 0
+    return code if isinstance(code, int) else 0
 
 
 if __name__ == "__main__":

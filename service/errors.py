@@ -41,6 +41,10 @@ class StaleEmbedding(ServiceError):
         )
 
 
+class Conflict(ServiceError):
+    status, code = 409, "conflict"
+
+
 class Unauthorized(ServiceError):
     status, code = 401, "unauthorized"
     headers = {"WWW-Authenticate": "Bearer"}

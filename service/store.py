@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from sqlalchemy import delete, func, select, text
 from sqlalchemy.exc import IntegrityError, SQLAlchemyError
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, undefer
 
 from models.contract import GROUPS, INPUTS, width_of
 from service.access import Caller, key_hash, new_key
@@ -85,11 +85,13 @@ def add_embedding(
     answer,
     idem: Idempotency | None = None,
     action: str = "adapt",
+    only_if_version: int | None = None,
 ) -> tuple[Embedding | None, dict]:
     """Store the next version of a user's embedding with its support set, in one transaction, and
     keep at most `keep_versions` of theirs. `answer(row)` gives the response body, which an
     Idempotency-Key stores with it. Returns (row, body); row is None when a retry got the stored
-    answer of an earlier request."""
+    answer of an earlier request, or when `only_if_version` is given and the user is no longer at
+    that version (re-adapted or deleted meanwhile: a re-adaptation must not bring anyone back)."""
     for attempt in range(3):
         try:
             with session.begin():
@@ -100,6 +102,10 @@ def add_embedding(
                         return None, earlier
                 now = utcnow()
                 user = session.scalars(select(User).where(User.id == user_id).with_for_update()).one_or_none()
+                if only_if_version is not None and (
+                    user is None or user.deleted_at is not None or user.current_version != only_if_version
+                ):
+                    return None, {}
                 if user is None:
                     user = User(id=user_id, current_version=0, created_at=now)
                     session.add(user)
@@ -141,6 +147,25 @@ def add_embedding(
             if attempt == 2:
                 raise
     raise AssertionError("unreachable")
+
+
+def newest_of_others(session: Session, model_version: str) -> list[tuple[str, int]]:
+    """(user id, version) of every live user whose newest embedding is of another model: whom a
+    re-adaptation to `model_version` still has to do."""
+    q = (
+        select(User.id, User.current_version)
+        .join(Embedding, (Embedding.user_id == User.id) & (Embedding.version == User.current_version))
+        .where(User.deleted_at.is_(None), Embedding.model_version != model_version)
+        .order_by(User.id)
+    )
+    return [(u, v) for u, v in session.execute(q)]
+
+
+def embedding_with_support(session: Session, user_id: str, version: int | None = None) -> Embedding | None:
+    """A version (default: the newest) with its support set loaded (the column is deferred elsewhere)."""
+    q = select(Embedding).join(User).where(User.id == user_id, User.deleted_at.is_(None))
+    q = q.where(Embedding.version == (version if version is not None else User.current_version))
+    return session.scalars(q.options(undefer(Embedding.support))).one_or_none()
 
 
 def pack_support(s: dict[str, np.ndarray]) -> bytes:

@@ -41,6 +41,17 @@ def trained(small_dataset, tmp_path_factory):
     return stem
 
 
+@pytest.fixture(scope="session")
+def trained_again(small_dataset, tmp_path_factory):
+    """A second small checkpoint (another seed): a new model version to switch to."""
+    from research.methods import make
+    from research.training import train
+
+    stem = tmp_path_factory.mktemp("ckpt2") / "again"
+    train(small_dataset, make("ours", hidden=64), steps=300, seed=1, out=stem, progress=False)
+    return stem
+
+
 # PostgreSQL: the real server of every machine of this project (127.0.0.1:5432, trust, database
 # `test`). Each test run makes a database of its own and each test a schema in it.
 PG_ADMIN = os.environ.get("FASTADAPT_TEST_PG", "postgresql://postgres@127.0.0.1:5432/test")

@@ -1,11 +1,14 @@
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, Query, Request, Response
+from fastapi.responses import JSONResponse
+from starlette.concurrency import run_in_threadpool
 
 from service import store
 from service.access import allowed
-from service.deps import CallerDep, RuntimeDep, SessionDep, WriteSessionDep
-from service.errors import UnknownUser
+from service.deps import CallerDep, RuntimeDep, SessionDep, SettingsDep, WriteSessionDep
+from service.errors import BadInput, Conflict, UnknownUser
+from service.readapt import CannotReadapt, readapt_one
 from service.routes.convert import embedding_out, user_summary
-from service.schemas import History, UserDetail, UserPage
+from service.schemas import EmbeddingOut, History, UserDetail, UserPage
 
 router = APIRouter(prefix="/users", tags=["users"])
 Offset = Query(0, ge=0, le=2**31 - 1)
@@ -35,6 +38,26 @@ def get_history(user_id: str, session: SessionDep, offset: int = Offset, limit: 
     return History(
         user_id=user_id, embeddings=[embedding_out(r) for r in rows], total=total, offset=offset, limit=limit
     )
+
+
+@router.post("/{user_id}/readapt", response_model=EmbeddingOut, **allowed("operator", errors=(404, 409)))
+async def readapt_user(user_id: str, request: Request, runtime: RuntimeDep, settings: SettingsDep, caller: CallerDep):
+    """Re-adapt the person to this server's model from the support set of their newest version,
+    stored as a new version. 422 names why a support set cannot be re-adapted (e.g. other widths)."""
+    sessions = request.app.state.write_sessions
+    try:
+        row, answer = await run_in_threadpool(
+            readapt_one, sessions, runtime.model, user_id, caller, settings.keep_versions
+        )
+    except CannotReadapt as e:
+        raise BadInput("support", f"cannot re-adapt {user_id!r}: {e}") from None
+    if row is None:
+        with request.app.state.read_sessions() as s:
+            if store.get_user(s, user_id) is None:
+                raise UnknownUser(user_id)
+        raise Conflict(f"user {user_id!r} changed while re-adapting: try again")
+    runtime.remember(row)
+    return JSONResponse(answer)
 
 
 @router.delete("/{user_id}", status_code=204, **allowed("operator", errors=(404,)))

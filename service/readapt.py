@@ -1,0 +1,88 @@
+"""Re-adaptation from the stored support sets: after a new checkpoint, every person gets an
+embedding of the new model as a new version of theirs, while servers of the old model keep serving
+the old ones (each server serves the newest embedding of its own model)."""
+
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from sqlalchemy.orm import Session, sessionmaker
+
+from models.api import Model
+from models.contract import INPUTS
+from service import store
+from service.access import Caller
+from service.orm import Embedding
+from service.routes.convert import embedding_json
+
+
+class CannotReadapt(Exception):
+    """A stored support set this model cannot take; the message says why."""
+
+
+@dataclass
+class ReadaptReport:
+    done: list[str] = field(default_factory=list)
+    failed: dict[str, str] = field(default_factory=dict)  # user id -> why
+    changed: list[str] = field(default_factory=list)  # re-adapted or deleted meanwhile: run again
+
+
+def readapt_row(model: Model, row: Embedding) -> store.NewEmbedding:
+    """The new model's embedding of a stored version's support set."""
+    if {k: row.support_dims.get(k) for k in INPUTS} != model.dims:
+        raise CannotReadapt(f"its support has widths {row.support_dims}, the model takes {model.dims}")
+    support = store.unpack_support(row)
+    phi, report = model.adapt(support["state"], support["robot"], support["human"], support["next_human"])
+    if not (np.isfinite(phi).all() and np.isfinite([report.support_mse_before, report.support_mse_after]).all()):
+        raise CannotReadapt("adaptation gave non-finite numbers for its support")
+    return store.NewEmbedding(phi, model.version, report.support_mse_before, report.support_mse_after, support)
+
+
+def readapt_one(sessions: sessionmaker[Session], model: Model, user_id: str, caller: Caller, keep_versions: int):
+    """Re-adapt one person from the support of their newest version. Returns (row, answer); row is
+    None when the person changed meanwhile or does not exist; raises CannotReadapt."""
+    with sessions() as s:
+        row = store.embedding_with_support(s, user_id)
+    if row is None:
+        return None, {}
+    new = readapt_row(model, row)
+    with sessions() as s:
+        return store.add_embedding(
+            s, user_id, new, caller, keep_versions, embedding_json, action="readapt", only_if_version=row.version
+        )
+
+
+def readapt_all(sessions, model: Model, caller: Caller, keep_versions: int, progress=None) -> ReadaptReport:
+    """Everyone whose newest embedding is of another model. Resumable: whoever is done is skipped
+    the next time, so a stopped run picks up where it was."""
+    with sessions() as s:
+        todo = store.newest_of_others(s, model.version)
+    report = ReadaptReport()
+    for i, (user_id, _) in enumerate(todo):
+        try:
+            row, _ = readapt_one(sessions, model, user_id, caller, keep_versions)
+            (report.done if row is not None else report.changed).append(user_id)
+        except CannotReadapt as e:
+            report.failed[user_id] = str(e)
+        if progress:
+            progress(i + 1, len(todo))
+    return report
+
+
+class ProgressBar:
+    """A one-line progress bar on stderr (a line per 10 % where stderr is not a terminal)."""
+
+    def __init__(self, what: str, out=sys.stderr):
+        self.what, self.out, self.t0, self.shown = what, out, time.monotonic(), -1
+
+    def __call__(self, done: int, total: int) -> None:
+        rate = done / max(time.monotonic() - self.t0, 1e-9)
+        eta = (total - done) / rate if rate else 0
+        text = f"{self.what}: [{'#' * (30 * done // total):<30}] {done}/{total}, {rate:.1f}/s, {eta:.0f} s left"
+        if self.out.isatty():
+            self.out.write("\r" + text + ("\n" if done == total else ""))
+        elif 10 * done // total > self.shown:
+            self.shown = 10 * done // total
+            self.out.write(text + "\n")
+        self.out.flush()
