@@ -135,13 +135,25 @@ def _serve(a):
     }
     settings = settings_or_exit(overrides)
     preflight(settings)
-    run = {"host": settings.host, "port": settings.port, "log_level": a.log_level, "access_log": settings.access_log}
+    # On SIGTERM uvicorn stops accepting, lets requests in flight finish (an /adapt is one
+    # transaction: stored whole or not at all) for up to shutdown_timeout_s, then exits.
+    run = {
+        "host": settings.host,
+        "port": settings.port,
+        "log_level": a.log_level,
+        "access_log": settings.access_log,
+        "timeout_graceful_shutdown": settings.shutdown_timeout_s,
+    }
     if a.workers == 1:
         uvicorn.run(create_app(settings), **run)
         return
     # Several processes on one port: each builds its app from the same FASTADAPT_* settings and keeps
-    # its cache in step with the others through the store's change feed.
+    # its cache in step with the others through the store's change feed; their metrics meet in
+    # prometheus-client's multiprocess directory.
+    import tempfile
+
     os.environ.update({f"FASTADAPT_{k.upper()}": str(v) for k, v in overrides.items()})
+    os.environ.setdefault("PROMETHEUS_MULTIPROC_DIR", tempfile.mkdtemp(prefix="fastadapt-metrics-"))
     uvicorn.run("service.app:create_app", factory=True, workers=a.workers, **run)
 
 

@@ -5,6 +5,7 @@ import gc
 import json
 import logging
 import os
+import time
 from contextlib import asynccontextmanager
 from pathlib import Path
 
@@ -22,7 +23,7 @@ from starlette.routing import Match
 
 from models import checkpoint
 from models.api import Model
-from service import store
+from service import observe, store
 from service.access import ROLES, SCHEME, KeyRing
 from service.db import make_engine, session_factory
 from service.errors import ServiceError, StoreUnavailable, handle
@@ -116,8 +117,34 @@ async def _http_error(request: Request, exc: HTTPException):
 
 
 async def _store_down(request: Request, exc: Exception):
-    log.warning("store unavailable on %s %s (%s)", request.method, request.url.path, type(exc).__name__)
+    observe.STORE_ERRORS.labels("request").inc()
+    log.warning(
+        "store unavailable on %s %s (%s), request %s",
+        request.method,
+        request.url.path,
+        type(exc).__name__,
+        observe.request_id(request),
+    )
     return await handle(request, StoreUnavailable())
+
+
+async def _unexpected(request: Request, exc: Exception):
+    log.error("unexpected %s on %s, request %s", type(exc).__name__, request.url.path, observe.request_id(request))
+    body = {"error": "internal", "message": "unexpected server error", "request_id": observe.request_id(request)}
+    return JSONResponse(body, status_code=500)
+
+
+def _every(seconds: float, fn):
+    """fn, at most once per `seconds`."""
+    last = [0.0]
+
+    def call():
+        now = time.monotonic()
+        if now - last[0] >= seconds:
+            last[0] = now
+            fn()
+
+    return call
 
 
 def write_key_file(path: Path, keys: dict[str, str]) -> None:
@@ -158,8 +185,19 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 log.warning("no API keys in the store: made one per role; they are in %s (mode 0600)", path)
         listen = engine.url.set(drivername="postgresql") if engine.dialect.name == "postgresql" else None
         listen_url = listen.render_as_string(hide_password=False) if listen is not None else None
-        feed = ChangeFeed(app.state.read_sessions, runtime, app.state.keys, settings.sync_interval_s, listen_url)
+        gauges = _every(5.0, lambda: observe.update_gauges(runtime))
+        feed = ChangeFeed(
+            app.state.read_sessions,
+            runtime,
+            app.state.keys,
+            settings.sync_interval_s,
+            listen_url,
+            on_sync=gauges,
+            on_error=observe.STORE_ERRORS.labels("change_feed").inc,
+        )
         feed.load()
+        observe.MODEL.labels(runtime.model.version, runtime.model.info["method"]).set(1)
+        observe.update_gauges(runtime)
         feed.start()
         app.state.feed = feed
         # Everything loaded so far lives as long as the process. Freezing it keeps the collector's
@@ -183,9 +221,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_exception_handler(HTTPException, _http_error)
     for exc in STORE_DOWN:
         app.add_exception_handler(exc, _store_down)
+    app.add_exception_handler(Exception, _unexpected)
     # /predict first: routers are matched in order, and every router tried costs the hot path.
     for r in (predict.router, adapt.router, users.router, audit.router, health.router):
         app.include_router(r)
+    if settings.metrics:
+        app.include_router(observe.metrics_router(settings.resolved_metrics_role()))
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     if settings.cors_origins:
         app.add_middleware(
@@ -196,6 +237,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         )
     if settings.trusted_hosts != ["*"]:
         app.add_middleware(TrustedHostMiddleware, allowed_hosts=settings.trusted_hosts)
+    if settings.metrics or settings.log_json:  # outermost: it times and ids every answer, 413s included
+        app.add_middleware(observe.Observe, metrics=settings.metrics, json_log=settings.log_json)
 
     def openapi() -> dict:
         if app.openapi_schema is None:

@@ -29,10 +29,13 @@ class ChangeFeed:
         keys: KeyRing,
         interval_s: float,
         listen_url: str | None = None,
+        on_sync=None,
+        on_error=None,
     ):
-        """`listen_url`: a libpq URL to LISTEN on (PostgreSQL); None polls only."""
+        """`listen_url`: a libpq URL to LISTEN on (PostgreSQL); None polls only. `on_sync()` runs
+        after every successful read of the feed, `on_error()` after a failed one."""
         self.sessions, self.runtime, self.keys, self.interval_s = sessions, runtime, keys, interval_s
-        self.listen_url = listen_url
+        self.listen_url, self.on_sync, self.on_error = listen_url, on_sync, on_error
         self.seq = 0
         self.healthy = True  # False while the store cannot be read
         self._wake = threading.Event()
@@ -123,9 +126,13 @@ class ChangeFeed:
         if not self.healthy:
             log.warning("change feed: the store answers again")
         self.healthy = True
+        if self.on_sync:
+            self.on_sync()
         return True
 
     def _unhealthy(self, e: Exception) -> None:
+        if self.on_error:
+            self.on_error()
         if self.healthy:
             log.warning("change feed: cannot read the store (%s); retrying", type(e).__name__)
         self.healthy = False

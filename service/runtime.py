@@ -2,6 +2,7 @@
 its bias vector, so /predict reads no database."""
 
 import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,6 +19,7 @@ class CachedUser:
     bias: np.ndarray | None  # None: the person has embeddings of other models only (409 until re-adapted)
     embedding_version: int
     model_version: str
+    created_at: float  # Unix time the embedding was made
 
 
 class Runtime:
@@ -49,7 +51,7 @@ class Runtime:
             else:
                 newer = old is None or (old.bias is None and old.embedding_version < row.version)
             if newer:
-                self._users[row.user_id] = CachedUser(bias, row.version, row.model_version)
+                self._users[row.user_id] = CachedUser(bias, row.version, row.model_version, row.created_at.timestamp())
 
     def forget(self, user_id: str, up_to_version: int) -> None:
         with self._lock:
@@ -68,6 +70,11 @@ class Runtime:
 
     def __len__(self) -> int:
         return len(self._users)
+
+    def embedding_ages(self) -> np.ndarray:
+        """Seconds since each served embedding was made."""
+        made = [u.created_at for u in list(self._users.values()) if u.bias is not None]
+        return time.time() - np.array(made)
 
     # The math ------------------------------------------------------------------------------
     def adapt(self, support: dict[str, np.ndarray]):

@@ -2,6 +2,7 @@
 
 import ipaddress
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -48,6 +49,12 @@ class Settings(BaseSettings):
     db_pool_size: int = Field(5, ge=1, le=100, description="database connections each process keeps (PostgreSQL)")
     db_pool_timeout_s: float = Field(10, gt=0, le=300, description="wait for a free pooled connection, then 503")
     db_connect_timeout_s: int = Field(5, ge=1, le=300, description="give up connecting to the database after this")
+    metrics: bool = Field(True, description="Prometheus metrics at /metrics and the latency histogram")
+    metrics_role: Literal["open", "robot", "dashboard", "operator"] | None = Field(
+        None, description="who may scrape /metrics; default: open on a loopback host, else dashboard"
+    )
+    log_json: bool = Field(False, description="one JSON line per request on stdout")
+    shutdown_timeout_s: float = Field(10, gt=0, le=600, description="on SIGTERM, wait this long for requests in flight")
     sync_interval_s: float = Field(
         0.2, gt=0, le=60, description="how often the change feed is read (the backstop interval on PostgreSQL)"
     )
@@ -76,6 +83,11 @@ class Settings(BaseSettings):
         if not self.auth and not is_loopback(self.host):
             raise ValueError(f"auth can be turned off only on a loopback host, not {self.host!r}")
         return self
+
+    def resolved_metrics_role(self) -> str | None:
+        """None when /metrics is open."""
+        role = self.metrics_role or ("open" if is_loopback(self.host) else "dashboard")
+        return None if role == "open" else role
 
     def resolved_key_file(self) -> Path:
         if self.key_file is not None:

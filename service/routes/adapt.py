@@ -1,5 +1,6 @@
 import hashlib
 import re
+import time
 
 import numpy as np
 from fastapi import APIRouter, Request
@@ -9,11 +10,12 @@ from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from models.contract import GROUPS
-from service import store
+from service import observe, store
 from service.access import Caller, allowed
 from service.deps import CallerDep, RuntimeDep, SettingsDep, WriteSessionDep
 from service.errors import BadInput, ServiceError
 from service.inputs import InputContract, documented_body, parse_json
+from service.observe import note_user
 from service.routes.convert import embedding_json
 from service.runtime import Runtime
 from service.schemas import AdaptRequest, EmbeddingOut
@@ -52,6 +54,7 @@ async def adapt(
     contract = request.app.state.contract
     body = await run_in_threadpool(
         _adapt,
+        request,
         raw,
         headers.get("content-type", ""),
         headers.get("idempotency-key"),
@@ -65,6 +68,7 @@ async def adapt(
 
 
 def _adapt(
+    request: Request,
     raw,
     content_type,
     idem_key,
@@ -80,11 +84,15 @@ def _adapt(
             raise BadInput("Idempotency-Key", "must be 1 to 128 printable ASCII characters without spaces")
         body = parse_json(content_type, raw, AdaptRequest)
         user_id = body.user_id
+        note_user(request, user_id)
         n = len(body.support.state)
         if not contract.min_support <= n <= contract.max_support:
             raise BadInput("support.state", f"needs {contract.min_support} to {contract.max_support} rows, got {n}")
         support = {k: contract.rows(f"support.{k}", getattr(body.support, k), k, n_rows=n) for k in GROUPS}
+        t0 = time.perf_counter()
         phi, report = runtime.adapt(support)
+        observe.ADAPT.observe(time.perf_counter() - t0)
+        observe.SUPPORT_ROWS.observe(n)
         if not (np.isfinite(phi).all() and np.isfinite([report.support_mse_before, report.support_mse_after]).all()):
             raise BadInput("support", "adaptation gave non-finite numbers for this batch: it is not usable data")
     except (ServiceError, RequestValidationError) as e:

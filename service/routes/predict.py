@@ -5,6 +5,7 @@ from models.contract import INPUTS
 from service.access import allowed
 from service.errors import BadInput
 from service.inputs import documented_body, parse_body
+from service.observe import note_user
 from service.routes.raw import RawRoute
 from service.runtime import Runtime
 from service.schemas import PredictBatchRequest, PredictBatchResponse, PredictRequest, PredictResponse
@@ -22,6 +23,7 @@ ERRORS = (404, 409, 413, 415)
 async def predict(request: Request) -> Response:
     """Next position of the user's handle for one state, from their stored embedding."""
     body = await parse_body(request, PredictRequest)
+    note_user(request, body.user_id)
     x = request.app.state.contract.row(body.state, body.robot, body.human)
     nxt, user = request.app.state.runtime.predict_row(body.user_id, x)
     return answer(nxt, user)
@@ -35,6 +37,7 @@ async def predict(request: Request) -> Response:
 async def predict_batch(request: Request) -> Response:
     """The same for a list of rows; predictions come back in order."""
     body = await parse_body(request, PredictBatchRequest)
+    note_user(request, body.user_id)
     runtime: Runtime = request.app.state.runtime
     contract = request.app.state.contract
     n = len(body.state)

@@ -18,7 +18,7 @@ ROOT = Path(__file__).parent.parent.parent
 @contextmanager
 def server_processes(n: int, store_url: str, checkpoint, key_file, workers: int = 1, **settings):
     """Start n `fastadapt serve` processes on one store, one after another (the first makes the
-    keys); yields (urls, keys)."""
+    keys); yields (urls, keys, processes)."""
     env = {
         **os.environ,
         "FASTADAPT_DATABASE_URL": store_url,
@@ -34,10 +34,11 @@ def server_processes(n: int, store_url: str, checkpoint, key_file, workers: int 
             procs.append(subprocess.Popen([*cmd, "--workers", str(workers)], cwd=ROOT, env=env))
             urls.append(f"http://127.0.0.1:{port}")
             wait_ready(urls[-1], procs[-1])
-        yield urls, json.loads(Path(key_file).read_text())
+        yield urls, json.loads(Path(key_file).read_text()), procs
     finally:
         for p in procs:
-            p.terminate()
+            if p.poll() is None:
+                p.terminate()
         for p in procs:
             p.wait(20)
 

@@ -66,7 +66,7 @@ def cluster():
 
 def test_the_service_rides_out_a_database_outage(cluster, trained, tmp_path, support):
     row = {k: support[k][0] for k in ("state", "robot", "human")}
-    with server_processes(1, cluster.url, trained, tmp_path / "keys.json", sync_interval_s=0.1) as (urls, keys):
+    with server_processes(1, cluster.url, trained, tmp_path / "keys.json", sync_interval_s=0.1) as (urls, keys, _):
         c = httpx.Client(base_url=urls[0], headers={"Authorization": f"Bearer {keys['operator']}"}, timeout=30)
         assert c.post("/adapt", json={"user_id": "p", "support": support}).status_code == 200
 

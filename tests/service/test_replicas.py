@@ -12,7 +12,7 @@ BOUND_S = 2.0  # generous against the 0.1 s interval used here: CI machines stal
 
 @pytest.fixture
 def two(store_url, trained, tmp_path):
-    with server_processes(2, store_url, trained, tmp_path / "keys.json", sync_interval_s=0.1) as (urls, keys):
+    with server_processes(2, store_url, trained, tmp_path / "keys.json", sync_interval_s=0.1) as (urls, keys, _):
         auth = {"Authorization": f"Bearer {keys['operator']}"}
         a, b = (httpx.Client(base_url=u, headers=auth, timeout=30) for u in urls)
         yield a, b
@@ -72,6 +72,7 @@ def test_workers_on_one_port_agree(store_url, trained, tmp_path, support):
     with server_processes(1, store_url, trained, tmp_path / "keys.json", workers=2, sync_interval_s=0.1) as (
         urls,
         keys,
+        _,
     ):
         auth = {"Authorization": f"Bearer {keys['operator']}"}
         with httpx.Client(base_url=urls[0], headers=auth) as c:

@@ -1,0 +1,147 @@
+"""Watching the service: Prometheus metrics (the official client; its multiprocess mode under
+`serve --workers N`), a request id on every answer, and one structured JSON log line per request
+when asked. Nothing here ever records a key or support data."""
+
+import json
+import logging
+import os
+import re
+import secrets
+import sys
+import time
+
+from fastapi import APIRouter, Request, Response
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    REGISTRY,
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    generate_latest,
+    multiprocess,
+)
+
+from service.access import allowed, open_to_all
+
+access_log = logging.getLogger("fastadapt.access")
+log = logging.getLogger("fastadapt")
+_REQUEST_ID = re.compile(rb"^[A-Za-z0-9._:-]{1,128}$")
+
+LATENCY_BUCKETS = (0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 10)
+REQUESTS = Histogram(
+    "fastadapt_request_duration_seconds",
+    "Time to answer a request",
+    ["route", "method", "status"],
+    buckets=LATENCY_BUCKETS,
+)
+ADAPT = Histogram(
+    "fastadapt_adapt_duration_seconds", "Adaptation alone (UE initialization and SGD steps)", buckets=LATENCY_BUCKETS
+)
+SUPPORT_ROWS = Histogram(
+    "fastadapt_support_rows",
+    "Rows of the support sets adapted",
+    buckets=(10, 50, 100, 200, 500, 1000, 2000, 5000, 10000),
+)
+PEOPLE = Gauge("fastadapt_people_cached", "People this process can serve", multiprocess_mode="max")
+AGE = Gauge("fastadapt_embedding_age_seconds", "Age of the served embeddings", ["stat"], multiprocess_mode="max")
+MODEL = Gauge(
+    "fastadapt_model_info", "The model served (value 1)", ["model_version", "method"], multiprocess_mode="max"
+)
+STORE_ERRORS = Counter("fastadapt_store_errors_total", "Database errors", ["where"])
+
+
+def update_gauges(runtime) -> None:
+    """The gauges of this process, from its cache (the feed thread and each scrape call it)."""
+    PEOPLE.set(len(runtime))
+    ages = runtime.embedding_ages()
+    if len(ages):
+        AGE.labels("oldest").set(float(ages.max()))
+        AGE.labels("median").set(float(sorted(ages)[len(ages) // 2]))
+
+
+def metrics_router(role: str | None) -> APIRouter:
+    """GET /metrics, open or for `role` (FASTADAPT_METRICS_ROLE)."""
+    router = APIRouter(tags=["metrics"])
+
+    access = allowed(role) if role else open_to_all()
+    access.setdefault("responses", {})[200] = {"content": {"text/plain": {}}, "description": "Prometheus text format"}
+
+    @router.get("/metrics", response_class=Response, **access)
+    async def metrics(request: Request) -> Response:
+        """Prometheus metrics of every worker of this server."""
+        update_gauges(request.app.state.runtime)
+        if os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
+            registry = CollectorRegistry()
+            multiprocess.MultiProcessCollector(registry)
+        else:
+            registry = REGISTRY
+        return Response(generate_latest(registry), media_type=CONTENT_TYPE_LATEST)
+
+    return router
+
+
+def note_user(request: Request, user_id: str) -> None:
+    """Name the person a request is about, for its log line."""
+    request.scope.setdefault("state", {})["user_id"] = user_id
+
+
+class Observe:
+    """ASGI middleware: the latency histogram, X-Request-ID (the caller's, if it sent a sane one,
+    else a new one) on every answer, and with `json_log` one JSON line per request on stdout."""
+
+    def __init__(self, app, metrics: bool, json_log: bool):
+        self.app, self.metrics, self.json_log = app, metrics, json_log
+        if json_log and not access_log.handlers:
+            handler = logging.StreamHandler(sys.stdout)
+            handler.setFormatter(logging.Formatter("%(message)s"))
+            access_log.addHandler(handler)
+            access_log.setLevel(logging.INFO)
+            access_log.propagate = False
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        t0 = time.perf_counter()
+        rid = None
+        for k, v in scope["headers"]:
+            if k == b"x-request-id":
+                rid = v if _REQUEST_ID.match(v) else None
+                break
+        rid = rid or secrets.token_hex(8).encode()
+        scope.setdefault("state", {})["request_id"] = rid.decode()
+        status = 500
+
+        async def answer(message):
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+                message["headers"] = [*message.get("headers", ()), (b"x-request-id", rid)]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, answer)
+        finally:
+            seconds = time.perf_counter() - t0
+            route = scope.get("route")
+            path = getattr(route, "path", "unmatched")
+            if self.metrics:
+                REQUESTS.labels(path, scope["method"], str(status)).observe(seconds)
+            if self.json_log:
+                access_log.info(
+                    json.dumps(
+                        {
+                            "ts": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime()) + "Z",
+                            "request_id": rid.decode(),
+                            "method": scope["method"],
+                            "route": path,
+                            "status": status,
+                            "duration_ms": round(seconds * 1e3, 3),
+                            "user_id": scope["state"].get("user_id") or scope.get("path_params", {}).get("user_id"),
+                        }
+                    )
+                )
+
+
+def request_id(request: Request) -> str:
+    return request.scope.get("state", {}).get("request_id", "-")
