@@ -75,11 +75,17 @@ async def main(a) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         svc = create_app(Settings(database_url=f"sqlite:///{tmp}/bench.db"))
         open_svc = create_app(Settings(database_url=f"sqlite:///{tmp}/open.db", auth=False))
+        quiet = create_app(Settings(database_url=f"sqlite:///{tmp}/quiet.db", auth=False, metrics=False))
         adapt = json.dumps({"user_id": "bench", "support": support}).encode()
-        async with svc.router.lifespan_context(svc), open_svc.router.lifespan_context(open_svc):
+        async with (
+            svc.router.lifespan_context(svc),
+            open_svc.router.lifespan_context(open_svc),
+            quiet.router.lifespan_context(quiet),
+        ):
             key = json.loads(Path(f"{tmp}/bench.keys.json").read_text())["operator"]
             assert await call(svc, "/adapt", adapt, key) == 200
             assert await call(open_svc, "/adapt", adapt) == 200
+            assert await call(quiet, "/adapt", adapt) == 200
             gc.unfreeze()
             tracked = len(gc.get_objects())
             t = time.perf_counter()
@@ -95,6 +101,7 @@ async def main(a) -> None:
                 "bare RawRoute endpoint (constant)": (bare_app.app, "/predict_raw", None),
                 "/predict": (svc, "/predict", key),
                 "/predict, auth off": (open_svc, "/predict", None),
+                "/predict, auth and metrics off": (quiet, "/predict", None),
             }
             for app, path, k in targets.values():
                 for _ in range(200):

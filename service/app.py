@@ -30,7 +30,7 @@ from service.errors import ServiceError, StoreUnavailable, handle
 from service.feed import ChangeFeed
 from service.inputs import InputContract
 from service.migrate import head_revision, upgrade_to_head
-from service.routes import adapt, audit, health, predict, users
+from service.routes import adapt, audit, health, predict, stream, users
 from service.runtime import Runtime
 from service.settings import Settings
 
@@ -223,7 +223,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.add_exception_handler(exc, _store_down)
     app.add_exception_handler(Exception, _unexpected)
     # /predict first: routers are matched in order, and every router tried costs the hot path.
-    for r in (predict.router, adapt.router, users.router, audit.router, health.router):
+    for r in (predict.router, stream.router, adapt.router, users.router, audit.router, health.router):
         app.include_router(r)
     if settings.metrics:
         app.include_router(observe.metrics_router(settings.resolved_metrics_role()))

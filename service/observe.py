@@ -2,6 +2,7 @@
 `serve --workers N`), a request id on every answer, and one structured JSON log line per request
 when asked. Nothing here ever records a key or support data."""
 
+import itertools
 import json
 import logging
 import os
@@ -27,6 +28,9 @@ from service.access import allowed, open_to_all
 access_log = logging.getLogger("fastadapt.access")
 log = logging.getLogger("fastadapt")
 _REQUEST_ID = re.compile(rb"^[A-Za-z0-9._:-]{1,128}$")
+# New request ids: a random prefix per process and a counter. Unique, and with no system call per
+# request (os.urandom cost /predict 26 µs on this machine).
+_PREFIX, _COUNTER = secrets.token_hex(4).encode(), itertools.count()
 
 LATENCY_BUCKETS = (0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 10)
 REQUESTS = Histogram(
@@ -49,6 +53,8 @@ MODEL = Gauge(
     "fastadapt_model_info", "The model served (value 1)", ["model_version", "method"], multiprocess_mode="max"
 )
 STORE_ERRORS = Counter("fastadapt_store_errors_total", "Database errors", ["where"])
+STREAMS_OPEN = Gauge("fastadapt_streams_open", "Open /predict/stream connections", multiprocess_mode="livesum")
+STREAMS_DROPPED = Counter("fastadapt_streams_dropped_total", "Streams dropped because the client stopped reading")
 
 
 def update_gauges(runtime) -> None:
@@ -108,7 +114,7 @@ class Observe:
             if k == b"x-request-id":
                 rid = v if _REQUEST_ID.match(v) else None
                 break
-        rid = rid or secrets.token_hex(8).encode()
+        rid = rid or b"%s%08x" % (_PREFIX, next(_COUNTER))
         scope.setdefault("state", {})["request_id"] = rid.decode()
         status = 500
 

@@ -50,6 +50,14 @@ class PredictRequest(Body):
     human: Row
 
 
+class StreamRow(Body):
+    """One text message of /predict/stream."""
+
+    state: Row
+    robot: Row
+    human: Row
+
+
 class PredictResponse(BaseModel):
     next_human: list[float]
     embedding_version: int

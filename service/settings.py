@@ -55,6 +55,9 @@ class Settings(BaseSettings):
     )
     log_json: bool = Field(False, description="one JSON line per request on stdout")
     shutdown_timeout_s: float = Field(10, gt=0, le=600, description="on SIGTERM, wait this long for requests in flight")
+    stream_send_timeout_s: float = Field(
+        2.0, gt=0, le=60, description="a stream whose answers stop draining this long is dropped"
+    )
     sync_interval_s: float = Field(
         0.2, gt=0, le=60, description="how often the change feed is read (the backstop interval on PostgreSQL)"
     )

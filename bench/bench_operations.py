@@ -1,0 +1,138 @@
+"""Running it for months: the time to re-adapt 1,000 people (1,000 samples each) to a checkpoint,
+and what the metrics cost /predict.
+
+    python bench/bench_operations.py [--people 1000] [--duration 40] [--rounds 8]
+
+Re-adaptation: a SQLite file (and a PostgreSQL database, where FASTADAPT_BENCH_PG reaches one)
+filled with `people` people whose newest embedding is of another model, each with a 1,000-row
+support set; then `readapt_all` with the shipped model, one torch thread, as `fastadapt readapt`
+runs it. Metrics: wrk -t1 -c8 on /predict against two servers, FASTADAPT_METRICS on and off,
+in alternating rounds.
+"""
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
+
+from bench_service import RawClient, start, wrk  # noqa: E402
+
+from models.api import Model  # noqa: E402
+from research.simulated import simulate_dataset  # noqa: E402
+from service import store  # noqa: E402
+from service.access import Caller  # noqa: E402
+from service.db import make_engine, session_factory  # noqa: E402
+from service.migrate import upgrade_to_head  # noqa: E402
+from service.readapt import readapt_all  # noqa: E402
+
+PG = os.environ.get("FASTADAPT_BENCH_PG", "postgresql://postgres@127.0.0.1:5432/test")
+
+
+def readapt_seconds(url: str, model: Model, support: dict, people: int) -> tuple[float, int]:
+    engine = make_engine(url)
+    upgrade_to_head(engine)
+    sessions = session_factory(engine, write=True)
+    old = store.NewEmbedding(np.zeros(32), "an-older-model", 1.0, 1.0, support)
+    for i in range(people):
+        with sessions() as s:
+            store.add_embedding(s, f"p{i:05d}", old, Caller("bench", "operator"), 100, lambda r: {})
+    t = time.perf_counter()
+    report = readapt_all(sessions, model, Caller("bench", "operator"), 100)
+    seconds = time.perf_counter() - t
+    engine.dispose()
+    return seconds, len(report.done)
+
+
+def main() -> None:
+    import psycopg
+    import torch
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--people", type=int, default=1000)
+    ap.add_argument("--duration", type=float, default=40)
+    ap.add_argument("--rounds", type=int, default=8)
+    a = ap.parse_args()
+    torch.set_num_threads(1)
+
+    d = simulate_dataset(n_users=1, seed=123, trials=(8, 8))
+    support = {k: getattr(d, k)[:1000].astype(np.float32) for k in ("state", "robot", "human", "next_human")}
+    row = {k: getattr(d, k)[1500].tolist() for k in ("state", "robot", "human")}
+    model = Model()
+    tmp = Path(tempfile.mkdtemp())
+    timings = {"SQLite": readapt_seconds(f"sqlite:///{tmp}/readapt.db", model, support, a.people)}
+    db = f"fastadapt_bench_{uuid.uuid4().hex[:8]}"
+    try:
+        with psycopg.connect(PG, autocommit=True, connect_timeout=3) as conn:
+            conn.execute(f'CREATE DATABASE "{db}"')
+        info = psycopg.conninfo.conninfo_to_dict(PG)
+        url = f"postgresql+psycopg://{info.get('user', 'postgres')}@{info['host']}:{info.get('port', 5432)}/{db}"
+        timings["PostgreSQL"] = readapt_seconds(url, model, support, a.people)
+        with psycopg.connect(PG, autocommit=True) as conn:
+            conn.execute(f'DROP DATABASE IF EXISTS "{db}" WITH (FORCE)')
+    except psycopg.OperationalError as e:
+        print(f"(PostgreSQL skipped: {e})")
+
+    servers, load = {}, {}
+    try:
+        for name, env in (("metrics on", {}), ("metrics off", {"FASTADAPT_METRICS": "false"})):
+            db_url = f"sqlite:///{tmp}/{name.replace(' ', '_')}.db"
+            proc, url = start("sync_variant:app", {"FASTADAPT_DATABASE_URL": db_url, **env})
+            key = json.loads(Path(db_url[len("sqlite:///") :]).with_suffix(".keys.json").read_text())["operator"]
+            c = RawClient(url, key)
+            assert (
+                c.send(
+                    c.request(
+                        "/adapt",
+                        json.dumps({"user_id": "b", "support": {k: v.tolist() for k, v in support.items()}}).encode(),
+                    )
+                )[0]
+                == 200
+            )
+            c.close()
+            script = tmp / f"{name.replace(' ', '_')}.lua"
+            script.write_text(
+                f'wrk.method = "POST"\nwrk.body = {json.dumps(json.dumps({"user_id": "b", **row}))}\n'
+                f'wrk.headers["Content-Type"] = "application/json"\nwrk.headers["Authorization"] = "Bearer {key}"\n'
+            )
+            servers[name] = (proc, url, str(script))
+            load[name] = []
+        for _ in range(a.rounds):
+            for name, (proc, url, script) in servers.items():
+                load[name].append(wrk(url + "/predict", script, a.duration / a.rounds, proc.pid)[0])
+    finally:
+        for proc, _, _ in servers.values():
+            proc.terminate()
+            proc.wait()
+        shutil.rmtree(tmp, ignore_errors=True)
+
+    print(
+        f"command: python bench/bench_operations.py --people {a.people} --duration {a.duration:g} --rounds {a.rounds}\n"
+    )
+    print(f"| re-adapting {a.people:,} people, 1,000 samples each | seconds | people/s |")
+    print("|---|---:|---:|")
+    for name, (seconds, done) in timings.items():
+        assert done == a.people
+        print(f"| {name} | {seconds:.1f} | {done / seconds:.1f} |")
+    on, off = np.array(load["metrics on"]), np.array(load["metrics off"])
+    print(f"\n| /predict, wrk -t1 -c8, {a.rounds} alternating rounds | req/s, median (min–max) |")
+    print("|---|---:|")
+    for name, r in (("metrics on", on), ("metrics off", off)):
+        print(f"| {name} | {np.median(r):,.0f} ({r.min():,.0f}–{r.max():,.0f}) |")
+    ratio = on / off
+    print(
+        f"\nmetrics on / off, per round: median {np.median(ratio):.0%} (min {ratio.min():.0%}, max {ratio.max():.0%})"
+    )
+
+
+if __name__ == "__main__":
+    main()

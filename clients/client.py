@@ -1,0 +1,323 @@
+"""The Python client of the fastadapt API, sync (`Client`) and async (`AsyncClient`), on httpx, and
+the streaming route on the `websockets` library.
+
+Every documented error is an exception of clients.errors. Connections are reused (one httpx pool
+per client). Calls that are safe to repeat are retried with exponential back-off on a lost
+connection and on 502/503/504: reads, predictions, and /adapt, which always carries an
+Idempotency-Key (the client makes one per call), so a retry can never make a second version.
+Deletes and re-adaptations are not retried. Timeouts are set per kind of call (`Timeouts`).
+"""
+
+import asyncio
+import json
+import struct
+import time
+import uuid
+from dataclasses import dataclass
+from urllib.parse import quote
+
+import httpx
+import numpy as np
+
+from clients.errors import BadInput, StreamClosed, error_for
+
+RETRY_STATUS = {502, 503, 504}
+ANSWER_HEADER = struct.Struct("<IIB3x8s")  # the binary stream answer's header (README, "Streaming")
+
+
+@dataclass(frozen=True)
+class Timeouts:
+    connect: float = 2.0
+    predict: float = 2.0  # a control loop would rather fail fast than wait
+    adapt: float = 60.0  # up to 10,000 rows
+    read: float = 10.0  # everything else
+
+
+@dataclass(frozen=True)
+class Prediction:
+    next_human: list  # [x, y], or rows of them for a batch
+    embedding_version: int
+    model_version: str
+    switched: bool = False  # streams: the person was re-registered and this answer uses the new one
+    seq: int | None = None  # streams: the message's number on the connection
+
+
+def _rows(a) -> list:
+    return np.asarray(a, dtype=float).tolist()
+
+
+def _support(state, robot, human, next_human) -> dict:
+    return {"state": _rows(state), "robot": _rows(robot), "human": _rows(human), "next_human": _rows(next_human)}
+
+
+def _answer(r: httpx.Response):
+    if r.status_code >= 400:
+        try:
+            body = r.json()
+        except ValueError:
+            body = {"message": r.text[:200]}
+        raise error_for(r.status_code, body)
+    return r.json() if r.content else None
+
+
+def _prediction(body: dict) -> Prediction:
+    return Prediction(body["next_human"], body["embedding_version"], body["model_version"])
+
+
+class _Requests:
+    """What each call sends: (method, path, keyword arguments for httpx, whether to retry)."""
+
+    def __init__(self, timeouts: Timeouts):
+        self.t = timeouts
+
+    def _timeout(self, seconds):
+        return httpx.Timeout(seconds, connect=self.t.connect)
+
+    def adapt(self, user_id, support, idempotency_key):
+        headers = {"Idempotency-Key": idempotency_key or uuid.uuid4().hex}
+        body = {"user_id": user_id, "support": support}
+        return "POST", "/adapt", {"json": body, "headers": headers, "timeout": self._timeout(self.t.adapt)}, True
+
+    def predict(self, path, body):
+        return "POST", path, {"json": body, "timeout": self._timeout(self.t.predict)}, True
+
+    def get(self, path, params=None):
+        return "GET", path, {"params": params, "timeout": self._timeout(self.t.read)}, True
+
+    def write(self, method, path):
+        return method, path, {"timeout": self._timeout(self.t.adapt)}, False
+
+
+class Client:
+    def __init__(
+        self, base_url: str, key: str, timeouts: Timeouts = Timeouts(), retries: int = 3, backoff_s: float = 0.05
+    ):
+        self.base_url, self.key, self.retries, self.backoff_s = base_url.rstrip("/"), key, retries, backoff_s
+        self.timeouts, self._r = timeouts, _Requests(timeouts)
+        self._http = httpx.Client(base_url=self.base_url, headers={"Authorization": f"Bearer {key}"})
+
+    def _call(self, method, path, kw, retry):
+        for attempt in range(self.retries + 1 if retry else 1):
+            try:
+                r = self._http.request(method, path, **kw)
+                if not (retry and r.status_code in RETRY_STATUS and attempt < self.retries):
+                    return _answer(r)
+            except httpx.TransportError:
+                if not retry or attempt == self.retries:
+                    raise
+            time.sleep(self.backoff_s * 2**attempt)
+
+    def adapt(self, user_id, state, robot, human, next_human, idempotency_key: str | None = None) -> dict:
+        return self._call(*self._r.adapt(user_id, _support(state, robot, human, next_human), idempotency_key))
+
+    def predict(self, user_id, state, robot, human) -> Prediction:
+        body = {"user_id": user_id, "state": _rows(state), "robot": _rows(robot), "human": _rows(human)}
+        return _prediction(self._call(*self._r.predict("/predict", body)))
+
+    def predict_batch(self, user_id, state, robot, human) -> Prediction:
+        body = {"user_id": user_id, "state": _rows(state), "robot": _rows(robot), "human": _rows(human)}
+        return _prediction(self._call(*self._r.predict("/predict/batch", body)))
+
+    def users(self, offset=0, limit=50) -> dict:
+        return self._call(*self._r.get("/users", {"offset": offset, "limit": limit}))
+
+    def user(self, user_id) -> dict:
+        return self._call(*self._r.get(f"/users/{quote(user_id, safe='')}"))
+
+    def history(self, user_id, offset=0, limit=100) -> dict:
+        return self._call(*self._r.get(f"/users/{user_id}/embeddings", {"offset": offset, "limit": limit}))
+
+    def delete(self, user_id) -> None:
+        self._call(*self._r.write("DELETE", f"/users/{user_id}"))
+
+    def readapt(self, user_id) -> dict:
+        return self._call(*self._r.write("POST", f"/users/{user_id}/readapt"))
+
+    def model(self) -> dict:
+        return self._call(*self._r.get("/model"))
+
+    def audit(self, offset=0, limit=50) -> dict:
+        return self._call(*self._r.get("/audit", {"offset": offset, "limit": limit}))
+
+    def stream(self, user_id: str, binary: bool = True) -> "Stream":
+        return Stream(self, user_id, binary)
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _ws_url(base_url: str, user_id: str) -> str:
+    return base_url.replace("http", "ws", 1) + f"/predict/stream?user_id={quote(user_id, safe='')}"
+
+
+def _refusal(e):
+    """A refused WebSocket handshake as the API's typed error."""
+    response = getattr(e, "response", None)
+    if response is None:
+        return e
+    try:
+        body = json.loads(response.body or b"{}")
+    except ValueError:
+        body = {}
+    return error_for(response.status_code, body)
+
+
+class _StreamCodec:
+    def __init__(self, binary: bool):
+        self.binary = binary
+
+    def encode(self, state, robot, human):
+        if self.binary:
+            return np.concatenate([np.asarray(v, "<f4").ravel() for v in (state, robot, human)]).tobytes()
+        return json.dumps({"state": _rows(state), "robot": _rows(robot), "human": _rows(human)})
+
+    def decode(self, message) -> Prediction:
+        if isinstance(message, bytes):
+            seq, version, flags, model = ANSWER_HEADER.unpack_from(message)
+            nxt = np.frombuffer(message, "<f4", offset=ANSWER_HEADER.size).tolist()
+            return Prediction(nxt, version, model.hex(), bool(flags & 1), seq)
+        body = json.loads(message)
+        if "error" in body:
+            raise BadInput(422, body)
+        return Prediction(
+            body["next_human"], body["embedding_version"], body["model_version"], body["switched"], body["seq"]
+        )
+
+
+class Stream:
+    """One person's WebSocket: `predict(state, robot, human)` sends a row and waits for its answer."""
+
+    def __init__(self, client: Client, user_id: str, binary: bool):
+        from websockets.exceptions import InvalidStatus
+        from websockets.sync.client import connect
+
+        self.codec = _StreamCodec(binary)
+        try:
+            self.ws = connect(
+                _ws_url(client.base_url, user_id),
+                additional_headers={"Authorization": f"Bearer {client.key}"},
+                open_timeout=client.timeouts.connect,
+                compression=None,  # rows are small; deflate would only add latency
+            ).__enter__()
+        except InvalidStatus as e:
+            raise _refusal(e) from None
+
+    def predict(self, state, robot, human) -> Prediction:
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            self.ws.send(self.codec.encode(state, robot, human))
+            return self.codec.decode(self.ws.recv())
+        except ConnectionClosed as e:
+            raise StreamClosed(e.rcvd.code if e.rcvd else 1006, e.rcvd.reason if e.rcvd else "") from None
+
+    def close(self) -> None:
+        self.ws.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class AsyncClient:
+    """The same calls as Client, awaited."""
+
+    def __init__(
+        self, base_url: str, key: str, timeouts: Timeouts = Timeouts(), retries: int = 3, backoff_s: float = 0.05
+    ):
+        self.base_url, self.key, self.retries, self.backoff_s = base_url.rstrip("/"), key, retries, backoff_s
+        self.timeouts, self._r = timeouts, _Requests(timeouts)
+        self._http = httpx.AsyncClient(base_url=self.base_url, headers={"Authorization": f"Bearer {key}"})
+
+    async def _call(self, method, path, kw, retry):
+        for attempt in range(self.retries + 1 if retry else 1):
+            try:
+                r = await self._http.request(method, path, **kw)
+                if not (retry and r.status_code in RETRY_STATUS and attempt < self.retries):
+                    return _answer(r)
+            except httpx.TransportError:
+                if not retry or attempt == self.retries:
+                    raise
+            await asyncio.sleep(self.backoff_s * 2**attempt)
+
+    async def adapt(self, user_id, state, robot, human, next_human, idempotency_key: str | None = None) -> dict:
+        return await self._call(*self._r.adapt(user_id, _support(state, robot, human, next_human), idempotency_key))
+
+    async def predict(self, user_id, state, robot, human) -> Prediction:
+        body = {"user_id": user_id, "state": _rows(state), "robot": _rows(robot), "human": _rows(human)}
+        return _prediction(await self._call(*self._r.predict("/predict", body)))
+
+    async def predict_batch(self, user_id, state, robot, human) -> Prediction:
+        body = {"user_id": user_id, "state": _rows(state), "robot": _rows(robot), "human": _rows(human)}
+        return _prediction(await self._call(*self._r.predict("/predict/batch", body)))
+
+    async def users(self, offset=0, limit=50) -> dict:
+        return await self._call(*self._r.get("/users", {"offset": offset, "limit": limit}))
+
+    async def user(self, user_id) -> dict:
+        return await self._call(*self._r.get(f"/users/{user_id}"))
+
+    async def history(self, user_id, offset=0, limit=100) -> dict:
+        return await self._call(*self._r.get(f"/users/{user_id}/embeddings", {"offset": offset, "limit": limit}))
+
+    async def delete(self, user_id) -> None:
+        await self._call(*self._r.write("DELETE", f"/users/{user_id}"))
+
+    async def readapt(self, user_id) -> dict:
+        return await self._call(*self._r.write("POST", f"/users/{user_id}/readapt"))
+
+    async def model(self) -> dict:
+        return await self._call(*self._r.get("/model"))
+
+    async def stream(self, user_id: str, binary: bool = True) -> "AsyncStream":
+        s = AsyncStream(self, user_id, binary)
+        await s.open()
+        return s
+
+    async def aclose(self) -> None:
+        await self._http.aclose()
+
+    async def __aenter__(self):
+        return self
+
+    async def __aexit__(self, *exc):
+        await self.aclose()
+
+
+class AsyncStream:
+    def __init__(self, client: AsyncClient, user_id: str, binary: bool):
+        self.client, self.user_id, self.codec = client, user_id, _StreamCodec(binary)
+
+    async def open(self) -> None:
+        from websockets.asyncio.client import connect
+        from websockets.exceptions import InvalidStatus
+
+        try:
+            self.ws = await connect(
+                _ws_url(self.client.base_url, self.user_id),
+                additional_headers={"Authorization": f"Bearer {self.client.key}"},
+                open_timeout=self.client.timeouts.connect,
+                compression=None,
+            )
+        except InvalidStatus as e:
+            raise _refusal(e) from None
+
+    async def predict(self, state, robot, human) -> Prediction:
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            await self.ws.send(self.codec.encode(state, robot, human))
+            return self.codec.decode(await self.ws.recv())
+        except ConnectionClosed as e:
+            raise StreamClosed(e.rcvd.code if e.rcvd else 1006, e.rcvd.reason if e.rcvd else "") from None
+
+    async def close(self) -> None:
+        await self.ws.close()

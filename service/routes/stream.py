@@ -1,0 +1,158 @@
+"""/predict/stream: a WebSocket for control loops. One person per connection, one input row per
+message, one answer per message, in order. The protocol is in the README ("Streaming") and, machine
+readable, in asyncapi.json (`fastadapt asyncapi`); the constants below are its numbers."""
+
+import asyncio
+import re
+import struct
+
+import numpy as np
+import orjson
+from fastapi import APIRouter, WebSocket
+from fastapi.responses import JSONResponse
+from pydantic import ValidationError
+from starlette.websockets import WebSocketDisconnect
+
+from models.contract import INPUTS
+from service import observe
+from service.access import roles_for
+from service.errors import BadInput, ServiceError, StaleEmbedding, UnknownUser
+from service.inputs import _KEY
+from service.schemas import StreamRow
+
+router = APIRouter()
+ROLES = roles_for("robot")
+MAX_MESSAGE_BYTES = 64 * 1024  # larger messages get an error answer; the stream stays open
+ANSWER_HEADER = struct.Struct("<IIB3x8s")  # seq, embedding version, flags (1: switched), model version
+SWITCHED = 1
+CLOSE_DELETED, CLOSE_STALE, CLOSE_NOT_READING = 4404, 4409, 4408
+WATCH_S = 0.1  # how often a stream checks that its person is still served
+_USER_ID = re.compile(r"^[A-Za-z0-9_.@-]{1,128}$")  # as the API's user ids
+
+
+@router.websocket("/predict/stream")
+async def predict_stream(ws: WebSocket):
+    app = ws.app
+    runtime, contract = app.state.runtime, app.state.contract
+    user_id = ws.query_params.get("user_id", "")
+    try:
+        app.state.keys.check(ws, ROLES)
+        if not _USER_ID.match(user_id):
+            raise BadInput("user_id", "a query parameter of 1 to 128 of A-Z a-z 0-9 _ . @ -")
+        user = runtime.cached(user_id)
+    except ServiceError as e:  # refused at the handshake, with the HTTP status and body of the API
+        body = {"error": e.code, "message": e.message, **e.detail}
+        return await ws.send_denial_response(JSONResponse(body, status_code=e.status, headers=e.headers))
+    await ws.accept()
+    observe.STREAMS_OPEN.inc()
+    width = sum(contract.dims[g] for g in INPUTS)
+    version_bytes = bytes.fromhex(runtime.model.version)
+    last_version = user.embedding_version
+    state = {"sending_since": None}
+    send_timeout = app.state.settings.stream_send_timeout_s
+    main = asyncio.current_task()
+    watcher = asyncio.create_task(_watch(ws, runtime, user_id, state, send_timeout, main))
+    seq = -1
+    try:
+        while True:
+            message = await ws.receive()
+            if message["type"] == "websocket.disconnect":
+                return
+            seq += 1
+            binary = message.get("bytes") is not None
+            try:
+                x = _row_of(message, binary, width, contract)
+                user = runtime.cached(user_id)
+            except (UnknownUser, StaleEmbedding) as e:
+                code = CLOSE_DELETED if isinstance(e, UnknownUser) else CLOSE_STALE
+                return await ws.close(code, e.message[:120])
+            except BadInput as e:
+                await _send(
+                    ws, state, text=orjson.dumps({"seq": seq, "error": e.code, **e.detail, "message": e.message})
+                )
+                continue
+            nxt = runtime.folded.predict_joined(user.bias, x)
+            switched = user.embedding_version != last_version
+            last_version = user.embedding_version
+            if binary:
+                head = ANSWER_HEADER.pack(seq, user.embedding_version, SWITCHED if switched else 0, version_bytes)
+                await _send(ws, state, data=head + nxt.astype("<f4").tobytes())
+            else:
+                answer = {
+                    "seq": seq,
+                    "next_human": nxt,
+                    "embedding_version": user.embedding_version,
+                    "model_version": user.model_version,
+                    "switched": switched,
+                }
+                await _send(ws, state, text=orjson.dumps(answer, option=orjson.OPT_SERIALIZE_NUMPY))
+    except WebSocketDisconnect:
+        return
+    except asyncio.CancelledError:
+        if not state.get("dropped"):
+            raise  # the server is shutting down
+        observe.STREAMS_DROPPED.inc()
+        try:  # the buffer is full, so even the close frame may not get out
+            await asyncio.wait_for(ws.close(CLOSE_NOT_READING, "answers are not being read"), 1)
+        except (TimeoutError, RuntimeError):
+            pass
+    finally:
+        watcher.cancel()
+        observe.STREAMS_OPEN.dec()
+
+
+def _row_of(message: dict, binary: bool, width: int, contract) -> np.ndarray:
+    if binary:
+        data = message["bytes"]
+        if len(data) != 4 * width:
+            raise BadInput(
+                "frame",
+                f"a binary frame is {width} little-endian float32 (state, robot, human): "
+                f"{4 * width} bytes, got {len(data)}",
+            )
+        x = np.frombuffer(data, "<f4").astype(np.float32)
+        if not (np.abs(x) <= contract.joined_bound).all():  # NaN and inf fail this too
+            raise BadInput("frame", "holds NaN, infinity or a value outside the model's range (GET /model)")
+        return x
+    text = message.get("text") or ""
+    if len(text) > MAX_MESSAGE_BYTES:
+        raise BadInput("frame", f"over {MAX_MESSAGE_BYTES} bytes")
+    raw = text.encode()
+    keys = _KEY.findall(raw)
+    if len(keys) != len(set(keys)):
+        raise BadInput("frame", "a key appears twice")
+    try:
+        row = StreamRow.model_validate_json(raw)
+    except ValidationError as e:
+        err = e.errors(include_url=False, include_input=False)[0]
+        field = ".".join(str(p) for p in err["loc"]) or "frame"
+        raise BadInput(field, err["msg"]) from None
+    return contract.row(row.state, row.robot, row.human)
+
+
+async def _send(ws: WebSocket, state: dict, text: bytes | None = None, data: bytes | None = None) -> None:
+    state["sending_since"] = asyncio.get_running_loop().time()
+    if data is not None:
+        await ws.send_bytes(data)
+    else:
+        await ws.send_text(text.decode())
+    state["sending_since"] = None
+
+
+async def _watch(ws: WebSocket, runtime, user_id: str, state: dict, send_timeout: float, main) -> None:
+    """Close the stream when its person is deleted (or moves to another model) even while the
+    client sends nothing, and drop a client whose answers have stopped draining."""
+    loop = asyncio.get_running_loop()
+    while True:
+        await asyncio.sleep(WATCH_S)
+        since = state["sending_since"]
+        if since is not None and loop.time() - since > send_timeout:
+            state["dropped"] = True  # the send is stuck behind a full buffer: the client stopped reading
+            main.cancel()
+            return
+        try:
+            runtime.cached(user_id)
+        except (UnknownUser, StaleEmbedding) as e:
+            code = CLOSE_DELETED if isinstance(e, UnknownUser) else CLOSE_STALE
+            await ws.close(code, e.message[:120])
+            return

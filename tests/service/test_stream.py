@@ -1,0 +1,193 @@
+"""/predict/stream over a real server, through the client library."""
+
+import base64
+import math
+import os
+import socket
+import time
+
+import httpx
+import numpy as np
+import pytest
+from websockets.sync.client import connect
+
+from clients.client import Client
+from clients.errors import BadInput, Forbidden, NotAuthorized, StaleEmbedding, StreamClosed, UnknownUser
+from tests.service.conftest import support_of
+from tests.service.live import live_server
+from tests.service.servers import until
+
+
+@pytest.fixture
+def live(trained, tmp_path):
+    db = f"sqlite:///{tmp_path / 's.db'}"
+    with live_server(checkpoint=trained, database_url=db, sync_interval_s=0.05, stream_send_timeout_s=1) as (url, keys):
+        yield url, keys
+
+
+@pytest.fixture
+def operator(live):
+    url, keys = live
+    with Client(url, keys["operator"]) as c:
+        yield c
+
+
+def _rows(d, user, n):
+    r = np.flatnonzero(d.user == user)[:n]
+    return d.state[r], d.robot[r], d.human[r]
+
+
+@pytest.mark.parametrize("binary", [True, False])
+def test_answers_come_in_order_and_match_http(operator, small_dataset, binary):
+    s = support_of(small_dataset, 5)
+    operator.adapt("o", s["state"], s["robot"], s["human"], s["next_human"])
+    state, robot, human = _rows(small_dataset, 5, 50)
+    with operator.stream("o", binary=binary) as stream:
+        got = [stream.predict(state[i], robot[i], human[i]) for i in range(50)]
+    assert [p.seq for p in got] == list(range(50))
+    for i in (0, 17, 49):
+        http = operator.predict("o", state[i], robot[i], human[i])
+        assert np.allclose(got[i].next_human, http.next_human, atol=1e-5)
+        assert got[i].model_version == http.model_version and got[i].embedding_version == 1
+
+
+def test_a_re_registration_switches_at_a_message_boundary(operator, small_dataset):
+    s, s2 = support_of(small_dataset, 5), support_of(small_dataset, 4)
+    operator.adapt("sw", s["state"], s["robot"], s["human"], s["next_human"])
+    state, robot, human = _rows(small_dataset, 5, 1)
+    with operator.stream("sw") as stream:
+        assert stream.predict(state[0], robot[0], human[0]).embedding_version == 1
+        operator.adapt("sw", s2["state"], s2["robot"], s2["human"], s2["next_human"])
+        answers = [stream.predict(state[0], robot[0], human[0]) for _ in range(3)]
+    assert [(a.embedding_version, a.switched) for a in answers] == [(2, True), (2, False), (2, False)]
+
+
+def test_a_delete_closes_the_stream_with_its_code(operator, small_dataset):
+    s = support_of(small_dataset, 5)
+    operator.adapt("gone", s["state"], s["robot"], s["human"], s["next_human"])
+    state, robot, human = _rows(small_dataset, 5, 1)
+    stream = operator.stream("gone")
+    stream.predict(state[0], robot[0], human[0])
+    operator.delete("gone")
+    time.sleep(0.5)  # the stream is closed without any message of the client
+    with pytest.raises(StreamClosed) as e:
+        stream.predict(state[0], robot[0], human[0])
+    assert e.value.code == 4404
+
+
+def test_every_bad_frame_is_answered_and_the_stream_lives_on(live, operator, small_dataset):
+    url, keys = live
+    s = support_of(small_dataset, 5)
+    operator.adapt("b", s["state"], s["robot"], s["human"], s["next_human"])
+    good = np.concatenate([s["state"][0], s["robot"][0], s["human"][0]]).astype("<f4")
+    bad = [
+        good[:-1].tobytes(),  # wrong length
+        np.where(np.arange(16) == 3, np.nan, good).astype("<f4").tobytes(),  # NaN
+        np.where(np.arange(16) == 0, 3e38, good).astype("<f4").tobytes(),  # out of range
+        '{"state": "no", "robot": [0, 0], "human": [0, 0]}',  # wrong type
+        '{"state": [0.1], "robot": [0, 0], "human": [0, 0]}',  # wrong width
+        "not json",
+        '{"state": [' + ",".join(["0"] * 12) + '], "robot": [0, 0], "robot": [0, 0], "human": [0, 0]}',
+        "x" * 70_000,  # oversized
+    ]
+    with connect(
+        f"{url.replace('http', 'ws')}/predict/stream?user_id=b",
+        additional_headers={"Authorization": f"Bearer {keys['robot']}"},
+    ) as ws:
+        for frame in bad:
+            ws.send(frame)
+            answer = ws.recv()
+            assert isinstance(answer, str) and '"error":"bad_input"' in answer, (frame[:40], answer)
+        ws.send(good.tobytes())
+        assert isinstance(ws.recv(), bytes)  # still alive
+    assert not math.isnan(good.sum())
+
+
+def test_the_handshake_refuses_with_the_apis_errors(live, operator, small_dataset, trained_again, tmp_path):
+    url, keys = live
+    with pytest.raises(NotAuthorized):
+        Client(url, "fa_wrong").stream("x")
+    with pytest.raises(Forbidden):
+        Client(url, keys["dashboard"]).stream("x")
+    with pytest.raises(UnknownUser):
+        operator.stream("nobody")
+    with pytest.raises(BadInput):
+        operator.stream("bad id")
+
+
+def _raw_stream(url: str, key: str, user: str) -> socket.socket:
+    """A WebSocket opened by hand on a socket with a tiny receive buffer, so that nothing (no
+    library thread) reads the answers."""
+    host, port = url.split("//")[1].split(":")
+    s = socket.socket()
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    s.connect((host, int(port)))
+    s.sendall(
+        f"GET /predict/stream?user_id={user} HTTP/1.1\r\nHost: {host}\r\nUpgrade: websocket\r\n"
+        f"Connection: Upgrade\r\nSec-WebSocket-Key: {base64.b64encode(os.urandom(16)).decode()}\r\n"
+        f"Sec-WebSocket-Version: 13\r\nAuthorization: Bearer {key}\r\n\r\n".encode()
+    )
+    head = b""
+    while b"\r\n\r\n" not in head:
+        head += s.recv(1)
+    assert b" 101 " in head.split(b"\r\n")[0], head
+    return s
+
+
+def _frame(payload: bytes) -> bytes:
+    mask = os.urandom(4)
+    masked = bytes(b ^ mask[i % 4] for i, b in enumerate(payload))
+    return bytes([0x82, 0x80 | len(payload)]) + mask + masked
+
+
+def test_a_client_that_stops_reading_is_dropped(live, operator, small_dataset):
+    url, keys = live
+    s = support_of(small_dataset, 5)
+    operator.adapt("slow", s["state"], s["robot"], s["human"], s["next_human"])
+    row = np.concatenate([s["state"][0], s["robot"][0], s["human"][0]]).astype("<f4").tobytes()
+    chunk = _frame(row) * 2000
+    open_streams = lambda: next(  # noqa: E731
+        float(line.split()[-1])
+        for line in httpx.get(url + "/metrics").text.splitlines()
+        if line.startswith("fastadapt_streams_open ")
+    )
+    before = open_streams()
+    sock = _raw_stream(url, keys["robot"], "slow")
+    sock.settimeout(0.2)
+    dropped = lambda: "fastadapt_streams_dropped_total 1.0" in httpx.get(url + "/metrics").text  # noqa: E731
+    deadline = time.monotonic() + 60
+    while not dropped():
+        assert time.monotonic() < deadline, "the server kept answering a client that does not read"
+        try:
+            sock.sendall(chunk)  # and never read an answer
+        except (TimeoutError, OSError):
+            pass  # blocked: the server has stopped reading us
+    until(lambda: open_streams() == before, timeout=10)  # and the server let go of it
+    sock.close()
+
+
+def test_client_errors_for_every_documented_status(live, operator, small_dataset, trained):
+    url, keys = live
+    s = support_of(small_dataset, 5)
+    with pytest.raises(NotAuthorized):
+        Client(url, "fa_nope").users()
+    with pytest.raises(Forbidden) as e:
+        Client(url, keys["robot"]).users()
+    assert e.value.required_roles == ["dashboard", "operator"]
+    with pytest.raises(UnknownUser) as e:
+        operator.predict("nobody", s["state"][0], s["robot"][0], s["human"][0])
+    assert e.value.user_id == "nobody"
+    with pytest.raises(BadInput) as e:
+        operator.predict("nobody", s["state"][0][:3], s["robot"][0], s["human"][0])
+    assert e.value.field == "state"
+    operator.adapt("k", s["state"], s["robot"], s["human"], s["next_human"], idempotency_key="same")
+    from clients.errors import BodyTooLarge, Conflict
+
+    with pytest.raises(Conflict):
+        operator.adapt(
+            "k", s["state"][:50], s["robot"][:50], s["human"][:50], s["next_human"][:50], idempotency_key="same"
+        )
+    big = np.zeros((10_001, 12))
+    with pytest.raises((BodyTooLarge, BadInput)):
+        operator.predict_batch("k", big, np.zeros((10_001, 2)), np.zeros((10_001, 2)))
+    assert not isinstance(StaleEmbedding(409, {}), BadInput)
