@@ -1,15 +1,16 @@
-"""`fastadapt demo`: play an operator and a robot controller against a running service."""
+"""`fastadapt demo`: play an operator and a robot controller against a running service, through the
+client library: register a person, then ask for their next positions the three ways a robot can
+(HTTP one row at a time, HTTP one batch, the binary stream), with the latency of each."""
 
 import json
 import os
 import time
 from pathlib import Path
 
-import httpx
 import numpy as np
 
+from clients.client import Client
 from models.api import SHIPPED, Model
-from models.contract import GROUPS
 from research.simulated import simulate_dataset
 
 
@@ -33,32 +34,33 @@ def run(url: str, key: str, seed: int = 2026, n_support: int = 1000, steps: int 
     support_rows = np.random.default_rng(seed).choice(support_rows, n_support, replace=False)
     replay = np.flatnonzero(d.episode == episodes[-1])[:steps]
     user = f"demo-{seed}"
+    s, r, h = d.state[replay], d.robot[replay], d.human[replay]
 
-    with httpx.Client(base_url=url, timeout=30, headers={"Authorization": f"Bearer {key}"}) as c:
-        info = c.get("/model").raise_for_status().json()
+    with Client(url, key) as c:
+        info = c.model()
         out(f"service at {url}: model {info['model_version']} ({info['method']})")
-        body = {"user_id": user, "support": {k: getattr(d, k)[support_rows].tolist() for k in GROUPS}}
         t = time.perf_counter()
-        adapted = c.post("/adapt", json=body).raise_for_status().json()
+        adapted = c.adapt(user, *(getattr(d, k)[support_rows] for k in ("state", "robot", "human", "next_human")))
         out(
             f"operator: POST /adapt {n_support} samples from {len(episodes) - 1} trials -> version "
             f"{adapted['version']} in {(time.perf_counter() - t) * 1e3:.1f} ms, support MSE "
             f"{adapted['support_mse_before']:.3e} -> {adapted['support_mse_after']:.3e}"
         )
-        preds, lat = [], []
-        for r in replay:
+        lat = {"HTTP, one row a request": [], "stream (binary), one row a message": []}
+        preds = []
+        for i in range(len(replay)):
             t = time.perf_counter()
-            p = c.post(
-                "/predict",
-                json={
-                    "user_id": user,
-                    "state": d.state[r].tolist(),
-                    "robot": d.robot[r].tolist(),
-                    "human": d.human[r].tolist(),
-                },
-            )
-            lat.append(time.perf_counter() - t)
-            preds.append(p.raise_for_status().json()["next_human"])
+            preds.append(c.predict(user, s[i], r[i], h[i]).next_human)
+            lat["HTTP, one row a request"].append(time.perf_counter() - t)
+        t = time.perf_counter()
+        batch = c.predict_batch(user, s, r, h).next_human
+        batch_ms = (time.perf_counter() - t) * 1e3
+        with c.stream(user, binary=True) as stream:
+            streamed = []
+            for i in range(len(replay)):
+                t = time.perf_counter()
+                streamed.append(stream.predict(s[i], r[i], h[i]).next_human)
+                lat["stream (binary), one row a message"].append(time.perf_counter() - t)
 
     # The population prediction (φ = 0) is computed locally when the service runs the shipped model.
     shipped = Model(SHIPPED)
@@ -66,19 +68,25 @@ def run(url: str, key: str, seed: int = 2026, n_support: int = 1000, steps: int 
     sd = model.norm.std["human"] if model else d.human.std(0)
     truth = d.next_human[replay]
     mse = lambda p: float(np.mean(((np.asarray(p) - truth) / sd) ** 2))  # noqa: E731
-    result = {"adapted_mse": mse(preds), "zero_velocity_mse": mse(d.human[replay])}
+    result = {"adapted_mse": mse(preds), "zero_velocity_mse": mse(h)}
+    result["batch_agrees"] = bool(np.allclose(batch, preds, atol=1e-5))
+    result["stream_agrees"] = bool(np.allclose(streamed, preds, atol=1e-5))
     if model:
-        population = model.predict(model.zero_embedding(), d.state[replay], d.robot[replay], d.human[replay])
-        result["population_mse"] = mse(population)
-    lat_ms = np.array(lat) * 1e3
-    result.update({f"latency_p{q}_ms": float(np.percentile(lat_ms, q)) for q in (50, 90, 99)})
-    out(f"robot: replayed {len(replay)} steps of an unseen trial through /predict")
+        result["population_mse"] = mse(model.predict(model.zero_embedding(), s, r, h))
+    out(f"robot: replayed {len(replay)} steps of an unseen trial")
     out(f"  MSE adapted     {result['adapted_mse']:.3e}")
     if model:
         out(f"  MSE population  {result['population_mse']:.3e}  (phi = 0, the shipped model run locally)")
     out(f"  MSE zero-vel.   {result['zero_velocity_mse']:.3e}")
+    out("  the three ways to ask (client round trip):")
+    for name, seconds in lat.items():
+        ms = np.array(seconds) * 1e3
+        key_ = "http" if name.startswith("HTTP") else "stream"
+        result.update({f"{key_}_latency_p{q}_ms": float(np.percentile(ms, q)) for q in (50, 99)})
+        out(f"    {name:<36} p50 {np.percentile(ms, 50):.2f} ms, p99 {np.percentile(ms, 99):.2f} ms")
     out(
-        "  latency (client, round trip) p50 {latency_p50_ms:.2f} ms, p90 {latency_p90_ms:.2f} ms, "
-        "p99 {latency_p99_ms:.2f} ms".format(**result)
+        f"    {'HTTP batch, all ' + str(len(replay)) + ' rows at once':<36} {batch_ms:.2f} ms "
+        f"({batch_ms / len(replay) * 1e3:.1f} µs a row)"
     )
+    result["batch_ms"] = batch_ms
     return result

@@ -10,7 +10,6 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 
 from fastapi import FastAPI, Request
-from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.middleware.trustedhost import TrustedHostMiddleware
@@ -23,10 +22,10 @@ from starlette.routing import Match
 
 from models import checkpoint
 from models.api import Model
-from service import observe, store
+from service import adapt_worker, observe, store
 from service.access import ROLES, SCHEME, KeyRing
 from service.db import make_engine, session_factory
-from service.errors import ServiceError, StoreUnavailable, handle
+from service.errors import ServiceError, StoreUnavailable, handle, validation_body
 from service.feed import ChangeFeed
 from service.inputs import InputContract
 from service.migrate import head_revision, upgrade_to_head
@@ -80,19 +79,7 @@ class _TooLarge(Exception):
 
 
 async def _validation_error(_request, exc: RequestValidationError):
-    first = exc.errors()[0]
-    loc = first["loc"][1:] if first["loc"][:1] in (("body",), ("query",), ("path",), ("header",)) else first["loc"]
-    field = ".".join(str(p) for p in loc) or "body"  # a body that is not JSON at all has no location
-    errors = [{k: v for k, v in e.items() if k != "input"} for e in exc.errors()]  # never echo the input
-    return JSONResponse(
-        {
-            "error": "bad_input",
-            "field": field,
-            "message": f"{field}: {first['msg']}",
-            "errors": jsonable_encoder(errors),
-        },
-        status_code=422,
-    )
+    return JSONResponse(validation_body(exc.errors()), status_code=422)
 
 
 async def _http_error(request: Request, exc: HTTPException):
@@ -187,6 +174,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         listen_url = listen.render_as_string(hide_password=False) if listen is not None else None
         gauges = _every(5.0, lambda: observe.update_gauges(runtime))
         feed = ChangeFeed(
+            engine,
             app.state.read_sessions,
             runtime,
             app.state.keys,
@@ -200,10 +188,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         observe.update_gauges(runtime)
         feed.start()
         app.state.feed = feed
+        app.state.adapt_pool = (
+            adapt_worker.start(settings, settings.adapt_processes) if settings.adapt_processes else None
+        )
         # Everything loaded so far lives as long as the process. Freezing it keeps the collector's
         # full passes from walking torch's and the model's objects: they cost /adapt 150 ms spikes.
         gc.freeze()
         yield
+        if app.state.adapt_pool is not None:
+            app.state.adapt_pool.shutdown(wait=True)
         feed.stop()
         engine.dispose()
 

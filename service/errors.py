@@ -100,6 +100,23 @@ def documented(*codes: int) -> dict:
     return {c: {"model": ErrorOut, "description": DESCRIPTIONS[c]} for c in codes}
 
 
+def validation_body(errors: list[dict]) -> dict:
+    """A 422 in the API's form from pydantic's errors: the first one names the field; the input
+    itself is never echoed."""
+    first = errors[0]
+    loc = first["loc"][1:] if first["loc"][:1] in (("body",), ("query",), ("path",), ("header",)) else first["loc"]
+    field = ".".join(str(p) for p in loc) or "body"  # a body that is not JSON at all has no location
+    from fastapi.encoders import jsonable_encoder
+
+    clean = [{k: v for k, v in e.items() if k != "input"} for e in errors]
+    return {
+        "error": "bad_input",
+        "field": field,
+        "message": f"{field}: {first['msg']}",
+        "errors": jsonable_encoder(clean),
+    }
+
+
 async def handle(_request: Request, exc: ServiceError) -> JSONResponse:
     body = {"error": exc.code, "message": exc.message, **exc.detail}
     return JSONResponse(body, status_code=exc.status, headers=exc.headers)

@@ -10,6 +10,7 @@ and within milliseconds on PostgreSQL (docs/BENCHMARKS.md measures both).
 import logging
 import threading
 
+from sqlalchemy import Engine, text
 from sqlalchemy.orm import Session, sessionmaker
 
 from service import store
@@ -19,11 +20,13 @@ from service.store import CHANNEL
 
 log = logging.getLogger("fastadapt.feed")
 _MANY = 500  # above this many users changed at once, reload every current embedding
+_CHANGES = text("SELECT seq, kind, subject, version FROM changes WHERE seq > :seq ORDER BY seq LIMIT 10000")
 
 
 class ChangeFeed:
     def __init__(
         self,
+        engine: Engine,
         sessions: sessionmaker[Session],
         runtime: Runtime,
         keys: KeyRing,
@@ -34,7 +37,15 @@ class ChangeFeed:
     ):
         """`listen_url`: a libpq URL to LISTEN on (PostgreSQL); None polls only. `on_sync()` runs
         after every successful read of the feed, `on_error()` after a failed one."""
-        self.sessions, self.runtime, self.keys, self.interval_s = sessions, runtime, keys, interval_s
+        self.engine, self.sessions, self.runtime, self.keys, self.interval_s = (
+            engine,
+            sessions,
+            runtime,
+            keys,
+            interval_s,
+        )
+        self._conn = None  # the connection the polls use, opened on the first one
+        self._last = 0
         self.listen_url, self.on_sync, self.on_error = listen_url, on_sync, on_error
         self.seq = 0
         self.healthy = True  # False while the store cannot be read
@@ -53,22 +64,46 @@ class ChangeFeed:
             self.keys.replace(store.active_keys(s))
 
     def catch_up(self) -> int:
-        """Apply every change after the last one applied; returns how many."""
-        with self._lock, self.sessions() as s:
-            changes = store.changes_after(s, self.seq)
+        """Apply every change after the last one applied; returns how many. The poll is one small
+        query on a connection kept open (tens of µs); only changes the cache has not seen yet load
+        rows through the ORM, so a poll holds the interpreter lock only briefly (the 1 kHz stream
+        loop, docs/BENCHMARKS.md)."""
+        with self._lock:
+            changes = self._changes_after(self.seq)
             if not changes:
                 return 0
-            changed = {c.subject for c in changes if c.kind == "embedding"}
-            rows = store.serving_rows(s, self.runtime.model.version, None if len(changed) > _MANY else list(changed))
-            for c in changes:
-                if c.kind == "delete":
-                    self.runtime.forget(c.subject, c.version)
-            for row in rows:
-                self.runtime.remember(row)
-            if any(c.kind == "key" for c in changes):
-                self.keys.replace(store.active_keys(s))
-            self.seq = changes[-1].seq
+            seen = self.runtime.versions()
+            behind = {
+                subject for kind, subject, version in changes if kind == "embedding" and version > seen.get(subject, 0)
+            }
+            for kind, subject, version in changes:
+                if kind == "delete":
+                    self.runtime.forget(subject, version)
+            if behind:
+                with self.sessions() as s:
+                    many = len(behind) > _MANY
+                    for row in store.serving_rows(s, self.runtime.model.version, None if many else list(behind)):
+                        self.runtime.remember(row)
+            if any(kind == "key" for kind, _, _ in changes):
+                with self.sessions() as s:
+                    self.keys.replace(store.active_keys(s))
+            self.seq = self._last
             return len(changes)
+
+    def _changes_after(self, seq: int) -> list[tuple[str, str, int | None]]:
+        try:
+            if self._conn is None:
+                self._conn = self.engine.connect()
+            rows = self._conn.execute(_CHANGES, {"seq": seq}).all()
+            self._conn.rollback()  # end the read transaction: the next poll must see new commits
+        except Exception:
+            if self._conn is not None:
+                self._conn.invalidate()
+                self._conn = None
+            raise
+        if rows:
+            self._last = rows[-1][0]
+        return [(kind, subject, version) for _, kind, subject, version in rows]
 
     # The background thread -----------------------------------------------------------------
     def start(self) -> None:
@@ -80,6 +115,8 @@ class ChangeFeed:
         self._wake.set()
         if self._thread is not None:
             self._thread.join(5)
+        if self._conn is not None:
+            self._conn.close()
 
     def _run(self) -> None:
         if self.listen_url:

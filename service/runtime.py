@@ -68,6 +68,10 @@ class Runtime:
             raise StaleEmbedding(user_id, user.model_version, self.model.version)
         return user
 
+    def versions(self) -> dict[str, int]:
+        """Each cached person's version (served or not), for the change feed to skip what it has."""
+        return {u: c.embedding_version for u, c in list(self._users.items())}
+
     def __len__(self) -> int:
         return len(self._users)
 

@@ -34,6 +34,9 @@ class Settings(BaseSettings):
     max_batch: int = Field(10_000, ge=1, description="most rows /predict/batch accepts")
     max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024, description="larger request bodies get 413")
     torch_threads: int = Field(1, ge=1, le=64, description="torch threads for /adapt (the server has its own)")
+    adapt_processes: int = Field(
+        1, ge=0, le=16, description="processes that run /adapt, off the serving interpreter (0: the server's threads)"
+    )
     blas_threads: int = Field(
         1, ge=1, le=64, description="numpy BLAS threads for /predict (more wake idle threads for each lone prediction)"
     )

@@ -1,35 +1,25 @@
-import hashlib
-import re
-import time
+import asyncio
 
-import numpy as np
 from fastapi import APIRouter, Request
-from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from models.contract import GROUPS
-from service import observe, store
-from service.access import Caller, allowed
-from service.deps import CallerDep, RuntimeDep, SettingsDep, WriteSessionDep
-from service.errors import BadInput, ServiceError
-from service.inputs import InputContract, documented_body, parse_json
+from service import adapt_worker, observe
+from service.access import allowed
+from service.adapting import IDEMPOTENCY_KEY, adapt_request
+from service.deps import CallerDep, RuntimeDep, SettingsDep
+from service.inputs import documented_body
 from service.observe import note_user
-from service.routes.convert import embedding_json
-from service.runtime import Runtime
+from service.orm import Embedding
 from service.schemas import AdaptRequest, EmbeddingOut
-from service.settings import Settings
 
 router = APIRouter(tags=["adapt"])
-_IDEMPOTENCY_KEY = re.compile(r"^[\x21-\x7e]{1,128}$")  # printable ASCII, no spaces
-
 
 IDEMPOTENCY_HEADER = {
     "name": "Idempotency-Key",
     "in": "header",
     "required": False,
-    "schema": {"type": "string", "minLength": 1, "maxLength": 128, "pattern": _IDEMPOTENCY_KEY.pattern},
+    "schema": {"type": "string", "minLength": 1, "maxLength": 128, "pattern": IDEMPOTENCY_KEY.pattern},
     "description": "a retry with the same key and body gets the first answer and makes no new version",
 }
 
@@ -43,64 +33,24 @@ IDEMPOTENCY_HEADER = {
         (409, 413, 415),
     ),
 )
-async def adapt(
-    request: Request, runtime: RuntimeDep, settings: SettingsDep, session: WriteSessionDep, caller: CallerDep
-):
+async def adapt(request: Request, runtime: RuntimeDep, settings: SettingsDep, caller: CallerDep):
     """Adapt the model to a user from a support batch and store the embedding as a new version."""
-    # A body parameter would decode the JSON (10 ms for 1,000 samples) on the event loop, stalling
-    # every /predict meanwhile; here decoding, checks, adaptation and the write all run in the
-    # thread pool (docs/BENCHMARKS.md).
-    raw, headers = await request.body(), request.headers
-    contract = request.app.state.contract
-    body = await run_in_threadpool(
-        _adapt,
-        request,
-        raw,
-        headers.get("content-type", ""),
-        headers.get("idempotency-key"),
-        runtime,
-        contract,
-        settings,
-        session,
-        caller,
-    )
-    return JSONResponse(body)
-
-
-def _adapt(
-    request: Request,
-    raw,
-    content_type,
-    idem_key,
-    runtime: Runtime,
-    contract: InputContract,
-    settings: Settings,
-    session: Session,
-    caller: Caller,
-) -> dict:
-    user_id = ""
-    try:
-        if idem_key is not None and not _IDEMPOTENCY_KEY.match(idem_key):
-            raise BadInput("Idempotency-Key", "must be 1 to 128 printable ASCII characters without spaces")
-        body = parse_json(content_type, raw, AdaptRequest)
-        user_id = body.user_id
-        note_user(request, user_id)
-        n = len(body.support.state)
-        if not contract.min_support <= n <= contract.max_support:
-            raise BadInput("support.state", f"needs {contract.min_support} to {contract.max_support} rows, got {n}")
-        support = {k: contract.rows(f"support.{k}", getattr(body.support, k), k, n_rows=n) for k in GROUPS}
-        t0 = time.perf_counter()
-        phi, report = runtime.adapt(support)
-        observe.ADAPT.observe(time.perf_counter() - t0)
-        observe.SUPPORT_ROWS.observe(n)
-        if not (np.isfinite(phi).all() and np.isfinite([report.support_mse_before, report.support_mse_after]).all()):
-            raise BadInput("support", "adaptation gave non-finite numbers for this batch: it is not usable data")
-    except (ServiceError, RequestValidationError) as e:
-        store.record_refusal(session, caller, "adapt", user_id, getattr(e, "code", "bad_input"))
-        raise
-    idem = store.Idempotency(idem_key, hashlib.sha256(raw).hexdigest()) if idem_key else None
-    new = store.NewEmbedding(phi, runtime.model.version, report.support_mse_before, report.support_mse_after, support)
-    row, answer = store.add_embedding(session, user_id, new, caller, settings.keep_versions, embedding_json, idem)
-    if row is not None:
-        runtime.remember(row)
-    return answer
+    # Decoding, checks, adaptation and the write run in an adapt process (service/adapting.py):
+    # on the event loop, or even in a thread of this process, they would stall every /predict.
+    raw, headers, state = await request.body(), request.headers, request.app.state
+    args = (raw, headers.get("content-type", ""), headers.get("idempotency-key"))
+    if state.adapt_pool is not None:
+        loop = asyncio.get_running_loop()
+        outcome = await loop.run_in_executor(state.adapt_pool, adapt_worker.work, *args, (caller.name, caller.role))
+    else:
+        outcome = await run_in_threadpool(
+            adapt_request, *args, runtime.model, state.contract, state.write_sessions, caller, settings.keep_versions
+        )
+    if outcome.user_id:
+        note_user(request, outcome.user_id)
+    if outcome.adapt_seconds is not None:
+        observe.ADAPT.observe(outcome.adapt_seconds)
+        observe.SUPPORT_ROWS.observe(outcome.rows)
+    if outcome.stored:
+        runtime.remember(Embedding(**outcome.stored))
+    return JSONResponse(outcome.body, status_code=outcome.status, headers=outcome.headers)

@@ -22,7 +22,8 @@ def make_client(trained, tmp_path, store_url):
             "checkpoint": trained,
             "database_url": store_url,
             "key_file": tmp_path / "store.keys.json",
-            **overrides,
+            "adapt_processes": 0,  # adapts in the app's threads: a process pool per test would cost seconds;
+            **overrides,  # the pool runs in every test of real server processes and live servers
         }
         settings = Settings(**options)
         client = TestClient(create_app(settings))

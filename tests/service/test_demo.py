@@ -8,6 +8,8 @@ def test_demo_against_a_real_server_on_loopback(trained, tmp_path):
         lines = []
         result = run(url, key, seed=7, steps=100, out=lines.append)
     assert result["adapted_mse"] < result["zero_velocity_mse"]
-    assert 0 < result["latency_p50_ms"] <= result["latency_p99_ms"]
+    assert result["batch_agrees"] and result["stream_agrees"]  # three ways, one answer
+    assert 0 < result["http_latency_p50_ms"] <= result["http_latency_p99_ms"]
+    assert 0 < result["stream_latency_p50_ms"] <= result["stream_latency_p99_ms"]
     assert any("POST /adapt 1000 samples" in line for line in lines)
-    assert any("MSE adapted" in line for line in lines)
+    assert any("stream (binary)" in line for line in lines) and any("HTTP batch" in line for line in lines)
