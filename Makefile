@@ -15,6 +15,8 @@ $(VENV)/.installed: pyproject.toml
 serve: setup
 	$(BIN)/fastadapt serve
 
+# The dashboard's browser tests need Debian's chromium (.ci/run installs it); the store tests a
+# PostgreSQL server on 127.0.0.1:5432 (they skip without one, except in CI).
 test: setup
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports

@@ -143,6 +143,7 @@ def _serve(a):
         "log_level": a.log_level,
         "access_log": settings.access_log,
         "timeout_graceful_shutdown": settings.shutdown_timeout_s,
+        "ws_max_size": 1 << 20,  # /predict/stream: larger messages close the stream (1009)
     }
     if a.workers == 1:
         uvicorn.run(create_app(settings), **run)
@@ -268,6 +269,21 @@ def _openapi(a):
         print(f"wrote {a.out}")
 
 
+def _asyncapi(a):
+    from models import checkpoint
+    from service.asyncapi import asyncapi
+    from service.inputs import InputContract
+    from service.settings import Settings
+
+    settings = Settings.model_construct()
+    doc = checkpoint.describe(settings.checkpoint)
+    n = doc["net"]
+    dims = {"state": n["state_dim"], "robot": n["robot_dim"], "human": n["human_dim"]}
+    spec = json.dumps(asyncapi(InputContract.of(doc["normalization"], dims, settings)), indent=2) + "\n"
+    Path(a.out).write_text(spec)
+    print(f"wrote {a.out}")
+
+
 def _demo(a):
     from clients.demo import api_key, run
 
@@ -368,6 +384,10 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("openapi", help="write the service's OpenAPI document")
     s.add_argument("--out", default="openapi.json")
     s.set_defaults(run=_openapi)
+
+    s = sub.add_parser("asyncapi", help="write the streaming route's AsyncAPI document")
+    s.add_argument("--out", default="asyncapi.json")
+    s.set_defaults(run=_asyncapi)
 
     s = sub.add_parser("demo", help="adapt an unseen simulated user on a running service and replay a trial")
     s.add_argument("--url", default="http://127.0.0.1:8000")

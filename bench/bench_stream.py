@@ -58,12 +58,17 @@ class RawWebSocket:
         self.sock.sendall(frame)
         while True:
             if len(self.buf) >= 2:
-                n, start = self.buf[1] & 0x7F, 2
+                opcode, n, start = self.buf[0] & 0x0F, self.buf[1] & 0x7F, 2
                 if n == 126 and len(self.buf) >= 4:
                     n, start = int.from_bytes(self.buf[2:4], "big"), 4
                 if n < 127 and len(self.buf) >= start + n:
                     payload, self.buf = self.buf[start : start + n], self.buf[start + n :]
-                    return payload
+                    if opcode == 0x9:  # the server's keep-alive ping: answer it, as any client must
+                        self.sock.sendall(bytes([0x8A, 0x80 | len(payload)]) + b"\x00" * 4 + payload)
+                        continue
+                    if opcode in (0x1, 0x2):
+                        return payload
+                    raise ConnectionError(f"the server closed the stream: {payload[:2].hex()} {payload[2:]!r}")
             self.buf += self.sock.recv(65536)
 
     def close(self):
@@ -90,7 +95,10 @@ def paced(ws: RawWebSocket, frame: bytes, seconds: float, hz: int = 1000) -> tup
     t0 = time.perf_counter()
     for k in range(ticks):
         due = t0 + k * period
-        while time.perf_counter() < due:  # wait for the tick (spinning: sleep is too coarse)
+        rest = due - time.perf_counter()
+        if rest > 0.0004:  # sleep most of the wait (a spinning client would take a core from the server)
+            time.sleep(rest - 0.0003)
+        while time.perf_counter() < due:  # and spin the last fraction of a millisecond
             pass
         ws.ask(frame)
         took = time.perf_counter() - due

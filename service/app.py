@@ -15,6 +15,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.middleware.trustedhost import TrustedHostMiddleware
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
 from sqlalchemy.exc import DisconnectionError, InterfaceError, OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.exceptions import HTTPException
@@ -25,11 +26,12 @@ from models.api import Model
 from service import adapt_worker, observe, store
 from service.access import ROLES, SCHEME, KeyRing
 from service.db import make_engine, session_factory
+from service.embedding_space import MapCache
 from service.errors import ServiceError, StoreUnavailable, handle, validation_body
 from service.feed import ChangeFeed
 from service.inputs import InputContract
 from service.migrate import head_revision, upgrade_to_head
-from service.routes import adapt, audit, health, predict, stream, users
+from service.routes import adapt, audit, dashboard, health, predict, stream, users
 from service.runtime import Runtime
 from service.settings import Settings
 
@@ -188,6 +190,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         observe.update_gauges(runtime)
         feed.start()
         app.state.feed = feed
+        app.state.embedding_map = MapCache(runtime)
         app.state.adapt_pool = (
             adapt_worker.start(settings, settings.adapt_processes) if settings.adapt_processes else None
         )
@@ -209,6 +212,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         redoc_url=None,
     )
     app.state.settings, app.state.contract, app.state.schema_head = settings, contract, head_revision()
+    app.mount("/dashboard/static", StaticFiles(directory=dashboard.PAGE), name="dashboard-static")
     app.add_exception_handler(ServiceError, handle)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(HTTPException, _http_error)
@@ -216,7 +220,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.add_exception_handler(exc, _store_down)
     app.add_exception_handler(Exception, _unexpected)
     # /predict first: routers are matched in order, and every router tried costs the hot path.
-    for r in (predict.router, stream.router, adapt.router, users.router, audit.router, health.router):
+    for r in (predict.router, stream.router, adapt.router, dashboard.router, users.router, audit.router, health.router):
         app.include_router(r)
     if settings.metrics:
         app.include_router(observe.metrics_router(settings.resolved_metrics_role()))

@@ -20,6 +20,7 @@ class CachedUser:
     embedding_version: int
     model_version: str
     created_at: float  # Unix time the embedding was made
+    phi: np.ndarray | None = None  # the embedding itself, for the dashboard's map and neighbours
 
 
 class Runtime:
@@ -35,6 +36,7 @@ class Runtime:
         # whichever order a delete and an adapt of the same person reach the cache in.
         self._deleted: dict[str, int] = {}
         self._lock = threading.Lock()
+        self.generation = 0  # counts changes of the served embeddings (the dashboard's map cache)
 
     # The cache -----------------------------------------------------------------------------
     def remember(self, row: Embedding) -> None:
@@ -51,7 +53,11 @@ class Runtime:
             else:
                 newer = old is None or (old.bias is None and old.embedding_version < row.version)
             if newer:
-                self._users[row.user_id] = CachedUser(bias, row.version, row.model_version, row.created_at.timestamp())
+                phi = np.asarray(row.vector, np.float32) if ours else None
+                self._users[row.user_id] = CachedUser(
+                    bias, row.version, row.model_version, row.created_at.timestamp(), phi
+                )
+                self.generation += 1
 
     def forget(self, user_id: str, up_to_version: int) -> None:
         with self._lock:
@@ -59,6 +65,7 @@ class Runtime:
             old = self._users.get(user_id)
             if old is not None and old.embedding_version <= up_to_version:
                 del self._users[user_id]
+                self.generation += 1
 
     def cached(self, user_id: str) -> CachedUser:
         user = self._users.get(user_id)
@@ -67,6 +74,12 @@ class Runtime:
         if user.bias is None:
             raise StaleEmbedding(user_id, user.model_version, self.model.version)
         return user
+
+    def embeddings(self) -> tuple[list[str], np.ndarray]:
+        """The served people (sorted) and their embeddings (n, E)."""
+        served = sorted((u, c.phi) for u, c in list(self._users.items()) if c.phi is not None)
+        ids = [u for u, _ in served]
+        return ids, (np.stack([p for _, p in served]) if served else np.zeros((0, self.model.embedding_dim)))
 
     def versions(self) -> dict[str, int]:
         """Each cached person's version (served or not), for the change feed to skip what it has."""

@@ -144,3 +144,60 @@ class ErrorOut(BaseModel):
     model_config = ConfigDict(extra="allow")
     error: str
     message: str
+
+
+class MapPoint(BaseModel):
+    user_id: str
+    x: float
+    y: float
+
+
+class EmbeddingMapOut(BaseModel):
+    """Every served person's embedding projected on its first two principal components."""
+
+    model_version: str
+    people: int
+    explained_variance: list[float] = Field(description="of each of the two components, as a fraction")
+    points: list[MapPoint]
+
+
+class Neighbour(BaseModel):
+    user_id: str
+    distance: float = Field(description="Euclidean distance in embedding space")
+
+
+class SimilarOut(BaseModel):
+    user_id: str
+    similar: list[Neighbour]
+
+
+class AdaptationReport(BaseModel):
+    version: int
+    model_version: str
+    support_mse_before: float
+    support_mse_after: float
+    gain: float = Field(description="1 - after / before: how much adaptation improved on φ = 0")
+    n_support: int
+    created_by: str | None
+    created_at: datetime
+
+
+class ReportsOut(BaseModel):
+    user_id: str
+    reports: list[AdaptationReport]
+    total: int
+    offset: int
+    limit: int
+
+
+class DayCount(BaseModel):
+    day: str
+    adaptations: int
+
+
+class SummaryOut(BaseModel):
+    model_version: str
+    people: int
+    versions: int
+    adaptations_per_day: list[DayCount] = Field(description="the last 30 days with any, oldest first")
+    median_gain: float | None = Field(description="median over people of their current version's gain")

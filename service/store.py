@@ -200,8 +200,10 @@ def history(session: Session, user_id: str, offset: int, limit: int) -> tuple[li
     return list(rows), int(total or 0)
 
 
-def list_users(session: Session, offset: int, limit: int) -> tuple[list[User], int]:
+def list_users(session: Session, offset: int, limit: int, q: str = "") -> tuple[list[User], int]:
     live = User.deleted_at.is_(None)
+    if q:
+        live = live & User.id.contains(q, autoescape=True)
     total = session.scalar(select(func.count()).select_from(User).where(live))
     users = session.scalars(select(User).where(live).order_by(User.id).offset(offset).limit(limit))
     return list(users), int(total or 0)
@@ -243,6 +245,32 @@ def delete_user(session: Session, user_id: str, caller: Caller) -> int | None:
         audit(session, caller.name, "delete", user_id, "ok", {"version": user.current_version})
         _change(session, "delete", user_id, user.current_version)
         return user.current_version
+
+
+def summary(session: Session, days: int = 30) -> dict:
+    """People, versions, adaptations per day (from the audit trail) and every current version's
+    support MSE before and after."""
+    people = session.scalar(select(func.count()).select_from(User).where(User.deleted_at.is_(None)))
+    versions = session.scalar(select(func.count()).select_from(Embedding))
+    day = func.date(AuditEvent.at)
+    per_day = session.execute(
+        select(day, func.count())
+        .where(AuditEvent.action.in_(("adapt", "readapt")), AuditEvent.outcome == "ok")
+        .group_by(day)
+        .order_by(day.desc())
+        .limit(days)
+    ).all()
+    current = session.execute(
+        select(Embedding.support_mse_before, Embedding.support_mse_after)
+        .join(User)
+        .where(Embedding.version == User.current_version, User.deleted_at.is_(None))
+    ).all()
+    return {
+        "people": int(people or 0),
+        "versions": int(versions or 0),
+        "per_day": [(str(d), int(n)) for d, n in reversed(per_day)],
+        "current": current,
+    }
 
 
 def audit_page(session: Session, offset: int, limit: int) -> tuple[list[AuditEvent], int]:

@@ -42,3 +42,13 @@ def test_every_reference_in_the_document_resolves():
     assert refs
     for ref in refs:
         assert ref.startswith("#/components/schemas/") and ref.rsplit("/", 1)[1] in spec["components"]["schemas"], ref
+
+
+def test_asyncapi_json_matches_the_stream_route(tmp_path):
+    out = tmp_path / "asyncapi.json"
+    assert main(["asyncapi", "--out", str(out)]) == 0
+    committed = json.loads((ROOT / "asyncapi.json").read_text())
+    assert json.loads(out.read_text()) == committed, "asyncapi.json drifted: run `fastadapt asyncapi`"
+    messages = committed["components"]["messages"]
+    assert {"rowJson", "rowBinary", "answerJson", "answerBinary", "error"} <= set(messages)
+    assert set(committed["x-close-codes"]) >= {"4404", "4409", "4408"}

@@ -11,7 +11,7 @@ import orjson
 from fastapi import APIRouter, WebSocket
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
-from starlette.websockets import WebSocketDisconnect
+from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from models.contract import INPUTS
 from service import observe
@@ -88,6 +88,10 @@ async def predict_stream(ws: WebSocket):
                 await _send(ws, state, text=orjson.dumps(answer, option=orjson.OPT_SERIALIZE_NUMPY))
     except WebSocketDisconnect:
         return
+    except RuntimeError:
+        if ws.application_state != WebSocketState.DISCONNECTED:
+            raise
+        return  # the watcher closed the stream (the person was deleted) while an answer was going out
     except asyncio.CancelledError:
         if not state.get("dropped"):
             raise  # the server is shutting down

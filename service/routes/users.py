@@ -15,8 +15,13 @@ Offset = Query(0, ge=0, le=2**31 - 1)
 
 
 @router.get("", response_model=UserPage, **allowed("dashboard"))
-def list_users(session: SessionDep, offset: int = Offset, limit: int = Query(50, ge=1, le=500)):
-    users, total = store.list_users(session, offset, limit)
+def list_users(
+    session: SessionDep,
+    offset: int = Offset,
+    limit: int = Query(50, ge=1, le=500),
+    q: str = Query("", max_length=128, description="only ids that contain this text"),
+):
+    users, total = store.list_users(session, offset, limit, q)
     return UserPage(users=[user_summary(u) for u in users], total=total, offset=offset, limit=limit)
 
 

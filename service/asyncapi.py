@@ -1,0 +1,114 @@
+"""The machine-readable description of /predict/stream (AsyncAPI 3.0), from the same constants and
+model widths the route uses. `fastadapt asyncapi` writes asyncapi.json; a test keeps it current."""
+
+from models.contract import INPUTS
+from service.inputs import InputContract
+from service.routes import stream
+
+
+def asyncapi(contract: InputContract) -> dict:
+    dims, width = contract.dims, sum(contract.dims.values())
+    row = {
+        g: {
+            "type": "array",
+            "minItems": dims[g],
+            "maxItems": dims[g],
+            "items": {"type": "number", "minimum": -contract.bounds[g], "maximum": contract.bounds[g]},
+        }
+        for g in INPUTS
+    }
+    dh = dims["human"]
+    messages = {
+        "rowJson": {
+            "contentType": "application/json",
+            "summary": "one input row, as a text frame",
+            "payload": {"type": "object", "additionalProperties": False, "required": list(INPUTS), "properties": row},
+        },
+        "rowBinary": {
+            "contentType": "application/octet-stream",
+            "summary": f"one input row, as a binary frame: {width} little-endian float32 "
+            f"(state {dims['state']}, robot {dims['robot']}, human {dims['human']}), {4 * width} bytes",
+            "payload": {"type": "string", "format": "binary", "minLength": 4 * width, "maxLength": 4 * width},
+        },
+        "answerJson": {
+            "contentType": "application/json",
+            "summary": "the answer to a text frame",
+            "payload": {
+                "type": "object",
+                "required": ["seq", "next_human", "embedding_version", "model_version", "switched"],
+                "properties": {
+                    "seq": {"type": "integer", "minimum": 0, "description": "the message's number on this stream"},
+                    "next_human": {"type": "array", "items": {"type": "number"}, "minItems": dh, "maxItems": dh},
+                    "embedding_version": {"type": "integer"},
+                    "model_version": {"type": "string"},
+                    "switched": {"type": "boolean", "description": "true on the first answer after a re-registration"},
+                },
+            },
+        },
+        "answerBinary": {
+            "contentType": "application/octet-stream",
+            "summary": f"the answer to a binary frame, {stream.ANSWER_HEADER.size + 4 * dh} bytes, little-endian: "
+            "uint32 seq, uint32 embedding_version, uint8 flags (bit 0: switched), 3 bytes padding, the model "
+            f"version as 8 raw bytes (its 16 hex digits), then next_human as {dh} float32",
+            "payload": {"type": "string", "format": "binary"},
+        },
+        "error": {
+            "contentType": "application/json",
+            "summary": "a bad frame's answer (text, whichever the frame was); the stream stays open",
+            "payload": {
+                "type": "object",
+                "required": ["seq", "error", "field", "message"],
+                "properties": {
+                    "seq": {"type": "integer"},
+                    "error": {"const": "bad_input"},
+                    "field": {"type": "string"},
+                    "message": {"type": "string"},
+                },
+            },
+        },
+    }
+    closes = {
+        str(stream.CLOSE_DELETED): "the person was deleted",
+        str(stream.CLOSE_STALE): "the person's newest embedding is of another model",
+        str(stream.CLOSE_NOT_READING): "answers stopped draining for stream_send_timeout_s: the client is not reading",
+        "1009": "a message over the protocol limit (1 MiB)",
+        "1001": "the server is shutting down",
+    }
+    return {
+        "asyncapi": "3.0.0",
+        "info": {
+            "title": "fastadapt /predict/stream",
+            "version": "1",
+            "description": "One person per connection (?user_id=ID), one input row per message, one answer per "
+            "message, in order. The upgrade request carries Authorization: Bearer KEY (role robot or operator); "
+            "a refused upgrade answers with the HTTP API's status and JSON error (401, 403, 404 unknown user, "
+            f"409 stale embedding, 422 bad user id). Text messages over {stream.MAX_MESSAGE_BYTES} bytes are "
+            "answered with an error. Close codes: " + "; ".join(f"{k}: {v}" for k, v in closes.items()) + ".",
+        },
+        "channels": {
+            "stream": {
+                "address": "/predict/stream?user_id={user_id}",
+                "parameters": {"user_id": {"description": "1 to 128 of A-Z a-z 0-9 _ . @ -"}},
+                "messages": {k: {"$ref": f"#/components/messages/{k}"} for k in messages},
+            }
+        },
+        "operations": {
+            "sendRow": {
+                "action": "receive",
+                "channel": {"$ref": "#/channels/stream"},
+                "messages": [
+                    {"$ref": "#/channels/stream/messages/rowJson"},
+                    {"$ref": "#/channels/stream/messages/rowBinary"},
+                ],
+            },
+            "answer": {
+                "action": "send",
+                "channel": {"$ref": "#/channels/stream"},
+                "messages": [
+                    {"$ref": f"#/channels/stream/messages/{k}"} for k in ("answerJson", "answerBinary", "error")
+                ],
+            },
+        },
+        "components": {"messages": messages},
+        "x-close-codes": closes,
+    }

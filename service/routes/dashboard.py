@@ -1,0 +1,101 @@
+"""What dashboards ask: the embedding map, a person's nearest people and adaptation reports, a
+summary; and the page itself (plain HTML, CSS and JavaScript in service/dashboard/, no build step,
+nothing from the internet)."""
+
+from pathlib import Path
+
+import numpy as np
+from fastapi import APIRouter, Query, Request
+from fastapi.responses import FileResponse
+
+from service import store
+from service.access import allowed, open_to_all
+from service.deps import RuntimeDep, SessionDep
+from service.embedding_space import nearest
+from service.errors import UnknownUser
+from service.schemas import (
+    AdaptationReport,
+    DayCount,
+    EmbeddingMapOut,
+    MapPoint,
+    Neighbour,
+    ReportsOut,
+    SimilarOut,
+    SummaryOut,
+)
+
+PAGE = Path(__file__).parent.parent / "dashboard"
+router = APIRouter(tags=["dashboard"])
+
+
+def gain(before: float, after: float) -> float:
+    return 1 - after / before if before > 0 else 0.0
+
+
+@router.get("/dashboard", include_in_schema=True, response_class=FileResponse, **open_to_all())
+async def page():
+    """The dashboard page (it asks for a dashboard key and keeps it in the browser session)."""
+    return FileResponse(PAGE / "index.html", media_type="text/html")
+
+
+@router.get("/dashboard/map", response_model=EmbeddingMapOut, **allowed("dashboard"))
+async def embedding_map(request: Request, runtime: RuntimeDep):
+    """Every served person on the first two principal components of the served embeddings;
+    recomputed when they change."""
+    m = request.app.state.embedding_map.get()
+    points = [MapPoint(user_id=u, x=float(x), y=float(y)) for u, (x, y) in zip(m.user_ids, m.xy, strict=True)]
+    return EmbeddingMapOut(
+        model_version=runtime.model.version, people=len(points), explained_variance=m.explained_variance, points=points
+    )
+
+
+@router.get("/users/{user_id}/similar", response_model=SimilarOut, **allowed("dashboard", errors=(404,)))
+async def similar(user_id: str, runtime: RuntimeDep, k: int = Query(5, ge=1, le=100)):
+    """The k people whose embeddings are closest to this person's (this server's model)."""
+    ids, phi = runtime.embeddings()
+    if user_id not in ids:
+        raise UnknownUser(user_id)
+    return SimilarOut(
+        user_id=user_id, similar=[Neighbour(user_id=u, distance=d) for u, d in nearest(ids, phi, user_id, k)]
+    )
+
+
+@router.get("/users/{user_id}/reports", response_model=ReportsOut, **allowed("dashboard", errors=(404,)))
+def reports(
+    user_id: str,
+    session: SessionDep,
+    offset: int = Query(0, ge=0, le=2**31 - 1),
+    limit: int = Query(100, ge=1, le=1000),
+):
+    """The adaptation report of every version kept, oldest first."""
+    if store.get_user(session, user_id) is None:
+        raise UnknownUser(user_id)
+    rows, total = store.history(session, user_id, offset, limit)
+    out = [
+        AdaptationReport(
+            version=r.version,
+            model_version=r.model_version,
+            support_mse_before=r.support_mse_before,
+            support_mse_after=r.support_mse_after,
+            gain=gain(r.support_mse_before, r.support_mse_after),
+            n_support=r.n_support,
+            created_by=r.created_by,
+            created_at=r.created_at,
+        )
+        for r in rows
+    ]
+    return ReportsOut(user_id=user_id, reports=out, total=total, offset=offset, limit=limit)
+
+
+@router.get("/dashboard/summary", response_model=SummaryOut, **allowed("dashboard"))
+def summary(session: SessionDep, runtime: RuntimeDep):
+    """People, versions, adaptations per day, and the median gain of adaptation over φ = 0."""
+    s = store.summary(session)
+    gains = [gain(b, a) for b, a in s["current"]]
+    return SummaryOut(
+        model_version=runtime.model.version,
+        people=s["people"],
+        versions=s["versions"],
+        adaptations_per_day=[DayCount(day=d, adaptations=n) for d, n in s["per_day"]],
+        median_gain=float(np.median(gains)) if gains else None,
+    )

@@ -1,0 +1,91 @@
+"""The dashboard in real headless Chromium (Debian's package), driven by Playwright, against a live
+server with simulated people adapted. Screenshots of the three views go to $FASTADAPT_ARTIFACTS
+(default: the test's temporary folder)."""
+
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+from clients.client import Client
+from tests.service.conftest import support_of
+from tests.service.live import live_server
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if CHROMIUM is None:
+        reason = "no chromium on PATH (Debian: apt-get install chromium)"
+        if os.environ.get("CI") == "true":
+            pytest.fail(reason)
+        pytest.skip(reason)
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox", "--disable-gpu"])
+        yield b
+        b.close()
+
+
+def test_the_dashboard_lists_searches_opens_and_maps_people(browser, trained, small_dataset, tmp_path):
+    shots = Path(os.environ.get("FASTADAPT_ARTIFACTS", tmp_path))
+    shots.mkdir(parents=True, exist_ok=True)
+    people = [f"cell{i}-person" for i in range(6)]
+    db = f"sqlite:///{tmp_path / 'dash.db'}"
+    with live_server(checkpoint=trained, database_url=db) as (url, keys), Client(url, keys["operator"]) as c:
+        for i, user in enumerate(people):
+            s = support_of(small_dataset, i)
+            c.adapt(user, s["state"], s["robot"], s["human"], s["next_human"])
+        s = support_of(small_dataset, 1, offset=300)
+        c.adapt(people[0], s["state"], s["robot"], s["human"], s["next_human"])  # a second version
+
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page.goto(url + "/dashboard")
+        page.fill("#key", keys["dashboard"])
+        page.press("#key", "Enter")
+        page.wait_for_selector("#people-rows tr")
+        assert page.locator("#people-rows tr").count() == 6
+        page.wait_for_function("document.querySelector('#summary').textContent.includes('6 people')")
+        page.screenshot(path=str(shots / "dashboard_people.png"), full_page=True)
+
+        page.fill("#search", "cell3")
+        page.wait_for_function("document.querySelectorAll('#people-rows tr').length === 1")
+        assert page.locator("#people-rows tr td").first.inner_text() == "cell3-person"
+        page.fill("#search", "")
+        page.wait_for_function("document.querySelectorAll('#people-rows tr').length === 6")
+
+        page.click(f"text={people[0]}")
+        page.wait_for_selector("#versions tr")
+        assert page.locator("#versions tr").count() == 2  # both versions, with their reports
+        page.wait_for_selector("#similar li")
+        assert page.locator("#similar li").count() == 5
+        page.screenshot(path=str(shots / "dashboard_person.png"), full_page=True)
+
+        page.click("#show-on-map")
+        page.wait_for_function("state.layout && state.layout.length > 0")
+        assert page.evaluate("state.layout.length") == 6  # one point per person, on one canvas
+        assert page.locator("#map canvas").count() == 1
+        page.screenshot(path=str(shots / "dashboard_map.png"), full_page=True)
+        # Click a point: its person opens.
+        target = page.evaluate(
+            """() => {
+                const c = document.getElementById('map-canvas'), b = c.getBoundingClientRect();
+                const p = state.layout.find((q) => q.id !== state.selected) || state.layout[0];
+                return {id: p.id, x: b.left + p.px * b.width / c.width, y: b.top + p.py * b.height / c.height};
+            }"""
+        )
+        page.mouse.move(target["x"], target["y"])
+        assert page.locator("#tooltip").inner_text() != ""
+        page.mouse.click(target["x"], target["y"])
+        page.wait_for_function(f"location.hash === '#person/{target['id']}'")
+        page.wait_for_selector("#versions tr")
+
+        page.set_viewport_size({"width": 820, "height": 1100})  # a tablet
+        page.goto(url + "/dashboard#")
+        page.wait_for_selector("#people-rows tr")
+        page.keyboard.press("Tab")  # keyboard reachable: the first control takes the focus
+        assert page.evaluate("document.activeElement.tagName") == "BUTTON"
+        page.close()
