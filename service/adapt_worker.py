@@ -3,6 +3,7 @@ interpreter lock. Started with the server (spawned, so they share no state with 
 after the requests in flight."""
 
 import multiprocessing
+import os
 from concurrent.futures import ProcessPoolExecutor
 
 _state: dict = {}
@@ -18,6 +19,9 @@ def _init(settings_fields: dict) -> None:
     from service.settings import Settings
 
     settings = Settings(**settings_fields)
+    # Adaptation is background work beside a control loop's predictions: where the cores are
+    # shared, the scheduler should favour the serving process.
+    os.nice(settings.adapt_nice)
     torch.set_num_threads(settings.torch_threads)
     model = Model(settings.checkpoint)
     doc = checkpoint.describe(settings.checkpoint)

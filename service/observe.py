@@ -98,6 +98,7 @@ class Observe:
 
     def __init__(self, app, metrics: bool, json_log: bool):
         self.app, self.metrics, self.json_log = app, metrics, json_log
+        self._children: dict[tuple, Histogram] = {}
         if json_log and not access_log.handlers:
             handler = logging.StreamHandler(sys.stdout)
             handler.setFormatter(logging.Formatter("%(message)s"))
@@ -132,7 +133,11 @@ class Observe:
             route = scope.get("route")
             path = getattr(route, "path", "unmatched")
             if self.metrics:
-                REQUESTS.labels(path, scope["method"], str(status)).observe(seconds)
+                key = (path, scope["method"], status)
+                child = self._children.get(key)
+                if child is None:  # labels() costs more than the observation; look it up once a series
+                    child = self._children[key] = REQUESTS.labels(path, scope["method"], str(status))
+                child.observe(seconds)
             if self.json_log:
                 access_log.info(
                     json.dumps(

@@ -37,6 +37,7 @@ class Settings(BaseSettings):
     adapt_processes: int = Field(
         1, ge=0, le=16, description="processes that run /adapt, off the serving interpreter (0: the server's threads)"
     )
+    adapt_nice: int = Field(10, ge=0, le=19, description="scheduling niceness of the adapt processes")
     blas_threads: int = Field(
         1, ge=1, le=64, description="numpy BLAS threads for /predict (more wake idle threads for each lone prediction)"
     )
