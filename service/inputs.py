@@ -23,7 +23,7 @@ M = TypeVar("M", bound=BaseModel)
 RANGE_SDS = 1000.0
 # Object keys: a JSON string followed by a colon. Our bodies hold no other strings than keys and the
 # user id (whose pattern allows no quote), so every match is a key.
-_KEY = re.compile(rb'"((?:[^"\\]|\\.)*)"\s*:')
+OBJECT_KEY = re.compile(rb'"((?:[^"\\]|\\.)*)"\s*:')
 
 
 @dataclass(frozen=True, eq=False)
@@ -106,7 +106,7 @@ def parse_json(content_type: str, raw: bytes, model: type[M]) -> M:
     media = content_type
     if media.split(";", 1)[0].strip().lower() != "application/json":
         raise UnsupportedMediaType(media)
-    keys = _KEY.findall(raw)
+    keys = OBJECT_KEY.findall(raw)
     if len(keys) != len(set(keys)):
         dup = next(k for k in keys if keys.count(k) > 1).decode("utf-8", "replace")
         raise BadInput(dup, "appears twice in the body: send each key once")

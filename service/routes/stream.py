@@ -17,7 +17,7 @@ from models.contract import INPUTS
 from service import observe
 from service.access import roles_for
 from service.errors import BadInput, ServiceError, StaleEmbedding, UnknownUser
-from service.inputs import _KEY
+from service.inputs import OBJECT_KEY
 from service.schemas import StreamRow
 
 router = APIRouter()
@@ -122,7 +122,7 @@ def _row_of(message: dict, binary: bool, width: int, contract) -> np.ndarray:
     if len(text) > MAX_MESSAGE_BYTES:
         raise BadInput("frame", f"over {MAX_MESSAGE_BYTES} bytes")
     raw = text.encode()
-    keys = _KEY.findall(raw)
+    keys = OBJECT_KEY.findall(raw)
     if len(keys) != len(set(keys)):
         raise BadInput("frame", "a key appears twice")
     try:
