@@ -161,10 +161,10 @@ def newest_of_others(session: Session, model_version: str) -> list[tuple[str, in
     return [(u, v) for u, v in session.execute(q)]
 
 
-def embedding_with_support(session: Session, user_id: str, version: int | None = None) -> Embedding | None:
-    """A version (default: the newest) with its support set loaded (the column is deferred elsewhere)."""
+def embedding_with_support(session: Session, user_id: str) -> Embedding | None:
+    """The newest version with its support set loaded (the column is deferred elsewhere)."""
     q = select(Embedding).join(User).where(User.id == user_id, User.deleted_at.is_(None))
-    q = q.where(Embedding.version == (version if version is not None else User.current_version))
+    q = q.where(Embedding.version == User.current_version)
     return session.scalars(q.options(undefer(Embedding.support))).one_or_none()
 
 
@@ -335,10 +335,6 @@ def revoke_key(session: Session, name: str, actor: str) -> bool:
 
 
 # The change feed -------------------------------------------------------------------------------
-def changes_after(session: Session, seq: int, limit: int = 10_000) -> list[Change]:
-    return list(session.scalars(select(Change).where(Change.seq > seq).order_by(Change.seq).limit(limit)))
-
-
 def last_change(session: Session) -> int:
     return int(session.scalar(select(func.max(Change.seq))) or 0)
 
