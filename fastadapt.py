@@ -270,16 +270,12 @@ def _openapi(a):
 
 
 def _asyncapi(a):
-    from models import checkpoint
     from service.asyncapi import asyncapi
     from service.inputs import InputContract
     from service.settings import Settings
 
     settings = Settings.model_construct()
-    doc = checkpoint.describe(settings.checkpoint)
-    n = doc["net"]
-    dims = {"state": n["state_dim"], "robot": n["robot_dim"], "human": n["human_dim"]}
-    spec = json.dumps(asyncapi(InputContract.of(doc["normalization"], dims, settings)), indent=2) + "\n"
+    spec = json.dumps(asyncapi(InputContract.of_checkpoint(settings.checkpoint, settings)), indent=2) + "\n"
     Path(a.out).write_text(spec)
     print(f"wrote {a.out}")
 

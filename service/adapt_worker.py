@@ -12,7 +12,6 @@ _state: dict = {}
 def _init(settings_fields: dict) -> None:
     import torch
 
-    from models import checkpoint
     from models.api import Model
     from service.db import make_engine, session_factory
     from service.inputs import InputContract
@@ -24,11 +23,10 @@ def _init(settings_fields: dict) -> None:
     os.nice(settings.adapt_nice)
     torch.set_num_threads(settings.torch_threads)
     model = Model(settings.checkpoint)
-    doc = checkpoint.describe(settings.checkpoint)
     engine = make_engine(settings.database_url, 2, settings.db_pool_timeout_s, settings.db_connect_timeout_s)
     _state.update(
         model=model,
-        contract=InputContract.of(doc["normalization"], model.dims, settings),
+        contract=InputContract.of_checkpoint(settings.checkpoint, settings),
         sessions=session_factory(engine, write=True),
         keep=settings.keep_versions,
     )

@@ -21,7 +21,6 @@ from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.exceptions import HTTPException
 from starlette.routing import Match
 
-from models import checkpoint
 from models.api import Model
 from service import adapt_worker, observe, store
 from service.access import ROLES, SCHEME, KeyRing
@@ -149,10 +148,7 @@ def write_key_file(path: Path, keys: dict[str, str]) -> None:
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
-    doc = checkpoint.describe(settings.checkpoint)  # what the contract documents; the weights load at start-up
-    n = doc["net"]
-    dims = {"state": n["state_dim"], "robot": n["robot_dim"], "human": n["human_dim"]}
-    contract = InputContract.of(doc["normalization"], dims, settings)
+    contract = InputContract.of_checkpoint(settings.checkpoint, settings)  # the weights load at start-up
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):

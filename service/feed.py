@@ -72,9 +72,10 @@ class ChangeFeed:
             changes = self._changes_after(self.seq)
             if not changes:
                 return 0
-            seen = self.runtime.versions()
             behind = {
-                subject for kind, subject, version in changes if kind == "embedding" and version > seen.get(subject, 0)
+                subject
+                for kind, subject, version in changes
+                if kind == "embedding" and version > self.runtime.version_of(subject)
             }
             for kind, subject, version in changes:
                 if kind == "delete":

@@ -16,6 +16,7 @@ from fastapi import Request
 from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, ValidationError
 
+from models import checkpoint
 from models.contract import GROUPS, INPUTS, width_of
 from service.errors import BadInput, UnsupportedMediaType
 
@@ -42,6 +43,14 @@ class InputContract:
         bound["next_human"] = bound["human"]
         joined = np.concatenate([np.full(dims[g], bound[g]) for g in INPUTS])
         return cls(dict(dims), bound, settings.min_support, settings.max_support, settings.max_batch, joined)
+
+    @classmethod
+    def of_checkpoint(cls, stem, settings) -> "InputContract":
+        """From the checkpoint's JSON alone (dims and normalization; the weights are not read)."""
+        doc = checkpoint.describe(stem)
+        n = doc["net"]
+        dims = {"state": n["state_dim"], "robot": n["robot_dim"], "human": n["human_dim"]}
+        return cls.of(doc["normalization"], dims, settings)
 
     def rows(self, field: str, values: list, group: str, n_rows: int) -> np.ndarray:
         """A JSON array as n_rows float32 rows of the model's width for `group`, or a 422 naming the field."""

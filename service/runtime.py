@@ -81,9 +81,10 @@ class Runtime:
         ids = [u for u, _ in served]
         return ids, (np.stack([p for _, p in served]) if served else np.zeros((0, self.model.embedding_dim)))
 
-    def versions(self) -> dict[str, int]:
-        """Each cached person's version (served or not), for the change feed to skip what it has."""
-        return {u: c.embedding_version for u, c in list(self._users.items())}
+    def version_of(self, user_id: str) -> int:
+        """The cached version of a person (served or not; 0 if none), for the feed to skip what it has."""
+        user = self._users.get(user_id)
+        return user.embedding_version if user is not None else 0
 
     def __len__(self) -> int:
         return len(self._users)

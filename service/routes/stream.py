@@ -9,15 +9,15 @@ import struct
 import numpy as np
 import orjson
 from fastapi import APIRouter, WebSocket
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from pydantic import ValidationError
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from models.contract import INPUTS
 from service import observe
 from service.access import roles_for
-from service.errors import BadInput, ServiceError, StaleEmbedding, UnknownUser
-from service.inputs import OBJECT_KEY
+from service.errors import BadInput, ServiceError, StaleEmbedding, UnknownUser, validation_body
+from service.inputs import parse_json
 from service.schemas import StreamRow
 
 router = APIRouter()
@@ -121,16 +121,11 @@ def _row_of(message: dict, binary: bool, width: int, contract) -> np.ndarray:
     text = message.get("text") or ""
     if len(text) > MAX_MESSAGE_BYTES:
         raise BadInput("frame", f"over {MAX_MESSAGE_BYTES} bytes")
-    raw = text.encode()
-    keys = OBJECT_KEY.findall(raw)
-    if len(keys) != len(set(keys)):
-        raise BadInput("frame", "a key appears twice")
-    try:
-        row = StreamRow.model_validate_json(raw)
-    except ValidationError as e:
-        err = e.errors(include_url=False, include_input=False)[0]
-        field = ".".join(str(p) for p in err["loc"]) or "frame"
-        raise BadInput(field, err["msg"]) from None
+    try:  # the API's own strict parsing: no duplicate keys, no coercion
+        row = parse_json("application/json", text.encode(), StreamRow)
+    except RequestValidationError as e:
+        err = validation_body(e.errors())
+        raise BadInput(err["field"], err["message"].split(": ", 1)[-1]) from None
     return contract.row(row.state, row.robot, row.human)
 
 
