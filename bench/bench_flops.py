@@ -41,33 +41,72 @@ def matmul_rate(m: int, k: int, n: int, reps: int = 200) -> float:
     return 2 * m * k * n / s / 1e9
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--updates", type=int, default=50)
-    ap.add_argument("--threads", type=int, default=1)
-    a = ap.parse_args()
-    torch.set_num_threads(a.threads)
-    d = simulate_dataset(n_users=8, seed=5, trials=(10, 10))
-    data = UserBatches(d, Normalizer.fit(d))
+def trainer(as_written: bool, batches):
+    """A meta-update of ours from a fixed seed over a fixed sequence of batches; returns a step
+    function giving the loss. `as_written` picks the reference formulation."""
+    torch.manual_seed(0)
     m = make("ours")
-    net = m.build(m.cfg.widths.net_config(d.dims))
-    opt = torch.optim.Adam(net.parameters(), 1e-3)
-    rng = np.random.default_rng(0)
-    batches = [m.sample(data, d.users, rng) for _ in range(a.updates + 10)]
-    it = iter(batches)
+    m.as_written = as_written
+    net = m.build(m.cfg.widths.net_config(batches.dims))
+    opt = torch.optim.Adam(net.parameters(), m.cfg.outer_lr)
+    state = {"i": 0}
 
-    def update():
-        s, q = next(it)
+    def update() -> float:
+        s, q = batches.items[state["i"] % len(batches.items)]
+        state["i"] += 1
         loss, _ = m.meta_loss(net, s, q)
         opt.zero_grad()
         loss.backward()
         opt.step()
+        return loss.item()
 
-    with FlopCounterMode(display=False) as counter:
-        update()
-    flops = counter.get_total_flops()
-    seconds = median_seconds(update, a.updates, warmup=3)
-    achieved = flops / seconds / 1e9
+    return update, m
+
+
+class Batches:
+    def __init__(self, n: int):
+        d = simulate_dataset(n_users=8, seed=5, trials=(10, 10))
+        data = UserBatches(d, Normalizer.fit(d))
+        m, rng = make("ours"), np.random.default_rng(0)
+        self.dims, self.items = d.dims, [m.sample(data, d.users, rng) for _ in range(n)]
+
+
+def interleaved_seconds(fns: dict, n: int, warmup: int = 3) -> dict:
+    """Median seconds of each function, run in turn so the machine's drift hits all alike."""
+    times = {k: [] for k in fns}
+    for i in range(warmup + n):
+        for k, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            if i >= warmup:
+                times[k].append(time.perf_counter() - t)
+    return {k: float(np.median(v)) for k, v in times.items()}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--updates", type=int, default=50)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--curve", type=int, default=200, help="updates of the loss-curve comparison")
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    batches = Batches(a.curve)
+
+    # Same seed, same batches: the loss curves of both formulations.
+    curves = {}
+    for as_written in (True, False):
+        update, _ = trainer(as_written, batches)
+        curves[as_written] = np.array([update() for _ in range(a.curve)])
+    rel = np.abs(curves[False] - curves[True]) / np.abs(curves[True])
+
+    variants = {"as written (cat [h; φ], autograd double backward)": True, "fast (models.adaptation)": False}
+    updates, flops = {}, {}
+    for name, as_written in variants.items():
+        updates[name], m = trainer(as_written, batches)
+        with FlopCounterMode(display=False) as counter:
+            updates[name]()
+        flops[name] = counter.get_total_flops()
+    seconds = interleaved_seconds(updates, a.updates)
     k, n = m.cfg.k_users, m.cfg.n_support
     shapes = {  # the largest layers of the network, batched as the meta-update batches them
         f"({k * n}, 128) @ (128, 128): integrating layers": (k * n, 128, 128),
@@ -75,24 +114,37 @@ def main() -> None:
         "(1024, 1024) @ (1024, 1024): this machine's peak": (1024, 1024, 1024),
     }
     rates = {name: matmul_rate(*s, reps=50 if s[0] == 1024 else 300) for name, s in shapes.items()}
+    work = flops[next(iter(variants))]  # the algorithm's arithmetic, as the paper writes it
 
-    print(f"command: python bench/bench_flops.py --updates {a.updates} --threads {a.threads}\n")
-    print(f"| a meta-update of ours (K = {k} users × {n} samples, 5 inner steps), {a.threads} thread(s) | value |")
+    print(f"command: python bench/bench_flops.py --updates {a.updates} --threads {a.threads} --curve {a.curve}\n")
+    print(f"A meta-update of ours (K = {k} users × {n} samples, 5 inner steps), {a.threads} thread(s); matmul")
+    print(f"rate of its largest layer's shape, same run: {rates[next(iter(rates))]:.1f} GFLOP/s.\n")
+    print("| formulation | FLOPs (torch counter) | median time | achieved GFLOP/s | as-written FLOPs / time |")
+    print("|---|---:|---:|---:|---:|")
+    peak = rates[next(iter(rates))]
+    for name in variants:
+        t = seconds[name]
+        print(
+            f"| {name} | {flops[name] / 1e6:.1f} M | {t * 1e3:.2f} ms | {flops[name] / t / 1e9:.1f} "
+            f"({flops[name] / t / 1e9 / peak:.0%}) | {work / t / 1e9:.1f} ({work / t / 1e9 / peak:.0%}) |"
+        )
+    print("\n| matmul of the same shapes, float32, same run | GFLOP/s |")
     print("|---|---:|")
-    print(f"| FLOPs (torch.utils.flop_counter) | {flops / 1e6:.1f} M |")
-    print(f"| median time | {seconds * 1e3:.2f} ms |")
-    print(f"| achieved | {achieved:.2f} GFLOP/s |")
-    print("\n| matmul of the same shapes, float32, same run | GFLOP/s | meta-update's share |")
-    print("|---|---:|---:|")
     for name, r in rates.items():
-        print(f"| {name} | {r:.1f} | {achieved / r:.0%} |")
+        print(f"| {name} | {r:.1f} |")
+    print(
+        f"\nLoss curves over {a.curve} updates from one seed: largest relative difference {rel.max():.1e} "
+        f"(median {np.median(rel):.1e}); first loss {curves[True][0]:.6f} vs {curves[False][0]:.6f}, "
+        f"last {curves[True][-1]:.6f} vs {curves[False][-1]:.6f}."
+    )
 
     from torch.profiler import ProfilerActivity, profile
 
+    fast = updates["fast (models.adaptation)"]
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         for _ in range(5):
-            update()
-    print("\nWhere the time goes (torch.profiler, 5 updates, top operators by self CPU time):\n")
+            fast()
+    print("\nWhere the fast update's time goes (torch.profiler, 5 updates, top operators by self CPU time):\n")
     print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=12))
 
 

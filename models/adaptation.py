@@ -20,22 +20,34 @@ def mse(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return ((pred - target) ** 2).mean(dim=(-1, -2))
 
 
-def adapt_embedding(head, h, target, phi, cfg: AdaptConfig, create_graph: bool = False) -> torch.Tensor:
-    """Refine φ (..., 1, E) on the support trunk h (..., B, H) and target (..., B, dh).
+def adapt_embedding(p, h, target, phi, cfg: AdaptConfig, create_graph: bool = False) -> torch.Tensor:
+    """Refine φ (..., 1, E) of prediction network `p` on the support trunk h (..., B, H) and target
+    (..., B, dh).
 
-    The users along the leading axes are independent, so the gradient of the summed losses gives
-    each user's own gradient in one backward pass. With create_graph the result stays
-    differentiable in θ (and in φ's initialization), which meta-training needs (second order).
+    The users along the leading axes are independent: each user's gradient is their own. With
+    create_graph the result stays differentiable in θ (and in φ's initialization), which
+    meta-training needs (second order); without it no graph is built at all.
     """
-    if not phi.requires_grad:
-        phi = phi.detach().requires_grad_(True)
-    lr = cfg.lr
-    for _ in range(cfg.steps):
-        loss = mse(head(h, phi), target).sum()
-        (grad,) = torch.autograd.grad(loss, phi, create_graph=create_graph)
-        phi = phi - lr * grad
-        lr *= cfg.decay
+    with torch.set_grad_enabled(create_graph and torch.is_grad_enabled()):
+        a = p.head_input(h)
+        w_phi = p.integrate2.weight[:, -p.embedding_dim :]
+        lr = cfg.lr
+        for _ in range(cfg.steps):
+            phi = phi - lr * embedding_gradient(p, a, w_phi, phi, target)
+            lr *= cfg.decay
     return phi
+
+
+def embedding_gradient(p, a, w_phi, phi, target) -> torch.Tensor:
+    """d mse(head(h, φ), target) / dφ per user, written out: the same arithmetic autograd would do,
+    as plain differentiable ops, so the meta-gradient differentiates it once instead of building
+    a double-backward graph (half of a meta-update's time went there)."""
+    z = a + phi @ w_phi.T
+    mask = z > 0
+    out = p.out(torch.relu(z))
+    d_out = (out - target) * (2.0 / (target.shape[-1] * target.shape[-2]))
+    d_z = (d_out @ p.out.weight) * mask
+    return d_z.sum(-2, keepdim=True) @ w_phi
 
 
 def embed(net, support, cfg: AdaptConfig, create_graph: bool = False):
@@ -48,4 +60,4 @@ def embed(net, support, cfg: AdaptConfig, create_graph: bool = False):
     f = p.features(support.xs, support.xr, support.xh)
     h = p.trunk_from_features(f)
     phi0 = net.initial_embedding(f, support.y)
-    return h, phi0, adapt_embedding(p.head, h, support.target, phi0, cfg, create_graph=create_graph)
+    return h, phi0, adapt_embedding(p, h, support.target, phi0, cfg, create_graph=create_graph)

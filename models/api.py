@@ -42,10 +42,9 @@ class Model:
     def adapt(self, state, robot, human, next_human) -> tuple[np.ndarray, AdaptReport]:
         """UE initialization from the support batch, then the checkpoint's SGD steps on φ."""
         b = self.norm.batch(state, robot, human, next_human)
-        with torch.enable_grad():  # the weights are frozen: only φ gets a gradient
-            h, phi0, phi = embed(self.net, b, self.adapt_cfg)
         head = self.net.predictor.head
-        with torch.no_grad():
+        with torch.no_grad():  # φ's gradient is written out (models.adaptation): no graph needed
+            h, phi0, phi = embed(self.net, b, self.adapt_cfg)
             before = target_mse(head(h, torch.zeros_like(phi0)), b.target, self._scale)
             after = target_mse(head(h, phi), b.target, self._scale)
         return phi.detach().reshape(-1).numpy(), AdaptReport(before, after, len(b.target))

@@ -10,6 +10,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 
 @dataclass
@@ -61,11 +62,21 @@ class PredictionNet(nn.Module):
     def trunk_from_features(self, f) -> torch.Tensor:
         return torch.relu(self.integrate1(f))
 
-    def head(self, h: torch.Tensor, phi: torch.Tensor | None = None) -> torch.Tensor:
-        """h (..., B, hidden); phi (..., 1, E) broadcast over the B samples of its user."""
+    def head_input(self, h: torch.Tensor) -> torch.Tensor:
+        """The φ-independent part of integrating layer 2, W_h h + b: adaptation computes it once
+        per support batch, so an inner step costs a (B, hidden) add instead of a matmul."""
+        w = self.integrate2.weight
+        return F.linear(h, w[:, : w.shape[1] - self.embedding_dim], self.integrate2.bias)
+
+    def head_from_input(self, a: torch.Tensor, phi: torch.Tensor | None = None) -> torch.Tensor:
+        """a (..., B, hidden) from `head_input`; phi (..., 1, E) broadcast over its user's B samples."""
         if self.embedding_dim:
-            h = torch.cat([h, phi.expand(*h.shape[:-1], phi.shape[-1])], -1)
-        return self.out(torch.relu(self.integrate2(h)))
+            a = a + phi @ self.integrate2.weight[:, -self.embedding_dim :].T
+        return self.out(torch.relu(a))
+
+    def head(self, h: torch.Tensor, phi: torch.Tensor | None = None) -> torch.Tensor:
+        """Integrating layer 2 on [h; φ], then the output layer."""
+        return self.head_from_input(self.head_input(h), phi)
 
     def forward(self, xs, xr, xh, phi=None):
         return self.head(self.trunk(xs, xr, xh), phi)

@@ -131,7 +131,7 @@ def embedding_analysis(
     for u in d.users:
         for _ in range(batches):
             b = data.data.index(rng.choice(data.rows[int(u)], batch_size, replace=False))
-            with torch.enable_grad():
+            with torch.no_grad():
                 _, _, phi = embed(net, b, adapt)
             emb.append(phi.detach().reshape(-1).numpy())
             who.append(int(u))

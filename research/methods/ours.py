@@ -3,17 +3,23 @@ with λ1 (initialization) and λ2 (bias reduction) terms. Its ablations are swit
 
 import torch
 
-from models.adaptation import embed, mse
+from models.adaptation import AdaptConfig, embed, mse
 from research.methods.base import Method
 
 
 class Ours(Method):
     name = "ours"
     bias_reduction = True
+    as_written = False  # True: the slow reference formulation below (the speed benchmark's baseline)
 
     def meta_loss(self, net, support, query):
-        _, phi0, phi = embed(net, support, self.cfg.train_adapt, create_graph=True)
-        query_loss = mse(net.predictor(query.xs, query.xr, query.xh, phi), query.target).mean()
+        if self.as_written:
+            phi0, phi = embed_as_written(net, support, self.cfg.train_adapt)
+            pred = head_as_written(net.predictor, net.predictor.trunk(query.xs, query.xr, query.xh), phi)
+        else:
+            _, phi0, phi = embed(net, support, self.cfg.train_adapt, create_graph=True)
+            pred = net.predictor(query.xs, query.xr, query.xh, phi)
+        query_loss = mse(pred, query.target).mean()
         loss = query_loss
         if net.init_net is not None:
             loss = loss + self.cfg.lambda_init * ((phi.detach() - phi0) ** 2).sum(-1).mean()
@@ -22,7 +28,30 @@ class Ours(Method):
         return loss, {"query_loss": query_loss.item(), "phi_norm": phi.detach().norm(dim=-1).mean().item()}
 
     def predict_adapted(self, net, support, query, user=None):
-        with torch.enable_grad():
-            _, _, phi = embed(net, support, self.cfg.adapt)
         with torch.no_grad():
-            return net.predictor(query.xs, query.xr, query.xh, phi.detach())
+            _, _, phi = embed(net, support, self.cfg.adapt)
+            return net.predictor(query.xs, query.xr, query.xh, phi)
+
+
+def head_as_written(p, h, phi):
+    """Integrating layer 2 on the concatenation [h; φ], as the paper draws it."""
+    return p.out(torch.relu(p.integrate2(torch.cat([h, phi.expand(*h.shape[:-1], phi.shape[-1])], -1))))
+
+
+def embed_as_written(net, support, cfg: AdaptConfig):
+    """UE initialization and adaptation the direct way: the concatenated head each step and
+    autograd's gradient with its double-backward graph. `models.adaptation.embed` computes the
+    same thing faster; bench/bench_flops.py and the tests compare the two."""
+    p = net.predictor
+    f = p.features(support.xs, support.xr, support.xh)
+    h = p.trunk_from_features(f)
+    phi0 = phi = net.initial_embedding(f, support.y)
+    if not phi.requires_grad:  # no initialization network: φ starts at a constant zero
+        phi = phi.requires_grad_(True)
+    lr = cfg.lr
+    for _ in range(cfg.steps):
+        loss = mse(head_as_written(p, h, phi), support.target).sum()
+        (grad,) = torch.autograd.grad(loss, phi, create_graph=True)
+        phi = phi - lr * grad
+        lr *= cfg.decay
+    return phi0, phi

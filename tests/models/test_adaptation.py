@@ -40,7 +40,7 @@ def _meta_loss(net, support, query, first_order=False):
     f = p.features(support.xs, support.xr, support.xh)
     h = p.trunk_from_features(f)
     phi0 = net.initial_embedding(f, support.y)
-    phi = adapt_embedding(p.head, h, support.target, phi0, cfg, create_graph=not first_order)
+    phi = adapt_embedding(p, h, support.target, phi0, cfg, create_graph=not first_order)
     return mse(p(query.xs, query.xr, query.xh, phi), query.target).mean()
 
 
@@ -88,3 +88,15 @@ def test_zero_embedding_gives_the_population_prediction_and_folding_is_exact(tra
     assert not np.allclose(model.predict(phi, s, r, h), model.predict(model.zero_embedding(), s, r, h))
     one = folded.predict(folded.bias_for(phi), s[0], r[0], h[0])
     assert one.shape == (2,) and np.allclose(one, model.predict(phi, s[:1], r[:1], h[:1])[0], atol=1e-6)
+
+
+def test_the_written_out_embedding_gradient_is_autograds():
+    from models.adaptation import embedding_gradient
+
+    net, support, _ = _tiny()
+    p = net.predictor
+    h = p.trunk(support.xs, support.xr, support.xh)
+    phi = torch.randn(2, 1, 4, dtype=torch.float64, requires_grad=True)
+    (auto,) = torch.autograd.grad(mse(p.head(h, phi), support.target).sum(), phi)
+    written = embedding_gradient(p, p.head_input(h), p.integrate2.weight[:, -4:], phi, support.target)
+    assert torch.allclose(written, auto, rtol=1e-10, atol=1e-12)

@@ -109,3 +109,28 @@ def test_the_oracle_is_given_each_users_true_parameters(small_dataset):
     b = oracle.predict_adapted(net, None, q, user=1)
     assert not torch.allclose(a, b)  # the user's parameters, not the data, tell them apart
     assert torch.equal(a, net.predictor(q.xs, q.xr, q.xh, oracle._table[0]))
+
+
+def test_the_fast_meta_update_follows_the_loss_curve_of_the_one_as_written(small_dataset):
+    """Speed must not change results: from one seed and the same batches, the written-out inner
+    gradient and the split integrating layer give the reference formulation's loss curve."""
+    data = UserBatches(small_dataset, Normalizer.fit(small_dataset))
+    rng = np.random.default_rng(0)
+    m = make("ours", hidden=32)
+    batches = [m.sample(data, small_dataset.users, rng) for _ in range(30)]
+    curves = []
+    for as_written in (True, False):
+        m.as_written = as_written
+        torch.manual_seed(0)
+        net = m.build(m.cfg.widths.net_config(small_dataset.dims))
+        opt = torch.optim.Adam(net.parameters(), m.cfg.outer_lr)
+        curve = []
+        for s, q in batches:
+            loss, _ = m.meta_loss(net, s, q)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            curve.append(loss.item())
+        curves.append(np.array(curve))
+    assert curves[1][-1] < curves[1][0]  # it learns
+    np.testing.assert_allclose(curves[1], curves[0], rtol=1e-4)
