@@ -2,7 +2,7 @@
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup serve test lint
+.PHONY: setup serve test lint results
 
 setup: $(VENV)/.installed
 
@@ -25,3 +25,7 @@ test: setup
 lint: setup
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+
+# Every table and figure of docs/RESULTS.md from the run outputs committed under docs/ (no training).
+results: setup
+	$(BIN)/fastadapt results

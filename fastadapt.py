@@ -75,6 +75,7 @@ SETTING_FLAGS = {
     "human_width": int,
     "hidden": int,
     "encoder_hidden": int,
+    "history": int,
 }
 
 
@@ -93,6 +94,12 @@ def _train(a):
     except ValueError as e:
         raise UsageError(str(e)) from None
     d = load_npz(a.data)
+    if a.users:
+        users = [int(u) for u in a.users.split(",")]
+        missing = sorted(set(users) - set(d.users.tolist()))
+        if missing:
+            raise UsageError(f"--users {missing} are not in {a.data}")
+        d = d.of_users(users)
     val = [int(u) for u in a.val_users.split(",")] if a.val_users else []
     unknown = sorted(set(val) - set(d.users.tolist()))
     if unknown:
@@ -310,6 +317,31 @@ def _evaluate(a):
     return result
 
 
+def _curves(a):
+    from research import curves
+
+    methods = list(curves.METHODS) if a.methods == "all" else a.methods.split(",")
+    unknown = sorted(set(methods) - set(curves.METHODS) - set(curves.EXTRA))
+    if unknown:
+        raise UsageError(f"unknown methods {unknown}; choose from {[*curves.METHODS, *curves.EXTRA]}")
+    budgets = tuple(int(b) for b in a.budgets.split(","))
+    users = [int(u) for u in a.train_users.split(",")] if a.train_users else list(range(17))
+    result = curves.learning_curves(a.data, a.eval_data, a.out, methods, budgets, users, a.repeats, a.seed, a.jobs)
+    print(curves.markdown(result))
+    curves.plot(result, Path(a.out) / "learning_curves.png")
+
+
+def _results(a):
+    from research.results import regenerate
+
+    changed = regenerate(write=not a.check)
+    if a.check and changed:
+        print(f"docs/RESULTS.md differs from the committed run outputs in: {', '.join(changed)}", file=sys.stderr)
+        return 1
+    print(f"regenerated {', '.join(changed)}" if changed else "docs/RESULTS.md matches the committed run outputs")
+    return 0
+
+
 def _assess(a):
     import torch
 
@@ -358,6 +390,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--steps", type=int, default=20000, help="meta-updates")
     s.add_argument("--out", required=True, help="checkpoint path without suffix: DIR/NAME")
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--users", default="", help="comma-separated user ids to use (default: all of --data)")
     s.add_argument("--val-users", default="", help="comma-separated user ids held out for validation")
     s.add_argument("--val-every", type=int, default=2000)
     s.add_argument("--log", help="append validation rows (JSON lines) to this file")
@@ -422,6 +455,22 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--analysis", action="store_true", help="also the data-needs sweep and the embedding analysis")
     s.add_argument("--out", required=True)
     s.set_defaults(run=_evaluate)
+
+    s = sub.add_parser("curves", help="learning curves: MSE on unseen people against meta-updates (resumable)")
+    s.add_argument("--data", required=True, help="the training population")
+    s.add_argument("--eval-data", required=True, help="the people to evaluate on (another population)")
+    s.add_argument("--methods", default="all", help="'all' (the issue's seven and fine-tuning) or comma-separated")
+    s.add_argument("--budgets", default="1000,2000,5000,10000,20000", help="meta-updates at which to evaluate")
+    s.add_argument("--train-users", default="", help="comma-separated ids (default 0-16)")
+    s.add_argument("--repeats", type=int, default=5, help="support/query draws per person")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--jobs", type=int, default=2, help="training runs in parallel (one torch thread each)")
+    s.add_argument("--out", required=True)
+    s.set_defaults(run=_curves)
+
+    s = sub.add_parser("results", help="regenerate docs/RESULTS.md's tables and figures from the committed outputs")
+    s.add_argument("--check", action="store_true", help="only report blocks that differ (exit 1), write nothing")
+    s.set_defaults(run=_results)
 
     s = sub.add_parser("assess", help="adapted vs population vs zero-velocity MSE of a checkpoint on a dataset")
     s.add_argument("--checkpoint", required=True)

@@ -59,5 +59,5 @@ def embed(net, support, cfg: AdaptConfig, create_graph: bool = False):
     p = net.predictor
     f = p.features(support.xs, support.xr, support.xh)
     h = p.trunk_from_features(f)
-    phi0 = net.initial_embedding(f, support.y)
+    phi0 = net.initial_embedding(f, support.xh, support.y)
     return h, phi0, adapt_embedding(p, h, support.target, phi0, cfg, create_graph=create_graph)

@@ -13,6 +13,7 @@ from models import checkpoint
 from models.adaptation import embed
 from models.contract import INPUTS
 from models.folded import FoldedPredictor
+from models.history import segment_starts, window_rows
 from models.metrics import target_mse
 
 SHIPPED = Path(__file__).parent / "checkpoints" / "default"
@@ -34,14 +35,21 @@ class Model:
         self.version: str = self.info["model_version"]
         self.dims = dict(zip(INPUTS, (p.config.state_dim, p.config.robot_dim, p.config.human_dim), strict=True))
         self.embedding_dim = p.embedding_dim
+        self.history = p.config.history  # rows of each input block one prediction reads
         self._scale = self.norm.target_to_position_scale()
 
     def zero_embedding(self) -> np.ndarray:
         return np.zeros(self.embedding_dim, dtype=np.float32)
 
-    def adapt(self, state, robot, human, next_human) -> tuple[np.ndarray, AdaptReport]:
-        """UE initialization from the support batch, then the checkpoint's SGD steps on φ."""
+    def adapt(self, state, robot, human, next_human, episode=None) -> tuple[np.ndarray, AdaptReport]:
+        """UE initialization from the support batch, then the checkpoint's SGD steps on φ.
+
+        With a history model the rows are read in time order, one episode unless `episode` (an id
+        per row) says where each begins; for a one-step model their order does not matter."""
         b = self.norm.batch(state, robot, human, next_human)
+        if self.history > 1:
+            starts = None if episode is None else segment_starts(np.asarray(episode))
+            b.xs, b.xr, b.xh = window_rows((b.xs, b.xr, b.xh), starts, self.history)
         head = self.net.predictor.head
         with torch.no_grad():  # φ's gradient is written out (models.adaptation): no graph needed
             h, phi0, phi = embed(self.net, b, self.adapt_cfg)
@@ -50,8 +58,10 @@ class Model:
         return phi.detach().reshape(-1).numpy(), AdaptReport(before, after, len(b.target))
 
     def predict(self, phi, state, robot, human) -> np.ndarray:
-        """Next position for each row (state (N, ds), ...) under embedding phi (E,)."""
-        xs, xr, xh = self.norm.inputs(state, robot, human)
+        """Next position for each row (state (N, ds), ...) under embedding phi (E,). With a history
+        model the rows are consecutive steps of one episode, oldest first: each row's prediction
+        reads the rows before it (the first row's window repeats it)."""
+        xs, xr, xh = window_rows(self.norm.inputs(state, robot, human), None, self.history)
         with torch.no_grad():
             out = self.net.predictor(xs, xr, xh, torch.as_tensor(phi, dtype=torch.float32).reshape(1, -1))
         return self.norm.to_position(human, out)

@@ -3,6 +3,7 @@
 import numpy as np
 
 from models.contract import INPUTS
+from models.history import window_rows
 from models.networks import PredictionNet
 from models.normalization import Normalizer
 
@@ -13,14 +14,17 @@ class FoldedPredictor:
     The second integrating layer is W [h; φ] + b = W_h h + (W_φ φ + b): a user's embedding folds
     into one bias vector computed once per adaptation. The three input blocks become one
     block-diagonal network with the input normalization folded into its first layer, so a
-    prediction is five small matmuls.
+    prediction is five small matmuls. A history model's blocks read windows of H rows
+    (models/history.py): `predict` builds them from consecutive rows, `predict_joined` takes them
+    joined as [state window, robot window, human window].
     """
 
     def __init__(self, p: PredictionNet, n: Normalizer):
         sd = {k: v.detach().numpy().astype(np.float64) for k, v in p.state_dict().items()}
         blocks = ("state_block", "robot_block", "human_block")
-        mean = np.concatenate([n.mean[k] for k in INPUTS])
-        inv_std = 1 / np.concatenate([n.std[k] for k in INPUTS])
+        self.history = h = p.config.history
+        mean = np.concatenate([np.tile(n.mean[k], h) for k in INPUTS])
+        inv_std = 1 / np.concatenate([np.tile(n.std[k], h) for k in INPUTS])
         w1 = _block_diag([sd[f"{b}.0.weight"].T for b in blocks])
         b1 = np.concatenate([sd[f"{b}.0.bias"] for b in blocks])
         # ((x - mean) * inv_std) @ w1 + b1 == x @ (inv_std[:, None] * w1) + (b1 - (mean * inv_std) @ w1)
@@ -45,8 +49,14 @@ class FoldedPredictor:
         return (self._w2phi @ np.asarray(phi, np.float64) + self._b2).astype(np.float32)
 
     def predict(self, bias: np.ndarray, state, robot, human) -> np.ndarray:
-        """Rows (N, ·) or single rows (·) in raw units → next position, same leading shape."""
+        """Rows (N, ·) or single rows (·) in raw units → next position, same leading shape. With a
+        history the N rows are consecutive steps of one episode, oldest first."""
         parts = [np.asarray(v, np.float32) for v in (state, robot, human)]
+        if self.history > 1:
+            single = parts[0].ndim == 1
+            parts = window_rows([np.atleast_2d(v) for v in parts], None, self.history)
+            out = self.predict_joined(bias, np.concatenate(parts, -1))
+            return out[0] if single else out
         return self.predict_joined(bias, np.concatenate(parts, -1))
 
     def predict_joined(self, bias: np.ndarray, x: np.ndarray) -> np.ndarray:

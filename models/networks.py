@@ -24,6 +24,7 @@ class NetConfig:
     human_width: int = 32
     hidden: int = 128  # integrating layers
     encoder_hidden: int = 128  # UE and weight encoders
+    history: int = 1  # input rows per block: the last H steps (models/history.py); 1 in the paper
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -46,9 +47,9 @@ class PredictionNet(nn.Module):
         super().__init__()
         self.config = c
         self.embedding_dim = c.embedding_dim if use_embedding else 0
-        self.state_block = mlp([c.state_dim, c.state_width, c.state_width])
-        self.robot_block = mlp([c.robot_dim, c.robot_width, c.robot_width])
-        self.human_block = mlp([c.human_dim, c.human_width, c.human_width])
+        self.state_block = mlp([c.state_dim * c.history, c.state_width, c.state_width])
+        self.robot_block = mlp([c.robot_dim * c.history, c.robot_width, c.robot_width])
+        self.human_block = mlp([c.human_dim * c.history, c.human_width, c.human_width])
         self.integrate1 = nn.Linear(c.state_width + c.robot_width + c.human_width, c.hidden)
         self.integrate2 = nn.Linear(c.hidden + self.embedding_dim, c.hidden)
         self.out = nn.Linear(c.hidden, c.human_dim)
@@ -109,10 +110,12 @@ class FastAdaptNet(nn.Module):
         self.predictor = PredictionNet(c, use_embedding)
         self.init_net = InitNet(c) if (use_embedding and use_init_net) else None
 
-    def initial_embedding(self, features: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        """UE initialization from the support's x features and its normalized targets y."""
+    def initial_embedding(self, features: torch.Tensor, xh: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """UE initialization from the support's x features and its normalized next positions y.
+        θh reads y as it reads a human window: the input window shifted on by one step."""
         lead = features.shape[:-2]
         if self.init_net is None:
             return torch.zeros(*lead, 1, self.config.embedding_dim, dtype=features.dtype)
-        pairs = torch.cat([features, self.predictor.human_block(y)], -1)
+        after = torch.cat([xh[..., self.config.human_dim :], y], -1)
+        pairs = torch.cat([features, self.predictor.human_block(after)], -1)
         return self.init_net(pairs)

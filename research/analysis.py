@@ -45,7 +45,7 @@ def data_needs(data_path: str, out: str, proto: Protocol) -> str:
             if loaded is None:
                 continue
             net, norm, _, _ = loaded
-            data = UserBatches(d.of_users(test), norm)
+            data = UserBatches(d.of_users(test), norm, net.config.history)
             for n in SUPPORT_SIZES:
                 r = evaluate_users(
                     base, net, norm, data, test, np.random.default_rng(f), n, proto.n_query, proto.repeats
@@ -125,7 +125,7 @@ def embedding_analysis(
         return "no checkpoint of ours for the embedding analysis"
     net, norm, adapt, _ = loaded
     unseen = set(folds_of(d.users, proto.folds)[fold].tolist())
-    data = UserBatches(d, norm)
+    data = UserBatches(d, norm, net.config.history)
     rng = np.random.default_rng(0)
     emb, who = [], []
     for u in d.users:

@@ -30,7 +30,7 @@ def assess(stem, data_path, repeats: int = 5, seed: int = 0) -> dict:
     net, norm, _, doc = checkpoint.load(stem)
     method = method_of(doc)
     d = load_npz(data_path)
-    data = UserBatches(d, norm)
+    data = UserBatches(d, norm, net.config.history)
     method.prepare(data)
     r = evaluate_users(method, net, norm, data, d.users, np.random.default_rng(seed), repeats=repeats)
     gains = np.array([1 - u["adapted_mse"] / u["population_mse"] for u in r["per_user"]])

@@ -117,7 +117,7 @@ def run_cell(data_path: str, out: str, method: str, fold: int, seed: int, proto:
                 progress=False,
                 data_name=data_path,
             )
-        data = UserBatches(d.of_users(test), norm)
+        data = UserBatches(d.of_users(test), norm, net.config.history)
         m.prepare(data)
         res = evaluate_users(m, net, norm, data, test, rng, proto.n_support, proto.n_query, proto.repeats)
         rows = {r["user"]: r["adapted_mse"] for r in res["per_user"]}

@@ -3,16 +3,32 @@ for evaluation (the paper's realistic protocol, §IV-B)."""
 
 import numpy as np
 
+from models.history import segment_starts, window_index, windowed
 from models.normalization import Batch, Normalizer
 from research.data import Dataset
 
 
-class UserBatches:
-    """A dataset normalized once, with each user's rows and episodes indexed."""
+class WindowedRows:
+    """Rows normalized once whose inputs are read as history windows when indexed (a window is
+    gathered only for the rows asked for, not stored for the whole dataset)."""
 
-    def __init__(self, d: Dataset, norm: Normalizer):
+    def __init__(self, rows: Batch, window: np.ndarray):
+        self.rows, self.window = rows, window
+
+    def index(self, idx) -> Batch:
+        w, r = self.window[idx], self.rows
+        return Batch(windowed(r.xs, w), windowed(r.xr, w), windowed(r.xh, w), r.y[idx], r.target[idx])
+
+
+class UserBatches:
+    """A dataset normalized once, with each user's rows and episodes indexed. With `history` H > 1
+    a row's inputs are its last H steps within its episode (models/history.py)."""
+
+    def __init__(self, d: Dataset, norm: Normalizer, history: int = 1):
         self.norm = norm
         self.data = norm.batch(d.state, d.robot, d.human, d.next_human)
+        if history > 1:
+            self.data = WindowedRows(self.data, window_index(segment_starts(d.user, d.episode), history))
         self.raw = d
         self.user_ids = d.users
         self.rows = {int(u): np.flatnonzero(d.user == u) for u in self.user_ids}

@@ -41,22 +41,37 @@ def train(
     log_path: str | Path | None = None,
     progress: bool = True,
     data_name: str = "",
+    milestones: tuple[int, ...] = (),
+    on_milestone=None,
+    state_path: str | Path | None = None,
 ):
     """Meta-train `method` with its settings (`method.cfg`) on the users of `d` (minus `val_users`,
-    kept for validation). The checkpoint records those settings whole."""
+    kept for validation). The checkpoint records those settings whole.
+
+    At each step in `milestones`, `on_milestone(step, net, norm, info)` is called and, with
+    `state_path`, the whole training state (weights, Adam, both random generators) is saved there,
+    so that a later call with the same arguments resumes after the last milestone reached and
+    follows the same path as an uninterrupted run."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     val_users = list(val_users or [])
     train_users = np.array([u for u in d.users if u not in val_users])
     norm = Normalizer.fit(d.of_users(train_users), method.cfg.target)
-    data = UserBatches(d, norm)
+    data = UserBatches(d, norm, method.cfg.widths.history)
     method.prepare(data)
     net = method.build(method.cfg.widths.net_config(d.dims))
     opt = torch.optim.Adam(net.parameters(), lr=method.cfg.outer_lr)
+    start, history, spent = 0, [], 0.0
+    if state_path and Path(state_path).exists():
+        saved = torch.load(state_path, weights_only=False)
+        net.load_state_dict(saved["net"])
+        opt.load_state_dict(saved["opt"])
+        rng.bit_generator.state = saved["rng"]
+        torch.set_rng_state(saved["torch_rng"])
+        start, history, spent = saved["step"], saved["history"], saved["seconds"]
     log = open(log_path, "a") if log_path else None  # noqa: SIM115
-    history = []
-    t0 = time.perf_counter()
-    bar = tqdm(range(1, steps + 1), desc=f"train {method.name}", disable=not progress, mininterval=2)
+    t0 = time.perf_counter() - spent
+    bar = tqdm(range(start + 1, steps + 1), desc=f"train {method.name}", disable=not progress, mininterval=2)
     for step in bar:
         support, query = method.sample(data, train_users, rng)
         loss, stats = method.meta_loss(net, support, query)
@@ -85,24 +100,59 @@ def train(
             if log:
                 log.write(msg + "\n")
                 log.flush()
+        if step in milestones:
+            seconds = time.perf_counter() - t0
+            if on_milestone:
+                net.eval()
+                on_milestone(
+                    step,
+                    net,
+                    norm,
+                    describe(d, method, train_users, val_users, step, seed, seconds, history, data_name),
+                )
+                net.train()
+            if state_path:
+                save_state(state_path, net, opt, rng, step, history, seconds)
     elapsed = time.perf_counter() - t0
     if log:
         log.close()
     net.eval()
-    info = {
+    info = describe(d, method, train_users, val_users, steps, seed, elapsed, history, data_name)
+    version = checkpoint.save(out, net, norm, method.cfg.adapt, method.name, info) if out else None
+    return net, norm, info, version
+
+
+def describe(d, method, train_users, val_users, steps, seed, seconds, history, data_name) -> dict:
+    """The checkpoint's `training` record."""
+    return {
         "training": {
             "data": data_name,
             "train_users": [int(u) for u in train_users],
             "val_users": [int(u) for u in val_users],
             "steps": steps,
             "seed": seed,
-            "seconds": round(elapsed, 1),
-            "meta_updates_per_second": round(steps / elapsed, 2),
+            "seconds": round(seconds, 1),
+            "meta_updates_per_second": round(steps / seconds, 2) if seconds else None,
             "method_config": method.cfg.to_dict(),
             "code_revision": code_revision(),
             "torch": torch.__version__,
-            "history": history,
+            "history": list(history),
         }
     }
-    version = checkpoint.save(out, net, norm, method.cfg.adapt, method.name, info) if out else None
-    return net, norm, info, version
+
+
+def save_state(path, net, opt, rng, step, history, seconds) -> None:
+    """Written whole or not at all: a run killed mid-write resumes from the previous milestone."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {
+        "net": net.state_dict(),
+        "opt": opt.state_dict(),
+        "rng": rng.bit_generator.state,
+        "torch_rng": torch.get_rng_state(),
+        "step": step,
+        "history": history,
+        "seconds": seconds,
+    }
+    torch.save(state, path.with_suffix(".tmp"))
+    path.with_suffix(".tmp").replace(path)

@@ -52,6 +52,17 @@ def trained_again(small_dataset, tmp_path_factory):
     return stem
 
 
+@pytest.fixture(scope="session")
+def trained_history(small_dataset, tmp_path_factory):
+    """A small model of ours that reads the last 4 steps of each input block."""
+    from research.methods import make
+    from research.training import train
+
+    stem = tmp_path_factory.mktemp("ckpt_history") / "history"
+    train(small_dataset, make("ours", hidden=32, history=4), steps=150, seed=0, out=stem, progress=False)
+    return stem
+
+
 # PostgreSQL: the real server of every machine of this project (127.0.0.1:5432, trust, database
 # `test`). Each test run makes a database of its own and each test a schema in it.
 PG_ADMIN = os.environ.get("FASTADAPT_TEST_PG", "postgresql://postgres@127.0.0.1:5432/test")

@@ -21,6 +21,7 @@ class Widths:
     human_width: int = 32
     hidden: int = 128
     encoder_hidden: int = 128
+    history: int = 1  # steps of each input block the network sees (1: the paper's one-step input)
 
     def net_config(self, dims: dict[str, int]) -> NetConfig:
         return NetConfig(dims["state"], dims["robot"], dims["human"], **asdict(self))

@@ -45,7 +45,7 @@ def embed_as_written(net, support, cfg: AdaptConfig):
     p = net.predictor
     f = p.features(support.xs, support.xr, support.xh)
     h = p.trunk_from_features(f)
-    phi0 = phi = net.initial_embedding(f, support.y)
+    phi0 = phi = net.initial_embedding(f, support.xh, support.y)
     if not phi.requires_grad:  # no initialization network: φ starts at a constant zero
         phi = phi.requires_grad_(True)
     lr = cfg.lr

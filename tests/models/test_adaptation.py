@@ -39,7 +39,7 @@ def _meta_loss(net, support, query, first_order=False):
     p = net.predictor
     f = p.features(support.xs, support.xr, support.xh)
     h = p.trunk_from_features(f)
-    phi0 = net.initial_embedding(f, support.y)
+    phi0 = net.initial_embedding(f, support.xh, support.y)
     phi = adapt_embedding(p, h, support.target, phi0, cfg, create_graph=not first_order)
     return mse(p(query.xs, query.xr, query.xh, phi), query.target).mean()
 
@@ -68,10 +68,10 @@ def test_theta_gets_the_second_order_gradient_through_the_inner_loop():
 def test_initialization_network_ignores_the_order_of_support_pairs():
     net, support, _ = _tiny(3)
     p = net.predictor
-    phi = net.initial_embedding(p.features(support.xs, support.xr, support.xh), support.y)
+    phi = net.initial_embedding(p.features(support.xs, support.xr, support.xh), support.xh, support.y)
     perm = torch.randperm(7)
     s = support.index((slice(None), perm))
-    phi_perm = net.initial_embedding(p.features(s.xs, s.xr, s.xh), s.y)
+    phi_perm = net.initial_embedding(p.features(s.xs, s.xr, s.xh), s.xh, s.y)
     assert torch.allclose(phi, phi_perm, atol=1e-12)
     assert not torch.allclose(phi[0], phi[1])  # and it does depend on the data
 

@@ -1,0 +1,42 @@
+"""The history window: the network input of step t is the last H rows of each input block, oldest
+first and the current row last, from t's own episode. Before an episode's first row the window
+repeats that row, so it never reaches into another episode, and it never reaches past t.
+H = 1 is the paper's one-step input."""
+
+import numpy as np
+import torch
+
+
+def segment_starts(*ids: np.ndarray) -> np.ndarray:
+    """For rows in time order, the index of the first row of each row's run of equal ids (e.g.
+    user and episode): where its episode began."""
+    n = len(ids[0])
+    new = np.zeros(n, dtype=bool)
+    if n:
+        new[0] = True
+    for a in ids:
+        a = np.asarray(a)
+        new[1:] |= a[1:] != a[:-1]
+    return np.maximum.accumulate(np.where(new, np.arange(n), 0))
+
+
+def window_index(starts: np.ndarray, history: int) -> np.ndarray:
+    """(N, H) row indices of each row's window: t − H + 1 … t, clipped at its episode's start."""
+    t = np.arange(len(starts))[:, None]
+    lags = np.arange(history - 1, -1, -1)[None, :]
+    return np.maximum(t - lags, np.asarray(starts)[:, None])
+
+
+def windowed(x, index):
+    """Rows x (N, d) gathered by window indices (..., H) → (..., H·d), a tensor or an array."""
+    w = x[torch.as_tensor(index)] if isinstance(x, torch.Tensor) else x[index]
+    return w.reshape(*index.shape[:-1], -1)
+
+
+def window_rows(arrays, starts: np.ndarray | None, history: int):
+    """The windows of each array of consecutive rows (one episode when `starts` is None)."""
+    if history == 1:
+        return tuple(arrays)
+    n = len(arrays[0])
+    idx = window_index(np.zeros(n, dtype=np.int64) if starts is None else starts, history)
+    return tuple(windowed(a, idx) for a in arrays)

@@ -1,0 +1,237 @@
+"""Learning curves: MSE on unseen people against the number of meta-updates, per method.
+
+One split: every method trains on the same users of one population, with a checkpoint at each
+budget; each checkpoint is evaluated on the people of another population (support and query from
+different trials, the same draws for every method and budget, so comparisons are paired).
+Fine-tuning is evaluated from the fixed supervised model's checkpoints. Everything is a file: a
+checkpoint's evaluation (`evals/METHOD_STEPS.json`) and the training state at the last budget
+reached (`state/METHOD.pt`), so a run cut short resumes where it stopped.
+"""
+
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from models import checkpoint
+from research.data import load_npz
+from research.methods import make, trained_as
+from research.protocol import evaluate_users
+from research.sampling import UserBatches
+from research.training import train
+
+METHODS = ("supervised_fixed", "supervised_finetuned", "reptile", "cavia", "maml", "ours_no_ue_init",
+           "ours_no_bias_reduction", "ours")  # fmt: skip
+EXTRA: tuple[str, ...] = ()  # variants that may be added to a run
+BUDGETS = (1000, 2000, 5000, 10000, 20000, 60000)
+# Slowest first, so two workers finish together (measured meta-updates per second, one thread).
+COST = {"maml": 4, "reptile": 2, "ours_no_bias_reduction": 1.5, "cavia": 1.5}
+
+
+def eval_path(out: Path, method: str, steps: int) -> Path:
+    return out / "evals" / f"{method}_{steps}.json"
+
+
+def run_method(
+    train_path: str,
+    eval_data: str,
+    out: str,
+    name: str,
+    budgets: tuple[int, ...],
+    train_users: list[int],
+    evaluated_as: list[str],
+    repeats: int,
+    seed: int,
+) -> str:
+    """Train `name` up to the largest budget (resuming), evaluating every budget's checkpoint as
+    each method of `evaluated_as` (those that reuse this training run)."""
+    torch.set_num_threads(1)
+    out = Path(out)
+    unseen = load_npz(eval_data)
+    for b in budgets:  # checkpoints already there (e.g. a method added that reuses them)
+        stem = out / "checkpoints" / f"{name}_{b}"
+        for m in evaluated_as:
+            if stem.with_suffix(".json").exists() and not eval_path(out, m, b).exists():
+                evaluate_checkpoint(stem, m, unseen, eval_path(out, m, b), checkpoint.describe(stem), repeats, seed)
+    pending = [b for b in budgets if any(not eval_path(out, m, b).exists() for m in evaluated_as)]
+    if not pending:
+        return name
+    d = load_npz(train_path)
+
+    def on_milestone(step, net, norm, info):
+        stem = out / "checkpoints" / f"{name}_{step}"
+        if not stem.with_suffix(".json").exists():
+            checkpoint.save(stem, net, norm, make(name).cfg.adapt, name, info)
+        for m in evaluated_as:
+            if not eval_path(out, m, step).exists():
+                evaluate_checkpoint(stem, m, unseen, eval_path(out, m, step), info, repeats, seed)
+
+    train(
+        d.of_users(train_users),
+        make(name),
+        max(pending),
+        seed=seed,
+        progress=False,
+        data_name=train_path,
+        milestones=tuple(budgets),
+        on_milestone=on_milestone,
+        state_path=out / "state" / f"{name}.pt",
+    )
+    return name
+
+
+def evaluate_checkpoint(stem: Path, method: str, unseen, path: Path, info: dict, repeats: int, seed: int) -> None:
+    net, norm, _, _ = checkpoint.load(stem)
+    m = make(method)
+    data = UserBatches(unseen, norm, net.config.history)
+    m.prepare(data)
+    t0 = time.perf_counter()
+    # The same generator seed for every method and budget: the same support and query rows.
+    res = evaluate_users(m, net, norm, data, unseen.users, np.random.default_rng(seed), repeats=repeats)
+    t = info["training"]
+    row = {
+        "method": method,
+        "steps": t["steps"],
+        "train_seconds": t["seconds"],
+        "eval_seconds": round(time.perf_counter() - t0, 1),
+        "repeats": repeats,
+        "per_user": {str(r["user"]): r["adapted_mse"] for r in res["per_user"]},
+        "population_per_user": {str(r["user"]): r["population_mse"] for r in res["per_user"]},
+        "mse": res["adapted_mse"],
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.with_suffix(".tmp").write_text(json.dumps(row, indent=1))
+    path.with_suffix(".tmp").replace(path)
+
+
+def learning_curves(
+    train_path: str,
+    eval_data: str,
+    out: str,
+    methods=METHODS,
+    budgets=BUDGETS,
+    train_users: list[int] | None = None,
+    repeats: int = 5,
+    seed: int = 0,
+    jobs: int = 2,
+    log=print,
+) -> dict:
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if train_users is None:
+        train_users = list(range(17))
+    runs: dict[str, list[str]] = {}
+    for m in methods:
+        runs.setdefault(trained_as(m), []).append(m)
+    order = sorted(runs, key=lambda r: -COST.get(r, 1))
+    args = (train_path, eval_data, out, budgets, train_users)
+    log(f"{len(order)} training runs to {max(budgets):,} updates with {jobs} jobs: {', '.join(order)}")
+    with ProcessPoolExecutor(jobs) as pool:
+        futures = [pool.submit(run_method, *args[:3], r, *args[3:], runs[r], repeats, seed) for r in order]
+        for f in futures:
+            log(f"{f.result()}: done")
+    return summarize(out_dir)
+
+
+def load_evals(out_dir: Path) -> dict[str, dict[int, dict]]:
+    evals: dict[str, dict[int, dict]] = {}
+    for p in sorted((out_dir / "evals").glob("*.json")):
+        row = json.loads(p.read_text())
+        evals.setdefault(row["method"], {})[row["steps"]] = row
+    return evals
+
+
+def summarize(out_dir: Path, write: bool = True) -> dict:
+    """Per method and budget: mean and sd over people, and the per-person ratio to ours at the
+    same budget (mean ± sd); the ranking at the largest budget every method reached."""
+    found = load_evals(out_dir)
+    order = [*METHODS, *EXTRA]
+    evals = {m: found[m] for m in sorted(found, key=lambda m: order.index(m) if m in order else len(order))}
+    ours = evals.get("ours", {})
+    table: dict[str, dict[str, dict]] = {}
+    for m, by_steps in evals.items():
+        for steps, row in sorted(by_steps.items()):
+            v = np.array(list(row["per_user"].values()))
+            cell = {"mse": float(v.mean()), "sd": float(v.std(ddof=1)), "people": len(v)}
+            if steps in ours:
+                r = np.array([row["per_user"][u] / ours[steps]["per_user"][u] for u in row["per_user"]])
+                cell |= {"ratio_to_ours": float(r.mean()), "ratio_to_ours_sd": float(r.std(ddof=1))}
+            table.setdefault(m, {})[str(steps)] = cell
+    common = set.intersection(*(set(int(s) for s in t) for t in table.values())) if table else set()
+    top = max(common) if common else None
+    ranking = sorted(table, key=lambda m: table[m][str(top)]["mse"]) if top else []
+    result = {"table": table, "largest_common_budget": top, "ranking": ranking}
+    if write:
+        (out_dir / "curves.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+def markdown(result: dict) -> str:
+    from research.evaluation import LABELS
+
+    table = result["table"]
+    budgets = sorted({int(s) for t in table.values() for s in t})
+    head = "| method | " + " | ".join(f"{b:,}" for b in budgets) + " |"
+    lines = [
+        "MSE on the unseen people (mean over people; ± sd over people), by meta-updates:",
+        "",
+        head,
+        "|---|" + "---:|" * len(budgets),
+    ]
+    for m, t in table.items():
+        cells = [f"{t[str(b)]['mse']:.3e} ± {t[str(b)]['sd']:.1e}" if str(b) in t else "–" for b in budgets]
+        lines.append(f"| {LABELS.get(m, m)} | " + " | ".join(cells) + " |")
+    lines += ["", "Ratio to ours at the same budget (per person, then mean ± sd over people):", "", head]
+    lines.append("|---|" + "---:|" * len(budgets))
+    for m, t in table.items():
+        if m == "ours":
+            continue
+        cells = [
+            f"{t[str(b)]['ratio_to_ours']:.3f} ± {t[str(b)]['ratio_to_ours_sd']:.3f}"
+            if "ratio_to_ours" in t.get(str(b), {})
+            else "–"
+            for b in budgets
+        ]
+        lines.append(f"| {LABELS.get(m, m)} | " + " | ".join(cells) + " |")
+    if result["ranking"]:
+        names = ", ".join(LABELS.get(m, m).strip("*") for m in result["ranking"])
+        lines += ["", f"Ranking at {result['largest_common_budget']:,} updates (best first): {names}."]
+    return "\n".join(lines) + "\n"
+
+
+def plot(result: dict, path: Path) -> None:
+    """MSE against meta-updates (log x) with the standard error over people, and the per-person
+    ratio to ours with its sd."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from research.evaluation import LABELS
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    for m, t in result["table"].items():
+        steps = sorted(int(s) for s in t)
+        mse = np.array([t[str(s)]["mse"] for s in steps])
+        se = np.array([t[str(s)]["sd"] / np.sqrt(t[str(s)]["people"]) for s in steps])
+        label = LABELS.get(m, m).strip("*")
+        (line,) = axes[0].plot(steps, mse, marker="o", label=label, lw=2.5 if m == "ours" else 1.5)
+        axes[0].fill_between(steps, mse - se, mse + se, color=line.get_color(), alpha=0.15)
+        rs = [s for s in steps if "ratio_to_ours" in t[str(s)]]
+        if m != "ours" and rs:
+            r = np.array([t[str(s)]["ratio_to_ours"] for s in rs])
+            sd = np.array([t[str(s)]["ratio_to_ours_sd"] for s in rs])
+            axes[1].errorbar(rs, r, yerr=sd, marker="o", capsize=3, label=label, color=line.get_color())
+    axes[0].set(xscale="log", xlabel="meta-updates", ylabel="MSE on unseen people (normalized)")
+    axes[0].set_title("MSE (band: ± standard error over people)")
+    axes[1].axhline(1.0, color="k", lw=1)
+    axes[1].set(xscale="log", xlabel="meta-updates", ylabel="MSE / ours, per person")
+    axes[1].set_title("ratio to ours (bars: ± sd over people)")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,91 @@
+"""docs/RESULTS.md's tables and figures, regenerated from the run outputs committed under docs/
+without training anything (`fastadapt results`, `make results`).
+
+A generated block sits between `<!-- results:NAME -->` and `<!-- /results:NAME -->`; the prose
+around it is written by hand. `check` reports the blocks whose text differs from what the
+committed outputs give, so a table edited by hand or left behind by a new run is caught.
+"""
+
+import json
+import re
+from pathlib import Path
+
+DOCS = Path(__file__).resolve().parent.parent / "docs"
+BLOCK = re.compile(r"(<!-- results:(?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- /results:(?P=name) -->)", re.S)
+
+
+def _json(name: str):  # a committed run output under docs/
+    return json.loads((DOCS / name).read_text())
+
+
+def sim_report(figures: Path | None) -> str:
+    from research.sim_report import markdown
+
+    return markdown(_json("sim_report.json")) + "\n"
+
+
+def table1(figures: Path | None) -> str:
+    from research.evaluation import markdown
+
+    return markdown(_json("table1_results.json"))
+
+
+def table1_history(figures: Path | None) -> str:
+    from research.evaluation import markdown
+
+    return markdown(_json("table1_history.json"))
+
+
+def data_needs(figures: Path | None) -> str:
+    from research.analysis import _needs_markdown, _plot_needs
+
+    res = {m: {k: {int(n): s for n, s in v.items()} for k, v in r.items()} for m, r in _json("data_needs.json").items()}
+    if figures:
+        _plot_needs(res, figures / "data_needs.png")
+    return _needs_markdown(res)
+
+
+def curves(figures: Path | None) -> str:
+    from research import curves as c
+
+    result = c.summarize(DOCS / "curves", write=False)
+    if figures:
+        c.plot(result, figures / "learning_curves.png")
+    return c.markdown(result)
+
+
+def history_choice(figures: Path | None) -> str:
+    from research.history_choice import markdown
+
+    return markdown(_json("history_choice.json"))
+
+
+GENERATORS = {
+    "sim-report": sim_report,
+    "table1": table1,
+    "table1-history": table1_history,
+    "data-needs": data_needs,
+    "curves": curves,
+    "history-choice": history_choice,
+}
+
+
+def regenerate(path: Path = DOCS / "RESULTS.md", write: bool = True) -> list[str]:
+    """Rewrite every generated block of `path` and redraw its figures (with `write`); returns the
+    names of the blocks whose text differs from what the committed outputs give."""
+    text = path.read_text()
+    changed = []
+
+    def fill(m: re.Match) -> str:
+        name = m["name"]
+        if name not in GENERATORS:
+            raise ValueError(f"{path}: unknown results block {name!r}; known: {sorted(GENERATORS)}")
+        body = GENERATORS[name](DOCS / "figures" if write else None)
+        if body != m["body"]:
+            changed.append(name)
+        return m[1] + body + m[4]
+
+    new = BLOCK.sub(fill, text)
+    if write and new != text:
+        path.write_text(new)
+    return changed
