@@ -46,8 +46,17 @@ def _rows(a) -> list:
     return np.asarray(a, dtype=float).tolist()
 
 
-def _support(state, robot, human, next_human) -> dict:
-    return {"state": _rows(state), "robot": _rows(robot), "human": _rows(human), "next_human": _rows(next_human)}
+def _support(state, robot, human, next_human, episode=None) -> dict:
+    s = {"state": _rows(state), "robot": _rows(robot), "human": _rows(human), "next_human": _rows(next_human)}
+    return s if episode is None else s | {"episode": np.asarray(episode, dtype=int).tolist()}
+
+
+def _predict_body(user_id, state, robot, human, recent) -> dict:
+    """`recent`: (state, robot, human) rows before these, oldest first, for a history model."""
+    body = {"user_id": user_id, "state": _rows(state), "robot": _rows(robot), "human": _rows(human)}
+    if recent is not None:
+        body["recent"] = dict(zip(("state", "robot", "human"), (_rows(r) for r in recent), strict=True))
+    return body
 
 
 def _answer(r: httpx.Response):
@@ -107,15 +116,19 @@ class Client:
                     raise
             time.sleep(self.backoff_s * 2**attempt)
 
-    def adapt(self, user_id, state, robot, human, next_human, idempotency_key: str | None = None) -> dict:
-        return self._call(*self._r.adapt(user_id, _support(state, robot, human, next_human), idempotency_key))
+    def adapt(
+        self, user_id, state, robot, human, next_human, idempotency_key: str | None = None, episode=None
+    ) -> dict:
+        """`episode`: an id per row (rows in time order), where a history model's windows restart."""
+        support = _support(state, robot, human, next_human, episode)
+        return self._call(*self._r.adapt(user_id, support, idempotency_key))
 
-    def predict(self, user_id, state, robot, human) -> Prediction:
-        body = {"user_id": user_id, "state": _rows(state), "robot": _rows(robot), "human": _rows(human)}
+    def predict(self, user_id, state, robot, human, recent=None) -> Prediction:
+        body = _predict_body(user_id, state, robot, human, recent)
         return _prediction(self._call(*self._r.predict("/predict", body)))
 
-    def predict_batch(self, user_id, state, robot, human) -> Prediction:
-        body = {"user_id": user_id, "state": _rows(state), "robot": _rows(robot), "human": _rows(human)}
+    def predict_batch(self, user_id, state, robot, human, recent=None) -> Prediction:
+        body = _predict_body(user_id, state, robot, human, recent)
         return _prediction(self._call(*self._r.predict("/predict/batch", body)))
 
     def users(self, offset=0, limit=50) -> dict:
@@ -248,15 +261,19 @@ class AsyncClient:
                     raise
             await asyncio.sleep(self.backoff_s * 2**attempt)
 
-    async def adapt(self, user_id, state, robot, human, next_human, idempotency_key: str | None = None) -> dict:
-        return await self._call(*self._r.adapt(user_id, _support(state, robot, human, next_human), idempotency_key))
+    async def adapt(
+        self, user_id, state, robot, human, next_human, idempotency_key: str | None = None, episode=None
+    ) -> dict:
+        """`episode`: an id per row (rows in time order), where a history model's windows restart."""
+        support = _support(state, robot, human, next_human, episode)
+        return await self._call(*self._r.adapt(user_id, support, idempotency_key))
 
-    async def predict(self, user_id, state, robot, human) -> Prediction:
-        body = {"user_id": user_id, "state": _rows(state), "robot": _rows(robot), "human": _rows(human)}
+    async def predict(self, user_id, state, robot, human, recent=None) -> Prediction:
+        body = _predict_body(user_id, state, robot, human, recent)
         return _prediction(await self._call(*self._r.predict("/predict", body)))
 
-    async def predict_batch(self, user_id, state, robot, human) -> Prediction:
-        body = {"user_id": user_id, "state": _rows(state), "robot": _rows(robot), "human": _rows(human)}
+    async def predict_batch(self, user_id, state, robot, human, recent=None) -> Prediction:
+        body = _predict_body(user_id, state, robot, human, recent)
         return _prediction(await self._call(*self._r.predict("/predict/batch", body)))
 
     async def users(self, offset=0, limit=50) -> dict:

@@ -3,7 +3,7 @@
 import numpy as np
 
 from models.contract import INPUTS
-from models.history import window_rows
+from models.history import join_windows
 from models.networks import PredictionNet
 from models.normalization import Normalizer
 
@@ -40,6 +40,7 @@ class FoldedPredictor:
         self._w2phi, self._b2 = w2[:, hidden:], sd["integrate2.bias"]
         self._residual = n.target == "residual"
         self._human_dim = p.config.human_dim
+        self.dims = {"state": p.config.state_dim, "robot": p.config.robot_dim, "human": p.config.human_dim}
         key = "step" if self._residual else "human"
         # Output de-normalization folded into the last layer.
         self._wo = (sd["out.weight"].T * n.std[key]).astype(np.float32)
@@ -51,13 +52,12 @@ class FoldedPredictor:
     def predict(self, bias: np.ndarray, state, robot, human) -> np.ndarray:
         """Rows (N, ·) or single rows (·) in raw units → next position, same leading shape. With a
         history the N rows are consecutive steps of one episode, oldest first."""
-        parts = [np.asarray(v, np.float32) for v in (state, robot, human)]
+        x = np.concatenate([np.asarray(v, np.float32) for v in (state, robot, human)], -1)
         if self.history > 1:
-            single = parts[0].ndim == 1
-            parts = window_rows([np.atleast_2d(v) for v in parts], None, self.history)
-            out = self.predict_joined(bias, np.concatenate(parts, -1))
-            return out[0] if single else out
-        return self.predict_joined(bias, np.concatenate(parts, -1))
+            return self.predict_joined(bias, join_windows(np.atleast_2d(x), self.dims, self.history)).reshape(
+                *x.shape[:-1], -1
+            )
+        return self.predict_joined(bias, x)
 
     def predict_joined(self, bias: np.ndarray, x: np.ndarray) -> np.ndarray:
         """The same from float32 rows [state, robot, human] already joined (the serving path)."""

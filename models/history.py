@@ -40,3 +40,13 @@ def window_rows(arrays, starts: np.ndarray | None, history: int):
     n = len(arrays[0])
     idx = window_index(np.zeros(n, dtype=np.int64) if starts is None else starts, history)
     return tuple(windowed(a, idx) for a in arrays)
+
+
+def join_windows(rows: np.ndarray, dims: dict[str, int], history: int) -> np.ndarray:
+    """Joined rows [state, robot, human] (N, Σd) of one episode, in time order → each row's window
+    joined block by block, [state window, robot window, human window] (N, H·Σd): what the folded
+    predictor reads."""
+    if history == 1:
+        return rows
+    cuts = np.cumsum([dims["state"], dims["robot"]])
+    return np.concatenate(window_rows(np.split(rows, cuts, axis=-1), None, history), -1)

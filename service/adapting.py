@@ -40,6 +40,11 @@ class Outcome:
     rows: int | None = None
 
 
+def adapt_support(model: Model, support: dict[str, np.ndarray]):
+    """φ and its report from a checked support set (episode ids, if any, mark where windows restart)."""
+    return model.adapt(*(support[k] for k in GROUPS), episode=support.get("episode"))
+
+
 def adapt_request(
     raw: bytes,
     content_type: str,
@@ -60,8 +65,12 @@ def adapt_request(
         if not contract.min_support <= n <= contract.max_support:
             raise BadInput("support.state", f"needs {contract.min_support} to {contract.max_support} rows, got {n}")
         support = {k: contract.rows(f"support.{k}", getattr(body.support, k), k, n_rows=n) for k in GROUPS}
+        if body.support.episode is not None:
+            if len(body.support.episode) != n:
+                raise BadInput("support.episode", f"needs one id per row ({n}), got {len(body.support.episode)}")
+            support["episode"] = np.asarray(body.support.episode, np.int64)
         t0 = time.perf_counter()
-        phi, report = model.adapt(support["state"], support["robot"], support["human"], support["next_human"])
+        phi, report = adapt_support(model, support)
         seconds = time.perf_counter() - t0
         if not (np.isfinite(phi).all() and np.isfinite([report.support_mse_before, report.support_mse_after]).all()):
             raise BadInput("support", "adaptation gave non-finite numbers for this batch: it is not usable data")

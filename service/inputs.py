@@ -22,9 +22,9 @@ from service.errors import BadInput, UnsupportedMediaType
 
 M = TypeVar("M", bound=BaseModel)
 RANGE_SDS = 1000.0
-# Object keys: a JSON string followed by a colon. Our bodies hold no other strings than keys and the
-# user id (whose pattern allows no quote), so every match is a key.
-OBJECT_KEY = re.compile(rb'"((?:[^"\\]|\\.)*)"\s*:')
+# The tokens that matter for duplicate keys: every JSON string (a key when a colon follows) and the
+# braces. Strings are matched whole, so a brace inside one is not taken for an object.
+JSON_TOKEN = re.compile(rb'"((?:[^"\\]|\\.)*)"(\s*:)?|[{}]')
 
 
 @dataclass(frozen=True, eq=False)
@@ -89,12 +89,16 @@ class InputContract:
             if kind == "adapt":
                 for g in GROUPS:
                     _rows(props["support"]["properties"][g], self, g, self.min_support, self.max_support)
-            elif kind == "batch":
-                for g in INPUTS:
+                props["support"]["properties"]["episode"]["anyOf"][0].update(
+                    minItems=self.min_support, maxItems=self.max_support
+                )
+                continue
+            for g in INPUTS:
+                if kind == "batch":
                     _rows(props[g], self, g, 1, self.max_batch)
-            else:
-                for g in INPUTS:
+                else:
                     _row(props[g], self, g)
+                _rows(props["recent"]["anyOf"][0]["properties"][g], self, g, 0, self.max_batch)
         return spec
 
 
@@ -115,15 +119,32 @@ def parse_json(content_type: str, raw: bytes, model: type[M]) -> M:
     media = content_type
     if media.split(";", 1)[0].strip().lower() != "application/json":
         raise UnsupportedMediaType(media)
-    keys = OBJECT_KEY.findall(raw)
-    if len(keys) != len(set(keys)):
-        dup = next(k for k in keys if keys.count(k) > 1).decode("utf-8", "replace")
-        raise BadInput(dup, "appears twice in the body: send each key once")
+    _no_duplicate_keys(raw)
     try:
         return model.model_validate_json(raw)
     except ValidationError as e:
         errors = [{**err, "loc": ("body", *err["loc"])} for err in e.errors(include_url=False, include_input=False)]
         raise RequestValidationError(errors) from None
+
+
+def _no_duplicate_keys(raw: bytes) -> None:
+    """JSON parsers keep the last of two equal keys of an object; we refuse them (per object, so
+    `recent.state` and `state` are different keys)."""
+    objects: list[set[bytes]] = []
+    for m in JSON_TOKEN.finditer(raw):
+        token = m.group(0)
+        if token == b"{":
+            objects.append(set())
+        elif token == b"}":
+            if objects:
+                objects.pop()
+        elif m.group(2) is not None and objects:
+            key = m.group(1)
+            if key in objects[-1]:
+                raise BadInput(
+                    key.decode("utf-8", "replace"), "appears twice in an object of the body: send each key once"
+                )
+            objects[-1].add(key)
 
 
 async def parse_body(request: Request, model: type[M]) -> M:

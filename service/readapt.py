@@ -13,6 +13,7 @@ from models.api import Model
 from models.contract import INPUTS
 from service import store
 from service.access import Caller
+from service.adapting import adapt_support
 from service.orm import Embedding
 from service.routes.convert import embedding_json
 
@@ -33,7 +34,7 @@ def readapt_row(model: Model, row: Embedding) -> store.NewEmbedding:
     if {k: row.support_dims.get(k) for k in INPUTS} != model.dims:
         raise CannotReadapt(f"its support has widths {row.support_dims}, the model takes {model.dims}")
     support = store.unpack_support(row)
-    phi, report = model.adapt(support["state"], support["robot"], support["human"], support["next_human"])
+    phi, report = adapt_support(model, support)
     if not (np.isfinite(phi).all() and np.isfinite([report.support_mse_before, report.support_mse_after]).all()):
         raise CannotReadapt("adaptation gave non-finite numbers for its support")
     return store.NewEmbedding(phi, model.version, report.support_mse_before, report.support_mse_after, support)

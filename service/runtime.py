@@ -10,6 +10,7 @@ import torch
 from threadpoolctl import threadpool_limits
 
 from models.api import Model
+from models.history import join_windows
 from service.errors import StaleEmbedding, UnknownUser
 from service.orm import Embedding
 
@@ -95,12 +96,16 @@ class Runtime:
         return time.time() - np.array(made)
 
     # The math ------------------------------------------------------------------------------
-    def adapt(self, support: dict[str, np.ndarray]):
-        return self.model.adapt(support["state"], support["robot"], support["human"], support["next_human"])
-
     def predict(self, user_id: str, state, robot, human) -> tuple[np.ndarray, CachedUser]:
         user = self.cached(user_id)
         return self.folded.predict(user.bias, state, robot, human), user
+
+    def predict_steps(self, user_id: str, rows: np.ndarray, n: int) -> tuple[np.ndarray, CachedUser]:
+        """A history model's path: joined, checked float32 rows in time order, of which the last
+        n are asked about; each reads its window from the rows before it."""
+        user = self.cached(user_id)
+        rows = rows[-(n + self.model.history - 1) :]
+        return self.folded.predict_joined(user.bias, join_windows(rows, self.model.dims, self.model.history)[-n:]), user
 
     def predict_row(self, user_id: str, x: np.ndarray) -> tuple[np.ndarray, CachedUser]:
         """/predict's path: one joined, checked float32 row [state, robot, human]."""

@@ -13,6 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field
 UserId = Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.@-]+$", examples=["alice"])
 Num = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 Row = list[Num]
+EpisodeId = Annotated[int, Field(strict=True, ge=-(2**24), le=2**24)]
 
 
 class Body(BaseModel):
@@ -24,6 +25,28 @@ class Support(Body):
     robot: list[Row]
     human: list[Row]
     next_human: list[Row]
+    episode: list[EpisodeId] | None = Field(
+        None,
+        description="for a model with a history window (GET /model `history` > 1): an id per row, rows in time "
+        "order; a new id starts a new episode, so no window reaches across. Without it the rows are one episode. "
+        "A one-step model ignores it.",
+    )
+
+
+class Recent(Body):
+    """The steps before this one, oldest first, for a model with a history window."""
+
+    state: list[Row]
+    robot: list[Row]
+    human: list[Row]
+
+
+RECENT = Field(
+    None,
+    description="for a model with a history window H (GET /model `history`): the rows before the first one "
+    "asked about, oldest first, of the same episode. Only the last H - 1 are read; with fewer (an episode's start) "
+    "the window repeats the oldest row it has, as in training. A one-step model ignores them.",
+)
 
 
 class AdaptRequest(Body):
@@ -48,6 +71,7 @@ class PredictRequest(Body):
     state: Row
     robot: Row
     human: Row
+    recent: Recent | None = RECENT
 
 
 class StreamRow(Body):
@@ -65,10 +89,14 @@ class PredictResponse(BaseModel):
 
 
 class PredictBatchRequest(Body):
+    """With a history model the rows are consecutive steps of one episode: each row's window is
+    read from the rows before it (and from `recent`)."""
+
     user_id: str = UserId
     state: list[Row]
     robot: list[Row]
     human: list[Row]
+    recent: Recent | None = RECENT
 
 
 class PredictBatchResponse(BaseModel):
@@ -129,6 +157,7 @@ class ModelInfo(BaseModel):
     method: str
     dims: dict[str, int]
     embedding_dim: int
+    history: int = Field(description="steps of each input block one prediction reads (1: the current row only)")
     adaptation: dict
     target: str
     input_bounds: dict[str, float] = Field(

@@ -32,7 +32,7 @@ class NewEmbedding:
     model_version: str
     support_mse_before: float
     support_mse_after: float
-    support: dict[str, np.ndarray]  # state, robot, human, next_human in raw units
+    support: dict[str, np.ndarray]  # state, robot, human, next_human in raw units; episode ids if given
 
 
 @dataclass
@@ -121,7 +121,7 @@ def add_embedding(
                     support_mse_before=new.support_mse_before,
                     support_mse_after=new.support_mse_after,
                     n_support=len(new.support["state"]),
-                    support_dims={k: int(new.support[k].shape[1]) for k in INPUTS},
+                    support_dims=support_dims(new.support),
                     support=pack_support(new.support),
                     created_at=now,
                     created_by=caller.name,
@@ -168,16 +168,26 @@ def embedding_with_support(session: Session, user_id: str) -> Embedding | None:
     return session.scalars(q.options(undefer(Embedding.support))).one_or_none()
 
 
+def support_dims(s: dict[str, np.ndarray]) -> dict[str, int]:
+    """The widths of a stored support set; `episode` (one column of ids) only when it came with them."""
+    return {k: int(s[k].shape[1]) for k in INPUTS} | ({"episode": 1} if "episode" in s else {})
+
+
 def pack_support(s: dict[str, np.ndarray]) -> bytes:
     cols = [np.asarray(s[k], np.float32) for k in GROUPS]
+    if "episode" in s:  # ids within ±2^24 (the API's bound) are exact in float32
+        cols.append(np.asarray(s["episode"], np.float32).reshape(-1, 1))
     return np.concatenate(cols, 1).tobytes()
 
 
 def unpack_support(row: Embedding) -> dict[str, np.ndarray]:
-    widths = [width_of(k, row.support_dims) for k in GROUPS]
+    widths = [width_of(k, row.support_dims) for k in GROUPS] + [1] * ("episode" in row.support_dims)
     flat = np.frombuffer(row.support, np.float32).reshape(row.n_support, sum(widths))
     edges = np.cumsum([0, *widths])
-    return {k: flat[:, edges[i] : edges[i + 1]] for i, k in enumerate(GROUPS)}
+    out = {k: flat[:, edges[i] : edges[i + 1]] for i, k in enumerate(GROUPS)}
+    if "episode" in row.support_dims:
+        out["episode"] = flat[:, -1].astype(np.int64)
+    return out
 
 
 def get_user(session: Session, user_id: str) -> User | None:

@@ -42,6 +42,7 @@ async def model_info(request: Request, runtime: RuntimeDep):
         method=m.info["method"],
         dims=m.dims,
         embedding_dim=m.embedding_dim,
+        history=m.history,
         adaptation=m.adapt_cfg.to_dict(),
         target=m.norm.target,
         input_bounds=request.app.state.contract.bounds,

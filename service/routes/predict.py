@@ -1,3 +1,4 @@
+import numpy as np
 import orjson
 from fastapi import APIRouter, Request, Response
 
@@ -24,9 +25,14 @@ async def predict(request: Request) -> Response:
     """Next position of the user's handle for one state, from their stored embedding."""
     body = await parse_body(request, PredictRequest)
     note_user(request, body.user_id)
-    x = request.app.state.contract.row(body.state, body.robot, body.human)
-    nxt, user = request.app.state.runtime.predict_row(body.user_id, x)
-    return answer(nxt, user)
+    contract, runtime = request.app.state.contract, request.app.state.runtime
+    x = contract.row(body.state, body.robot, body.human)
+    if runtime.model.history == 1:
+        nxt, user = runtime.predict_row(body.user_id, x)
+        return answer(nxt, user)
+    rows = x[None] if body.recent is None else np.vstack([recent_rows(contract, body.recent), x])
+    nxt, user = runtime.predict_steps(body.user_id, rows, 1)
+    return answer(nxt[0], user)
 
 
 @router.post(
@@ -44,8 +50,23 @@ async def predict_batch(request: Request) -> Response:
     if not 1 <= n <= contract.max_batch:
         raise BadInput("state", f"needs 1 to {contract.max_batch} rows, got {n}")
     rows = {k: contract.rows(k, getattr(body, k), k, n_rows=n) for k in INPUTS}
-    nxt, user = runtime.predict(body.user_id, rows["state"], rows["robot"], rows["human"])
+    if runtime.model.history == 1:
+        nxt, user = runtime.predict(body.user_id, rows["state"], rows["robot"], rows["human"])
+        return answer(nxt, user)
+    joined = np.concatenate([rows[k] for k in INPUTS], 1)
+    if body.recent is not None:
+        joined = np.vstack([recent_rows(contract, body.recent), joined])
+    nxt, user = runtime.predict_steps(body.user_id, joined, n)
     return answer(nxt, user)
+
+
+def recent_rows(contract, recent) -> np.ndarray:
+    """`recent`'s rows, checked like the others and joined [state, robot, human]."""
+    n = len(recent.state)
+    if n > contract.max_batch:
+        raise BadInput("recent.state", f"at most {contract.max_batch} rows (the model reads its last history - 1)")
+    rows = [contract.rows(f"recent.{k}", getattr(recent, k), k, n_rows=n) for k in INPUTS]
+    return np.concatenate(rows, 1).reshape(n, -1)
 
 
 def answer(nxt, user) -> Response:

@@ -14,6 +14,7 @@ from fastapi.responses import JSONResponse
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from models.contract import INPUTS
+from models.history import join_windows
 from service import observe
 from service.access import roles_for
 from service.errors import BadInput, ServiceError, StaleEmbedding, UnknownUser, validation_body
@@ -52,6 +53,8 @@ async def predict_stream(ws: WebSocket):
     send_timeout = app.state.settings.stream_send_timeout_s
     main = asyncio.current_task()
     watcher = asyncio.create_task(_watch(ws, runtime, user_id, state, send_timeout, main))
+    history = runtime.model.history
+    past = np.zeros((0, width), np.float32)
     seq = -1
     try:
         while True:
@@ -71,6 +74,9 @@ async def predict_stream(ws: WebSocket):
                     ws, state, text=orjson.dumps({"seq": seq, "error": e.code, **e.detail, "message": e.message})
                 )
                 continue
+            if history > 1:  # this connection's last steps: one episode, from the first message on
+                past = np.vstack([past, x])[-history:]
+                x = join_windows(past, runtime.model.dims, history)[-1]
             nxt = runtime.folded.predict_joined(user.bias, x)
             switched = user.embedding_version != last_version
             last_version = user.embedding_version

@@ -87,6 +87,11 @@ def test_a_huge_offset_is_422_not_500(client):
             "user_id",
         ),
         ('{"user_id": 7, "state": [0,0,0,0,0,0,0,0,0,0,0,0], "robot": [0,0], "human": [0,0]}', "user_id"),
+        (  # a duplicate inside a nested object; `state` outside it is another object's key
+            '{"user_id": "p", "state": [0,0,0,0,0,0,0,0,0,0,0,0], "robot": [0,0], "human": [0,0], '
+            '"recent": {"state": [], "robot": [], "human": [], "human": []}}',
+            "human",
+        ),
     ],
 )
 def test_strict_json_no_coercion_no_duplicate_keys(adapted, raw, field):
