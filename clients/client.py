@@ -116,9 +116,7 @@ class Client:
                     raise
             time.sleep(self.backoff_s * 2**attempt)
 
-    def adapt(
-        self, user_id, state, robot, human, next_human, idempotency_key: str | None = None, episode=None
-    ) -> dict:
+    def adapt(self, user_id, state, robot, human, next_human, idempotency_key: str | None = None, episode=None) -> dict:
         """`episode`: an id per row (rows in time order), where a history model's windows restart."""
         support = _support(state, robot, human, next_human, episode)
         return self._call(*self._r.adapt(user_id, support, idempotency_key))
