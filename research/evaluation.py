@@ -49,6 +49,7 @@ LABELS = {
     "ours_no_ue_init": "Ours w/o UE initialization",
     "ours_no_bias_reduction": "Ours w/o UE bias reduction",
     "ours": "**Ours**",
+    "ours_history": "Ours + history window (not in the paper)",
     "oracle": "Oracle (true user parameters)",
     "noise_floor": "Simulator noise floor",
 }

@@ -82,7 +82,10 @@ def asyncapi(contract: InputContract) -> dict:
             "description": "One person per connection (?user_id=ID), one input row per message, one answer per "
             "message, in order. The upgrade request carries Authorization: Bearer KEY (role robot or operator); "
             "a refused upgrade answers with the HTTP API's status and JSON error (401, 403, 404 unknown user, "
-            f"409 stale embedding, 422 bad user id). Text messages over {stream.MAX_MESSAGE_BYTES} bytes are "
+            f"409 stale embedding, 422 bad user id). With a model that reads a history window (GET /model: "
+            "history H > 1) a connection's rows are consecutive steps of one episode: each answer reads the last "
+            "H rows sent on it (at first fewer: the window repeats the first row), so a new episode takes a new "
+            f"connection. Text messages over {stream.MAX_MESSAGE_BYTES} bytes are "
             "answered with an error. Close codes: " + "; ".join(f"{k}: {v}" for k, v in closes.items()) + ".",
         },
         "channels": {

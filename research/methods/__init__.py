@@ -7,13 +7,26 @@ from research.methods.config import MethodConfig, config_for
 from research.methods.maml import ANIL, MAML
 from research.methods.mrn import MAMLMRN
 from research.methods.oracle import Oracle
-from research.methods.ours import Ours
+from research.methods.ours import Ours, OursWithHistory
 from research.methods.reptile import Reptile
 from research.methods.supervised import FineTuned, Fixed
 
 METHODS: dict[str, type[Method]] = {
     m.name: m
-    for m in (Fixed, FineTuned, MAML, Reptile, MAMLMRN, ANIL, CAVIA, OursNoInit, OursNoBiasReduction, Ours, Oracle)
+    for m in (
+        Fixed,
+        FineTuned,
+        MAML,
+        Reptile,
+        MAMLMRN,
+        ANIL,
+        CAVIA,
+        OursNoInit,
+        OursNoBiasReduction,
+        Ours,
+        OursWithHistory,
+        Oracle,
+    )  # fmt: skip
 }
 # Rows computed without training.
 REFERENCE_ROWS = ("zero_velocity", "noise_floor")

@@ -9,6 +9,9 @@ from models.normalization import TARGETS
 
 # Not given by the paper; chosen on training users only (docs/RESULTS.md, "Choosing λ1, λ2 and d").
 LAMBDA_INIT, LAMBDA_BIAS, DECAY = 1.0, 1.0, 0.9
+# Not in the paper: the history window of ours_history, chosen on training users only
+# (scripts/choose_history.sh; docs/RESULTS.md, "A model that sees intention").
+HISTORY = 10
 
 
 @dataclass(frozen=True)
@@ -57,11 +60,11 @@ class MethodConfig:
 
 # Methods that adapt φ take 0.05 in both phases, with decay; those that adapt layer weights take
 # 0.01, except that MAML and ANIL train with 0.003. MAML + MRN (PAML) is not in that exception.
-_PHI = {"cavia", "ours", "ours_no_ue_init", "ours_no_bias_reduction"}
+_PHI = {"cavia", "ours", "ours_no_ue_init", "ours_no_bias_reduction", "ours_history"}
 _SLOW_TRAINING = {"maml", "anil"}
 # Methods that use several users per meta-update take 200 samples from each of 5 users; the other
 # meta-learners one user's 1,000, and the supervised baselines 1,000 pooled rows.
-_SEVERAL_USERS = {"reptile", "ours", "ours_no_ue_init", "oracle"}
+_SEVERAL_USERS = {"reptile", "ours", "ours_no_ue_init", "oracle", "ours_history"}
 
 # The names a caller (the CLI's flags) may override, and what each sets.
 OVERRIDES = (
@@ -87,7 +90,8 @@ def config_for(name: str, **overrides) -> MethodConfig:
     decay = DECAY if name in _PHI else 1.0
     adapt = AdaptConfig(steps=5, lr=lr, decay=decay)
     train_adapt = replace(adapt, lr=0.003) if name in _SLOW_TRAINING else adapt
-    return override(MethodConfig(k, n, n, train_adapt, adapt), **overrides)
+    widths = Widths(history=HISTORY if name == "ours_history" else 1)
+    return override(MethodConfig(k, n, n, train_adapt, adapt, widths=widths), **overrides)
 
 
 def override(cfg: MethodConfig, **overrides) -> MethodConfig:
