@@ -2,6 +2,7 @@
 `serve --workers N`), a request id on every answer, and one structured JSON log line per request
 when asked. Nothing here ever records a key or support data."""
 
+import bisect
 import itertools
 import json
 import logging
@@ -22,6 +23,8 @@ from prometheus_client import (
     generate_latest,
     multiprocess,
 )
+from prometheus_client.core import HistogramMetricFamily
+from prometheus_client.utils import floatToGoString
 
 from service.access import allowed, open_to_all
 
@@ -33,12 +36,50 @@ _REQUEST_ID = re.compile(rb"^[A-Za-z0-9._:-]{1,128}$")
 _PREFIX, _COUNTER = secrets.token_hex(4).encode(), itertools.count()
 
 LATENCY_BUCKETS = (0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 10)
-REQUESTS = Histogram(
-    "fastadapt_request_duration_seconds",
-    "Time to answer a request",
-    ["route", "method", "status"],
-    buckets=LATENCY_BUCKETS,
-)
+REQUEST_METRIC = ("fastadapt_request_duration_seconds", "Time to answer a request", ("route", "method", "status"))
+
+
+class RequestLatencies:
+    """The request histogram of a single-process server, kept as plain counts: the middleware
+    observes on the event loop's one thread, so it needs none of the locks that made a
+    `Histogram.observe` cost 3 µs (docs/BENCHMARKS.md). A collector, the client library's
+    documented extension, exports them in the same histogram format. Under `--workers N`
+    (PROMETHEUS_MULTIPROC_DIR) the library's own Histogram is used: only it writes the files that
+    the multiprocess collector merges."""
+
+    def __init__(self):
+        self._bounds = [*LATENCY_BUCKETS, float("inf")]
+        self._series: dict[tuple, list] = {}  # labels → [count per bucket..., sum]
+
+    def child(self, route: str, method: str, status: int):
+        counts = self._series.setdefault((route, method, str(status)), [0] * len(self._bounds) + [0.0])
+        bounds, last = self._bounds, len(self._bounds)
+
+        def observe(seconds: float) -> None:
+            counts[bisect.bisect_left(bounds, seconds)] += 1
+            counts[last] += seconds
+
+        return observe
+
+    def collect(self):
+        name, doc, labels = REQUEST_METRIC
+        family = HistogramMetricFamily(name, doc, labels=labels)
+        for key, counts in list(self._series.items()):
+            cumulative = itertools.accumulate(counts[:-1])
+            buckets = [(floatToGoString(b), c) for b, c in zip(self._bounds, cumulative, strict=True)]
+            family.add_metric(list(key), buckets, counts[-1])
+        yield family
+
+
+if os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
+    _official = Histogram(*REQUEST_METRIC[:2], REQUEST_METRIC[2], buckets=LATENCY_BUCKETS)
+
+    def request_series(route: str, method: str, status: int):
+        return _official.labels(route, method, str(status)).observe
+else:
+    _latencies = RequestLatencies()
+    REGISTRY.register(_latencies)
+    request_series = _latencies.child
 ADAPT = Histogram(
     "fastadapt_adapt_duration_seconds", "Adaptation alone (UE initialization and SGD steps)", buckets=LATENCY_BUCKETS
 )
@@ -98,7 +139,7 @@ class Observe:
 
     def __init__(self, app, metrics: bool, json_log: bool):
         self.app, self.metrics, self.json_log = app, metrics, json_log
-        self._children: dict[tuple, Histogram] = {}
+        self._series: dict[tuple, object] = {}
         if json_log and not access_log.handlers:
             handler = logging.StreamHandler(sys.stdout)
             handler.setFormatter(logging.Formatter("%(message)s"))
@@ -134,10 +175,10 @@ class Observe:
             path = getattr(route, "path", "unmatched")
             if self.metrics:
                 key = (path, scope["method"], status)
-                child = self._children.get(key)
-                if child is None:  # labels() costs more than the observation; look it up once a series
-                    child = self._children[key] = REQUESTS.labels(path, scope["method"], str(status))
-                child.observe(seconds)
+                observe = self._series.get(key)
+                if observe is None:  # a label lookup costs more than the observation: once a series
+                    observe = self._series[key] = request_series(*key)
+                observe(seconds)
             if self.json_log:
                 access_log.info(
                     json.dumps(

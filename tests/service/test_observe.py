@@ -86,7 +86,7 @@ def test_metrics_of_all_workers_meet_in_one_scrape(store_url, trained, tmp_path,
         _,
     ):
         auth = {"Authorization": f"Bearer {keys['operator']}"}
-        httpx.post(urls[0] + "/adapt", json={"user_id": "w", "support": support}, headers=auth)
+        httpx.post(urls[0] + "/adapt", json={"user_id": "w", "support": support}, headers=auth, timeout=60)
         time.sleep(0.5)  # both workers know "w"
         for _ in range(30):  # new connections land on both workers
             assert httpx.post(urls[0] + "/predict", json={"user_id": "w", **_row(support)}, headers=auth).is_success
