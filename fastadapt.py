@@ -114,6 +114,7 @@ def _train(a):
         out=a.out,
         log_path=a.log,
         data_name=str(a.data),
+        device=a.device,
     )
     t = info["training"]
     print(
@@ -300,7 +301,7 @@ def _evaluate(a):
     from research.methods import TABLE_I
 
     proto = PRESETS[a.config]
-    for k in ("folds", "steps", "seeds", "repeats", "jobs"):
+    for k in ("folds", "steps", "seeds", "repeats", "jobs", "device"):
         if getattr(a, k) is not None:
             proto = replace(proto, **{k: getattr(a, k)})
     methods = list(TABLE_I) if a.methods == "all" else a.methods.split(",")
@@ -398,6 +399,7 @@ def build_parser() -> argparse.ArgumentParser:
         flag = "--" + name.replace("_", "-")
         s.add_argument(flag, type=kind, help="override the method's setting (research/methods/config.py)")
     s.add_argument("--threads", type=int, default=2, help="torch threads")
+    s.add_argument("--device", default="cpu", help="torch device: cpu or cuda (where a GPU is lent)")
     s.set_defaults(run=_train)
 
     s = sub.add_parser("serve", help="run the HTTP service (settings from FASTADAPT_* variables)")
@@ -452,6 +454,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seeds", type=int)
     s.add_argument("--repeats", type=int, help="support/query draws per test user")
     s.add_argument("--jobs", type=int, help="cells trained in parallel (one torch thread each)")
+    s.add_argument("--device", help="torch device for training and evaluation: cpu (default) or cuda")
     s.add_argument("--analysis", action="store_true", help="also the data-needs sweep and the embedding analysis")
     s.add_argument("--out", required=True)
     s.set_defaults(run=_evaluate)

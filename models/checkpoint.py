@@ -35,7 +35,7 @@ def save(stem, net: FastAdaptNet, norm: Normalizer, adapt: AdaptConfig, method: 
     """Write both files; returns the model version."""
     weights, meta = paths(stem)
     weights.parent.mkdir(parents=True, exist_ok=True)
-    save_file({k: v.detach().contiguous() for k, v in net.state_dict().items()}, str(weights))
+    save_file({k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}, str(weights))
     sha = digest(weights)
     doc = {
         "format": FORMAT,

@@ -18,4 +18,4 @@ def zero_velocity_mse(human, next_human, human_std) -> float:
 def target_mse(pred: torch.Tensor, target: torch.Tensor, to_position: torch.Tensor) -> float:
     """Network outputs against targets (both in target units) → normalized position MSE.
     `to_position` is `Normalizer.target_to_position_scale()`."""
-    return float((((pred - target) * to_position) ** 2).mean())
+    return float((((pred - target) * to_position.to(pred.device)) ** 2).mean())

@@ -115,7 +115,7 @@ class FastAdaptNet(nn.Module):
         θh reads y as it reads a human window: the input window shifted on by one step."""
         lead = features.shape[:-2]
         if self.init_net is None:
-            return torch.zeros(*lead, 1, self.config.embedding_dim, dtype=features.dtype)
+            return torch.zeros(*lead, 1, self.config.embedding_dim, dtype=features.dtype, device=features.device)
         after = torch.cat([xh[..., self.config.human_dim :], y], -1)
         pairs = torch.cat([features, self.predictor.human_block(after)], -1)
         return self.init_net(pairs)

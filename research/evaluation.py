@@ -68,6 +68,7 @@ class Protocol:
     n_query: int = 1000
     hidden: int = 128
     jobs: int = 2
+    device: str = "cpu"  # "cuda" where a GPU is lent (the `paper` configuration's budget)
 
 
 PRESETS = {
@@ -107,6 +108,7 @@ def run_cell(data_path: str, out: str, method: str, fold: int, seed: int, proto:
         stem = checkpoint_stem(out, method, fold, seed)
         if stem.with_suffix(".json").exists():
             net, norm, _, _ = checkpoint.load(stem)
+            net.to(proto.device)
         else:
             keep = stem if trained_as(method) in KEEP_CHECKPOINTS else None
             net, norm, _, _ = train(
@@ -117,8 +119,9 @@ def run_cell(data_path: str, out: str, method: str, fold: int, seed: int, proto:
                 out=keep,
                 progress=False,
                 data_name=data_path,
+                device=proto.device,
             )
-        data = UserBatches(d.of_users(test), norm, net.config.history)
+        data = UserBatches(d.of_users(test), norm, net.config.history, proto.device)
         m.prepare(data)
         res = evaluate_users(m, net, norm, data, test, rng, proto.n_support, proto.n_query, proto.repeats)
         rows = {r["user"]: r["adapted_mse"] for r in res["per_user"]}

@@ -13,7 +13,7 @@ from research.sampling import UserBatches
 def population_prediction(net: FastAdaptNet, query) -> torch.Tensor:
     """The shared prediction: φ = 0 where the network has an embedding."""
     p = net.predictor
-    phi = torch.zeros(1, p.embedding_dim) if p.embedding_dim else None
+    phi = torch.zeros(1, p.embedding_dim, device=query.xs.device) if p.embedding_dim else None
     with torch.no_grad():
         return p(query.xs, query.xr, query.xh, phi)
 

@@ -70,7 +70,7 @@ GENERATORS = {
 }
 
 
-def regenerate(path: Path = DOCS / "RESULTS.md", write: bool = True) -> list[str]:
+def regenerate(path: Path = DOCS / "RESULTS.md", write: bool = True, figures: Path = DOCS / "figures") -> list[str]:
     """Rewrite every generated block of `path` and redraw its figures (with `write`); returns the
     names of the blocks whose text differs from what the committed outputs give."""
     text = path.read_text()
@@ -80,7 +80,7 @@ def regenerate(path: Path = DOCS / "RESULTS.md", write: bool = True) -> list[str
         name = m["name"]
         if name not in GENERATORS:
             raise ValueError(f"{path}: unknown results block {name!r}; known: {sorted(GENERATORS)}")
-        body = GENERATORS[name](DOCS / "figures" if write else None)
+        body = GENERATORS[name](figures if write else None)
         if body != m["body"]:
             changed.append(name)
         return m[1] + body + m[4]

@@ -22,11 +22,13 @@ class WindowedRows:
 
 class UserBatches:
     """A dataset normalized once, with each user's rows and episodes indexed. With `history` H > 1
-    a row's inputs are its last H steps within its episode (models/history.py)."""
+    a row's inputs are its last H steps within its episode (models/history.py). `device`: where
+    the tensors live (a GPU for training there; indices stay numpy)."""
 
-    def __init__(self, d: Dataset, norm: Normalizer, history: int = 1):
+    def __init__(self, d: Dataset, norm: Normalizer, history: int = 1, device: str = "cpu"):
         self.norm = norm
-        self.data = norm.batch(d.state, d.robot, d.human, d.next_human)
+        b = norm.batch(d.state, d.robot, d.human, d.next_human)
+        self.data = Batch(*(t.to(device) for t in b.fields()))
         if history > 1:
             self.data = WindowedRows(self.data, window_index(segment_starts(d.user, d.episode), history))
         self.raw = d

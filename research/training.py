@@ -44,6 +44,7 @@ def train(
     milestones: tuple[int, ...] = (),
     on_milestone=None,
     state_path: str | Path | None = None,
+    device: str = "cpu",
 ):
     """Meta-train `method` with its settings (`method.cfg`) on the users of `d` (minus `val_users`,
     kept for validation). The checkpoint records those settings whole.
@@ -51,23 +52,24 @@ def train(
     At each step in `milestones`, `on_milestone(step, net, norm, info)` is called and, with
     `state_path`, the whole training state (weights, Adam, both random generators) is saved there,
     so that a later call with the same arguments resumes after the last milestone reached and
-    follows the same path as an uninterrupted run."""
+    follows the same path as an uninterrupted run. `device` ("cuda" where a GPU is lent) holds
+    the network and the data; the checkpoint is written from CPU copies."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     val_users = list(val_users or [])
     train_users = np.array([u for u in d.users if u not in val_users])
     norm = Normalizer.fit(d.of_users(train_users), method.cfg.target)
-    data = UserBatches(d, norm, method.cfg.widths.history)
+    data = UserBatches(d, norm, method.cfg.widths.history, device)
     method.prepare(data)
-    net = method.build(method.cfg.widths.net_config(d.dims))
+    net = method.build(method.cfg.widths.net_config(d.dims)).to(device)
     opt = torch.optim.Adam(net.parameters(), lr=method.cfg.outer_lr)
     start, history, spent = 0, [], 0.0
     if state_path and Path(state_path).exists():
-        saved = torch.load(state_path, weights_only=False)
+        saved = torch.load(state_path, weights_only=False, map_location=device)
         net.load_state_dict(saved["net"])
         opt.load_state_dict(saved["opt"])
         rng.bit_generator.state = saved["rng"]
-        torch.set_rng_state(saved["torch_rng"])
+        torch.set_rng_state(saved["torch_rng"].cpu())
         start, history, spent = saved["step"], saved["history"], saved["seconds"]
     log = open(log_path, "a") if log_path else None  # noqa: SIM115
     t0 = time.perf_counter() - spent

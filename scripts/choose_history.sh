@@ -8,3 +8,4 @@ for h in "$@"; do
   .venv/bin/fastadapt train --data data/default.npz --method ours --history "$h" --steps 5000 --val-users 17,18,19 --val-every 2500 --threads 1 \
     --out "runs/history/h$h" --log "runs/history/h$h.log" > "runs/history/h$h.out" 2>&1
 done
+.venv/bin/python -m research.history_choice runs/history docs/history_choice.json

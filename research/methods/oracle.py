@@ -31,7 +31,7 @@ class Oracle(Method):
     def sample(self, data, users, rng) -> tuple[Batch, Batch]:
         chosen = rng.choice(users, min(self.cfg.k_users, len(users)), replace=False)
         support, query = data.random_pairs(chosen, self.cfg.n_support, self.cfg.n_query, rng)
-        query.phi = torch.stack([self._table[int(u)] for u in chosen])  # (K, 1, P)
+        query.phi = torch.stack([self._table[int(u)] for u in chosen]).to(query.xs.device)  # (K, 1, P)
         return support, query
 
     def meta_loss(self, net, support, query):
@@ -40,4 +40,4 @@ class Oracle(Method):
 
     def predict_adapted(self, net, support, query, user=None):
         with torch.no_grad():
-            return net.predictor(query.xs, query.xr, query.xh, self._table[int(user)])
+            return net.predictor(query.xs, query.xr, query.xh, self._table[int(user)].to(query.xs.device))
