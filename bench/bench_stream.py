@@ -119,6 +119,9 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--messages", type=int, default=5000)
     ap.add_argument("--seconds", type=float, default=60)
+    ap.add_argument(
+        "--realtime", type=int, default=0, help="SCHED_FIFO priority for the server's loop and this client's (0: off)"
+    )
     a = ap.parse_args()
 
     d = simulate_dataset(n_users=1, seed=123, trials=(8, 8))
@@ -126,7 +129,10 @@ def main() -> None:
     row = {k: getattr(d, k)[1500].tolist() for k in ("state", "robot", "human")}
     binary = np.concatenate([d.state[1500], d.robot[1500], d.human[1500]]).astype("<f4").tobytes()
     tmp = tempfile.mkdtemp()
-    proc, url = start("sync_variant:app", {"FASTADAPT_DATABASE_URL": f"sqlite:///{tmp}/stream.db"})
+    env = {"FASTADAPT_DATABASE_URL": f"sqlite:///{tmp}/stream.db"}
+    if a.realtime:
+        env["FASTADAPT_REALTIME_PRIORITY"] = str(a.realtime)
+    proc, url = start("sync_variant:app", env)
     key = json.loads(Path(f"{tmp}/stream.keys.json").read_text())["operator"]
     try:
         http = RawClient(url, key)
@@ -145,6 +151,8 @@ def main() -> None:
             ):
                 lat.setdefault(name, []).append(timed(ask, a.messages // 2))
         lat = {k: np.concatenate(v) for k, v in lat.items()}
+        if a.realtime:  # the control loop as a robot cell would run it; the adapting client stays normal
+            os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(a.realtime))
         alone = paced(ws_bin, bin_frame, a.seconds)
         stop = multiprocessing.Event()
         body = json.dumps({"user_id": "other", "support": support}).encode()
@@ -161,7 +169,8 @@ def main() -> None:
         proc.wait()
 
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
-    print(f"command: python bench/bench_stream.py --messages {a.messages} --seconds {a.seconds:g}\n")
+    rt = f" --realtime {a.realtime}" if a.realtime else ""
+    print(f"command: python bench/bench_stream.py --messages {a.messages} --seconds {a.seconds:g}{rt}\n")
     print("| one connection, one row at a time | p50 ms | p99 ms | max ms | messages/s |")
     print("|---|---:|---:|---:|---:|")
     for name, ms in lat.items():

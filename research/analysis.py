@@ -110,6 +110,42 @@ def _plot_needs(res, path: Path) -> None:
     plt.close(fig)
 
 
+def plot_embeddings(result: dict, path: Path) -> None:
+    t = result["tsne"]
+    xy, who = np.c_[t["x"], t["y"]], np.array(t["user"])
+    unseen = set(result["unseen_users"])
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5))
+    cmap = plt.get_cmap("tab20")
+    for ax, highlight in zip(axes, (False, True), strict=True):
+        for i, u in enumerate(sorted(set(who.tolist()))):
+            m = who == u
+            faded = highlight and u not in unseen
+            ax.scatter(
+                xy[m, 0],
+                xy[m, 1],
+                s=9,
+                color="0.85" if faded else cmap(i % 20),
+                label=f"user {u}" + (" (unseen)" if u in unseen else ""),
+                zorder=1 if faded else 2,
+            )
+        ax.set_xticks([])
+        ax.set_yticks([])
+    axes[0].set_title(f"(a) adapted embeddings of {len(set(who.tolist()))} users, one colour each")
+    axes[1].set_title("(b) the unseen (test) users highlighted")
+    axes[1].legend(fontsize=6, ncol=2, loc="best", markerscale=1.5)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def identification_line(result: dict) -> str:
+    acc, half = result["identification_accuracy"], result["batches_per_user"] // 2
+    return (
+        f"User identification from one batch's embedding (nearest centroid, {half} enrolment batches): "
+        f"seen users {acc['seen']:.1%}, unseen users {acc['unseen']:.1%}, chance {acc['chance']:.1%}"
+    )
+
+
 def embedding_analysis(
     data_path: str, out: str, proto: Protocol, fold: int = 0, batches: int = 50, batch_size: int = 1000
 ) -> str:
@@ -150,37 +186,15 @@ def embedding_analysis(
         "chance": 1 / len(users),
     }
     xy = TSNE(n_components=2, perplexity=30, random_state=0, init="pca").fit_transform(emb)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 5))
-    cmap = plt.get_cmap("tab20")
-    for ax, highlight in zip(axes, (False, True), strict=True):
-        for i, u in enumerate(users):
-            m = who == u
-            faded = highlight and u not in unseen
-            ax.scatter(
-                xy[m, 0],
-                xy[m, 1],
-                s=9,
-                color="0.85" if faded else cmap(i % 20),
-                label=f"user {u}" + (" (unseen)" if u in unseen else ""),
-                zorder=1 if faded else 2,
-            )
-        ax.set_xticks([])
-        ax.set_yticks([])
-    axes[0].set_title("(a) adapted embeddings of 20 users, one colour each")
-    axes[1].set_title("(b) the unseen (test) users highlighted")
-    axes[1].legend(fontsize=6, ncol=2, loc="best", markerscale=1.5)
-    fig.tight_layout()
-    fig.savefig(out / "embeddings_tsne.png", dpi=110)
-    plt.close(fig)
     result = {
         "fold": fold,
         "unseen_users": sorted(unseen),
         "batches_per_user": batches,
         "batch_size": batch_size,
         "identification_accuracy": acc,
+        # The t-SNE map itself, so the figure redraws without the model (`fastadapt results`).
+        "tsne": {"x": np.round(xy[:, 0], 3).tolist(), "y": np.round(xy[:, 1], 3).tolist(), "user": who.tolist()},
     }
+    plot_embeddings(result, out / "embeddings_tsne.png")
     (out / "embeddings.json").write_text(json.dumps(result, indent=2))
-    return (
-        f"User identification from one batch's embedding (nearest centroid, {batches // 2} enrolment batches): "
-        f"seen users {acc['seen']:.1%}, unseen users {acc['unseen']:.1%}, chance {acc['chance']:.1%}"
-    )
+    return identification_line(result)

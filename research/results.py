@@ -60,6 +60,15 @@ def history_choice(figures: Path | None) -> str:
     return markdown(_json("history_choice.json"))
 
 
+def embeddings(figures: Path | None) -> str:
+    from research.analysis import identification_line, plot_embeddings
+
+    result = _json("embeddings.json")
+    if figures:
+        plot_embeddings(result, figures / "embeddings_tsne.png")
+    return identification_line(result) + ".\n"
+
+
 GENERATORS = {
     "sim-report": sim_report,
     "table1": table1,
@@ -67,6 +76,7 @@ GENERATORS = {
     "data-needs": data_needs,
     "curves": curves,
     "history-choice": history_choice,
+    "embeddings": embeddings,
 }
 
 

@@ -146,6 +146,18 @@ def write_key_file(path: Path, keys: dict[str, str]) -> None:
     os.replace(tmp, path)
 
 
+def realtime(priority: int) -> None:
+    """Run this thread, the event loop's, in the real-time class: the kernel then hands it a core as
+    soon as a message arrives instead of after another task's time slice. RESET_ON_FORK keeps
+    every thread and process started later (adapt processes, the thread pool) in the normal class."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
+    except PermissionError:
+        raise RuntimeError(
+            f"FASTADAPT_REALTIME_PRIORITY={priority} needs CAP_SYS_NICE (root, or setcap cap_sys_nice on python)"
+        ) from None
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
     contract = InputContract.of_checkpoint(settings.checkpoint, settings)  # the weights load at start-up
@@ -193,6 +205,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # Everything loaded so far lives as long as the process. Freezing it keeps the collector's
         # full passes from walking torch's and the model's objects: they cost /adapt 150 ms spikes.
         gc.freeze()
+        if settings.realtime_priority:
+            realtime(settings.realtime_priority)
         yield
         if app.state.adapt_pool is not None:
             app.state.adapt_pool.shutdown(wait=True)

@@ -38,6 +38,14 @@ class Settings(BaseSettings):
         1, ge=0, le=16, description="processes that run /adapt, off the serving interpreter (0: the server's threads)"
     )
     adapt_nice: int = Field(10, ge=0, le=19, description="scheduling niceness of the adapt processes")
+    realtime_priority: int = Field(
+        0,
+        ge=0,
+        le=99,
+        description="SCHED_FIFO priority (1-99) of the thread that answers /predict and streams, for a control "
+        "loop beside other work on the same cores; 0: the normal scheduler. Needs CAP_SYS_NICE. Threads and "
+        "processes it starts (the adapt processes, the change feed) stay in the normal class",
+    )
     blas_threads: int = Field(
         1, ge=1, le=64, description="numpy BLAS threads for /predict (more wake idle threads for each lone prediction)"
     )

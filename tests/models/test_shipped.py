@@ -16,3 +16,19 @@ def test_the_shipped_model_adapts_as_it_always_has():
     phi, report = model.adapt(z["state"], z["robot"], z["human"], z["next_human"])
     assert np.allclose(phi, z["phi"], rtol=1e-5, atol=1e-7)
     assert report.support_mse_after < report.support_mse_before and report.n_support == 500
+
+
+def test_the_shipped_history_model_reads_ten_steps_and_beats_the_one_step_model():
+    from models.api import SHIPPED
+
+    z = np.load(DATA)
+    one_step, history = Model(), Model(SHIPPED.with_name("history"))
+    assert history.history == 10 and one_step.history == 1
+    s, q = slice(0, 400), slice(400, 500)  # the batch's rows are consecutive steps of one trial
+    arrays = [z[k] for k in ("state", "robot", "human", "next_human")]
+    errors = []
+    for m in (one_step, history):
+        phi, _ = m.adapt(*(a[s] for a in arrays))
+        pred = m.predict(phi, z["state"][q], z["robot"][q], z["human"][q])
+        errors.append(np.mean((pred - z["next_human"][q]) ** 2))
+    assert errors[1] < errors[0]
