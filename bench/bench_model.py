@@ -32,8 +32,9 @@ def timed(fn, n: int, warmup: int = 5) -> np.ndarray:
     return out
 
 
-def meta_update_rate(name: str, data: UserBatches, users, n: int) -> float:
+def meta_update_rate(name: str, d, norm: Normalizer, n: int) -> float:
     m = make(name)
+    data, users = UserBatches(d, norm, m.cfg.widths.history), d.users
     m.prepare(data)
     net = m.build(m.cfg.widths.net_config(data.raw.dims))
     opt = torch.optim.Adam(net.parameters(), 1e-3)
@@ -55,7 +56,7 @@ def main():
     ap.add_argument("--updates", type=int, default=200)
     a = ap.parse_args()
     d = simulate_dataset(n_users=8, seed=5, trials=(10, 10))
-    data = UserBatches(d, Normalizer.fit(d))
+    norm = Normalizer.fit(d)
     print(f"machine: {platform.machine()}, 2 cores, torch {torch.__version__}")
     print(f"command: python bench/bench_model.py --updates {a.updates}\n")
     print("| method | meta-updates/s, 1 thread | 2 threads |")
@@ -66,7 +67,7 @@ def main():
         rates = []
         for threads in (1, 2):
             torch.set_num_threads(threads)
-            rates.append(meta_update_rate(name, data, d.users, a.updates))
+            rates.append(meta_update_rate(name, d, norm, a.updates))
         print(f"| {name} | {rates[0]:.1f} | {rates[1]:.1f} |")
 
     torch.set_num_threads(1)
@@ -78,6 +79,11 @@ def main():
     bias = folded.bias_for(phi)
     one = [d.state[rows[0]], d.robot[rows[0]], d.human[rows[0]]]
     many = [d.state[rows[:1000]], d.robot[rows[:1000]], d.human[rows[:1000]]]
+    hist = Model(SHIPPED.with_name("history"))
+    hist_folded = hist.folded()
+    hist_phi, _ = hist.adapt(*sup)
+    hist_bias = hist_folded.bias_for(hist_phi)
+    window = [x[rows[:10]] for x in (d.state, d.robot, d.human)]  # a step and the 9 before it
     print("\n| operation (1 torch thread) | median ms | p99 ms |")
     print("|---|---:|---:|")
     for label, fn, n in [
@@ -87,6 +93,12 @@ def main():
         ("predict 1,000 states, folded numpy path", lambda: folded.predict(bias, *many), 200),
         ("predict 1 state, torch model", lambda: model.predict(phi, *[x[None] for x in one]), 2000),
         ("predict 1,000 states, torch model", lambda: model.predict(phi, *many), 200),
+        ("history model (H = 10): adapt, 1,000 consecutive samples", lambda: hist.adapt(*sup), 100),
+        (
+            "history model: predict 1 state from its window, folded",
+            lambda: hist_folded.predict(hist_bias, *window),
+            5000,
+        ),
     ]:
         t = timed(fn, n) * 1e3
         print(f"| {label} | {np.median(t):.4f} | {np.percentile(t, 99):.4f} |")

@@ -33,20 +33,22 @@ def windowed(x, index):
     return w.reshape(*index.shape[:-1], -1)
 
 
-def window_rows(arrays, starts: np.ndarray | None, history: int):
-    """The windows of each array of consecutive rows (one episode when `starts` is None)."""
+def window_rows(arrays, starts: np.ndarray | None, history: int, last: int | None = None):
+    """The windows of each array of consecutive rows (one episode when `starts` is None); with
+    `last`, those of the last `last` rows only."""
     if history == 1:
-        return tuple(arrays)
+        return tuple(a[-last:] if last else a for a in arrays)
     n = len(arrays[0])
     idx = window_index(np.zeros(n, dtype=np.int64) if starts is None else starts, history)
+    idx = idx[-last:] if last else idx
     return tuple(windowed(a, idx) for a in arrays)
 
 
-def join_windows(rows: np.ndarray, dims: dict[str, int], history: int) -> np.ndarray:
+def join_windows(rows: np.ndarray, dims: dict[str, int], history: int, last: int | None = None) -> np.ndarray:
     """Joined rows [state, robot, human] (N, Σd) of one episode, in time order → each row's window
     joined block by block, [state window, robot window, human window] (N, H·Σd): what the folded
-    predictor reads."""
+    predictor reads. With `last`, only the windows of the last `last` rows."""
     if history == 1:
-        return rows
+        return rows[-last:] if last else rows
     cuts = np.cumsum([dims["state"], dims["robot"]])
-    return np.concatenate(window_rows(np.split(rows, cuts, axis=-1), None, history), -1)
+    return np.concatenate(window_rows(np.split(rows, cuts, axis=-1), None, history, last), -1)

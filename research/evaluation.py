@@ -50,6 +50,7 @@ LABELS = {
     "ours_no_bias_reduction": "Ours w/o UE bias reduction",
     "ours": "**Ours**",
     "ours_history": "Ours + history window (not in the paper)",
+    "maml_at_training_rate": "MAML, evaluated at its training inner rate",
     "oracle": "Oracle (true user parameters)",
     "noise_floor": "Simulator noise floor",
 }

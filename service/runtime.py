@@ -105,7 +105,7 @@ class Runtime:
         n are asked about; each reads its window from the rows before it."""
         user = self.cached(user_id)
         rows = rows[-(n + self.model.history - 1) :]
-        return self.folded.predict_joined(user.bias, join_windows(rows, self.model.dims, self.model.history)[-n:]), user
+        return self.folded.predict_joined(user.bias, join_windows(rows, self.model.dims, self.model.history, n)), user
 
     def predict_row(self, user_id: str, x: np.ndarray) -> tuple[np.ndarray, CachedUser]:
         """/predict's path: one joined, checked float32 row [state, robot, human]."""

@@ -4,7 +4,7 @@
 from research.methods.base import Method
 from research.methods.cavia import CAVIA, OursNoBiasReduction, OursNoInit
 from research.methods.config import MethodConfig, config_for
-from research.methods.maml import ANIL, MAML
+from research.methods.maml import ANIL, MAML, MAMLAtTrainingRate
 from research.methods.mrn import MAMLMRN
 from research.methods.oracle import Oracle
 from research.methods.ours import Ours, OursWithHistory
@@ -26,11 +26,13 @@ METHODS: dict[str, type[Method]] = {
         Ours,
         OursWithHistory,
         Oracle,
-    )  # fmt: skip
+        MAMLAtTrainingRate,
+    )
 }
 # Rows computed without training.
 REFERENCE_ROWS = ("zero_velocity", "noise_floor")
-TABLE_I = ("zero_velocity", *METHODS, "noise_floor")
+DIAGNOSTICS = ("maml_at_training_rate",)  # evaluated in the learning curves only
+TABLE_I = ("zero_velocity", *(m for m in METHODS if m not in DIAGNOSTICS), "noise_floor")
 
 
 def trained_as(name: str) -> str:

@@ -89,7 +89,9 @@ def config_for(name: str, **overrides) -> MethodConfig:
     lr = 0.05 if name in _PHI else 0.01
     decay = DECAY if name in _PHI else 1.0
     adapt = AdaptConfig(steps=5, lr=lr, decay=decay)
-    train_adapt = replace(adapt, lr=0.003) if name in _SLOW_TRAINING else adapt
+    train_adapt = replace(adapt, lr=0.003) if name in _SLOW_TRAINING | {"maml_at_training_rate"} else adapt
+    if name == "maml_at_training_rate":
+        adapt = train_adapt
     widths = Widths(history=HISTORY if name == "ours_history" else 1)
     return override(MethodConfig(k, n, n, train_adapt, adapt, widths=widths), **overrides)
 

@@ -33,6 +33,14 @@ class MAML(Method):
         return fine_tuned_prediction(p, names, support, query, self.cfg.adapt.steps, self.cfg.adapt.lr)
 
 
+class MAMLAtTrainingRate(MAML):
+    """A diagnostic, not a row of Table I: MAML's models evaluated with their training inner rate
+    (0.003) instead of the evaluation rate of the weight-adapting methods (0.01)."""
+
+    name = "maml_at_training_rate"
+    checkpoint_of = "maml"
+
+
 class ANIL(MAML):
     name = "anil"
 

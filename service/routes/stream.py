@@ -78,7 +78,7 @@ async def predict_stream(ws: WebSocket):
                 continue
             if history > 1:  # this connection's last steps: one episode, from the first message on
                 past = np.vstack([past, x])[-history:]
-                x = join_windows(past, runtime.model.dims, history)[-1]
+                x = join_windows(past, runtime.model.dims, history, 1)[0]
             nxt = runtime.folded.predict_joined(user.bias, x)
             switched = user.embedding_version != last_version
             last_version = user.embedding_version
