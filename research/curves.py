@@ -26,6 +26,7 @@ from research.training import train
 METHODS = ("supervised_fixed", "supervised_finetuned", "reptile", "cavia", "maml", "ours_no_ue_init",
            "ours_no_bias_reduction", "ours")  # fmt: skip
 EXTRA = ("ours_history", "maml_at_training_rate")  # not in the issue's list: ask for them with --methods
+RATIO_TOP = 1.6  # the ratio plot's upper limit
 BUDGETS = (1000, 2000, 5000, 10000, 20000, 60000)
 # Slowest first, so two workers finish together (measured meta-updates per second, one thread).
 COST = {"maml": 4, "reptile": 2, "ours_no_bias_reduction": 1.5, "cavia": 1.5}
@@ -203,8 +204,8 @@ def markdown(result: dict) -> str:
 
 
 def plot(result: dict, path: Path) -> None:
-    """MSE against meta-updates (log x) with the standard error over people, and the per-person
-    ratio to ours with its sd."""
+    """MSE against meta-updates (log axes) with the standard error over people, and the per-person
+    ratio to ours with its sd; a ratio off the scale (a diverged model) is named, not drawn."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -213,6 +214,7 @@ def plot(result: dict, path: Path) -> None:
     from research.evaluation import LABELS
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    offscale = []
     for m, t in result["table"].items():
         steps = sorted(int(s) for s in t)
         mse = np.array([t[str(s)]["mse"] for s in steps])
@@ -220,15 +222,21 @@ def plot(result: dict, path: Path) -> None:
         label = LABELS.get(m, m).strip("*")
         (line,) = axes[0].plot(steps, mse, marker="o", label=label, lw=2.5 if m == "ours" else 1.5)
         axes[0].fill_between(steps, mse - se, mse + se, color=line.get_color(), alpha=0.15)
-        rs = [s for s in steps if "ratio_to_ours" in t[str(s)]]
+        rs = [s for s in steps if "ratio_to_ours" in t[str(s)] and t[str(s)]["ratio_to_ours"] <= RATIO_TOP]
+        off = [s for s in steps if t[str(s)].get("ratio_to_ours", 0) > RATIO_TOP]
+        if off:
+            offscale.append(f"{label} at {', '.join(f'{s:,}' for s in off)}")
         if m != "ours" and rs:
             r = np.array([t[str(s)]["ratio_to_ours"] for s in rs])
             sd = np.array([t[str(s)]["ratio_to_ours_sd"] for s in rs])
             axes[1].errorbar(rs, r, yerr=sd, marker="o", capsize=3, label=label, color=line.get_color())
-    axes[0].set(xscale="log", xlabel="meta-updates", ylabel="MSE on unseen people (normalized)")
+    axes[0].set(xscale="log", yscale="log", xlabel="meta-updates", ylabel="MSE on unseen people (normalized)")
     axes[0].set_title("MSE (band: ± standard error over people)")
     axes[1].axhline(1.0, color="k", lw=1)
-    axes[1].set(xscale="log", xlabel="meta-updates", ylabel="MSE / ours, per person")
+    axes[1].set(xscale="log", xlabel="meta-updates", ylabel="MSE / ours, per person", ylim=(0, RATIO_TOP))
+    if offscale:
+        note = "off the scale: " + "; ".join(offscale)
+        axes[1].text(0.02, 0.98, note, transform=axes[1].transAxes, va="top", fontsize=7)
     axes[1].set_title("ratio to ours (bars: ± sd over people)")
     axes[0].legend(fontsize=8)
     fig.tight_layout()
