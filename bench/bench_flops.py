@@ -71,15 +71,17 @@ class Batches:
         self.dims, self.items = d.dims, [m.sample(data, d.users, rng) for _ in range(n)]
 
 
-def interleaved_seconds(fns: dict, n: int, warmup: int = 3) -> dict:
-    """Median seconds of each function, run in turn so the machine's drift hits all alike."""
+def interleaved_seconds(fns: dict, n: int, block: int = 10) -> dict:
+    """Median seconds of each function, run in turns of `block` calls so the machine's drift hits
+    all alike; the first call of each turn (caches cold from the other's) is not counted."""
     times = {k: [] for k in fns}
-    for i in range(warmup + n):
+    while min(len(v) for v in times.values()) < n:
         for k, fn in fns.items():
-            t = time.perf_counter()
-            fn()
-            if i >= warmup:
-                times[k].append(time.perf_counter() - t)
+            for i in range(block + 1):
+                t = time.perf_counter()
+                fn()
+                if i:
+                    times[k].append(time.perf_counter() - t)
     return {k: float(np.median(v)) for k, v in times.items()}
 
 

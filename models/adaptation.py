@@ -42,11 +42,10 @@ def embedding_gradient(p, a, w_phi, phi, target) -> torch.Tensor:
     """d mse(head(h, φ), target) / dφ per user, written out: the same arithmetic autograd would do,
     as plain differentiable ops, so the meta-gradient differentiates it once instead of building
     a double-backward graph (half of a meta-update's time went there)."""
-    z = a + phi @ w_phi.T
-    mask = z > 0
-    out = p.out(torch.relu(z))
-    d_out = (out - target) * (2.0 / (target.shape[-1] * target.shape[-2]))
-    d_z = (d_out @ p.out.weight) * mask
+    r = torch.relu(a + phi @ w_phi.T)
+    d_out = (p.out(r) - target) * (2.0 / (target.shape[-1] * target.shape[-2]))
+    # ReLU's derivative as autograd applies it (one fused, differentiable op): zero where r is 0.
+    d_z = torch.ops.aten.threshold_backward(d_out @ p.out.weight, r, 0.0)
     return d_z.sum(-2, keepdim=True) @ w_phi
 
 
