@@ -17,6 +17,8 @@ from torch.utils.flop_counter import FlopCounterMode
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from timing import timed  # noqa: E402
+
 from models.normalization import Normalizer  # noqa: E402
 from research.methods import make  # noqa: E402
 from research.sampling import UserBatches  # noqa: E402
@@ -24,14 +26,7 @@ from research.simulated import simulate_dataset  # noqa: E402
 
 
 def median_seconds(fn, n: int, warmup: int = 5) -> float:
-    for _ in range(warmup):
-        fn()
-    out = []
-    for _ in range(n):
-        t = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t)
-    return float(np.median(out))
+    return float(np.median(timed(fn, n, warmup)))
 
 
 def matmul_rate(m: int, k: int, n: int, reps: int = 200) -> float:

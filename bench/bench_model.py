@@ -6,7 +6,6 @@ python bench/bench_model.py [--checkpoint STEM] [--updates 200]
 import argparse
 import platform
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -14,22 +13,13 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from timing import timed  # noqa: E402
+
 from models.api import SHIPPED, Model  # noqa: E402
 from models.normalization import Normalizer  # noqa: E402
 from research.methods import METHODS, make  # noqa: E402
 from research.sampling import UserBatches  # noqa: E402
 from research.simulated import simulate_dataset  # noqa: E402
-
-
-def timed(fn, n: int, warmup: int = 5) -> np.ndarray:
-    for _ in range(warmup):
-        fn()
-    out = np.empty(n)
-    for i in range(n):
-        t = time.perf_counter()
-        fn()
-        out[i] = time.perf_counter() - t
-    return out
 
 
 def meta_update_rate(name: str, d, norm: Normalizer, n: int) -> float:

@@ -25,6 +25,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 
 from bench_service import RawClient, start  # noqa: E402
+from timing import timed  # noqa: E402
 
 from research.simulated import simulate_dataset  # noqa: E402
 
@@ -73,17 +74,6 @@ class RawWebSocket:
 
     def close(self):
         self.sock.close()
-
-
-def timed(ask, n: int) -> np.ndarray:
-    for _ in range(min(500, n)):
-        ask()
-    out = np.empty(n)
-    for i in range(n):
-        t = time.perf_counter()
-        ask()
-        out[i] = time.perf_counter() - t
-    return out * 1e3
 
 
 def paced(ws: RawWebSocket, frame: bytes, seconds: float, hz: int = 1000) -> tuple[int, int, float]:
@@ -149,7 +139,8 @@ def main() -> None:
                 ("stream, JSON text frames", lambda: ws_json.ask(text_frame)),
                 ("stream, binary frames", lambda: ws_bin.ask(bin_frame)),
             ):
-                lat.setdefault(name, []).append(timed(ask, a.messages // 2))
+                n = a.messages // 2
+                lat.setdefault(name, []).append(timed(ask, n, warmup=min(500, n)) * 1e3)
         lat = {k: np.concatenate(v) for k, v in lat.items()}
         if a.realtime:  # the control loop as a robot cell would run it; the adapting client stays normal
             os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(a.realtime))
