@@ -7,7 +7,9 @@ Re-adaptation: a SQLite file (and a PostgreSQL database, where FASTADAPT_BENCH_P
 filled with `people` people whose newest embedding is of another model, each with a 1,000-row
 support set; then `readapt_all` with the shipped model, one torch thread, as `fastadapt readapt`
 runs it. Metrics: wrk -t1 -c8 on /predict against two servers, FASTADAPT_METRICS on and off,
-in alternating rounds.
+in alternating rounds; each server on one core and wrk on the other (where there are two), so the
+load generator does not take the server's core in some rounds and not in others. Throughput, and
+the server's CPU time per request (from /proc), which the machine's drift moves less.
 """
 
 import argparse
@@ -106,9 +108,15 @@ def main() -> None:
             )
             servers[name] = (proc, url, str(script))
             load[name] = []
+        pinned = len(os.sched_getaffinity(0)) >= 2
+        if pinned:
+            for proc, _, _ in servers.values():
+                for thread in os.listdir(f"/proc/{proc.pid}/task"):  # torch's threads included
+                    os.sched_setaffinity(int(thread), {1})
         for _ in range(a.rounds):
             for name, (proc, url, script) in servers.items():
-                load[name].append(wrk(url + "/predict", script, a.duration / a.rounds, proc.pid)[0])
+                rate, cpu = wrk(url + "/predict", script, a.duration / a.rounds, proc.pid, 0 if pinned else None)
+                load[name].append((rate, cpu))
     finally:
         for proc, _, _ in servers.values():
             proc.terminate()
@@ -124,14 +132,19 @@ def main() -> None:
         assert done == a.people
         print(f"| {name} | {seconds:.1f} | {done / seconds:.1f} |")
     on, off = np.array(load["metrics on"]), np.array(load["metrics off"])
-    print(f"\n| /predict, wrk -t1 -c8, {a.rounds} alternating rounds | req/s, median (min–max) |")
-    print("|---|---:|")
+    where = "server on core 1, wrk on core 0" if pinned else "unpinned"
+    print(f"\n| /predict, wrk -t1 -c8, {a.rounds} alternating rounds, {where} | req/s, median (min–max) |")
+    print("| server CPU µs a request, median (min–max) |\n|---|---:|---:|")
     for name, r in (("metrics on", on), ("metrics off", off)):
-        print(f"| {name} | {np.median(r):,.0f} ({r.min():,.0f}–{r.max():,.0f}) |")
-    ratio = on / off
-    print(
-        f"\nmetrics on / off, per round: median {np.median(ratio):.0%} (min {ratio.min():.0%}, max {ratio.max():.0%})"
-    )
+        rate, cpu = r[:, 0], r[:, 1]
+        print(
+            f"| {name} | {np.median(rate):,.0f} ({rate.min():,.0f}–{rate.max():,.0f}) "
+            f"| {np.median(cpu):.1f} ({cpu.min():.1f}–{cpu.max():.1f}) |"
+        )
+    ratio, cost = on[:, 0] / off[:, 0], off[:, 1] / on[:, 1]
+    for what, r in (("throughput", ratio), ("throughput the CPU time implies (off's µs ÷ on's)", cost)):
+        spread = f"(min {r.min():.1%}, max {r.max():.1%})"
+        print(f"\nmetrics on ÷ off, {what}, per round: median {np.median(r):.1%} {spread}")
 
 
 if __name__ == "__main__":

@@ -163,11 +163,13 @@ def cpu_seconds(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
 
 
-def wrk(url: str, script: str, seconds: float, pid: int) -> tuple[float, float | None]:
-    """Requests/s with 8 connections, and the server's CPU microseconds per request."""
+def wrk(url: str, script: str, seconds: float, pid: int, cpu: int | None = None) -> tuple[float, float | None]:
+    """Requests/s with 8 connections, and the server's CPU microseconds per request; with `cpu`,
+    wrk runs on that core only."""
     before = cpu_seconds(pid)
+    pin = ["taskset", "-c", str(cpu)] if cpu is not None else []
     out = subprocess.run(
-        ["wrk", "-t1", "-c8", f"-d{seconds:g}s", "-s", script, url],
+        [*pin, "wrk", "-t1", "-c8", f"-d{seconds:g}s", "-s", script, url],
         capture_output=True,
         text=True,
         check=True,

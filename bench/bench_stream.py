@@ -76,6 +76,16 @@ class RawWebSocket:
         self.sock.close()
 
 
+def wait_until(due: float) -> None:
+    """Sleep most of the wait (a spinning client would take a core from the server), then spin the
+    last fraction of a millisecond."""
+    rest = due - time.perf_counter()
+    if rest > 0.0004:
+        time.sleep(rest - 0.0003)
+    while time.perf_counter() < due:
+        pass
+
+
 def paced(ws: RawWebSocket, frame: bytes, seconds: float, hz: int = 1000) -> tuple[int, int, float]:
     """A control loop at `hz`: each tick sends one row and must have its answer before the next
     tick. Returns (ticks, late ticks, worst latency in ms)."""
@@ -85,11 +95,7 @@ def paced(ws: RawWebSocket, frame: bytes, seconds: float, hz: int = 1000) -> tup
     t0 = time.perf_counter()
     for k in range(ticks):
         due = t0 + k * period
-        rest = due - time.perf_counter()
-        if rest > 0.0004:  # sleep most of the wait (a spinning client would take a core from the server)
-            time.sleep(rest - 0.0003)
-        while time.perf_counter() < due:  # and spin the last fraction of a millisecond
-            pass
+        wait_until(due)
         ws.ask(frame)
         took = time.perf_counter() - due
         worst = max(worst, took)

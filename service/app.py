@@ -244,8 +244,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         )
     if settings.trusted_hosts != ["*"]:
         app.add_middleware(TrustedHostMiddleware, allowed_hosts=settings.trusted_hosts)
-    if settings.metrics or settings.log_json:  # outermost: it times and ids every answer, 413s included
-        app.add_middleware(observe.Observe, metrics=settings.metrics, json_log=settings.log_json)
+    # Outermost: it ids every answer (413s included), with or without metrics and logs.
+    app.add_middleware(observe.Observe, metrics=settings.metrics, json_log=settings.log_json)
 
     def openapi() -> dict:
         if app.openapi_schema is None:

@@ -134,8 +134,9 @@ def note_user(request: Request, user_id: str) -> None:
 
 
 class Observe:
-    """ASGI middleware: the latency histogram, X-Request-ID (the caller's, if it sent a sane one,
-    else a new one) on every answer, and with `json_log` one JSON line per request on stdout."""
+    """ASGI middleware: X-Request-ID (the caller's, if it sent a sane one, else a new one) on every
+    answer, always; with `metrics` the latency histogram, with `json_log` one JSON line per request
+    on stdout."""
 
     def __init__(self, app, metrics: bool, json_log: bool):
         self.app, self.metrics, self.json_log = app, metrics, json_log
@@ -170,29 +171,33 @@ class Observe:
         try:
             await self.app(scope, receive, answer)
         finally:
-            seconds = time.perf_counter() - t0
-            route = scope.get("route")
-            path = getattr(route, "path", "unmatched")
-            if self.metrics:
-                key = (path, scope["method"], status)
-                observe = self._series.get(key)
-                if observe is None:  # a label lookup costs more than the observation: once a series
-                    observe = self._series[key] = request_series(*key)
-                observe(seconds)
-            if self.json_log:
-                access_log.info(
-                    json.dumps(
-                        {
-                            "ts": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime()) + "Z",
-                            "request_id": rid.decode(),
-                            "method": scope["method"],
-                            "route": path,
-                            "status": status,
-                            "duration_ms": round(seconds * 1e3, 3),
-                            "user_id": scope["state"].get("user_id") or scope.get("path_params", {}).get("user_id"),
-                        }
-                    )
+            if self.metrics or self.json_log:
+                self._record(scope, rid, status, time.perf_counter() - t0)
+
+    def _record(self, scope, rid: bytes, status: int, seconds: float) -> None:
+        """The histogram and the log line, after the answer went out."""
+        route = scope.get("route")
+        path = getattr(route, "path", "unmatched")
+        if self.metrics:
+            key = (path, scope["method"], status)
+            observe = self._series.get(key)
+            if observe is None:  # a label lookup costs more than the observation: once a series
+                observe = self._series[key] = request_series(*key)
+            observe(seconds)
+        if self.json_log:
+            access_log.info(
+                json.dumps(
+                    {
+                        "ts": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime()) + "Z",
+                        "request_id": rid.decode(),
+                        "method": scope["method"],
+                        "route": path,
+                        "status": status,
+                        "duration_ms": round(seconds * 1e3, 3),
+                        "user_id": scope["state"].get("user_id") or scope.get("path_params", {}).get("user_id"),
+                    }
                 )
+            )
 
 
 def request_id(request: Request) -> str:

@@ -109,6 +109,15 @@ def test_who_may_scrape_is_a_setting(make_client):
     assert ok.status_code == 200 and "fastadapt_request_duration_seconds" in ok.text
 
 
+def test_without_metrics_answers_still_carry_a_request_id(make_client):
+    c = make_client(metrics=False)
+    assert c.get("/metrics").status_code == 404
+    r = c.get("/users/nobody", headers={"X-Request-ID": "cell-7.tick-43"})
+    assert r.status_code == 404 and r.headers["x-request-id"] == "cell-7.tick-43"
+    assert len(c.get("/model").headers["x-request-id"]) == 16
+    assert c.get("/model", headers={"X-Request-ID": "bad id\x7f"}).headers["x-request-id"] != "bad id\x7f"
+
+
 def test_sigterm_in_the_middle_of_adapts_loses_nothing_acknowledged(store_url, trained, tmp_path, small_dataset):
     from tests.service.conftest import support_of
 

@@ -1,0 +1,97 @@
+"""The machine's own floor for a 1 kHz loop: the paced loop of bench_stream.py with no server
+(waking on time; or spinning, so that what remains is time the CPU was taken away), and against
+the least a server can do (a process that echoes each message back on a loopback TCP socket). If
+these already miss 1 ms deadlines, no service on this machine can do better.
+
+    python bench/bench_tick_floor.py [--seconds 60] [--realtime N]
+"""
+
+import argparse
+import multiprocessing
+import os
+import platform
+import socket
+import sys
+import time
+from pathlib import Path
+
+sys.path[:0] = [str(Path(__file__).resolve().parent)]
+
+from bench_stream import wait_until  # noqa: E402
+
+
+def echo(port: int, realtime: int) -> None:
+    if realtime:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(realtime))
+    server = socket.create_server(("127.0.0.1", port))
+    conn, _ = server.accept()
+    conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    while data := conn.recv(4096):
+        conn.sendall(data)
+
+
+def spin_until(due: float) -> None:
+    while time.perf_counter() < due:
+        pass
+
+
+def paced(seconds: float, ask, hz: int = 1000, wait=wait_until) -> tuple[int, int, float]:
+    period, ticks = 1 / hz, int(seconds * hz)
+    late, worst = 0, 0.0
+    t0 = time.perf_counter()
+    for k in range(ticks):
+        due = t0 + k * period
+        wait(due)
+        ask()
+        took = time.perf_counter() - due
+        worst = max(worst, took)
+        late += took > period
+    return ticks, late, worst * 1e3
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=60)
+    ap.add_argument("--realtime", type=int, default=0, help="SCHED_FIFO priority for the loop and the echo (0: off)")
+    a = ap.parse_args()
+    if a.realtime:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(a.realtime))
+
+    rows = {"waking on time, no message": paced(a.seconds, lambda: None)}
+    if not a.realtime:  # a real-time task spinning for a minute would meet the kernel's RT throttle
+        rows["spinning instead of sleeping, no message"] = paced(a.seconds, lambda: None, wait=spin_until)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = multiprocessing.Process(target=echo, args=(port, a.realtime), daemon=True)
+    server.start()
+    for _ in range(100):
+        try:
+            sock = socket.create_connection(("127.0.0.1", port))
+            break
+        except ConnectionRefusedError:
+            time.sleep(0.05)
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    message = b"x" * 44  # the size of a binary stream frame
+
+    def ask():
+        sock.sendall(message)
+        got = 0
+        while got < len(message):
+            got += len(sock.recv(4096))
+
+    rows["a loopback echo from a second process"] = paced(a.seconds, ask)
+    sock.close()
+    server.join(5)
+
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
+    rt = f" --realtime {a.realtime}" if a.realtime else ""
+    print(f"command: python bench/bench_tick_floor.py --seconds {a.seconds:g}{rt}\n")
+    print(f"| 1 kHz paced loop, {a.seconds:g} s | ticks | late (> 1 ms) | late % | worst ms |")
+    print("|---|---:|---:|---:|---:|")
+    for name, (ticks, late, worst) in rows.items():
+        print(f"| {name} | {ticks:,} | {late:,} | {100 * late / ticks:.3f} % | {worst:.2f} |")
+
+
+if __name__ == "__main__":
+    main()
