@@ -75,15 +75,19 @@ async def main(a) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         svc = create_app(Settings(database_url=f"sqlite:///{tmp}/bench.db"))
         open_svc = create_app(Settings(database_url=f"sqlite:///{tmp}/open.db", auth=False))
+        unmetered = create_app(Settings(database_url=f"sqlite:///{tmp}/unmetered.db", metrics=False))
         quiet = create_app(Settings(database_url=f"sqlite:///{tmp}/quiet.db", auth=False, metrics=False))
         adapt = json.dumps({"user_id": "bench", "support": support}).encode()
         async with (
             svc.router.lifespan_context(svc),
             open_svc.router.lifespan_context(open_svc),
+            unmetered.router.lifespan_context(unmetered),
             quiet.router.lifespan_context(quiet),
         ):
             key = json.loads(Path(f"{tmp}/bench.keys.json").read_text())["operator"]
+            unmetered_key = json.loads(Path(f"{tmp}/unmetered.keys.json").read_text())["operator"]
             assert await call(svc, "/adapt", adapt, key) == 200
+            assert await call(unmetered, "/adapt", adapt, unmetered_key) == 200
             assert await call(open_svc, "/adapt", adapt) == 200
             assert await call(quiet, "/adapt", adapt) == 200
             gc.unfreeze()
@@ -100,6 +104,7 @@ async def main(a) -> None:
                 "bare FastAPI endpoint (constant)": (bare_app.app, "/predict", None),
                 "bare RawRoute endpoint (constant)": (bare_app.app, "/predict_raw", None),
                 "/predict": (svc, "/predict", key),
+                "/predict, metrics off": (unmetered, "/predict", unmetered_key),
                 "/predict, auth off": (open_svc, "/predict", None),
                 "/predict, auth and metrics off": (quiet, "/predict", None),
             }

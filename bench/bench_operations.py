@@ -7,9 +7,10 @@ Re-adaptation: a SQLite file (and a PostgreSQL database, where FASTADAPT_BENCH_P
 filled with `people` people whose newest embedding is of another model, each with a 1,000-row
 support set; then `readapt_all` with the shipped model, one torch thread, as `fastadapt readapt`
 runs it. Metrics: wrk -t1 -c8 on /predict against two servers, FASTADAPT_METRICS on and off,
-in alternating rounds; each server on one core and wrk on the other (where there are two), so the
-load generator does not take the server's core in some rounds and not in others. Throughput, and
-the server's CPU time per request (from /proc), which the machine's drift moves less.
+in alternating rounds (off, on, on, off, ...: neither side always goes first); each server on one
+core and wrk on the other (where there are two), so the load generator does not take the server's
+core in some rounds and not in others; half the rounds with the servers started in the other
+order. Throughput, and the server's CPU time per request (/proc).
 """
 
 import argparse
@@ -21,6 +22,7 @@ import tempfile
 import time
 import uuid
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -35,6 +37,7 @@ from service import store  # noqa: E402
 from service.access import Caller  # noqa: E402
 from service.db import make_engine, session_factory  # noqa: E402
 from service.migrate import upgrade_to_head  # noqa: E402
+from service.observe import Observe  # noqa: E402
 from service.readapt import readapt_all  # noqa: E402
 
 PG = os.environ.get("FASTADAPT_BENCH_PG", "postgresql://postgres@127.0.0.1:5432/test")
@@ -53,6 +56,50 @@ def readapt_seconds(url: str, model: Model, support: dict, people: int) -> tuple
     seconds = time.perf_counter() - t
     engine.dispose()
     return seconds, len(report.done)
+
+
+def histogram_work_us(n: int = 200_000) -> float:
+    """What metrics add to a /predict request, alone: the middleware's clock read and observation
+    (the request id and the rest of the middleware run with metrics off too)."""
+    scope = {"route": SimpleNamespace(path="/predict"), "method": "POST", "state": {}}
+    middleware = Observe(None, metrics=True, json_log=False)
+    t = time.perf_counter()
+    for _ in range(n):
+        middleware.record(scope, b"id", 200, time.perf_counter() - t)
+    return (time.perf_counter() - t) / n * 1e6
+
+
+def metrics_rounds(order, tmp: Path, support: dict, row: dict, seconds: float, rounds: int, pinned: bool):
+    """Start the two servers in `order`, then `rounds` of wrk on each (off, on, on, off, ...)."""
+    servers, load = {}, {name: [] for name in order}
+    try:
+        for name in order:
+            env = {} if name == "metrics on" else {"FASTADAPT_METRICS": "false"}
+            db_url = f"sqlite:///{tmp}/{name.replace(' ', '_')}_{order[0][-2:]}.db"
+            proc, url = start("sync_variant:app", {"FASTADAPT_DATABASE_URL": db_url, **env})
+            key = json.loads(Path(db_url[len("sqlite:///") :]).with_suffix(".keys.json").read_text())["operator"]
+            c = RawClient(url, key)
+            body = json.dumps({"user_id": "b", "support": {k: v.tolist() for k, v in support.items()}}).encode()
+            assert c.send(c.request("/adapt", body))[0] == 200
+            c.close()
+            script = tmp / f"{name.replace(' ', '_')}.lua"
+            script.write_text(
+                f'wrk.method = "POST"\nwrk.body = {json.dumps(json.dumps({"user_id": "b", **row}))}\n'
+                f'wrk.headers["Content-Type"] = "application/json"\nwrk.headers["Authorization"] = "Bearer {key}"\n'
+            )
+            servers[name] = (proc, url, str(script))
+            if pinned:
+                for thread in os.listdir(f"/proc/{proc.pid}/task"):  # torch's threads included
+                    os.sched_setaffinity(int(thread), {1})
+        for i in range(rounds):
+            for name in sorted(servers, reverse=i % 2 == 1):
+                proc, url, script = servers[name]
+                load[name].append(wrk(url + "/predict", script, seconds, proc.pid, 0 if pinned else None))
+    finally:
+        for proc, _, _ in servers.values():
+            proc.terminate()
+            proc.wait()
+    return load.items()
 
 
 def main() -> None:
@@ -84,44 +131,14 @@ def main() -> None:
     except psycopg.OperationalError as e:
         print(f"(PostgreSQL skipped: {e})")
 
-    servers, load = {}, {}
-    try:
-        for name, env in (("metrics on", {}), ("metrics off", {"FASTADAPT_METRICS": "false"})):
-            db_url = f"sqlite:///{tmp}/{name.replace(' ', '_')}.db"
-            proc, url = start("sync_variant:app", {"FASTADAPT_DATABASE_URL": db_url, **env})
-            key = json.loads(Path(db_url[len("sqlite:///") :]).with_suffix(".keys.json").read_text())["operator"]
-            c = RawClient(url, key)
-            assert (
-                c.send(
-                    c.request(
-                        "/adapt",
-                        json.dumps({"user_id": "b", "support": {k: v.tolist() for k, v in support.items()}}).encode(),
-                    )
-                )[0]
-                == 200
-            )
-            c.close()
-            script = tmp / f"{name.replace(' ', '_')}.lua"
-            script.write_text(
-                f'wrk.method = "POST"\nwrk.body = {json.dumps(json.dumps({"user_id": "b", **row}))}\n'
-                f'wrk.headers["Content-Type"] = "application/json"\nwrk.headers["Authorization"] = "Bearer {key}"\n'
-            )
-            servers[name] = (proc, url, str(script))
-            load[name] = []
-        pinned = len(os.sched_getaffinity(0)) >= 2
-        if pinned:
-            for proc, _, _ in servers.values():
-                for thread in os.listdir(f"/proc/{proc.pid}/task"):  # torch's threads included
-                    os.sched_setaffinity(int(thread), {1})
-        for _ in range(a.rounds):
-            for name, (proc, url, script) in servers.items():
-                rate, cpu = wrk(url + "/predict", script, a.duration / a.rounds, proc.pid, 0 if pinned else None)
-                load[name].append((rate, cpu))
-    finally:
-        for proc, _, _ in servers.values():
-            proc.terminate()
-            proc.wait()
-        shutil.rmtree(tmp, ignore_errors=True)
+    # The server started first answered a few percent slower in every run, whichever it was: each
+    # half of the rounds starts the two in the other order.
+    pinned = len(os.sched_getaffinity(0)) >= 2
+    load = {"metrics on": [], "metrics off": []}
+    for order in (("metrics on", "metrics off"), ("metrics off", "metrics on")):
+        for name, result in metrics_rounds(order, tmp, support, row, a.duration / a.rounds, a.rounds // 2, pinned):
+            load[name] += result
+    shutil.rmtree(tmp, ignore_errors=True)
 
     print(
         f"command: python bench/bench_operations.py --people {a.people} --duration {a.duration:g} --rounds {a.rounds}\n"
@@ -133,7 +150,7 @@ def main() -> None:
         print(f"| {name} | {seconds:.1f} | {done / seconds:.1f} |")
     on, off = np.array(load["metrics on"]), np.array(load["metrics off"])
     where = "server on core 1, wrk on core 0" if pinned else "unpinned"
-    print(f"\n| /predict, wrk -t1 -c8, {a.rounds} alternating rounds, {where} | req/s, median (min–max) |")
+    print(f"\n| /predict, wrk -t1 -c8, {a.rounds} alternating rounds, {where} | req/s, median (min–max) ", end="")
     print("| server CPU µs a request, median (min–max) |\n|---|---:|---:|")
     for name, r in (("metrics on", on), ("metrics off", off)):
         rate, cpu = r[:, 0], r[:, 1]
@@ -141,6 +158,8 @@ def main() -> None:
             f"| {name} | {np.median(rate):,.0f} ({rate.min():,.0f}–{rate.max():,.0f}) "
             f"| {np.median(cpu):.1f} ({cpu.min():.1f}–{cpu.max():.1f}) |"
         )
+    print(f"\nthe histogram's work alone (clock read and observation): {histogram_work_us():.2f} µs a request")
+    print(f"\nmetrics on ÷ off, all rounds' requests together: {on[:, 0].sum() / off[:, 0].sum():.1%}")
     ratio, cost = on[:, 0] / off[:, 0], off[:, 1] / on[:, 1]
     for what, r in (("throughput", ratio), ("throughput the CPU time implies (off's µs ÷ on's)", cost)):
         spread = f"(min {r.min():.1%}, max {r.max():.1%})"

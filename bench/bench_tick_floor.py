@@ -3,7 +3,7 @@
 the least a server can do (a process that echoes each message back on a loopback TCP socket). If
 these already miss 1 ms deadlines, no service on this machine can do better.
 
-    python bench/bench_tick_floor.py [--seconds 60] [--realtime N]
+    python bench/bench_tick_floor.py [--seconds 60] [--realtime N] [--no-halt]
 """
 
 import argparse
@@ -11,6 +11,7 @@ import multiprocessing
 import os
 import platform
 import socket
+import struct
 import sys
 import time
 from pathlib import Path
@@ -53,7 +54,15 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=60)
     ap.add_argument("--realtime", type=int, default=0, help="SCHED_FIFO priority for the loop and the echo (0: off)")
+    ap.add_argument(
+        "--no-halt",
+        action="store_true",
+        help="hold /dev/cpu_dma_latency at 0, so idle cores poll instead of halting the virtual CPU",
+    )
     a = ap.parse_args()
+    if a.no_halt:  # the PM QoS request lasts as long as the file stays open
+        awake = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
+        os.write(awake, struct.pack("i", 0))
     if a.realtime:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(a.realtime))
 
@@ -85,7 +94,7 @@ def main() -> None:
     server.join(5)
 
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
-    rt = f" --realtime {a.realtime}" if a.realtime else ""
+    rt = (f" --realtime {a.realtime}" if a.realtime else "") + (" --no-halt" if a.no_halt else "")
     print(f"command: python bench/bench_tick_floor.py --seconds {a.seconds:g}{rt}\n")
     print(f"| 1 kHz paced loop, {a.seconds:g} s | ticks | late (> 1 ms) | late % | worst ms |")
     print("|---|---:|---:|---:|---:|")

@@ -172,9 +172,9 @@ class Observe:
             await self.app(scope, receive, answer)
         finally:
             if self.metrics or self.json_log:
-                self._record(scope, rid, status, time.perf_counter() - t0)
+                self.record(scope, rid, status, time.perf_counter() - t0)
 
-    def _record(self, scope, rid: bytes, status: int, seconds: float) -> None:
+    def record(self, scope, rid: bytes, status: int, seconds: float) -> None:
         """The histogram and the log line, after the answer went out."""
         route = scope.get("route")
         path = getattr(route, "path", "unmatched")
