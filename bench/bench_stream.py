@@ -2,7 +2,7 @@
 /predict over keep-alive HTTP, on loopback, with lean clients on both (prebuilt requests on a raw
 socket; a WebSocket written by hand on a raw socket, no reader thread); then a 1 kHz paced loop on
 the binary stream: how many ticks missed their 1 ms deadline, alone and while a second client (its
-own process) adapts 1,000-sample batches in a loop.
+own process) adapts 1,000-sample batches in a loop, and what each /adapt costs the serving thread.
 
     python bench/bench_stream.py [--messages 5000] [--seconds 60]
 """
@@ -103,12 +103,20 @@ def paced(ws: RawWebSocket, frame: bytes, seconds: float, hz: int = 1000) -> tup
     return ticks, late, worst * 1e3
 
 
-def adapt_forever(url: str, key: str, body: bytes, stop) -> None:
+def adapt_forever(url: str, key: str, body: bytes, stop, done=None) -> None:
     client = RawClient(url, key)
     request = client.request("/adapt", body)
     while not stop.is_set():
-        client.send(request)
+        assert client.send(request)[0] == 200
+        if done is not None:
+            done.value += 1
     client.close()
+
+
+def loop_thread_seconds(pid: int) -> float:
+    """CPU time of a server's main thread, the one that runs its event loop."""
+    fields = Path(f"/proc/{pid}/task/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def main() -> None:
@@ -150,13 +158,17 @@ def main() -> None:
         lat = {k: np.concatenate(v) for k, v in lat.items()}
         if a.realtime:  # the control loop as a robot cell would run it; the adapting client stays normal
             os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(a.realtime))
+        cpu = loop_thread_seconds(proc.pid)
         alone = paced(ws_bin, bin_frame, a.seconds)
-        stop = multiprocessing.Event()
+        cpu_alone = loop_thread_seconds(proc.pid) - cpu
+        stop, done = multiprocessing.Event(), multiprocessing.Value("i", 0)
         body = json.dumps({"user_id": "other", "support": support}).encode()
-        adapter = multiprocessing.Process(target=adapt_forever, args=(url, key, body, stop))
+        adapter = multiprocessing.Process(target=adapt_forever, args=(url, key, body, stop, done))
         adapter.start()
         time.sleep(1)
+        cpu, adapts = loop_thread_seconds(proc.pid), done.value
         busy = paced(ws_bin, bin_frame, a.seconds)
+        cpu_busy, adapts = loop_thread_seconds(proc.pid) - cpu, done.value - adapts
         stop.set()
         adapter.join(30)
         for c in (http, ws_json, ws_bin):
@@ -184,6 +196,10 @@ def main() -> None:
         ("while a second client adapts 1,000 samples in a loop", busy),
     ):
         print(f"| {name} | {ticks:,} | {late:,} | {100 * late / ticks:.3f} % | {worst:.2f} |")
+    print(
+        f"\nwhile adapting: {adapts / a.seconds:.1f} adapts a second; the serving thread's CPU per /adapt "
+        f"(its CPU while adapting minus alone, over the adapts): {(cpu_busy - cpu_alone) / adapts * 1e3:.2f} ms"
+    )
 
 
 if __name__ == "__main__":

@@ -1,7 +1,9 @@
 """The machine's own floor for a 1 kHz loop: the paced loop of bench_stream.py with no server
 (waking on time; or spinning, so that what remains is time the CPU was taken away), and against
-the least a server can do (a process that echoes each message back on a loopback TCP socket). If
-these already miss 1 ms deadlines, no service on this machine can do better.
+the least a server can do (a process that echoes each message back on a loopback TCP socket),
+alone, beside a process that computes as adaptation does, and beside one that moves data over
+loopback as an adapting client does. If these already miss 1 ms deadlines, no service on this
+machine can do better.
 
     python bench/bench_tick_floor.py [--seconds 60] [--realtime N] [--no-halt]
 """
@@ -29,6 +31,26 @@ def echo(port: int, realtime: int) -> None:
     conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     while data := conn.recv(4096):
         conn.sendall(data)
+
+
+def compute(stop) -> None:
+    """The adapt process's share of the machine: one core's worth of work at niceness 10."""
+    os.nice(10)
+    while not stop.is_set():
+        sum(i * i for i in range(10_000))
+
+
+def pump(stop) -> None:
+    """The adapting client's traffic without the service: 389 KB messages (one /adapt body of
+    bench_stream.py) over a loopback socket, 30 a second (about the rate at which the service
+    answers 1,000-sample adapts here, bench_service.py), one thread writing and one reading."""
+    import threading
+
+    out, into = socket.socketpair()
+    threading.Thread(target=lambda: [into.recv(1 << 16) for _ in iter(int, 1)], daemon=True).start()
+    message = b"x" * 389_000
+    while not stop.wait(1 / 30):
+        out.sendall(message)
 
 
 def spin_until(due: float) -> None:
@@ -63,8 +85,8 @@ def main() -> None:
     if a.no_halt:  # the PM QoS request lasts as long as the file stays open
         awake = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
         os.write(awake, struct.pack("i", 0))
-    if a.realtime:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(a.realtime))
+    if a.realtime:  # the echo sets its own class; the computing process stays normal
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(a.realtime))
 
     rows = {"waking on time, no message": paced(a.seconds, lambda: None)}
     if not a.realtime:  # a real-time task spinning for a minute would meet the kernel's RT throttle
@@ -90,6 +112,18 @@ def main() -> None:
             got += len(sock.recv(4096))
 
     rows["a loopback echo from a second process"] = paced(a.seconds, ask)
+    stop = multiprocessing.Event()
+    busy = multiprocessing.Process(target=compute, args=(stop,))
+    busy.start()
+    rows["the echo beside a process that computes (niceness 10, as adapting)"] = paced(a.seconds, ask)
+    stop.set()
+    busy.join(5)
+    stop = multiprocessing.Event()
+    busy = multiprocessing.Process(target=pump, args=(stop,))
+    busy.start()
+    rows["the echo beside a process that moves 389 KB over loopback 30 times a second"] = paced(a.seconds, ask)
+    stop.set()
+    busy.join(5)
     sock.close()
     server.join(5)
 

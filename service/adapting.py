@@ -7,6 +7,7 @@ message of the server meanwhile. With FASTADAPT_ADAPT_PROCESSES=0 it runs in the
 """
 
 import hashlib
+import json
 import re
 import time
 from dataclasses import dataclass
@@ -22,6 +23,7 @@ from service.access import Caller
 from service.errors import BadInput, ServiceError, validation_body
 from service.inputs import InputContract, parse_json
 from service.routes.convert import embedding_json
+from service.runtime import NewVersion
 from service.schemas import AdaptRequest
 
 IDEMPOTENCY_KEY = re.compile(r"^[\x21-\x7e]{1,128}$")  # printable ASCII, no spaces
@@ -29,15 +31,21 @@ IDEMPOTENCY_KEY = re.compile(r"^[\x21-\x7e]{1,128}$")  # printable ASCII, no spa
 
 @dataclass
 class Outcome:
-    """What the route answers, and what the serving process must learn (all picklable)."""
+    """What the route answers, and what the serving process must learn (all picklable). The answer
+    is encoded here, in the adapt process, to leave the serving thread less to do."""
 
     status: int
-    body: dict
+    content: bytes  # the JSON answer
     headers: dict | None = None
     user_id: str = ""
-    stored: dict | None = None  # the new version's user_id, version, model_version, vector, created_at
+    stored: NewVersion | None = None
     adapt_seconds: float | None = None
     rows: int | None = None
+
+
+def as_json(body: dict) -> bytes:
+    """JSON as the service's JSONResponse writes it."""
+    return json.dumps(body, ensure_ascii=False, allow_nan=False, separators=(",", ":")).encode()
 
 
 def adapt_support(model: Model, support: dict[str, np.ndarray]):
@@ -77,16 +85,16 @@ def adapt_request(
     except ServiceError as e:
         with sessions() as s:
             store.record_refusal(s, caller, "adapt", user_id, e.code)
-        return Outcome(e.status, {"error": e.code, "message": e.message, **e.detail}, e.headers, user_id)
+        return Outcome(e.status, as_json({"error": e.code, "message": e.message, **e.detail}), e.headers, user_id)
     except RequestValidationError as e:
         with sessions() as s:
             store.record_refusal(s, caller, "adapt", user_id, "bad_input")
-        return Outcome(422, validation_body(e.errors()), None, user_id)
+        return Outcome(422, as_json(validation_body(e.errors())), None, user_id)
     idem = store.Idempotency(idem_key, hashlib.sha256(raw).hexdigest()) if idem_key else None
     new = store.NewEmbedding(phi, model.version, report.support_mse_before, report.support_mse_after, support)
     with sessions() as s:
         row, answer = store.add_embedding(s, user_id, new, caller, keep_versions, embedding_json, idem)
     stored = None
     if row is not None:
-        stored = {k: getattr(row, k) for k in ("user_id", "version", "model_version", "vector", "created_at")}
-    return Outcome(200, answer, None, user_id, stored, seconds, n)
+        stored = NewVersion(row.user_id, row.version, row.model_version, list(row.vector), row.created_at)
+    return Outcome(200, as_json(answer), None, user_id, stored, seconds, n)

@@ -4,6 +4,8 @@ its bias vector, so /predict reads no database."""
 import threading
 import time
 from dataclasses import dataclass
+from datetime import datetime
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -13,6 +15,17 @@ from models.api import Model
 from models.history import join_windows
 from service.errors import StaleEmbedding, UnknownUser
 from service.orm import Embedding
+
+
+class NewVersion(NamedTuple):
+    """What the cache needs of a stored embedding, as an adapt process sends it back: building an
+    ORM `Embedding` for it cost the serving thread ~0.4 ms an /adapt."""
+
+    user_id: str
+    version: int
+    model_version: str
+    vector: list[float]
+    created_at: datetime
 
 
 @dataclass(frozen=True)
@@ -40,7 +53,7 @@ class Runtime:
         self.generation = 0  # counts changes of the served embeddings (the dashboard's map cache)
 
     # The cache -----------------------------------------------------------------------------
-    def remember(self, row: Embedding) -> None:
+    def remember(self, row: Embedding | NewVersion) -> None:
         """Serve the newest embedding of this server's model; a person who has embeddings of other
         models only is remembered as such (their newest), to answer 409 with both versions."""
         ours = row.model_version == self.model.version

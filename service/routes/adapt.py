@@ -1,7 +1,7 @@
 import asyncio
 
 from fastapi import APIRouter, Request
-from fastapi.responses import JSONResponse
+from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
 from service import adapt_worker, observe
@@ -10,7 +10,6 @@ from service.adapting import IDEMPOTENCY_KEY, adapt_request
 from service.deps import CallerDep, RuntimeDep, SettingsDep
 from service.inputs import documented_body
 from service.observe import note_user
-from service.orm import Embedding
 from service.schemas import AdaptRequest, EmbeddingOut
 
 router = APIRouter(tags=["adapt"])
@@ -52,5 +51,5 @@ async def adapt(request: Request, runtime: RuntimeDep, settings: SettingsDep, ca
         observe.ADAPT.observe(outcome.adapt_seconds)
         observe.SUPPORT_ROWS.observe(outcome.rows)
     if outcome.stored:
-        runtime.remember(Embedding(**outcome.stored))
-    return JSONResponse(outcome.body, status_code=outcome.status, headers=outcome.headers)
+        runtime.remember(outcome.stored)
+    return Response(outcome.content, outcome.status, outcome.headers, media_type="application/json")
