@@ -158,17 +158,18 @@ def main() -> None:
         lat = {k: np.concatenate(v) for k, v in lat.items()}
         if a.realtime:  # the control loop as a robot cell would run it; the adapting client stays normal
             os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(a.realtime))
-        cpu = loop_thread_seconds(proc.pid)
         alone = paced(ws_bin, bin_frame, a.seconds)
-        cpu_alone = loop_thread_seconds(proc.pid) - cpu
         stop, done = multiprocessing.Event(), multiprocessing.Value("i", 0)
         body = json.dumps({"user_id": "other", "support": support}).encode()
         adapter = multiprocessing.Process(target=adapt_forever, args=(url, key, body, stop, done))
         adapter.start()
         time.sleep(1)
-        cpu, adapts = loop_thread_seconds(proc.pid), done.value
         busy = paced(ws_bin, bin_frame, a.seconds)
-        cpu_busy, adapts = loop_thread_seconds(proc.pid) - cpu, done.value - adapts
+        # Then adapts alone: what each costs the thread that answers the stream.
+        cpu, adapts, t = loop_thread_seconds(proc.pid), done.value, time.perf_counter()
+        time.sleep(15)
+        cpu, adapts = loop_thread_seconds(proc.pid) - cpu, done.value - adapts
+        rate = adapts / (time.perf_counter() - t)
         stop.set()
         adapter.join(30)
         for c in (http, ws_json, ws_bin):
@@ -197,8 +198,8 @@ def main() -> None:
     ):
         print(f"| {name} | {ticks:,} | {late:,} | {100 * late / ticks:.3f} % | {worst:.2f} |")
     print(
-        f"\nwhile adapting: {adapts / a.seconds:.1f} adapts a second; the serving thread's CPU per /adapt "
-        f"(its CPU while adapting minus alone, over the adapts): {(cpu_busy - cpu_alone) / adapts * 1e3:.2f} ms"
+        f"\nadapting alone for 15 s: {rate:.1f} adapts a second, each taking {cpu / adapts * 1e3:.2f} ms of CPU "
+        "from the serving process's event-loop thread"
     )
 
 
