@@ -112,18 +112,16 @@ def main() -> None:
             got += len(sock.recv(4096))
 
     rows["a loopback echo from a second process"] = paced(a.seconds, ask)
-    stop = multiprocessing.Event()
-    busy = multiprocessing.Process(target=compute, args=(stop,))
-    busy.start()
-    rows["the echo beside a process that computes (niceness 10, as adapting)"] = paced(a.seconds, ask)
-    stop.set()
-    busy.join(5)
-    stop = multiprocessing.Event()
-    busy = multiprocessing.Process(target=pump, args=(stop,))
-    busy.start()
-    rows["the echo beside a process that moves 389 KB over loopback 30 times a second"] = paced(a.seconds, ask)
-    stop.set()
-    busy.join(5)
+    for name, work in (
+        ("the echo beside a process that computes (niceness 10, as adapting)", compute),
+        ("the echo beside a process that moves 389 KB over loopback 30 times a second", pump),
+    ):
+        stop = multiprocessing.Event()
+        busy = multiprocessing.Process(target=work, args=(stop,))
+        busy.start()
+        rows[name] = paced(a.seconds, ask)
+        stop.set()
+        busy.join(5)
     sock.close()
     server.join(5)
 
