@@ -86,17 +86,17 @@ def wait_until(due: float) -> None:
         pass
 
 
-def paced(ws: RawWebSocket, frame: bytes, seconds: float, hz: int = 1000) -> tuple[int, int, float]:
-    """A control loop at `hz`: each tick sends one row and must have its answer before the next
-    tick. Returns (ticks, late ticks, worst latency in ms)."""
+def paced(ask, seconds: float, hz: int = 1000, wait=wait_until) -> tuple[int, int, float]:
+    """A control loop at `hz`: each tick calls `ask` (send one row, read its answer), which must
+    return before the next tick. Returns (ticks, late ticks, worst latency in ms)."""
     period = 1 / hz
     ticks = int(seconds * hz)
     late, worst = 0, 0.0
     t0 = time.perf_counter()
     for k in range(ticks):
         due = t0 + k * period
-        wait_until(due)
-        ws.ask(frame)
+        wait(due)
+        ask()
         took = time.perf_counter() - due
         worst = max(worst, took)
         late += took > period
@@ -158,13 +158,13 @@ def main() -> None:
         lat = {k: np.concatenate(v) for k, v in lat.items()}
         if a.realtime:  # the control loop as a robot cell would run it; the adapting client stays normal
             os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(a.realtime))
-        alone = paced(ws_bin, bin_frame, a.seconds)
+        alone = paced(lambda: ws_bin.ask(bin_frame), a.seconds)
         stop, done = multiprocessing.Event(), multiprocessing.Value("i", 0)
         body = json.dumps({"user_id": "other", "support": support}).encode()
         adapter = multiprocessing.Process(target=adapt_forever, args=(url, key, body, stop, done))
         adapter.start()
         time.sleep(1)
-        busy = paced(ws_bin, bin_frame, a.seconds)
+        busy = paced(lambda: ws_bin.ask(bin_frame), a.seconds)
         # Then adapts alone: what each costs the thread that answers the stream.
         cpu, adapts, t = loop_thread_seconds(proc.pid), done.value, time.perf_counter()
         time.sleep(15)

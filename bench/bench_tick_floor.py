@@ -20,7 +20,7 @@ from pathlib import Path
 
 sys.path[:0] = [str(Path(__file__).resolve().parent)]
 
-from bench_stream import wait_until  # noqa: E402
+from bench_stream import paced  # noqa: E402
 
 
 def echo(port: int, realtime: int) -> None:
@@ -58,20 +58,6 @@ def spin_until(due: float) -> None:
         pass
 
 
-def paced(seconds: float, ask, hz: int = 1000, wait=wait_until) -> tuple[int, int, float]:
-    period, ticks = 1 / hz, int(seconds * hz)
-    late, worst = 0, 0.0
-    t0 = time.perf_counter()
-    for k in range(ticks):
-        due = t0 + k * period
-        wait(due)
-        ask()
-        took = time.perf_counter() - due
-        worst = max(worst, took)
-        late += took > period
-    return ticks, late, worst * 1e3
-
-
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=60)
@@ -88,9 +74,9 @@ def main() -> None:
     if a.realtime:  # the echo sets its own class; the computing process stays normal
         os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(a.realtime))
 
-    rows = {"waking on time, no message": paced(a.seconds, lambda: None)}
+    rows = {"waking on time, no message": paced(lambda: None, a.seconds)}
     if not a.realtime:  # a real-time task spinning for a minute would meet the kernel's RT throttle
-        rows["spinning instead of sleeping, no message"] = paced(a.seconds, lambda: None, wait=spin_until)
+        rows["spinning instead of sleeping, no message"] = paced(lambda: None, a.seconds, wait=spin_until)
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -111,7 +97,7 @@ def main() -> None:
         while got < len(message):
             got += len(sock.recv(4096))
 
-    rows["a loopback echo from a second process"] = paced(a.seconds, ask)
+    rows["a loopback echo from a second process"] = paced(ask, a.seconds)
     for name, work in (
         ("the echo beside a process that computes (niceness 10, as adapting)", compute),
         ("the echo beside a process that moves 389 KB over loopback 30 times a second", pump),
@@ -119,7 +105,7 @@ def main() -> None:
         stop = multiprocessing.Event()
         busy = multiprocessing.Process(target=work, args=(stop,))
         busy.start()
-        rows[name] = paced(a.seconds, ask)
+        rows[name] = paced(ask, a.seconds)
         stop.set()
         busy.join(5)
     sock.close()

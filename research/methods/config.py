@@ -61,7 +61,7 @@ class MethodConfig:
 # Methods that adapt φ take 0.05 in both phases, with decay; those that adapt layer weights take
 # 0.01, except that MAML and ANIL train with 0.003. MAML + MRN (PAML) is not in that exception.
 _PHI = {"cavia", "ours", "ours_no_ue_init", "ours_no_bias_reduction", "ours_history"}
-_SLOW_TRAINING = {"maml", "anil"}
+_SLOW_TRAINING = {"maml", "anil", "maml_at_training_rate"}
 # Methods that use several users per meta-update take 200 samples from each of 5 users; the other
 # meta-learners one user's 1,000, and the supervised baselines 1,000 pooled rows.
 _SEVERAL_USERS = {"reptile", "ours", "ours_no_ue_init", "oracle", "ours_history"}
@@ -89,8 +89,8 @@ def config_for(name: str, **overrides) -> MethodConfig:
     lr = 0.05 if name in _PHI else 0.01
     decay = DECAY if name in _PHI else 1.0
     adapt = AdaptConfig(steps=5, lr=lr, decay=decay)
-    train_adapt = replace(adapt, lr=0.003) if name in _SLOW_TRAINING | {"maml_at_training_rate"} else adapt
-    if name == "maml_at_training_rate":
+    train_adapt = replace(adapt, lr=0.003) if name in _SLOW_TRAINING else adapt
+    if name == "maml_at_training_rate":  # evaluated at that rate too
         adapt = train_adapt
     widths = Widths(history=HISTORY if name == "ours_history" else 1)
     return override(MethodConfig(k, n, n, train_adapt, adapt, widths=widths), **overrides)
