@@ -13,14 +13,13 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from fastapi.exceptions import RequestValidationError
 from sqlalchemy.orm import Session, sessionmaker
 
 from models.api import Model
 from models.contract import GROUPS
-from service import store
+from service import binary, store
 from service.access import Caller
-from service.errors import BadInput, ServiceError, validation_body
+from service.errors import BadInput, ServiceError
 from service.inputs import InputContract, parse_json
 from service.routes.convert import embedding_json
 from service.runtime import NewVersion
@@ -53,6 +52,30 @@ def adapt_support(model: Model, support: dict[str, np.ndarray]):
     return model.adapt(*(support[k] for k in GROUPS), episode=support.get("episode"))
 
 
+def read_support(contract: InputContract, content_type: str, raw: bytes):
+    """An /adapt body, JSON or binary (service/binary.py) → (user id, its support, unchecked)."""
+    if content_type.split(";", 1)[0].strip().lower() == binary.MEDIA_TYPE:
+        return binary.decode_support(raw, contract.dims)
+    body = parse_json(content_type, raw, AdaptRequest)
+    return body.user_id, body.support
+
+
+def checked_support(contract: InputContract, support) -> dict[str, np.ndarray]:
+    """The support's arrays (float32, episode ids int64) once its row counts and ranges hold."""
+    n = len(support["state"] if isinstance(support, dict) else support.state)
+    contract.check_support_rows(n)
+    if isinstance(support, dict):  # binary: arrays already
+        for g in GROUPS:
+            contract.check_range(f"support.{g}", g, support[g])
+        return support
+    arrays = {k: contract.rows(f"support.{k}", getattr(support, k), k, n_rows=n) for k in GROUPS}
+    if support.episode is not None:
+        if len(support.episode) != n:
+            raise BadInput("support.episode", f"needs one id per row ({n}), got {len(support.episode)}")
+        arrays["episode"] = np.asarray(support.episode, np.int64)
+    return arrays
+
+
 def adapt_request(
     raw: bytes,
     content_type: str,
@@ -67,16 +90,8 @@ def adapt_request(
     try:
         if idem_key is not None and not IDEMPOTENCY_KEY.match(idem_key):
             raise BadInput("Idempotency-Key", "must be 1 to 128 printable ASCII characters without spaces")
-        body = parse_json(content_type, raw, AdaptRequest)
-        user_id = body.user_id
-        n = len(body.support.state)
-        if not contract.min_support <= n <= contract.max_support:
-            raise BadInput("support.state", f"needs {contract.min_support} to {contract.max_support} rows, got {n}")
-        support = {k: contract.rows(f"support.{k}", getattr(body.support, k), k, n_rows=n) for k in GROUPS}
-        if body.support.episode is not None:
-            if len(body.support.episode) != n:
-                raise BadInput("support.episode", f"needs one id per row ({n}), got {len(body.support.episode)}")
-            support["episode"] = np.asarray(body.support.episode, np.int64)
+        user_id, support = read_support(contract, content_type, raw)
+        support = checked_support(contract, support)
         t0 = time.perf_counter()
         phi, report = adapt_support(model, support)
         seconds = time.perf_counter() - t0
@@ -86,10 +101,6 @@ def adapt_request(
         with sessions() as s:
             store.record_refusal(s, caller, "adapt", user_id, e.code)
         return Outcome(e.status, as_json({"error": e.code, "message": e.message, **e.detail}), e.headers, user_id)
-    except RequestValidationError as e:
-        with sessions() as s:
-            store.record_refusal(s, caller, "adapt", user_id, "bad_input")
-        return Outcome(422, as_json(validation_body(e.errors())), None, user_id)
     idem = store.Idempotency(idem_key, hashlib.sha256(raw).hexdigest()) if idem_key else None
     new = store.NewEmbedding(phi, model.version, report.support_mse_before, report.support_mse_after, support)
     with sessions() as s:
@@ -97,4 +108,4 @@ def adapt_request(
     stored = None
     if row is not None:
         stored = NewVersion(row.user_id, row.version, row.model_version, list(row.vector), row.created_at)
-    return Outcome(200, as_json(answer), None, user_id, stored, seconds, n)
+    return Outcome(200, as_json(answer), None, user_id, stored, seconds, len(support["state"]))

@@ -22,7 +22,7 @@ from starlette.exceptions import HTTPException
 from starlette.routing import Match
 
 from models.api import Model
-from service import adapt_worker, observe, store
+from service import observe, planes, store, workers
 from service.access import ROLES, SCHEME, KeyRing
 from service.db import make_engine, session_factory
 from service.embedding_space import MapCache
@@ -30,46 +30,51 @@ from service.errors import ServiceError, StoreUnavailable, handle, validation_bo
 from service.feed import ChangeFeed
 from service.inputs import InputContract
 from service.migrate import head_revision, upgrade_to_head
-from service.routes import adapt, audit, dashboard, health, predict, stream, users
+from service.routes import dashboard
 from service.runtime import Runtime
 from service.settings import Settings
 
 log = logging.getLogger("fastadapt")
 STORE_DOWN = (OperationalError, InterfaceError, DisconnectionError, PoolTimeout)
 METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
-BODIES = {"/adapt": "adapt", "/predict": "row", "/predict/batch": "batch"}
+BODIES = {"/adapt": "adapt", "/predict": "row", "/predict/batch": "batch"}  # what the OpenAPI document states
 
 
 class BodyLimit:
-    """Answer 413 to a body over the limit, by its Content-Length or as it streams in."""
+    """Answer 413 to a body over its route's limit, by its Content-Length or as it streams in."""
 
-    def __init__(self, app, max_bytes: int):
-        self.app, self.max_bytes = app, max_bytes
+    def __init__(self, app, limits: dict[str, int], default: int):
+        self.app, self.limits, self.default = app, limits, default
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
-        length = dict(scope["headers"]).get(b"content-length")
-        if length is not None and length.isdigit() and int(length) > self.max_bytes:
-            return await self._reject(send)
+        max_bytes = self.limits.get(scope["path"], self.default)
+        length = None
+        for k, v in scope["headers"]:
+            if k == b"content-length":
+                length = v
+                break
+        if length is not None and length.isdigit() and int(length) > max_bytes:
+            return await self._reject(send, max_bytes)
         seen = 0
 
         async def limited_receive():
             nonlocal seen
             message = await receive()
             seen += len(message.get("body", b""))
-            if seen > self.max_bytes:
+            if seen > max_bytes:
                 raise _TooLarge
             return message
 
         try:
             await self.app(scope, limited_receive, send)
         except _TooLarge:
-            await self._reject(send)
+            await self._reject(send, max_bytes)
 
-    async def _reject(self, send):
+    async def _reject(self, send, max_bytes: int):
         response = JSONResponse(
-            {"error": "body_too_large", "message": f"request body over {self.max_bytes} bytes: send fewer rows"},
+            {"error": "body_too_large", "message": f"request body over {max_bytes} bytes: send fewer rows"},
             status_code=413,
         )
         await response({"type": "http"}, None, send)
@@ -199,8 +204,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         feed.start()
         app.state.feed = feed
         app.state.embedding_map = MapCache(runtime)
-        app.state.adapt_pool = (
-            adapt_worker.start(settings, settings.adapt_processes) if settings.adapt_processes else None
+        app.state.workers = (
+            workers.start(settings, settings.adapt_processes, adapts=settings.plane != "predict")
+            if settings.adapt_processes
+            else None
         )
         # Everything loaded so far lives as long as the process. Freezing it keeps the collector's
         # full passes from walking torch's and the model's objects: they cost /adapt 150 ms spikes.
@@ -208,8 +215,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if settings.realtime_priority:
             realtime(settings.realtime_priority)
         yield
-        if app.state.adapt_pool is not None:
-            app.state.adapt_pool.shutdown(wait=True)
+        if app.state.workers is not None:
+            app.state.workers.shutdown(wait=True)
         feed.stop()
         engine.dispose()
 
@@ -222,19 +229,22 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         redoc_url=None,
     )
     app.state.settings, app.state.contract, app.state.schema_head = settings, contract, head_revision()
-    app.mount("/dashboard/static", StaticFiles(directory=dashboard.PAGE), name="dashboard-static")
+    serves, refuses = planes.served(settings.plane)
+    if dashboard.router in serves:
+        app.mount("/dashboard/static", StaticFiles(directory=dashboard.PAGE), name="dashboard-static")
     app.add_exception_handler(ServiceError, handle)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(HTTPException, _http_error)
     for exc in STORE_DOWN:
         app.add_exception_handler(exc, _store_down)
     app.add_exception_handler(Exception, _unexpected)
-    # /predict first: routers are matched in order, and every router tried costs the hot path.
-    for r in (predict.router, stream.router, adapt.router, dashboard.router, users.router, audit.router, health.router):
+    for r in serves:
         app.include_router(r)
     if settings.metrics:
         app.include_router(observe.metrics_router(settings.resolved_metrics_role()))
-    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    planes.refuse(app, refuses, settings.plane, settings.plane_elsewhere_url)
+    limits = {"/adapt": settings.max_body_bytes, "/predict/batch": settings.max_batch_body_bytes}
+    app.add_middleware(BodyLimit, limits=limits, default=settings.max_predict_body_bytes)
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware,

@@ -13,6 +13,15 @@ class ServiceError(Exception):
         super().__init__(message)
         self.message, self.detail = message, detail
 
+    def __reduce__(self):  # raised in a worker process, raised again in the server as it was
+        return _rebuilt, (type(self), self.message, self.detail)
+
+
+def _rebuilt(cls: type[ServiceError], message: str, detail: dict) -> ServiceError:
+    error = Exception.__new__(cls)
+    ServiceError.__init__(error, message, **detail)
+    return error
+
 
 class UnknownUser(ServiceError):
     status, code = 404, "unknown_user"
@@ -26,6 +35,18 @@ class BadInput(ServiceError):
 
     def __init__(self, field: str, message: str):
         super().__init__(f"{field}: {message}", field=field)
+
+
+class InvalidBody(ServiceError):
+    """A body that fails its schema, in the form of FastAPI's 422 (`validation_body`), and one
+    that can travel out of a worker process."""
+
+    status, code = 422, "bad_input"
+
+    @classmethod
+    def of(cls, errors: list[dict]) -> "InvalidBody":
+        body = validation_body(errors)
+        return cls(body["message"], field=body["field"], errors=body["errors"])
 
 
 class StaleEmbedding(ServiceError):

@@ -7,24 +7,30 @@ its columns. Beyond that an input is not a measurement (and float32 arithmetic w
 The OpenAPI document states all of it (`document`).
 """
 
+import json
 import re
 from dataclasses import dataclass
 from typing import TypeVar
 
 import numpy as np
 from fastapi import Request
-from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, ValidationError
 
 from models import checkpoint
 from models.contract import GROUPS, INPUTS, width_of
-from service.errors import BadInput, UnsupportedMediaType
+from service.errors import BadInput, InvalidBody, UnsupportedMediaType
+from service.schemas import PredictBatchRequest
 
 M = TypeVar("M", bound=BaseModel)
 RANGE_SDS = 1000.0
-# The tokens that matter for duplicate keys: every JSON string (a key when a colon follows) and the
-# braces. Strings are matched whole, so a brace inside one is not taken for an object.
-JSON_TOKEN = re.compile(rb'"((?:[^"\\]|\\.)*)"(\s*:)?|[{}]')
+# The body scan's tokens: a JSON string (a key when a colon follows) or a brace, after a run of
+# anything else (numbers, commas, brackets), which the possessive class skips in C. Strings are
+# matched whole, so a brace inside one is not taken for an object.
+TOKEN = re.compile(rb'[^"{}]*+(?:"([^"\\]*+(?:\\.[^"\\]*+)*+)"(\s*+:)?|([{}]))')
+# Every body of this API is a few objects of arrays of numbers: its valid bodies have under 40
+# strings and braces and nest objects 3 deep. Past these bounds a body is refused at once.
+MAX_TOKENS = 256
+MAX_DEPTH = 8
 
 
 @dataclass(frozen=True, eq=False)
@@ -34,6 +40,7 @@ class InputContract:
     min_support: int
     max_support: int
     max_batch: int
+    max_recent: int
     joined_bound: np.ndarray  # the bound of each column of /predict's joined row
 
     @classmethod
@@ -42,7 +49,15 @@ class InputContract:
         bound = {g: float(np.max(np.abs(mean[g]) + RANGE_SDS * np.asarray(sd[g]))) for g in INPUTS}
         bound["next_human"] = bound["human"]
         joined = np.concatenate([np.full(dims[g], bound[g]) for g in INPUTS])
-        return cls(dict(dims), bound, settings.min_support, settings.max_support, settings.max_batch, joined)
+        return cls(
+            dict(dims),
+            bound,
+            settings.min_support,
+            settings.max_support,
+            settings.max_batch,
+            settings.max_recent,
+            joined,
+        )
 
     @classmethod
     def of_checkpoint(cls, stem, settings) -> "InputContract":
@@ -62,7 +77,7 @@ class InputContract:
         if a.shape != ((n_rows, width) if n_rows >= 0 else (width,)):
             want = [n_rows, width] if n_rows >= 0 else [width]
             raise BadInput(field, f"expected shape {want}, got {list(a.shape)}")
-        self._in_range(field, group, a)
+        self.check_range(field, group, a)
         return a.astype(np.float32)
 
     def row(self, state: list, robot: list, human: list) -> np.ndarray:
@@ -73,10 +88,36 @@ class InputContract:
         x = np.array(state + robot + human)  # float64: checked before the cast can overflow
         if not (np.abs(x) <= self.joined_bound).all():
             for group, values in zip(INPUTS, (state, robot, human), strict=True):
-                self._in_range(group, group, np.asarray(values))
+                self.check_range(group, group, np.asarray(values))
         return x.astype(np.float32)
 
-    def _in_range(self, field: str, group: str, a: np.ndarray) -> None:
+    def joined(self, prefix: str, body, n_rows: int) -> np.ndarray:
+        """The body's state, robot and human arrays (n_rows each) checked and joined as float32 rows."""
+        rows = [self.rows(f"{prefix}{k}", getattr(body, k), k, n_rows=n_rows) for k in INPUTS]
+        return np.concatenate(rows, 1).reshape(n_rows, -1)
+
+    def recent(self, recent) -> np.ndarray | None:
+        """`recent`'s rows, checked like the others and joined; checked whatever the model, so what
+        the schema states is what every server enforces."""
+        if recent is None:
+            return None
+        n = len(recent.state)
+        if n > self.max_recent:
+            raise BadInput("recent.state", f"at most {self.max_recent} rows (a model reads its last history - 1)")
+        return self.joined("recent.", recent, n)
+
+    def batch(self, body) -> tuple[np.ndarray, np.ndarray | None]:
+        """/predict/batch's rows and its `recent` rows, checked and joined."""
+        n = len(body.state)
+        if not 1 <= n <= self.max_batch:
+            raise BadInput("state", f"needs 1 to {self.max_batch} rows, got {n}")
+        return self.joined("", body, n), self.recent(body.recent)
+
+    def check_support_rows(self, n: int) -> None:
+        if not self.min_support <= n <= self.max_support:
+            raise BadInput("support.state", f"needs {self.min_support} to {self.max_support} rows, got {n}")
+
+    def check_range(self, field: str, group: str, a: np.ndarray) -> None:
         b = self.bounds[group]
         if not (np.abs(a) <= b).all():  # NaN fails this too
             raise BadInput(field, f"values must lie within ±{b:.6g} (the model's range for {group})")
@@ -84,6 +125,8 @@ class InputContract:
     def document(self, spec: dict, bodies: dict[str, str]) -> dict:
         """Write widths, row counts and ranges into the request bodies of `spec` ({path: kind})."""
         for path, kind in bodies.items():
+            if path not in spec["paths"]:  # a route of another plane
+                continue
             schema = spec["paths"][path]["post"]["requestBody"]["content"]["application/json"]["schema"]
             props = schema["properties"]
             if kind == "adapt":
@@ -98,7 +141,7 @@ class InputContract:
                     _rows(props[g], self, g, 1, self.max_batch)
                 else:
                     _row(props[g], self, g)
-                _rows(props["recent"]["anyOf"][0]["properties"][g], self, g, 0, self.max_batch)
+                _rows(props["recent"]["anyOf"][0]["properties"][g], self, g, 0, self.max_recent)
         return spec
 
 
@@ -115,36 +158,61 @@ def _rows(node: dict, c: InputContract, group: str, lo: int, hi: int) -> None:
 
 def parse_json(content_type: str, raw: bytes, model: type[M]) -> M:
     """Validate a JSON body with pydantic straight from the bytes: the same rules and the same
-    422s as a FastAPI body parameter, without decoding it with `json` first."""
+    422s as a FastAPI body parameter, after the bounded scan for duplicate keys. Time linear in
+    the size, whatever the body: the scan stops at its bounds, pydantic's parser has a nesting
+    limit and its lists stop at their first bad item."""
     media = content_type
     if media.split(";", 1)[0].strip().lower() != "application/json":
         raise UnsupportedMediaType(media)
-    _no_duplicate_keys(raw)
+    scan_keys(raw)
     try:
         return model.model_validate_json(raw)
     except ValidationError as e:
         errors = [{**err, "loc": ("body", *err["loc"])} for err in e.errors(include_url=False, include_input=False)]
-        raise RequestValidationError(errors) from None
+        raise InvalidBody.of(errors) from None
 
 
-def _no_duplicate_keys(raw: bytes) -> None:
-    """JSON parsers keep the last of two equal keys of an object; we refuse them (per object, so
-    `recent.state` and `state` are different keys)."""
-    objects: list[set[bytes]] = []
-    for m in JSON_TOKEN.finditer(raw):
-        token = m.group(0)
-        if token == b"{":
+def scan_keys(raw: bytes) -> None:
+    """Refuse two equal keys in one object (JSON parsers keep the last), compared as decoded, so
+    `user\\u005fid` is `user_id`; per object, so `recent.state` and `state` differ. Refuse bodies
+    past MAX_TOKENS strings and braces or MAX_DEPTH nested objects. Stops at the first string that
+    does not end (the JSON parser then names the error)."""
+    objects: list[set[str]] = []
+    pos, end = 0, len(raw)
+    for _ in range(MAX_TOKENS):
+        m = TOKEN.match(raw, pos)
+        if m is None:
+            return
+        pos = m.end()
+        if m.group(3) == b"{":
+            if len(objects) == MAX_DEPTH:
+                raise BadInput("body", f"objects nested over {MAX_DEPTH} deep: this API's bodies nest 3")
             objects.append(set())
-        elif token == b"}":
+        elif m.group(3) == b"}":
             if objects:
                 objects.pop()
         elif m.group(2) is not None and objects:
-            key = m.group(1)
+            key = _decoded(m.group(1))
             if key in objects[-1]:
-                raise BadInput(
-                    key.decode("utf-8", "replace"), "appears twice in an object of the body: send each key once"
-                )
+                raise BadInput(key, "appears twice in an object of the body: send each key once")
             objects[-1].add(key)
+    if TOKEN.match(raw, pos) is not None and pos < end:
+        raise BadInput("body", f"over {MAX_TOKENS} strings and objects: this API's bodies are arrays of numbers")
+
+
+def _decoded(key: bytes) -> str:
+    if b"\\" not in key:
+        return key.decode("utf-8", "replace")
+    try:
+        return json.loads(b'"' + key + b'"')
+    except ValueError:  # a bad escape: the JSON parser refuses the body next
+        return key.decode("utf-8", "replace")
+
+
+def batch_body(contract: InputContract, content_type: str, raw: bytes):
+    """A /predict/batch body → (user id, rows, recent rows or None), checked."""
+    body = parse_json(content_type, raw, PredictBatchRequest)
+    return (body.user_id, *contract.batch(body))
 
 
 async def parse_body(request: Request, model: type[M]) -> M:

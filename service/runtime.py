@@ -109,13 +109,9 @@ class Runtime:
         return time.time() - np.array(made)
 
     # The math ------------------------------------------------------------------------------
-    def predict(self, user_id: str, state, robot, human) -> tuple[np.ndarray, CachedUser]:
-        user = self.cached(user_id)
-        return self.folded.predict(user.bias, state, robot, human), user
-
     def predict_steps(self, user_id: str, rows: np.ndarray, n: int) -> tuple[np.ndarray, CachedUser]:
-        """A history model's path: joined, checked float32 rows in time order, of which the last
-        n are asked about; each reads its window from the rows before it."""
+        """Joined, checked float32 rows in time order, of which the last n are asked about; with a
+        history model each reads its window from the rows before it."""
         user = self.cached(user_id)
         rows = rows[-(n + self.model.history - 1) :]
         return self.folded.predict_joined(user.bias, join_windows(rows, self.model.dims, self.model.history, n)), user

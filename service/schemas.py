@@ -12,7 +12,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 UserId = Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.@-]+$", examples=["alice"])
 Num = Annotated[float, Field(strict=True, allow_inf_nan=False)]
-Row = list[Num]
+# fail_fast: a list of a million wrong items is one error, not a million (they cost ~6 µs each).
+Row = Annotated[list[Num], Field(fail_fast=True)]
+Rows = Annotated[list[Row], Field(fail_fast=True)]
 EpisodeId = Annotated[int, Field(strict=True, ge=-(2**24), le=2**24)]
 
 
@@ -21,11 +23,11 @@ class Body(BaseModel):
 
 
 class Support(Body):
-    state: list[Row]
-    robot: list[Row]
-    human: list[Row]
-    next_human: list[Row]
-    episode: list[EpisodeId] | None = Field(
+    state: Rows
+    robot: Rows
+    human: Rows
+    next_human: Rows
+    episode: Annotated[list[EpisodeId], Field(fail_fast=True)] | None = Field(
         None,
         description="for a model with a history window (GET /model `history` > 1): an id per row, rows in time "
         "order; a new id starts a new episode, so no window reaches across. Without it the rows are one episode. "
@@ -36,9 +38,9 @@ class Support(Body):
 class Recent(Body):
     """The steps before this one, oldest first, for a model with a history window."""
 
-    state: list[Row]
-    robot: list[Row]
-    human: list[Row]
+    state: Rows
+    robot: Rows
+    human: Rows
 
 
 RECENT = Field(
@@ -93,9 +95,9 @@ class PredictBatchRequest(Body):
     read from the rows before it (and from `recent`)."""
 
     user_id: str = UserId
-    state: list[Row]
-    robot: list[Row]
-    human: list[Row]
+    state: Rows
+    robot: Rows
+    human: Rows
     recent: Recent | None = RECENT
 
 

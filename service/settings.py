@@ -27,12 +27,27 @@ class Settings(BaseSettings):
 
     checkpoint: Path = Field(SHIPPED, description="checkpoint stem (NAME for NAME.safetensors + NAME.json)")
     database_url: str = Field("sqlite:///fastadapt.db", description="any SQLAlchemy URL")
+    plane: Literal["all", "predict", "control"] = Field(
+        "all",
+        description="the routes this process serves: predict (/predict, /predict/batch, the stream), control "
+        "(/adapt, users, readapt, audit, the dashboard) or all; health, /model and /metrics are on every plane",
+    )
+    plane_elsewhere_url: str | None = Field(
+        None, description="where the other plane's routes are served, named in this process's 421 answers to them"
+    )
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=1, le=65535)
     min_support: int = Field(10, ge=1, description="fewest samples /adapt accepts")
     max_support: int = Field(10_000, ge=1, description="most samples /adapt accepts")
     max_batch: int = Field(10_000, ge=1, description="most rows /predict/batch accepts")
-    max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024, description="larger request bodies get 413")
+    max_recent: int = Field(100, ge=1, le=10_000, description="most rows of `recent` on /predict and /predict/batch")
+    max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024, description="/adapt bodies over this get 413")
+    max_batch_body_bytes: int = Field(8 * 1024 * 1024, ge=1024, description="/predict/batch bodies over this get 413")
+    max_predict_body_bytes: int = Field(
+        64 * 1024,
+        ge=1024,
+        description="/predict bodies (a row is under 1 KB) and those of every other route: 413 over it",
+    )
     torch_threads: int = Field(1, ge=1, le=64, description="torch threads for /adapt (the server has its own)")
     adapt_processes: int = Field(
         1, ge=0, le=16, description="processes that run /adapt, off the serving interpreter (0: the server's threads)"

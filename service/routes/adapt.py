@@ -4,7 +4,7 @@ from fastapi import APIRouter, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
-from service import adapt_worker, observe
+from service import observe, workers
 from service.access import allowed
 from service.adapting import IDEMPOTENCY_KEY, adapt_request
 from service.deps import CallerDep, RuntimeDep, SettingsDep
@@ -38,9 +38,9 @@ async def adapt(request: Request, runtime: RuntimeDep, settings: SettingsDep, ca
     # on the event loop, or even in a thread of this process, they would stall every /predict.
     raw, headers, state = await request.body(), request.headers, request.app.state
     args = (raw, headers.get("content-type", ""), headers.get("idempotency-key"))
-    if state.adapt_pool is not None:
+    if state.workers is not None:
         loop = asyncio.get_running_loop()
-        outcome = await loop.run_in_executor(state.adapt_pool, adapt_worker.work, *args, (caller.name, caller.role))
+        outcome = await loop.run_in_executor(state.workers, workers.adapt, *args, (caller.name, caller.role))
     else:
         outcome = await run_in_threadpool(
             adapt_request, *args, runtime.model, state.contract, state.write_sessions, caller, settings.keep_versions

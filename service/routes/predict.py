@@ -1,11 +1,13 @@
+import asyncio
+
 import numpy as np
 import orjson
 from fastapi import APIRouter, Request, Response
+from starlette.concurrency import run_in_threadpool
 
-from models.contract import INPUTS
+from service import workers
 from service.access import allowed
-from service.errors import BadInput
-from service.inputs import documented_body, parse_body
+from service.inputs import batch_body, documented_body, parse_body
 from service.observe import note_user
 from service.routes.raw import RawRoute
 from service.runtime import Runtime
@@ -18,6 +20,11 @@ from service.schemas import PredictBatchRequest, PredictBatchResponse, PredictRe
 # rather than re-validated against the response model, which only documents it.
 router = APIRouter(tags=["predict"], route_class=RawRoute)
 ERRORS = (404, 409, 413, 415)
+# Batch bodies over this many bytes are parsed by a worker process and predicted in a thread (numpy
+# releases the interpreter lock): parsing 1 MiB of JSON holds it for ~15 ms, which no robot
+# sharing the event loop should wait for.
+INLINE_BYTES = 64 * 1024
+INLINE_ROWS = 256
 
 
 @router.post("/predict", response_model=PredictResponse, **allowed("robot", documented_body(PredictRequest), ERRORS))
@@ -27,10 +34,11 @@ async def predict(request: Request) -> Response:
     note_user(request, body.user_id)
     contract, runtime = request.app.state.contract, request.app.state.runtime
     x = contract.row(body.state, body.robot, body.human)
+    recent = contract.recent(body.recent)
     if runtime.model.history == 1:
         nxt, user = runtime.predict_row(body.user_id, x)
         return answer(nxt, user)
-    rows = x[None] if body.recent is None else np.vstack([recent_rows(contract, body.recent), x])
+    rows = x[None] if recent is None else np.vstack([recent, x])
     nxt, user = runtime.predict_steps(body.user_id, rows, 1)
     return answer(nxt[0], user)
 
@@ -42,31 +50,24 @@ async def predict(request: Request) -> Response:
 )
 async def predict_batch(request: Request) -> Response:
     """The same for a list of rows; predictions come back in order."""
-    body = await parse_body(request, PredictBatchRequest)
-    note_user(request, body.user_id)
-    runtime: Runtime = request.app.state.runtime
-    contract = request.app.state.contract
-    n = len(body.state)
-    if not 1 <= n <= contract.max_batch:
-        raise BadInput("state", f"needs 1 to {contract.max_batch} rows, got {n}")
-    rows = {k: contract.rows(k, getattr(body, k), k, n_rows=n) for k in INPUTS}
-    if runtime.model.history == 1:
-        nxt, user = runtime.predict(body.user_id, rows["state"], rows["robot"], rows["human"])
-        return answer(nxt, user)
-    joined = np.concatenate([rows[k] for k in INPUTS], 1)
-    if body.recent is not None:
-        joined = np.vstack([recent_rows(contract, body.recent), joined])
-    nxt, user = runtime.predict_steps(body.user_id, joined, n)
+    raw, content_type, state = await request.body(), request.headers.get("content-type", ""), request.app.state
+    if len(raw) <= INLINE_BYTES:
+        user_id, rows, recent = batch_body(state.contract, content_type, raw)
+    elif state.workers is not None:
+        loop = asyncio.get_running_loop()
+        user_id, rows, recent = await loop.run_in_executor(state.workers, workers.batch, raw, content_type)
+    else:  # no worker processes (FASTADAPT_ADAPT_PROCESSES=0): a thread of this one
+        user_id, rows, recent = await run_in_threadpool(batch_body, state.contract, content_type, raw)
+    note_user(request, user_id)
+    runtime: Runtime = state.runtime
+    n = len(rows)
+    if runtime.model.history > 1 and recent is not None:
+        rows = np.vstack([recent, rows])
+    if n <= INLINE_ROWS:
+        nxt, user = runtime.predict_steps(user_id, rows, n)
+    else:
+        nxt, user = await run_in_threadpool(runtime.predict_steps, user_id, rows, n)
     return answer(nxt, user)
-
-
-def recent_rows(contract, recent) -> np.ndarray:
-    """`recent`'s rows, checked like the others and joined [state, robot, human]."""
-    n = len(recent.state)
-    if n > contract.max_batch:
-        raise BadInput("recent.state", f"at most {contract.max_batch} rows (the model reads its last history - 1)")
-    rows = [contract.rows(f"recent.{k}", getattr(recent, k), k, n_rows=n) for k in INPUTS]
-    return np.concatenate(rows, 1).reshape(n, -1)
 
 
 def answer(nxt, user) -> Response:

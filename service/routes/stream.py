@@ -11,7 +11,6 @@ import struct
 import numpy as np
 import orjson
 from fastapi import APIRouter, WebSocket
-from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
@@ -19,7 +18,7 @@ from models.contract import INPUTS
 from models.history import join_windows
 from service import observe
 from service.access import roles_for
-from service.errors import BadInput, ServiceError, StaleEmbedding, UnknownUser, validation_body
+from service.errors import BadInput, InvalidBody, ServiceError, StaleEmbedding, UnknownUser
 from service.inputs import parse_json
 from service.schemas import StreamRow
 
@@ -131,9 +130,8 @@ def _row_of(message: dict, binary: bool, width: int, contract) -> np.ndarray:
         raise BadInput("frame", f"over {MAX_MESSAGE_BYTES} bytes")
     try:  # the API's own strict parsing: no duplicate keys, no coercion
         row = parse_json("application/json", text.encode(), StreamRow)
-    except RequestValidationError as e:
-        err = validation_body(e.errors())
-        raise BadInput(err["field"], err["message"].split(": ", 1)[-1]) from None
+    except InvalidBody as e:
+        raise BadInput(e.detail["field"], e.message.split(": ", 1)[-1]) from None
     return contract.row(row.state, row.robot, row.human)
 
 

@@ -90,14 +90,21 @@ def test_oversized_batch_is_422(make_client, support):
     assert r.status_code == 422 and "1 to 10 rows, got 11" in r.json()["message"]
 
 
-def test_body_over_the_limit_is_413_and_stores_nothing(make_client, support):
-    client = make_client(max_body_bytes=20_000)
+def test_each_route_has_its_own_body_limit_and_over_it_stores_nothing(make_client, support):
+    client = make_client(max_body_bytes=20_000, max_batch_body_bytes=10_000, max_predict_body_bytes=2_000)
     r = client.post("/adapt", json={"user_id": "big", "support": support})
-    assert r.status_code == 413 and r.json()["error"] == "body_too_large"
+    assert r.status_code == 413 and r.json()["error"] == "body_too_large" and "20000" in r.json()["message"]
     assert client.get("/users").json()["total"] == 0
     big_batch = {"user_id": "big", **{k: support[k] for k in ("state", "robot", "human")}}
     r = client.post("/predict/batch", json=big_batch)  # the hot path reads its body itself
-    assert r.status_code == 413 and r.json()["error"] == "body_too_large"
+    assert r.status_code == 413 and "10000" in r.json()["message"]
+    row = {"user_id": "big", "state": [0.0] * 12, "robot": [0.0] * 2, "human": [0.0] * 2}
+    padded = json.dumps(row) + " " * 2_000  # valid JSON, over /predict's limit
+    r = client.post("/predict", content=padded, headers={"content-type": "application/json"})
+    assert r.status_code == 413 and "2000" in r.json()["message"]
+    # Streamed in chunks without a Content-Length: counted as it arrives.
+    r = client.post("/predict", content=iter([padded.encode()[:1500], padded.encode()[1500:]]))
+    assert r.status_code == 413
 
 
 def test_embedding_from_another_model_version_is_409(make_client, trained, tmp_path, support):

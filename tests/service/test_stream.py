@@ -88,6 +88,8 @@ def test_every_bad_frame_is_answered_and_the_stream_lives_on(live, operator, sma
         '{"state": [0.1], "robot": [0, 0], "human": [0, 0]}',  # wrong width
         "not json",
         '{"state": [' + ",".join(["0"] * 12) + '], "robot": [0, 0], "robot": [0, 0], "human": [0, 0]}',
+        '{"state": [' + ",".join(["0"] * 12) + '], "r\\u006fbot": [0, 0], "robot": [0, 0], "human": [0, 0]}',
+        "{" * 60_000,  # nested past the bound
         "x" * 70_000,  # oversized
     ]
     with connect(

@@ -1,0 +1,65 @@
+"""The binary form of an /adapt body: float32 arrays behind a small header, so a support set of
+1,000 rows is 72 KB to copy instead of ~400 KB of JSON numbers to parse. Media type
+`application/vnd.fastadapt.support`; all numbers little-endian:
+
+| bytes | field |
+|---|---|
+| 4 | magic `FAS1` |
+| 4 | uint32 rows n |
+| 2, 2, 2 | uint16 widths of state, robot and human (the model's, as GET /model gives them) |
+| 1 | uint8 flags: 1 = episode ids follow the rows |
+| 1 | uint8 length L of the user id (1 to 128) |
+| L | the user id, ASCII, as in JSON bodies |
+| n · (state + robot + 2 · human) · 4 | float32 rows, each [state, robot, human, next_human] |
+| n · 4 | int32 episode ids, only with flag 1 |
+
+The same checks as the JSON form follow (row counts, ranges, ids); a body of any other length is
+refused."""
+
+import re
+import struct
+
+import numpy as np
+
+from models.contract import GROUPS, width_of
+from service.errors import BadInput
+
+MEDIA_TYPE = "application/vnd.fastadapt.support"
+MAGIC = b"FAS1"
+HEADER = struct.Struct("<4sIHHHBB")
+EPISODES = 1
+USER_ID = re.compile(rb"^[A-Za-z0-9_.@-]{1,128}$")  # as schemas.UserId
+EPISODE_BOUND = 2**24  # as schemas.EpisodeId
+
+
+def decode_support(raw: bytes, dims: dict[str, int]) -> tuple[str, dict[str, np.ndarray]]:
+    """(user id, {state, robot, human, next_human[, episode]}) of a binary body, unchecked in range."""
+    if len(raw) < HEADER.size:
+        raise BadInput("body", f"a binary support starts with a {HEADER.size}-byte header, got {len(raw)} bytes")
+    magic, n, ds, dr, dh, flags, id_len = HEADER.unpack_from(raw)
+    if magic != MAGIC:
+        raise BadInput("body", f"a binary support starts with {MAGIC!r}")
+    if (ds, dr, dh) != (dims["state"], dims["robot"], dims["human"]):
+        raise BadInput(
+            "body", f"widths {[ds, dr, dh]}; this model takes {[dims[g] for g in ('state', 'robot', 'human')]}"
+        )
+    if flags & ~EPISODES:
+        raise BadInput("body", f"unknown flags {flags:#x}")
+    user_id = raw[HEADER.size : HEADER.size + id_len]
+    if not USER_ID.match(user_id):
+        raise BadInput("user_id", "1 to 128 of A-Z a-z 0-9 _ . @ -")
+    widths = [width_of(g, dims) for g in GROUPS]
+    start = HEADER.size + id_len
+    floats = n * sum(widths)
+    want = start + 4 * floats + (4 * n if flags & EPISODES else 0)
+    if len(raw) != want:
+        raise BadInput("body", f"{n} rows with these widths make a body of {want} bytes, got {len(raw)}")
+    rows = np.frombuffer(raw, "<f4", floats, start).reshape(n, -1)
+    edges = np.cumsum([0, *widths])
+    support = {g: rows[:, edges[i] : edges[i + 1]].astype(np.float32) for i, g in enumerate(GROUPS)}
+    if flags & EPISODES:
+        episode = np.frombuffer(raw, "<i4", n, start + 4 * floats).astype(np.int64)
+        if not (np.abs(episode) <= EPISODE_BOUND).all():
+            raise BadInput("support.episode", f"ids must lie within ±{EPISODE_BOUND}")
+        support["episode"] = episode
+    return user_id.decode(), support

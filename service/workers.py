@@ -1,0 +1,68 @@
+"""The processes that do a request's heavy work off the serving interpreter: /adapt
+(service.adapting) and the parsing of large /predict/batch bodies. Each has its own interpreter
+lock (and, where it adapts, its own model and store connection): on the event loop, or even in a
+thread of the server, that work would stall every /predict and stream message meanwhile.
+Started with the server (spawned, so they share no state with it) and stopped after the requests
+in flight."""
+
+import multiprocessing
+import os
+from concurrent.futures import ProcessPoolExecutor
+
+_state: dict = {}
+
+
+def _init(settings_fields: dict, adapts: bool) -> None:
+    from service.inputs import InputContract
+    from service.settings import Settings
+
+    settings = Settings(**settings_fields)
+    # Background work beside a control loop's predictions: where the cores are shared, the
+    # scheduler should favour the serving process.
+    os.nice(settings.adapt_nice)
+    _state["contract"] = InputContract.of_checkpoint(settings.checkpoint, settings)
+    if not adapts:  # a predict-plane server's workers only parse
+        return
+    import torch
+
+    from models.api import Model
+    from service.db import make_engine, session_factory
+
+    torch.set_num_threads(settings.torch_threads)
+    engine = make_engine(settings.database_url, 2, settings.db_pool_timeout_s, settings.db_connect_timeout_s)
+    _state.update(model=Model(settings.checkpoint), sessions=session_factory(engine, write=True))
+    _state["keep"] = settings.keep_versions
+
+
+def _ready() -> bool:
+    return "contract" in _state
+
+
+def adapt(raw: bytes, content_type: str, idem_key: str | None, caller: tuple[str, str]):
+    from service.access import Caller
+    from service.adapting import adapt_request
+
+    s = _state
+    return adapt_request(
+        raw, content_type, idem_key, s["model"], s["contract"], s["sessions"], Caller(*caller), s["keep"]
+    )
+
+
+def batch(raw: bytes, content_type: str):
+    """A /predict/batch body → (user id, rows, recent rows); its errors are raised as they are."""
+    from service.inputs import batch_body
+
+    return batch_body(_state["contract"], content_type, raw)
+
+
+def start(settings, processes: int, adapts: bool) -> ProcessPoolExecutor:
+    """The pool, warmed: it returns once every process has started."""
+    pool = ProcessPoolExecutor(
+        processes,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=_init,
+        initargs=(settings.model_dump(), adapts),
+    )
+    for f in [pool.submit(_ready) for _ in range(processes)]:
+        f.result(timeout=120)
+    return pool
