@@ -138,6 +138,7 @@ def _serve(a):
             ("database_url", a.database_url),
             ("checkpoint", a.checkpoint),
             ("access_log", a.access_log or None),
+            ("plane", a.plane),
         )
         if v is not None
     }
@@ -410,6 +411,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--log-level", default="info")
     s.add_argument("--access-log", action="store_true", help="log every request (off by default: see README)")
     s.add_argument("--workers", type=int, default=1, help="server processes on the port (they share the store)")
+    s.add_argument(
+        "--plane",
+        choices=["all", "predict", "control"],
+        help="the routes served: the robots' (predict), registration and dashboards' (control), or all (default)",
+    )
     s.set_defaults(run=_serve)
 
     s = sub.add_parser("openapi", help="write the service's OpenAPI document")

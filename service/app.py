@@ -25,7 +25,7 @@ from models.api import Model
 from service import observe, planes, store, workers
 from service.access import ROLES, SCHEME, KeyRing
 from service.db import make_engine, session_factory
-from service.embedding_space import MapCache
+from service.embedding_space import SpaceCache
 from service.errors import ServiceError, StoreUnavailable, handle, validation_body
 from service.feed import ChangeFeed
 from service.inputs import InputContract
@@ -203,7 +203,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         observe.update_gauges(runtime)
         feed.start()
         app.state.feed = feed
-        app.state.embedding_map = MapCache(runtime)
+        app.state.embedding_space = SpaceCache(runtime, dashboard.map_json(runtime.model.version))
         app.state.workers = (
             workers.start(settings, settings.adapt_processes, adapts=settings.plane != "predict")
             if settings.adapt_processes

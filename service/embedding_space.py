@@ -29,25 +29,45 @@ def pca_map(user_ids: list[str], phi: np.ndarray, generation: int) -> EmbeddingM
     return EmbeddingMap(user_ids, xy, explained, generation)
 
 
-class MapCache:
-    """The map, recomputed only when the served embeddings changed since it was made."""
+@dataclass(frozen=True)
+class Snapshot:
+    """The served embeddings at one generation of the cache, with what the dashboard asks of them."""
 
-    def __init__(self, runtime):
-        self.runtime, self._map, self._lock = runtime, None, threading.Lock()
+    user_ids: list[str]
+    phi: np.ndarray  # (n, E)
+    index: dict[str, int]
+    map: EmbeddingMap
+    map_json: bytes  # GET /dashboard/map's answer, encoded once
 
-    def get(self) -> EmbeddingMap:
+
+class SpaceCache:
+    """The embedding space, rebuilt only when the served embeddings changed: a dashboard that
+    loops its queries costs one dictionary lookup and one distance pass a call, not a sort, a PCA
+    and an encoding of every person."""
+
+    def __init__(self, runtime, encode):
+        self.runtime, self.encode, self._snap, self._lock = runtime, encode, None, threading.Lock()
+
+    def get(self) -> Snapshot:
+        snap = self._snap
+        if snap is not None and snap.map.generation == self.runtime.generation:
+            return snap
         with self._lock:
             gen = self.runtime.generation
-            if self._map is None or self._map.generation != gen:
+            if self._snap is None or self._snap.map.generation != gen:
                 ids, phi = self.runtime.embeddings()
-                self._map = pca_map(ids, phi, gen)
-            return self._map
+                m = pca_map(ids, phi, gen)
+                self._snap = Snapshot(ids, phi, {u: i for i, u in enumerate(ids)}, m, self.encode(m))
+            return self._snap
 
 
-def nearest(user_ids: list[str], phi: np.ndarray, user_id: str, k: int) -> list[tuple[str, float]]:
-    """The k people closest to `user_id` (Euclidean distance in embedding space), closest first."""
-    i = user_ids.index(user_id)
-    d = np.linalg.norm(phi - phi[i], axis=1)
+def nearest(snap: Snapshot, user_id: str, k: int) -> list[tuple[str, float]] | None:
+    """The k people closest to `user_id` (Euclidean distance in embedding space), closest first;
+    None for a person not served."""
+    i = snap.index.get(user_id)
+    if i is None:
+        return None
+    d = np.linalg.norm(snap.phi - snap.phi[i], axis=1)
     d[i] = np.inf
-    order = np.argsort(d, kind="stable")[: min(k, len(user_ids) - 1)]
-    return [(user_ids[j], float(d[j])) for j in order]
+    order = np.argsort(d, kind="stable")[: min(k, len(d) - 1)]
+    return [(snap.user_ids[j], float(d[j])) for j in order]

@@ -5,8 +5,9 @@ nothing from the internet)."""
 from pathlib import Path
 
 import numpy as np
+import orjson
 from fastapi import APIRouter, Query, Request
-from fastapi.responses import FileResponse
+from fastapi.responses import FileResponse, Response
 
 from service import store
 from service.access import allowed, open_to_all
@@ -17,7 +18,6 @@ from service.schemas import (
     AdaptationReport,
     DayCount,
     EmbeddingMapOut,
-    MapPoint,
     Neighbour,
     ReportsOut,
     SimilarOut,
@@ -38,26 +38,31 @@ async def page():
     return FileResponse(PAGE / "index.html", media_type="text/html")
 
 
+def map_json(model_version: str):
+    """The encoder of GET /dashboard/map's answer, which the space cache runs once per change."""
+
+    def encode(m) -> bytes:
+        points = [{"user_id": u, "x": float(x), "y": float(y)} for u, (x, y) in zip(m.user_ids, m.xy, strict=True)]
+        body = {"model_version": model_version, "people": len(points), "explained_variance": m.explained_variance}
+        return orjson.dumps({**body, "points": points})
+
+    return encode
+
+
 @router.get("/dashboard/map", response_model=EmbeddingMapOut, **allowed("dashboard"))
-async def embedding_map(request: Request, runtime: RuntimeDep):
+def embedding_map(request: Request):
     """Every served person on the first two principal components of the served embeddings;
     recomputed when they change."""
-    m = request.app.state.embedding_map.get()
-    points = [MapPoint(user_id=u, x=float(x), y=float(y)) for u, (x, y) in zip(m.user_ids, m.xy, strict=True)]
-    return EmbeddingMapOut(
-        model_version=runtime.model.version, people=len(points), explained_variance=m.explained_variance, points=points
-    )
+    return Response(request.app.state.embedding_space.get().map_json, media_type="application/json")
 
 
 @router.get("/users/{user_id}/similar", response_model=SimilarOut, **allowed("dashboard", errors=(404,)))
-async def similar(user_id: str, runtime: RuntimeDep, k: int = Query(5, ge=1, le=100)):
+def similar(request: Request, user_id: str, k: int = Query(5, ge=1, le=100)):
     """The k people whose embeddings are closest to this person's (this server's model)."""
-    ids, phi = runtime.embeddings()
-    if user_id not in ids:
+    found = nearest(request.app.state.embedding_space.get(), user_id, k)
+    if found is None:
         raise UnknownUser(user_id)
-    return SimilarOut(
-        user_id=user_id, similar=[Neighbour(user_id=u, distance=d) for u, d in nearest(ids, phi, user_id, k)]
-    )
+    return SimilarOut(user_id=user_id, similar=[Neighbour(user_id=u, distance=d) for u, d in found])
 
 
 @router.get("/users/{user_id}/reports", response_model=ReportsOut, **allowed("dashboard", errors=(404,)))

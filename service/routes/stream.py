@@ -59,6 +59,10 @@ async def predict_stream(ws: WebSocket):
     seq = -1
     try:
         while True:
+            # One message per connection per turn of the loop: frames that arrived together would
+            # otherwise be answered back to back, and a flooding client would starve every other.
+            # While it waits, its frames queue and the server stops reading its socket.
+            await asyncio.sleep(0)
             message = await ws.receive()
             if message["type"] == "websocket.disconnect":
                 return
