@@ -23,6 +23,8 @@ from clients.errors import BadInput, StreamClosed, error_for
 
 RETRY_STATUS = {502, 503, 504}
 ANSWER_HEADER = struct.Struct("<IIB3x8s")  # the binary stream answer's header (README, "Streaming")
+SUPPORT_HEADER = struct.Struct("<4sIHHHBB")  # the binary support's header (README, "Binary support")
+SUPPORT_MEDIA = "application/vnd.fastadapt.support"
 
 
 @dataclass(frozen=True)
@@ -46,9 +48,22 @@ def _rows(a) -> list:
     return np.asarray(a, dtype=float).tolist()
 
 
-def _support(state, robot, human, next_human, episode=None) -> dict:
-    s = {"state": _rows(state), "robot": _rows(robot), "human": _rows(human), "next_human": _rows(next_human)}
-    return s if episode is None else s | {"episode": np.asarray(episode, dtype=int).tolist()}
+def _support(user_id: str, state, robot, human, next_human, episode=None) -> bytes:
+    """The binary /adapt body (README, "Binary support"): a header, float32 rows, int32 episode ids."""
+    groups = [np.atleast_2d(np.asarray(a, "<f4")) for a in (state, robot, human, next_human)]
+    n = len(groups[0])
+    if any(len(g) != n for g in groups) or groups[2].shape[1] != groups[3].shape[1]:
+        raise ValueError("state, robot, human and next_human need a row each per sample; next_human as wide as human")
+    uid = user_id.encode()
+    widths = [g.shape[1] for g in groups[:3]]
+    body = SUPPORT_HEADER.pack(b"FAS1", n, *widths, 0 if episode is None else 1, len(uid)) + uid
+    body += np.concatenate(groups, 1).tobytes()
+    if episode is not None:
+        ids = np.asarray(episode, np.int64)
+        if ids.shape != (n,) or np.abs(ids).max(initial=0) > 2**24:
+            raise ValueError(f"episode: one id per sample ({n}), within ±2^24")
+        body += ids.astype("<i4").tobytes()
+    return body
 
 
 def _predict_body(user_id, state, robot, human, recent) -> dict:
@@ -82,10 +97,9 @@ class _Requests:
     def _timeout(self, seconds):
         return httpx.Timeout(seconds, connect=self.t.connect)
 
-    def adapt(self, user_id, support, idempotency_key):
-        headers = {"Idempotency-Key": idempotency_key or uuid.uuid4().hex}
-        body = {"user_id": user_id, "support": support}
-        return "POST", "/adapt", {"json": body, "headers": headers, "timeout": self._timeout(self.t.adapt)}, True
+    def adapt(self, support: bytes, idempotency_key):
+        headers = {"Idempotency-Key": idempotency_key or uuid.uuid4().hex, "Content-Type": SUPPORT_MEDIA}
+        return "POST", "/adapt", {"content": support, "headers": headers, "timeout": self._timeout(self.t.adapt)}, True
 
     def predict(self, path, body):
         return "POST", path, {"json": body, "timeout": self._timeout(self.t.predict)}, True
@@ -118,8 +132,8 @@ class Client:
 
     def adapt(self, user_id, state, robot, human, next_human, idempotency_key: str | None = None, episode=None) -> dict:
         """`episode`: an id per row (rows in time order), where a history model's windows restart."""
-        support = _support(state, robot, human, next_human, episode)
-        return self._call(*self._r.adapt(user_id, support, idempotency_key))
+        support = _support(user_id, state, robot, human, next_human, episode)
+        return self._call(*self._r.adapt(support, idempotency_key))
 
     def predict(self, user_id, state, robot, human, recent=None) -> Prediction:
         body = _predict_body(user_id, state, robot, human, recent)
@@ -263,8 +277,8 @@ class AsyncClient:
         self, user_id, state, robot, human, next_human, idempotency_key: str | None = None, episode=None
     ) -> dict:
         """`episode`: an id per row (rows in time order), where a history model's windows restart."""
-        support = _support(state, robot, human, next_human, episode)
-        return await self._call(*self._r.adapt(user_id, support, idempotency_key))
+        support = _support(user_id, state, robot, human, next_human, episode)
+        return await self._call(*self._r.adapt(support, idempotency_key))
 
     async def predict(self, user_id, state, robot, human, recent=None) -> Prediction:
         body = _predict_body(user_id, state, robot, human, recent)

@@ -140,6 +140,15 @@ def _every(seconds: float, fn):
     return call
 
 
+def document_limits(spec: dict, limits: dict[str, int], default: int) -> dict:
+    """Each operation with a body states its limit (`x-max-body-bytes`; over it, 413)."""
+    for path, operations in spec["paths"].items():
+        for operation in operations.values():
+            if "requestBody" in operation:
+                operation["x-max-body-bytes"] = limits.get(path, default)
+    return spec
+
+
 def write_key_file(path: Path, keys: dict[str, str]) -> None:
     """The first start's keys, readable by the owner only (the file is written whole or not at all)."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -263,7 +272,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             spec.setdefault("components", {})["securitySchemes"] = {
                 SCHEME: {"type": "http", "scheme": "bearer", "description": "an API key; x-roles lists who may call"}
             }
-            app.openapi_schema = contract.document(spec, BODIES)
+            spec = contract.document(spec, BODIES)
+            app.openapi_schema = document_limits(spec, limits, settings.max_predict_body_bytes)
         return app.openapi_schema
 
     app.openapi = openapi

@@ -4,7 +4,7 @@ from fastapi import APIRouter, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
-from service import observe, workers
+from service import binary, observe, workers
 from service.access import allowed
 from service.adapting import IDEMPOTENCY_KEY, adapt_request
 from service.deps import CallerDep, RuntimeDep, SettingsDep
@@ -13,6 +13,16 @@ from service.observe import note_user
 from service.schemas import AdaptRequest, EmbeddingOut
 
 router = APIRouter(tags=["adapt"])
+
+
+def adapt_body() -> dict:
+    """The JSON body, and beside it the binary form of the same support (service/binary.py)."""
+    extra = documented_body(AdaptRequest)
+    extra["requestBody"]["content"][binary.MEDIA_TYPE] = {
+        "schema": {"type": "string", "format": "binary", "description": binary.__doc__.split("\n\n")[0]}
+    }
+    return extra
+
 
 IDEMPOTENCY_HEADER = {
     "name": "Idempotency-Key",
@@ -26,11 +36,7 @@ IDEMPOTENCY_HEADER = {
 @router.post(
     "/adapt",
     response_model=EmbeddingOut,
-    **allowed(
-        "operator",
-        {**documented_body(AdaptRequest), "parameters": [IDEMPOTENCY_HEADER]},
-        (409, 413, 415),
-    ),
+    **allowed("operator", {**adapt_body(), "parameters": [IDEMPOTENCY_HEADER]}, (409, 413, 415)),
 )
 async def adapt(request: Request, runtime: RuntimeDep, settings: SettingsDep, caller: CallerDep):
     """Adapt the model to a user from a support batch and store the embedding as a new version."""

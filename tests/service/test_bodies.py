@@ -161,3 +161,10 @@ def test_a_large_batch_is_answered_like_a_small_one(adapted, small_dataset):
     small = {"user_id": "p", **{k: v[:50] for k, v in body.items() if k != "user_id"}}
     assert np.allclose(adapted.post("/predict/batch", json=small).json()["next_human"], big[:50], atol=1e-6)
     assert len(big) == 400
+
+
+def test_a_json_support_needs_one_episode_id_per_row(client, support):
+    episode = [0] * (len(support["state"]) - 1)
+    r = client.post("/adapt", json={"user_id": "e", "support": {**support, "episode": episode}})
+    assert r.status_code == 422 and r.json()["field"] == "support.episode"
+    assert _stored(client) == (0, 0)

@@ -53,10 +53,9 @@ def test_adapt_reads_the_support_as_episodes(served, small_dataset):
     # A re-adaptation from the stored support reads the same episodes again.
     again = client.readapt("ep")
     np.testing.assert_allclose(again["embedding"], phi, rtol=1e-4, atol=1e-8)
-    with pytest.raises(BadInput) as e:
+    with pytest.raises(ValueError, match="episode"):  # the client's binary body cannot even say it
         client.adapt("ep", small_dataset.state[s], small_dataset.robot[s], small_dataset.human[s],
                      small_dataset.next_human[s], episode=small_dataset.episode[s][:-1])  # fmt: skip
-    assert e.value.field == "support.episode"
     assert client.history("ep")["total"] == 2
 
 
