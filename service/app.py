@@ -41,7 +41,8 @@ BODIES = {"/adapt": "adapt", "/predict": "row", "/predict/batch": "batch"}  # wh
 
 
 class BodyLimit:
-    """Answer 413 to a body over its route's limit, by its Content-Length or as it streams in."""
+    """Answer 413 to a body over its route's limit, by its Content-Length or, for a chunked body,
+    as it streams in."""
 
     def __init__(self, app, limits: dict[str, int], default: int):
         self.app, self.limits, self.default = app, limits, default
@@ -55,8 +56,10 @@ class BodyLimit:
             if k == b"content-length":
                 length = v
                 break
-        if length is not None and length.isdigit() and int(length) > max_bytes:
-            return await self._reject(send, max_bytes)
+        if length is not None and length.isdigit():
+            if int(length) > max_bytes:
+                return await self._reject(send, max_bytes)
+            return await self.app(scope, receive, send)  # the server reads no more than Content-Length
         seen = 0
 
         async def limited_receive():
@@ -236,6 +239,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
         docs_url=None,  # Swagger UI and ReDoc load from a CDN; the contract is /openapi.json
         redoc_url=None,
+        # FastAPI's OpenTelemetry hooks look up providers on every request (~10 µs of /predict);
+        # the service exports its own Prometheus metrics.
+        telemetry={"tracing": False, "metrics": False, "logs": False, "operation_spans": False},
     )
     app.state.settings, app.state.contract, app.state.schema_head = settings, contract, head_revision()
     serves, refuses = planes.served(settings.plane)
@@ -247,11 +253,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for exc in STORE_DOWN:
         app.add_exception_handler(exc, _store_down)
     app.add_exception_handler(Exception, _unexpected)
-    for r in serves:
-        app.include_router(r)
-    if settings.metrics:
-        app.include_router(observe.metrics_router(settings.resolved_metrics_role()))
+    # The routes themselves, not include_router's wrapper of each router: every router tried costs
+    # the hot path a match, and the robots' routes go first (before FastAPI's /openapi.json).
+    routers = [*serves, observe.metrics_router(settings.resolved_metrics_role())] if settings.metrics else serves
+    for r in routers:
+        app.router.routes.extend(r.routes)
     planes.refuse(app, refuses, settings.plane, settings.plane_elsewhere_url)
+    app.router.routes.sort(key=lambda r: not getattr(r, "path", "").startswith("/predict"))
     limits = {"/adapt": settings.max_body_bytes, "/predict/batch": settings.max_batch_body_bytes}
     app.add_middleware(BodyLimit, limits=limits, default=settings.max_predict_body_bytes)
     if settings.cors_origins:

@@ -158,18 +158,35 @@ def _rows(node: dict, c: InputContract, group: str, lo: int, hi: int) -> None:
 
 def parse_json(content_type: str, raw: bytes, model: type[M]) -> M:
     """Validate a JSON body with pydantic straight from the bytes: the same rules and the same
-    422s as a FastAPI body parameter, after the bounded scan for duplicate keys. Time linear in
-    the size, whatever the body: the scan stops at its bounds, pydantic's parser has a nesting
-    limit and its lists stop at their first bad item."""
+    422s as a FastAPI body parameter, and no key twice in an object. Time linear in the size,
+    whatever the body: past MAX_TOKENS strings it is refused before parsing, pydantic's parser
+    has a nesting limit and its lists stop at their first bad item."""
     media = content_type
     if media.split(";", 1)[0].strip().lower() != "application/json":
         raise UnsupportedMediaType(media)
-    scan_keys(raw)
+    quotes = raw.count(b'"')
+    if quotes > 2 * MAX_TOKENS:
+        raise BadInput("body", f"over {MAX_TOKENS} strings: this API's bodies are arrays of numbers")
     try:
-        return model.model_validate_json(raw)
+        body = model.model_validate_json(raw)
     except ValidationError as e:
         errors = [{**err, "loc": ("body", *err["loc"])} for err in e.errors(include_url=False, include_input=False)]
         raise InvalidBody.of(errors) from None
+    # A valid body with no escape and as many strings as its keys and string values holds each
+    # key once (counting quotes runs in C); otherwise the scan finds what is written twice.
+    if b"\\" in raw or quotes != 2 * _strings(body):
+        scan_keys(raw)
+    return body
+
+
+def _strings(body: BaseModel) -> int:
+    """The strings of `body` written with each key once: its keys and string values (the API's
+    arrays hold numbers only)."""
+    n = 0
+    for name in body.model_fields_set:
+        value = getattr(body, name)
+        n += 1 + (_strings(value) if isinstance(value, BaseModel) else isinstance(value, str))
+    return n
 
 
 def scan_keys(raw: bytes) -> None:

@@ -1,10 +1,12 @@
-"""Routes that skip FastAPI's per-request parameter solving, for the hot path.
+"""Routes that skip FastAPI's per-request machinery, for the hot path.
 
-A RawRoute endpoint takes the Request and returns a Response itself. On this machine that saves
-about 80 µs a request, several times the model's arithmetic (docs/BENCHMARKS.md). Since it skips
-dependencies, it checks the roles its `openapi_extra["x-roles"]` declares itself (a RawRoute that
-declares none is refused at start-up). OpenAPI still comes from `response_model` and
-`openapi_extra`; errors raised inside go through the app's exception handlers as usual.
+A RawRoute endpoint takes the Request and returns a Response itself. It skips parameter solving,
+response re-validation and the per-request exit stacks that dependencies with `yield` need (it has
+none); its errors go up to the app's exception handlers as any route's do. On this machine that
+saves about 80 µs a request, several times the model's arithmetic (docs/BENCHMARKS.md). Since it
+skips dependencies, it checks the roles its `openapi_extra["x-roles"]` declares itself (a RawRoute
+that declares none is refused at start-up). OpenAPI still comes from `response_model` and
+`openapi_extra`.
 """
 
 from fastapi import Request
@@ -12,6 +14,16 @@ from fastapi.routing import APIRoute
 
 
 class RawRoute(APIRoute):
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        handler = self.get_route_handler()
+
+        async def app(scope, receive, send):
+            response = await handler(Request(scope, receive, send))
+            await response(scope, receive, send)
+
+        self.app = app
+
     def get_route_handler(self):
         roles = (self.openapi_extra or {}).get("x-roles")
         if roles is None:
