@@ -85,6 +85,9 @@ class Settings(BaseSettings):
     stream_send_timeout_s: float = Field(
         2.0, gt=0, le=60, description="a stream whose answers stop draining this long is dropped"
     )
+    stream_max_rate_hz: float = Field(
+        2000, gt=0, le=1e6, description="messages a second one stream connection is answered, at most (faster waits)"
+    )
     sync_interval_s: float = Field(
         0.2, gt=0, le=60, description="how often the change feed is read (the backstop interval on PostgreSQL)"
     )

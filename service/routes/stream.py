@@ -7,6 +7,7 @@ are its numbers."""
 import asyncio
 import re
 import struct
+import time
 
 import numpy as np
 import orjson
@@ -57,12 +58,10 @@ async def predict_stream(ws: WebSocket):
     history = runtime.model.history
     past = np.zeros((0, width), np.float32)
     seq = -1
+    pace = Pacer(app.state.settings.stream_max_rate_hz)
     try:
         while True:
-            # One message per connection per turn of the loop: frames that arrived together would
-            # otherwise be answered back to back, and a flooding client would starve every other.
-            # While it waits, its frames queue and the server stops reading its socket.
-            await asyncio.sleep(0)
+            await pace()
             message = await ws.receive()
             if message["type"] == "websocket.disconnect":
                 return
@@ -114,6 +113,30 @@ async def predict_stream(ws: WebSocket):
     finally:
         watcher.cancel()
         observe.STREAMS_OPEN.dec()
+
+
+class Pacer:
+    """Each connection's turn: one message per turn of the event loop, so frames that arrived
+    together are not answered back to back while other clients wait, and at most `rate` messages
+    a second (a token bucket holding 10 ms of them, so a control loop's jitter never waits). A
+    client that sends faster waits; meanwhile its frames queue and the server stops reading its
+    socket, so its backlog stays in its own buffers."""
+
+    def __init__(self, rate: float):
+        self.rate, self.capacity = rate, max(1.0, rate / 100)
+        self.tokens, self.last = self.capacity, time.monotonic()
+
+    async def __call__(self) -> None:
+        await asyncio.sleep(0)
+        while True:
+            now = time.monotonic()
+            self.tokens = min(self.capacity, self.tokens + (now - self.last) * self.rate)
+            self.last = now
+            if self.tokens >= 1:
+                self.tokens -= 1
+                return
+            # The event loop's timers tick in milliseconds: a shorter sleep would not wait at all.
+            await asyncio.sleep(max((1 - self.tokens) / self.rate, 0.001))
 
 
 def _row_of(message: dict, binary: bool, width: int, contract) -> np.ndarray:

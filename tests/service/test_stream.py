@@ -4,6 +4,7 @@ import base64
 import math
 import os
 import socket
+import threading
 import time
 
 import httpx
@@ -166,6 +167,39 @@ def test_a_client_that_stops_reading_is_dropped(live, operator, small_dataset):
             pass  # blocked: the server has stopped reading us
     until(lambda: open_streams() == before, timeout=10)  # and the server let go of it
     sock.close()
+
+
+def test_a_flooding_connection_is_paced_and_the_others_are_answered_meanwhile(live, operator, small_dataset):
+    url, keys = live
+    s = support_of(small_dataset, 5)
+    operator.adapt("flood", s["state"], s["robot"], s["human"], s["next_human"])
+    row = np.concatenate([s["state"][0], s["robot"][0], s["human"][0]]).astype("<f4").tobytes()
+    n, answer_bytes = 3000, 2 + 20 + 8  # a binary answer: frame header, answer header, two float32
+    flood = _raw_stream(url, keys["robot"], "flood")
+    flood.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+    received = []
+
+    def read_all():
+        got = 0
+        while got < n * answer_bytes:
+            got += len(flood.recv(1 << 16))
+        received.append(time.monotonic())
+
+    t0 = time.monotonic()
+    reader = threading.Thread(target=read_all)
+    reader.start()
+    flood.sendall(_frame(row) * n)  # every frame at once
+    with operator.stream("flood") as other:  # a second connection, one row at a time
+        for _ in range(20):
+            other.predict(s["state"][1], s["robot"][1], s["human"][1])
+        other_done = time.monotonic()
+    reader.join(30)
+    flood.close()
+    assert received, "the flood was not answered in full"
+    # At most 2,000 answers a second (the default) after a 10 ms burst: the flood takes 1.5 s or
+    # more, and the other connection's 20 answers came back while it was still being answered.
+    assert received[0] - t0 >= (n - 20) / 2000
+    assert other_done < received[0]
 
 
 def test_client_errors_for_every_documented_status(live, operator, small_dataset, trained):

@@ -1,0 +1,294 @@
+"""Does anything make the robot wait? A robot client's /predict latency and a 1 kHz binary stream's
+late ticks, on loopback, in each condition of one run: idle; another client adapting in a loop
+(one `all` process, and the robot on a predict-plane process while the adapts go to a
+control-plane process on the same store); a hostile client sending the worst bodies the limits
+allow; a stream client flooding frames; a dashboard looping its queries over 300 people; and the
+machine's own floor (bench_tick_floor.py's echo beside a computing process) in the same run.
+Every disturbing client is a process of its own; the robot's client is this one.
+
+    python bench/bench_isolation.py [--requests 3000] [--seconds 20]
+"""
+
+import argparse
+import json
+import multiprocessing
+import os
+import platform
+import socket
+import struct
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
+
+from bench_service import RawClient, free_port  # noqa: E402
+from bench_stream import RawWebSocket, paced  # noqa: E402
+from bench_tick_floor import compute, echo  # noqa: E402
+
+from research.simulated import simulate_dataset  # noqa: E402
+
+SUPPORT_HEADER = struct.Struct("<4sIHHHBB")  # service/binary.py
+
+
+def serve(env: dict, plane: str) -> tuple[subprocess.Popen, str]:
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "fastadapt.py", "serve", "--port", str(port), "--plane", plane, "--log-level", "warning"],
+        cwd=ROOT,
+        env={**os.environ, **env},
+    )
+    url = f"http://127.0.0.1:{port}"
+    for _ in range(600):
+        try:
+            if httpx.get(url + "/readyz", timeout=1).status_code == 200:
+                return proc, url
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.1)
+    proc.kill()
+    raise RuntimeError(f"the {plane} server did not start")
+
+
+def binary_support(user_id: str, s: dict) -> bytes:
+    rows = np.concatenate([np.asarray(s[k], "<f4") for k in ("state", "robot", "human", "next_human")], 1)
+    return SUPPORT_HEADER.pack(b"FAS1", len(rows), 12, 2, 2, 0, len(user_id)) + user_id.encode() + rows.tobytes()
+
+
+# The disturbing clients, each run in a process of its own until `stop` is set ----------------
+def adapter(url: str, key: str, body: bytes, stop, count) -> None:
+    client = RawClient(url, key)
+    request = client.request("/adapt", body)
+    while not stop.is_set():
+        assert client.send(request)[0] == 200
+        count.value += 1
+
+
+def hostile(url: str, key: str, bodies: dict, stop, count, worst) -> None:
+    """Sends each body in turn, each on a new connection (a refusal may close it), and keeps the
+    slowest answer of each kind, in ms."""
+    names = list(bodies)
+    while not stop.is_set():
+        for i, name in enumerate(names):
+            path, content_type, body, chunked = bodies[name]
+            headers = {"authorization": f"Bearer {key}", "content-type": content_type}
+            content = iter([body[j : j + 65536] for j in range(0, len(body), 65536)]) if chunked else body
+            t = time.perf_counter()
+            try:
+                status = httpx.post(url + path, content=content, headers=headers, timeout=30).status_code
+            except httpx.HTTPError:
+                status = 0  # the server may close the connection on an over-limit body still uploading
+            ms = (time.perf_counter() - t) * 1e3
+            assert status != 200 and status < 500, (name, status)
+            worst[i] = max(worst[i], ms)
+            count.value += 1
+
+
+def flooder(url: str, key: str, frame: bytes, stop, count) -> None:
+    """Sends binary frames as fast as the socket takes them; a thread reads the answers."""
+    ws = RawWebSocket(url, "/predict/stream?user_id=robot", key)
+
+    def drain():
+        while not stop.is_set():
+            ws.sock.recv(1 << 16)
+
+    threading.Thread(target=drain, daemon=True).start()
+    burst = frame * 64
+    while not stop.is_set():
+        ws.sock.sendall(burst)
+        count.value += 64
+
+
+def dashboard(url: str, key: str, people: list[str], stop, count) -> None:
+    with httpx.Client(base_url=url, headers={"authorization": f"Bearer {key}"}, timeout=30) as c:
+        i = 0
+        while not stop.is_set():
+            assert c.get(f"/users/{people[i % len(people)]}/similar", params={"k": 10}).status_code == 200
+            assert c.get("/dashboard/map").status_code == 200
+            i += 1
+            count.value += 2
+
+
+# The robot's view ------------------------------------------------------------------------
+def robot(url: str, key: str, predict_body: bytes, frame: bytes, requests: int, seconds: float) -> dict:
+    http = RawClient(url, key)
+    request = http.request("/predict", predict_body)
+    for _ in range(200):
+        http.send(request)
+    ms = np.empty(requests)
+    for i in range(requests):
+        t = time.perf_counter()
+        assert http.send(request)[0] == 200
+        ms[i] = (time.perf_counter() - t) * 1e3
+    http.close()
+    ws = RawWebSocket(url, "/predict/stream?user_id=robot", key)
+    ticks, late, worst = paced(lambda: ws.ask(frame), seconds)
+    ws.close()
+    return {"p50": np.percentile(ms, 50), "p99": np.percentile(ms, 99), "max": ms.max(), "late": late / ticks}
+
+
+def floor(seconds: float) -> float:
+    """bench_tick_floor.py's echo beside a computing process: the late share of ticks."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = multiprocessing.Process(target=echo, args=(port, 0), daemon=True)
+    server.start()
+    for _ in range(100):
+        try:
+            sock = socket.create_connection(("127.0.0.1", port))
+            break
+        except ConnectionRefusedError:
+            time.sleep(0.05)
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    message = b"x" * 44
+
+    def ask():
+        sock.sendall(message)
+        got = 0
+        while got < len(message):
+            got += len(sock.recv(4096))
+
+    stop = multiprocessing.Event()
+    busy = multiprocessing.Process(target=compute, args=(stop,))
+    busy.start()
+    ticks, late, _ = paced(ask, seconds)
+    stop.set()
+    busy.join(5)
+    sock.close()
+    server.kill()
+    return late / ticks
+
+
+def hostile_bodies(one: dict, batch_rows: list) -> dict:
+    """The worst bodies each limit allows, sent with the robot's own key: (path, type, body, chunked)."""
+    numbers = (
+        '{"user_id": "robot", "state": [' + ",".join(["0.123456789"] * 5800) + '], "robot": [0, 0], "human": [0, 0]}'
+    )
+    bad_tail = batch_rows[:-1] + [[0.0] * 11]
+    batch = json.dumps({"user_id": "robot", "state": bad_tail, "robot": [[0.0, 0.0]] * len(bad_tail),
+                        "human": [[0.0, 0.0]] * len(bad_tail)})  # fmt: skip
+    dup = json.dumps(one).replace('"user_id": ', '"user\\u005fid": "x", "user_id": ', 1)
+    return {
+        "/predict, 64 KiB of `{`": ("/predict", "application/json", b"{" * 65_000, False),
+        "/predict, 64 KiB of `[`": ("/predict", "application/json", b'{"state": ' + b"[" * 64_000, False),
+        "/predict, 64 KiB of strings": ("/predict", "application/json", b'{"state": [' + b'"a",' * 16_000, False),
+        "/predict, 5,800 numbers in one row (64 KiB)": ("/predict", "application/json", numbers.encode(), False),
+        "/predict, an escaped second user_id": ("/predict", "application/json", dup.encode(), False),
+        "/predict, 1 MiB announced": ("/predict", "application/json", b"{" * (1 << 20), False),
+        "/predict, 1 MiB chunked": ("/predict", "application/json", b"{" * (1 << 20), True),
+        f"/predict/batch, {len(batch) >> 20} MiB, bad last row": (
+            "/predict/batch",
+            "application/json",
+            batch.encode(),
+            False,
+        ),  # fmt: skip
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--requests", type=int, default=3000, help="/predict round trips of the robot per condition")
+    ap.add_argument("--seconds", type=float, default=20, help="seconds of the 1 kHz stream per condition")
+    ap.add_argument("--people", type=int, default=300, help="people registered for the dashboard's queries")
+    a = ap.parse_args()
+
+    d = simulate_dataset(n_users=2, seed=123, trials=(8, 8))
+    rows = np.flatnonzero(d.user == 0)
+    support = {k: getattr(d, k)[rows[:1000]].tolist() for k in ("state", "robot", "human", "next_human")}
+    one = {"user_id": "robot", **{k: getattr(d, k)[rows[1500]].tolist() for k in ("state", "robot", "human")}}
+    frame = RawWebSocket.frame(np.concatenate([one["state"], one["robot"], one["human"]]).astype("<f4").tobytes(), True)
+    batch_rows = np.tile(d.state[rows[:1000]], (20, 1)).tolist()
+    tmp = tempfile.mkdtemp()
+    env = {"FASTADAPT_DATABASE_URL": f"sqlite:///{tmp}/iso.db", "FASTADAPT_KEY_FILE": f"{tmp}/keys.json",
+           "FASTADAPT_SYNC_INTERVAL_S": "0.2"}  # fmt: skip
+    procs = []
+    try:
+        all_proc, all_url = serve(env, "all")
+        procs.append(all_proc)
+        keys = json.loads(Path(f"{tmp}/keys.json").read_text())
+        people = [f"p{i:03d}" for i in range(a.people)]
+        with httpx.Client(base_url=all_url, headers={"authorization": f"Bearer {keys['operator']}"}) as c:
+            for user in ["robot", *people]:
+                r = c.post("/adapt", content=binary_support(user, support),
+                           headers={"content-type": "application/vnd.fastadapt.support"}, timeout=60)  # fmt: skip
+                assert r.status_code == 200, r.text
+        predict_proc, predict_url = serve(env, "predict")
+        control_proc, control_url = serve(env, "control")
+        procs += [predict_proc, control_proc]
+        time.sleep(1)  # the planes' feeds have every person
+
+        predict_body = json.dumps(one).encode()
+        adapt_body = json.dumps({"user_id": "other", "support": support}).encode()
+        stop = multiprocessing.Event()
+        count = multiprocessing.Value("i", 0)
+        worst = multiprocessing.Array("d", 16)
+        bodies = hostile_bodies(one, batch_rows)
+        op, rb, dash = keys["operator"], keys["robot"], keys["dashboard"]
+        conditions = {
+            "idle": (all_url, None),
+            "a second client adapts 1,000 samples (JSON) in a loop, one `all` process": (
+                all_url, (adapter, (all_url, op, adapt_body))),
+            "the same adapts on a control-plane process, the robot on a predict-plane one": (
+                predict_url, (adapter, (control_url, op, adapt_body))),
+            "a hostile client sends the worst bodies the limits allow": (all_url, (hostile, (all_url, rb, bodies))),
+            "a stream client floods frames": (all_url, (flooder, (all_url, rb, frame))),
+            f"a dashboard loops /users/{{id}}/similar and /dashboard/map ({a.people} people)": (
+                all_url, (dashboard, (all_url, dash, people))),
+        }  # fmt: skip
+        results, rates = {}, {}
+        floor_late = floor(a.seconds)
+        for name, (url, disturb) in conditions.items():
+            stop.clear()
+            count.value = 0
+            proc = None
+            if disturb is not None:
+                fn, args = disturb
+                extra = (stop, count, worst) if fn is hostile else (stop, count)
+                proc = multiprocessing.Process(target=fn, args=(*args, *extra))
+                proc.start()
+                time.sleep(1)
+            t, before = time.perf_counter(), count.value
+            results[name] = robot(url, rb, predict_body, frame, a.requests, a.seconds)
+            rates[name] = (count.value - before) / (time.perf_counter() - t)
+            stop.set()
+            if proc is not None:
+                proc.join(60)
+                assert proc.exitcode == 0, f"{name}: the disturbing client failed"
+        floor_late = (floor_late + floor(a.seconds)) / 2  # before and after, against drift
+    finally:
+        for p in procs:
+            p.terminate()
+            p.wait()
+
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
+    print(
+        f"command: python bench/bench_isolation.py --requests {a.requests} --seconds {a.seconds:g} --people {a.people}\n"
+    )
+    idle = results["idle"]
+    print("| condition | disturbing requests/s | /predict p50 ms | p99 ms | max ms | p99 ÷ idle | "
+          "1 kHz stream late % | late ÷ floor |")  # fmt: skip
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    print(
+        f"| the machine's floor: a loopback echo beside a computing process | | | | | | {100 * floor_late:.3f} % | 1.00 |"
+    )
+    for name, r in results.items():
+        ratio = r["late"] / floor_late if floor_late else float("inf")
+        print(
+            f"| {name} | {rates[name]:,.0f} | {r['p50']:.3f} | {r['p99']:.3f} | {r['max']:.1f} | "
+            f"{r['p99'] / idle['p99']:.2f} | {100 * r['late']:.3f} % | {ratio:.2f} |"
+        )
+    print("\n| hostile body (robot key) | slowest answer ms |\n|---|---:|")
+    for i, name in enumerate(bodies):
+        print(f"| {name} | {worst[i]:.1f} |")
+
+
+if __name__ == "__main__":
+    main()
