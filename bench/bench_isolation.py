@@ -38,10 +38,23 @@ from research.simulated import simulate_dataset  # noqa: E402
 SUPPORT_HEADER = struct.Struct("<4sIHHHBB")  # service/binary.py
 
 
-def serve(env: dict, plane: str) -> tuple[subprocess.Popen, str]:
+def serve(env: dict, plane: str, cores: str | None = None) -> tuple[subprocess.Popen, str]:
+    """`fastadapt serve` on a free port; with `cores` (taskset's list), it and its workers run there."""
     port = free_port()
+    pin = ["taskset", "-c", cores] if cores else []
     proc = subprocess.Popen(
-        [sys.executable, "fastadapt.py", "serve", "--port", str(port), "--plane", plane, "--log-level", "warning"],
+        [
+            *pin,
+            sys.executable,
+            "fastadapt.py",
+            "serve",
+            "--port",
+            str(port),
+            "--plane",
+            plane,
+            "--log-level",
+            "warning",
+        ],
         cwd=ROOT,
         env={**os.environ, **env},
     )
@@ -63,7 +76,17 @@ def binary_support(user_id: str, s: dict) -> bytes:
 
 
 # The disturbing clients, each run in a process of its own until `stop` is set ----------------
-def adapter(url: str, key: str, body: bytes, stop, count) -> None:
+def disturbing(fn, *args) -> None:
+    """A disturbing client stands for load that reaches the server from other machines: on this
+    one it runs at niceness 10, as the floor's computing process does, so what it costs the robot
+    is the server's doing and not two clients fighting over two cores."""
+    os.nice(10)
+    fn(*args)
+
+
+def adapter(url: str, key: str, body: bytes, cores: set | None, stop, count) -> None:
+    if cores:
+        os.sched_setaffinity(0, cores)
     client = RawClient(url, key)
     request = client.request("/adapt", body)
     while not stop.is_set():
@@ -71,39 +94,68 @@ def adapter(url: str, key: str, body: bytes, stop, count) -> None:
         count.value += 1
 
 
+def post_raw(url: str, key: str, path: str, content_type: str, body: bytes, chunked: bool) -> int:
+    """One POST on a new connection, by hand (an HTTP library's own set-up would be most of what
+    is timed); returns the status. The server may answer and close before the body is all sent."""
+    host, port = url.split("//")[1].split(":")
+    with socket.create_connection((host, int(port))) as sock:
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        framing = "Transfer-Encoding: chunked" if chunked else f"Content-Length: {len(body)}"
+        head = f"POST {path} HTTP/1.1\r\nHost: {host}\r\nContent-Type: {content_type}\r\n"
+        head += f"Authorization: Bearer {key}\r\n{framing}\r\n\r\n"
+        if chunked:
+            body = b"".join(b"%x\r\n%s\r\n" % (len(c), c) for c in _chunks(body)) + b"0\r\n\r\n"
+        try:
+            sock.sendall(head.encode() + body)
+        except (BrokenPipeError, ConnectionResetError):
+            pass
+        answer = b""
+        while b"\r\n" not in answer:
+            got = sock.recv(4096)
+            if not got:
+                break
+            answer += got
+    return int(answer.split(b" ", 2)[1])
+
+
+def _chunks(body: bytes, size: int = 65536):
+    return [body[i : i + size] for i in range(0, len(body), size)]
+
+
 def hostile(url: str, key: str, bodies: dict, stop, count, worst) -> None:
-    """Sends each body in turn, each on a new connection (a refusal may close it), and keeps the
-    slowest answer of each kind, in ms."""
+    """Sends each body in turn, each on a new connection, and keeps the slowest answer of each
+    kind, in ms."""
     names = list(bodies)
     while not stop.is_set():
         for i, name in enumerate(names):
-            path, content_type, body, chunked = bodies[name]
-            headers = {"authorization": f"Bearer {key}", "content-type": content_type}
-            content = iter([body[j : j + 65536] for j in range(0, len(body), 65536)]) if chunked else body
             t = time.perf_counter()
-            try:
-                status = httpx.post(url + path, content=content, headers=headers, timeout=30).status_code
-            except httpx.HTTPError:
-                status = 0  # the server may close the connection on an over-limit body still uploading
-            ms = (time.perf_counter() - t) * 1e3
-            assert status != 200 and status < 500, (name, status)
-            worst[i] = max(worst[i], ms)
+            status = post_raw(url, key, *bodies[name])
+            worst[i] = max(worst[i], (time.perf_counter() - t) * 1e3)
+            assert 400 <= status < 500, (name, status)
             count.value += 1
 
 
 def flooder(url: str, key: str, frame: bytes, stop, count) -> None:
-    """Sends binary frames as fast as the socket takes them; a thread reads the answers."""
+    """Sends binary frames as fast as the socket takes them; a thread reads and counts the answers."""
     ws = RawWebSocket(url, "/predict/stream?user_id=robot", key)
+    ws.sock.settimeout(0.5)
 
     def drain():
         while not stop.is_set():
-            ws.sock.recv(1 << 16)
+            try:
+                count.value += len(ws.sock.recv(1 << 16)) // 30  # a binary answer is 30 bytes on the wire
+            except TimeoutError:
+                pass
 
-    threading.Thread(target=drain, daemon=True).start()
+    reader = threading.Thread(target=drain)
+    reader.start()
     burst = frame * 64
     while not stop.is_set():
-        ws.sock.sendall(burst)
-        count.value += 64
+        try:
+            ws.sock.sendall(burst)
+        except TimeoutError:
+            pass  # the server has stopped reading us: its pacing
+    reader.join()
 
 
 def dashboard(url: str, key: str, people: list[str], stop, count) -> None:
@@ -131,7 +183,7 @@ def robot(url: str, key: str, predict_body: bytes, frame: bytes, requests: int, 
     ws = RawWebSocket(url, "/predict/stream?user_id=robot", key)
     ticks, late, worst = paced(lambda: ws.ask(frame), seconds)
     ws.close()
-    return {"p50": np.percentile(ms, 50), "p99": np.percentile(ms, 99), "max": ms.max(), "late": late / ticks}
+    return ms, late, ticks
 
 
 def floor(seconds: float) -> float:
@@ -196,8 +248,9 @@ def hostile_bodies(one: dict, batch_rows: list) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--requests", type=int, default=3000, help="/predict round trips of the robot per condition")
-    ap.add_argument("--seconds", type=float, default=20, help="seconds of the 1 kHz stream per condition")
+    ap.add_argument("--seconds", type=float, default=10, help="seconds of the 1 kHz stream per condition and round")
     ap.add_argument("--people", type=int, default=300, help="people registered for the dashboard's queries")
+    ap.add_argument("--rounds", type=int, default=2, help="rounds over every condition, interleaved")
     a = ap.parse_args()
 
     d = simulate_dataset(n_users=2, seed=123, trials=(8, 8))
@@ -221,7 +274,9 @@ def main() -> None:
                            headers={"content-type": "application/vnd.fastadapt.support"}, timeout=60)  # fmt: skip
                 assert r.status_code == 200, r.text
         predict_proc, predict_url = serve(env, "predict")
-        control_proc, control_url = serve(env, "control")
+        # The control plane and its adapting client on core 1, as a cell would give the robots'
+        # processes cores of their own; the predict plane and the robot may use both.
+        control_proc, control_url = serve(env, "control", cores="1")
         procs += [predict_proc, control_proc]
         time.sleep(1)  # the planes' feeds have every person
 
@@ -235,34 +290,36 @@ def main() -> None:
         conditions = {
             "idle": (all_url, None),
             "a second client adapts 1,000 samples (JSON) in a loop, one `all` process": (
-                all_url, (adapter, (all_url, op, adapt_body))),
-            "the same adapts on a control-plane process, the robot on a predict-plane one": (
-                predict_url, (adapter, (control_url, op, adapt_body))),
+                all_url, (adapter, (all_url, op, adapt_body, None))),
+            "the same adapts to a control-plane process (pinned to core 1), the robot on a predict-plane one": (
+                predict_url, (adapter, (control_url, op, adapt_body, {1}))),
             "a hostile client sends the worst bodies the limits allow": (all_url, (hostile, (all_url, rb, bodies))),
             "a stream client floods frames": (all_url, (flooder, (all_url, rb, frame))),
             f"a dashboard loops /users/{{id}}/similar and /dashboard/map ({a.people} people)": (
                 all_url, (dashboard, (all_url, dash, people))),
         }  # fmt: skip
-        results, rates = {}, {}
-        floor_late = floor(a.seconds)
-        for name, (url, disturb) in conditions.items():
-            stop.clear()
-            count.value = 0
-            proc = None
-            if disturb is not None:
-                fn, args = disturb
-                extra = (stop, count, worst) if fn is hostile else (stop, count)
-                proc = multiprocessing.Process(target=fn, args=(*args, *extra))
-                proc.start()
-                time.sleep(1)
-            t, before = time.perf_counter(), count.value
-            results[name] = robot(url, rb, predict_body, frame, a.requests, a.seconds)
-            rates[name] = (count.value - before) / (time.perf_counter() - t)
-            stop.set()
-            if proc is not None:
-                proc.join(60)
-                assert proc.exitcode == 0, f"{name}: the disturbing client failed"
-        floor_late = (floor_late + floor(a.seconds)) / 2  # before and after, against drift
+        results = {name: [] for name in conditions}
+        rates = {name: [] for name in conditions}
+        floors = []
+        for _ in range(a.rounds):  # interleaved, so a slow spell of the machine hits every condition
+            floors.append(floor(a.seconds))
+            for name, (url, disturb) in conditions.items():
+                stop.clear()
+                count.value = 0
+                proc = None
+                if disturb is not None:
+                    fn, args = disturb
+                    extra = (stop, count, worst) if fn is hostile else (stop, count)
+                    proc = multiprocessing.Process(target=disturbing, args=(fn, *args, *extra))
+                    proc.start()
+                    time.sleep(1)
+                t, before = time.perf_counter(), count.value
+                results[name].append(robot(url, rb, predict_body, frame, a.requests, a.seconds))
+                rates[name].append((count.value - before) / (time.perf_counter() - t))
+                stop.set()
+                if proc is not None:
+                    proc.join(60)
+                    assert proc.exitcode == 0, f"{name}: the disturbing client failed"
     finally:
         for p in procs:
             p.terminate()
@@ -270,20 +327,23 @@ def main() -> None:
 
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
     print(
-        f"command: python bench/bench_isolation.py --requests {a.requests} --seconds {a.seconds:g} --people {a.people}\n"
+        f"command: python bench/bench_isolation.py --requests {a.requests} --seconds {a.seconds:g} "
+        f"--people {a.people} --rounds {a.rounds}\n"
     )
-    idle = results["idle"]
+    floor_late = float(np.mean(floors))
     print("| condition | disturbing requests/s | /predict p50 ms | p99 ms | max ms | p99 ÷ idle | "
           "1 kHz stream late % | late ÷ floor |")  # fmt: skip
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
-    print(
-        f"| the machine's floor: a loopback echo beside a computing process | | | | | | {100 * floor_late:.3f} % | 1.00 |"
-    )
-    for name, r in results.items():
-        ratio = r["late"] / floor_late if floor_late else float("inf")
+    floor_name = "the machine's floor: a loopback echo beside a computing process"
+    print(f"| {floor_name} | | | | | | {100 * floor_late:.3f} % | 1.00 |")
+    idle_p99 = np.percentile(np.concatenate([ms for ms, _, _ in results["idle"]]), 99)
+    for name, runs in results.items():
+        ms = np.concatenate([m for m, _, _ in runs])
+        late = sum(n for _, n, _ in runs) / sum(t for _, _, t in runs)
+        p99 = np.percentile(ms, 99)
         print(
-            f"| {name} | {rates[name]:,.0f} | {r['p50']:.3f} | {r['p99']:.3f} | {r['max']:.1f} | "
-            f"{r['p99'] / idle['p99']:.2f} | {100 * r['late']:.3f} % | {ratio:.2f} |"
+            f"| {name} | {np.mean(rates[name]):,.0f} | {np.percentile(ms, 50):.3f} | {p99:.3f} | {ms.max():.1f} | "
+            f"{p99 / idle_p99:.2f} | {100 * late:.3f} % | {late / floor_late if floor_late else float('inf'):.2f} |"
         )
     print("\n| hostile body (robot key) | slowest answer ms |\n|---|---:|")
     for i, name in enumerate(bodies):

@@ -5,6 +5,7 @@ import gc
 import json
 import logging
 import os
+import sys
 import time
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -36,6 +37,7 @@ from service.settings import Settings
 
 log = logging.getLogger("fastadapt")
 STORE_DOWN = (OperationalError, InterfaceError, DisconnectionError, PoolTimeout)
+SWITCH_INTERVAL_S = 0.0005
 METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
 BODIES = {"/adapt": "adapt", "/predict": "row", "/predict/batch": "batch"}  # what the OpenAPI document states
 
@@ -221,6 +223,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             if settings.adapt_processes
             else None
         )
+        # A thread that holds the interpreter lock (a dashboard's query in the thread pool, the
+        # feed, the adapt pool's pickling) keeps the event loop's thread waiting until the switch
+        # interval ends: 5 ms by default, five ticks of a 1 kHz control loop.
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         # Everything loaded so far lives as long as the process. Freezing it keeps the collector's
         # full passes from walking torch's and the model's objects: they cost /adapt 150 ms spikes.
         gc.freeze()

@@ -49,15 +49,17 @@ def map_json(model_version: str):
     return encode
 
 
+# The two below answer from the space cache in microseconds, so they run on the event loop: in the
+# thread pool their Python work would hold the interpreter lock against the loop's thread.
 @router.get("/dashboard/map", response_model=EmbeddingMapOut, **allowed("dashboard"))
-def embedding_map(request: Request):
+async def embedding_map(request: Request):
     """Every served person on the first two principal components of the served embeddings;
     recomputed when they change."""
     return Response(request.app.state.embedding_space.get().map_json, media_type="application/json")
 
 
 @router.get("/users/{user_id}/similar", response_model=SimilarOut, **allowed("dashboard", errors=(404,)))
-def similar(request: Request, user_id: str, k: int = Query(5, ge=1, le=100)):
+async def similar(request: Request, user_id: str, k: int = Query(5, ge=1, le=100)):
     """The k people whose embeddings are closest to this person's (this server's model)."""
     found = nearest(request.app.state.embedding_space.get(), user_id, k)
     if found is None:
