@@ -162,8 +162,11 @@ def _serve(a):
     # prometheus-client's multiprocess directory.
     import tempfile
 
+    from service import workers
+
     os.environ.update({f"FASTADAPT_{k.upper()}": str(v) for k, v in overrides.items()})
     os.environ.setdefault("PROMETHEUS_MULTIPROC_DIR", tempfile.mkdtemp(prefix="fastadapt-metrics-"))
+    os.environ[workers.SUPERVISOR] = str(os.getpid())  # the workers end with this process, however it ends
     uvicorn.run("service.app:create_app", factory=True, workers=a.workers, **run)
 
 

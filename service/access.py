@@ -48,21 +48,23 @@ class KeyRing:
     """The active keys of the store, by hash. Replaced whole, so readers never see half a reload.
 
     A header value seen before is looked up as it arrived (bytes) in a memo of accepted ones, which
-    skips decoding and hashing on the hot path; the memo holds only keys that are active, and is
-    dropped with every reload, so a revoked key is never accepted from it."""
+    skips decoding and hashing on the hot path. The table and its memo are one snapshot, replaced
+    together: a lookup reads both from the snapshot it started with, so a key that a reload revokes
+    meanwhile can land only in the old memo, never in the new one, and is refused from the moment
+    the reload is applied."""
 
     def __init__(self, enabled: bool = True):
         self.enabled = enabled
-        self._by_hash: dict[str, Caller] = {}
-        self._seen: dict[bytes, Caller] = {}
+        self._snapshot: tuple[dict[str, Caller], dict[bytes, Caller]] = ({}, {})
 
     def replace(self, by_hash: dict[str, Caller]) -> None:
-        self._by_hash, self._seen = by_hash, {}
+        self._snapshot = (by_hash, {})
 
     def caller(self, headers) -> Caller:
         """The caller named by an `Authorization: Bearer <key>` header among the raw ASGI headers."""
         if not self.enabled:
             return ANONYMOUS
+        by_hash, seen = self._snapshot
         value = None
         for k, v in headers:
             if k == b"authorization":
@@ -70,17 +72,17 @@ class KeyRing:
                 break
         if value is None:
             raise Unauthorized("send an API key: Authorization: Bearer <key>")
-        found = self._seen.get(value)
+        found = seen.get(value)
         if found is not None:
             return found
         scheme, _, key = value.decode("latin-1").partition(" ")
         if scheme.lower() != "bearer" or not key.strip():
             raise Unauthorized("the Authorization header must be: Bearer <key>")
-        found = self._by_hash.get(key_hash(key.strip()))
+        found = by_hash.get(key_hash(key.strip()))
         if found is None:
             raise Unauthorized("unknown or revoked API key")
-        if len(self._seen) < 4 * len(self._by_hash) + 16:  # one value per key, give or take spacing
-            self._seen[value] = found
+        if len(seen) < 4 * len(by_hash) + 16:  # one value per key, give or take spacing
+            seen[value] = found
         return found
 
     def check(self, request: Request, roles: list[str]) -> Caller:

@@ -183,6 +183,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        if os.environ.get(workers.SUPERVISOR) == str(os.getppid()):  # a worker of `serve --workers N`
+            workers.die_with(os.getppid())
         engine = make_engine(
             settings.database_url, settings.db_pool_size, settings.db_pool_timeout_s, settings.db_connect_timeout_s
         )
@@ -249,10 +251,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # the service exports its own Prometheus metrics.
         telemetry={"tracing": False, "metrics": False, "logs": False, "operation_spans": False},
     )
+    observe.withhold_queries()
     app.state.settings, app.state.contract, app.state.schema_head = settings, contract, head_revision()
+    app.state.stream_origins = frozenset(settings.stream_origins) | frozenset(settings.cors_origins)
     serves, refuses = planes.served(settings.plane)
     if dashboard.router in serves:
-        app.mount("/dashboard/static", StaticFiles(directory=dashboard.PAGE), name="dashboard-static")
+        static = dashboard.WithPageHeaders(StaticFiles(directory=dashboard.PAGE))
+        app.mount("/dashboard/static", static, name="dashboard-static")
     app.add_exception_handler(ServiceError, handle)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(HTTPException, _http_error)

@@ -23,12 +23,13 @@ import numpy as np
 
 from models.contract import GROUPS, width_of
 from service.errors import BadInput
+from service.schemas import USER_ID_PATTERN
 
 MEDIA_TYPE = "application/vnd.fastadapt.support"
 MAGIC = b"FAS1"
 HEADER = struct.Struct("<4sIHHHBB")
 EPISODES = 1
-USER_ID = re.compile(rb"^[A-Za-z0-9_.@-]{1,128}$")  # as schemas.UserId
+USER_ID = re.compile(USER_ID_PATTERN.encode())
 EPISODE_BOUND = 2**24  # as schemas.EpisodeId
 
 
@@ -46,8 +47,8 @@ def decode_support(raw: bytes, dims: dict[str, int]) -> tuple[str, dict[str, np.
     if flags & ~EPISODES:
         raise BadInput("body", f"unknown flags {flags:#x}")
     user_id = raw[HEADER.size : HEADER.size + id_len]
-    if not USER_ID.match(user_id):
-        raise BadInput("user_id", "1 to 128 of A-Z a-z 0-9 _ . @ -")
+    if not (id_len <= 128 and USER_ID.match(user_id)):
+        raise BadInput("user_id", "1 to 128 of A-Z a-z 0-9 _ . @ -, not only dots")
     widths = [width_of(g, dims) for g in GROUPS]
     start = HEADER.size + id_len
     floats = n * sum(widths)

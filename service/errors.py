@@ -81,6 +81,15 @@ class Forbidden(ServiceError):
         )
 
 
+class ForeignOrigin(ServiceError):
+    status, code = 403, "forbidden_origin"
+
+    def __init__(self, origin: str):
+        super().__init__(
+            f"a page of {origin[:100]!r} may not open this stream: add the origin to FASTADAPT_STREAM_ORIGINS"
+        )
+
+
 class UnsupportedMediaType(ServiceError):
     status, code = 415, "unsupported_media_type"
 

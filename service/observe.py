@@ -200,5 +200,27 @@ class Observe:
             )
 
 
+class WithholdQueries(logging.Filter):
+    """Removes query strings from the server's own log lines (uvicorn logs each WebSocket upgrade
+    and, with the access log, each request with its query): a client that puts a key in one, as
+    a browser's WebSocket cannot send headers, must not get it written to a log."""
+
+    QUERY = re.compile(r"\?[^\s\"']*")
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if isinstance(record.args, tuple):
+            record.args = tuple(self.QUERY.sub("?…", a) if isinstance(a, str) else a for a in record.args)
+        if isinstance(record.msg, str) and "?" in record.msg:
+            record.msg = self.QUERY.sub("?…", record.msg)
+        return True
+
+
+def withhold_queries() -> None:
+    for name in ("uvicorn.error", "uvicorn.access"):
+        logger = logging.getLogger(name)
+        if not any(isinstance(f, WithholdQueries) for f in logger.filters):
+            logger.addFilter(WithholdQueries())
+
+
 def request_id(request: Request) -> str:
     return request.scope.get("state", {}).get("request_id", "-")

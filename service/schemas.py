@@ -10,7 +10,10 @@ from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field
 
-UserId = Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.@-]+$", examples=["alice"])
+# 1 to 128 of A-Z a-z 0-9 _ . @ -, not only dots: `.` and `..` would be misrouted by any proxy
+# that normalizes /users/{id} paths.
+USER_ID_PATTERN = r"^[A-Za-z0-9_.@-]*[A-Za-z0-9_@-][A-Za-z0-9_.@-]*$"
+UserId = Field(min_length=1, max_length=128, pattern=USER_ID_PATTERN, examples=["alice"])
 Num = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 # fail_fast: a list of a million wrong items is one error, not a million (they cost ~6 µs each).
 Row = Annotated[list[Num], Field(fail_fast=True)]

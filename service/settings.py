@@ -73,6 +73,11 @@ class Settings(BaseSettings):
     keep_versions: int = Field(100, ge=1, le=1_000_000, description="versions (and support sets) kept per person")
     trusted_hosts: list[str] = Field(["*"], description="Host header values accepted; '*' accepts any")
     cors_origins: list[str] = Field([], description="browser origins allowed to call the API (CORS); none by default")
+    stream_origins: list[str] = Field(
+        [],
+        description="browser origins whose pages may open /predict/stream (besides cors_origins); an upgrade "
+        "without an Origin header, as a robot's client sends, is always allowed",
+    )
     db_pool_size: int = Field(5, ge=1, le=100, description="database connections each process keeps (PostgreSQL)")
     db_pool_timeout_s: float = Field(10, gt=0, le=300, description="wait for a free pooled connection, then 503")
     db_connect_timeout_s: int = Field(5, ge=1, le=300, description="give up connecting to the database after this")

@@ -10,12 +10,34 @@ import os
 from concurrent.futures import ProcessPoolExecutor
 
 _state: dict = {}
+SUPERVISOR = "FA_SUPERVISOR_PID"  # set by `serve --workers N` for its worker processes
 
 
-def _init(settings_fields: dict, adapts: bool) -> None:
+def die_with(parent: int) -> None:
+    """End this process when the server ends, however it ends (kill -9 included): the kernel's
+    parent-death signal, and a watchdog on the parent's pid in case the server died before that
+    was set. Nothing of a server outlives it to hold the store or the memory: its adapt processes
+    call this, and so do the processes of `serve --workers N` (on their supervisor)."""
+    import ctypes
+    import signal
+    import threading
+    import time
+
+    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="fastadapt-watchdog", daemon=True).start()
+
+
+def _init(settings_fields: dict, adapts: bool, parent: int) -> None:
     from service.inputs import InputContract
     from service.settings import Settings
 
+    die_with(parent)
     settings = Settings(**settings_fields)
     # Background work beside a control loop's predictions: where the cores are shared, the
     # scheduler should favour the serving process.
@@ -61,7 +83,7 @@ def start(settings, processes: int, adapts: bool) -> ProcessPoolExecutor:
         processes,
         mp_context=multiprocessing.get_context("spawn"),
         initializer=_init,
-        initargs=(settings.model_dump(), adapts),
+        initargs=(settings.model_dump(), adapts, os.getpid()),
     )
     for f in [pool.submit(_ready) for _ in range(processes)]:
         f.result(timeout=120)

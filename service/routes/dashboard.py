@@ -26,6 +26,31 @@ from service.schemas import (
 
 PAGE = Path(__file__).parent.parent / "dashboard"
 router = APIRouter(tags=["dashboard"])
+# The page and its files load nothing from elsewhere, run no inline script and may not be framed
+# (no clickjacking of an operator's session), and browsers must not guess their types.
+PAGE_HEADERS = {
+    "Content-Security-Policy": "default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' data:; "
+    "connect-src 'self'; frame-ancestors 'none'; base-uri 'none'; form-action 'none'",
+    "X-Frame-Options": "DENY",
+    "X-Content-Type-Options": "nosniff",
+    "Referrer-Policy": "no-referrer",
+}
+
+
+class WithPageHeaders:
+    """ASGI wrapper that adds PAGE_HEADERS to every answer of the app it wraps (the page's files)."""
+
+    def __init__(self, app):
+        self.app = app
+        self.headers = [(k.lower().encode(), v.encode()) for k, v in PAGE_HEADERS.items()]
+
+    async def __call__(self, scope, receive, send):
+        async def send_with_headers(message):
+            if message["type"] == "http.response.start":
+                message["headers"] = [*message.get("headers", ()), *self.headers]
+            await send(message)
+
+        await self.app(scope, receive, send_with_headers)
 
 
 def gain(before: float, after: float) -> float:
@@ -35,7 +60,7 @@ def gain(before: float, after: float) -> float:
 @router.get("/dashboard", include_in_schema=True, response_class=FileResponse, **open_to_all())
 async def page():
     """The dashboard page (it asks for a dashboard key and keeps it in the browser session)."""
-    return FileResponse(PAGE / "index.html", media_type="text/html")
+    return FileResponse(PAGE / "index.html", media_type="text/html", headers=PAGE_HEADERS)
 
 
 def map_json(model_version: str):

@@ -1,5 +1,6 @@
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
+from sqlalchemy import text
 from sqlalchemy.exc import SQLAlchemyError
 
 from service import store
@@ -20,9 +21,10 @@ def readyz(request: Request, runtime: RuntimeDep, session: SessionDep):
     """Ready when the model is loaded and the database answers with this code's schema. The reason
     for not being ready never carries the driver's message (it may name hosts and users)."""
     try:
-        revision = store.schema_revision(session)
+        session.execute(text("SELECT 1"))
     except SQLAlchemyError:
         return _unready("the database does not answer")
+    revision = store.schema_revision(session)
     if revision != request.app.state.schema_head:
         return _unready(f"the database schema is at {revision or 'nothing'}, not {request.app.state.schema_head}")
     if not request.app.state.feed.healthy:

@@ -19,9 +19,9 @@ from models.contract import INPUTS
 from models.history import join_windows
 from service import observe
 from service.access import roles_for
-from service.errors import BadInput, InvalidBody, ServiceError, StaleEmbedding, UnknownUser
+from service.errors import BadInput, ForeignOrigin, InvalidBody, ServiceError, StaleEmbedding, UnknownUser
 from service.inputs import parse_json
-from service.schemas import StreamRow
+from service.schemas import USER_ID_PATTERN, StreamRow
 
 router = APIRouter()
 ROLES = roles_for("robot")
@@ -30,7 +30,7 @@ ANSWER_HEADER = struct.Struct("<IIB3x8s")  # seq, embedding version, flags (1: s
 SWITCHED = 1
 CLOSE_DELETED, CLOSE_STALE, CLOSE_NOT_READING = 4404, 4409, 4408
 WATCH_S = 0.1  # how often a stream checks that its person is still served
-_USER_ID = re.compile(r"^[A-Za-z0-9_.@-]{1,128}$")  # as the API's user ids
+_USER_ID = re.compile(USER_ID_PATTERN)
 
 
 @router.websocket("/predict/stream")
@@ -40,8 +40,11 @@ async def predict_stream(ws: WebSocket):
     user_id = ws.query_params.get("user_id", "")
     try:
         app.state.keys.check(ws, ROLES)
-        if not _USER_ID.match(user_id):
-            raise BadInput("user_id", "a query parameter of 1 to 128 of A-Z a-z 0-9 _ . @ -")
+        origin = ws.headers.get("origin")
+        if origin is not None and origin not in app.state.stream_origins:
+            raise ForeignOrigin(origin)  # a browser page of another site, with a key it was given
+        if not (len(user_id) <= 128 and _USER_ID.match(user_id)):
+            raise BadInput("user_id", "a query parameter of 1 to 128 of A-Z a-z 0-9 _ . @ -, not only dots")
         user = runtime.cached(user_id)
     except ServiceError as e:  # refused at the handshake, with the HTTP status and body of the API
         body = {"error": e.code, "message": e.message, **e.detail}

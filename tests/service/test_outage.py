@@ -78,7 +78,8 @@ def test_the_service_rides_out_a_database_outage(cluster, trained, tmp_path, sup
         assert c.delete("/users/p").status_code == 503
         assert until(lambda: c.get("/readyz").status_code == 503, timeout=10) < 10
         reason = c.get("/readyz").json()["reason"]
-        assert "database" in reason and "127.0.0.1" not in reason and "postgres" not in reason
+        assert reason == "the database does not answer"  # not a schema "at nothing"
+        assert "127.0.0.1" not in reason and "postgres" not in reason
 
         cluster.start()
         assert until(lambda: c.get("/readyz").status_code == 200, timeout=30) < 30
