@@ -7,10 +7,12 @@ import shutil
 from pathlib import Path
 
 import pytest
+from playwright.sync_api import expect
 
 from clients.client import Client
 from tests.service.conftest import support_of
 from tests.service.live import live_server
+from tests.service.servers import until
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
@@ -42,20 +44,24 @@ def test_the_dashboard_lists_searches_opens_and_maps_people(browser, trained, sm
         s = support_of(small_dataset, 1, offset=300)
         c.adapt(people[0], s["state"], s["robot"], s["human"], s["next_human"])  # a second version
 
+        # The page runs under its own Content-Security-Policy, so the waits below use locators and
+        # polls of `evaluate` (Playwright's wait_for_function would need the page to allow eval).
         page = browser.new_page(viewport={"width": 1280, "height": 800})
+        violations = []
+        page.on("console", lambda m: violations.append(m.text) if "Content Security Policy" in m.text else None)
         page.goto(url + "/dashboard")
         page.fill("#key", keys["dashboard"])
         page.press("#key", "Enter")
         page.wait_for_selector("#people-rows tr")
         assert page.locator("#people-rows tr").count() == 6
-        page.wait_for_function("document.querySelector('#summary').textContent.includes('6 people')")
+        expect(page.locator("#summary")).to_contain_text("6 people")
         page.screenshot(path=str(shots / "dashboard_people.png"), full_page=True)
 
         page.fill("#search", "cell3")
-        page.wait_for_function("document.querySelectorAll('#people-rows tr').length === 1")
+        expect(page.locator("#people-rows tr")).to_have_count(1)
         assert page.locator("#people-rows tr td").first.inner_text() == "cell3-person"
         page.fill("#search", "")
-        page.wait_for_function("document.querySelectorAll('#people-rows tr').length === 6")
+        expect(page.locator("#people-rows tr")).to_have_count(6)
 
         page.click(f"text={people[0]}")
         page.wait_for_selector("#versions tr")
@@ -65,7 +71,7 @@ def test_the_dashboard_lists_searches_opens_and_maps_people(browser, trained, sm
         page.screenshot(path=str(shots / "dashboard_person.png"), full_page=True)
 
         page.click("#show-on-map")
-        page.wait_for_function("state.layout && state.layout.length > 0")
+        until(lambda: page.evaluate("state.layout ? state.layout.length : 0") > 0)
         assert page.evaluate("state.layout.length") == 6  # one point per person, on one canvas
         assert page.locator("#map canvas").count() == 1
         page.screenshot(path=str(shots / "dashboard_map.png"), full_page=True)
@@ -80,7 +86,7 @@ def test_the_dashboard_lists_searches_opens_and_maps_people(browser, trained, sm
         page.mouse.move(target["x"], target["y"])
         assert page.locator("#tooltip").inner_text() != ""
         page.mouse.click(target["x"], target["y"])
-        page.wait_for_function(f"location.hash === '#person/{target['id']}'")
+        page.wait_for_url(f"**/dashboard#person/{target['id']}")
         page.wait_for_selector("#versions tr")
 
         page.set_viewport_size({"width": 820, "height": 1100})  # a tablet
@@ -88,4 +94,5 @@ def test_the_dashboard_lists_searches_opens_and_maps_people(browser, trained, sm
         page.wait_for_selector("#people-rows tr")
         page.keyboard.press("Tab")  # keyboard reachable: the first control takes the focus
         assert page.evaluate("document.activeElement.tagName") == "BUTTON"
+        assert not violations, violations  # the page's own scripts and styles keep to its policy
         page.close()

@@ -143,7 +143,15 @@ def _frame(payload: bytes) -> bytes:
     return bytes([0x82, 0x80 | len(payload)]) + mask + masked
 
 
-def test_a_client_that_stops_reading_is_dropped(live, operator, small_dataset):
+def test_a_client_that_stops_reading_is_dropped(trained, tmp_path, small_dataset):
+    # Unpaced, so that the answers fill the socket's buffers in seconds, not minutes.
+    db = f"sqlite:///{tmp_path / 'r.db'}"
+    with live_server(checkpoint=trained, database_url=db, stream_send_timeout_s=1, stream_max_rate_hz=1e6) as live:
+        with Client(live[0], live[1]["operator"]) as operator:
+            _stops_reading(live, operator, small_dataset)
+
+
+def _stops_reading(live, operator, small_dataset):
     url, keys = live
     s = support_of(small_dataset, 5)
     operator.adapt("slow", s["state"], s["robot"], s["human"], s["next_human"])
