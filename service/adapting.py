@@ -85,6 +85,7 @@ def adapt_request(
     sessions: sessionmaker[Session],
     caller: Caller,
     keep_versions: int,
+    idem_ttl_s: float,
 ) -> Outcome:
     user_id = ""
     try:
@@ -101,7 +102,7 @@ def adapt_request(
         with sessions() as s:
             store.record_refusal(s, caller, "adapt", user_id, e.code)
         return Outcome(e.status, as_json({"error": e.code, "message": e.message, **e.detail}), e.headers, user_id)
-    idem = store.Idempotency(idem_key, hashlib.sha256(raw).hexdigest()) if idem_key else None
+    idem = store.Idempotency(idem_key, hashlib.sha256(raw).hexdigest(), idem_ttl_s) if idem_key else None
     new = store.NewEmbedding(phi, model.version, report.support_mse_before, report.support_mse_after, support)
     with sessions() as s:
         row, answer = store.add_embedding(s, user_id, new, caller, keep_versions, embedding_json, idem)

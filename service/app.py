@@ -28,7 +28,7 @@ from service.access import ROLES, SCHEME, KeyRing
 from service.db import make_engine, session_factory
 from service.embedding_space import SpaceCache
 from service.errors import ServiceError, StoreUnavailable, handle, validation_body
-from service.feed import ChangeFeed
+from service.feed import ChangeFeed, pruner
 from service.inputs import InputContract
 from service.migrate import head_revision, upgrade_to_head
 from service.routes import dashboard
@@ -204,6 +204,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         listen = engine.url.set(drivername="postgresql") if engine.dialect.name == "postgresql" else None
         listen_url = listen.render_as_string(hide_password=False) if listen is not None else None
         gauges = _every(5.0, lambda: observe.update_gauges(runtime))
+        prune = _every(settings.prune_interval_s, pruner(app.state.write_sessions, settings))
         feed = ChangeFeed(
             engine,
             app.state.read_sessions,
@@ -211,7 +212,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             app.state.keys,
             settings.sync_interval_s,
             listen_url,
-            on_sync=gauges,
+            on_sync=lambda: (gauges(), prune()),
             on_error=observe.STORE_ERRORS.labels("change_feed").inc,
         )
         feed.load()

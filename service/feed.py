@@ -23,6 +23,20 @@ _MANY = 500  # above this many users changed at once, reload every current embed
 _CHANGES = text("SELECT seq, kind, subject, version FROM changes WHERE seq > :seq ORDER BY seq LIMIT 10000")
 
 
+def pruner(sessions: sessionmaker[Session], settings):
+    """The store's housekeeping (store.prune) with the settings' retentions; a failure is logged
+    and tried again at the next interval."""
+
+    def prune() -> None:
+        try:
+            with sessions() as s:
+                store.prune(s, settings.change_retention_s, settings.idempotency_ttl_s, settings.audit_retention_days)
+        except Exception as e:  # the store went away: the feed says so; pruning waits
+            log.warning("pruning the store failed (%s); trying again later", type(e).__name__)
+
+    return prune
+
+
 class ChangeFeed:
     def __init__(
         self,
@@ -59,8 +73,10 @@ class ChangeFeed:
         this loads is applied again by the next catch-up rather than missed."""
         with self.sessions() as s:
             self.seq = store.last_change(s)
-            for row in store.serving_rows(s, self.runtime.model.version):
+            rows = store.serving_rows(s, self.runtime.model.version)
+            for row in rows:
                 self.runtime.remember(row)
+            self.runtime.keep_only({row.user_id for row in rows})  # a reload also forgets the deleted
             self.keys.replace(store.active_keys(s))
 
     def catch_up(self) -> int:
@@ -72,6 +88,10 @@ class ChangeFeed:
             changes = self._changes_after(self.seq)
             if not changes:
                 return 0
+            if any(kind == "pruned" and version > self.seq for kind, _, version in changes):
+                log.warning("change feed: changes this process had not read were pruned; reloading everything")
+                self.load()
+                return len(changes)
             behind = {
                 subject
                 for kind, subject, version in changes

@@ -81,6 +81,12 @@ class Runtime:
                 del self._users[user_id]
                 self.generation += 1
 
+    def keep_only(self, user_ids: set[str]) -> None:
+        """Forget everyone not in `user_ids` (a reload of the whole store)."""
+        for user_id, cached in list(self._users.items()):
+            if user_id not in user_ids:
+                self.forget(user_id, cached.embedding_version)
+
     def cached(self, user_id: str) -> CachedUser:
         user = self._users.get(user_id)
         if user is None:

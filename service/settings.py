@@ -93,6 +93,19 @@ class Settings(BaseSettings):
     stream_max_rate_hz: float = Field(
         2000, gt=0, le=1e6, description="messages a second one stream connection is answered, at most (faster waits)"
     )
+    change_retention_s: float = Field(
+        3600,
+        gt=0,
+        description="change-feed entries older than this are pruned; a process that has not read the "
+        "feed for that long reloads everything instead",
+    )
+    idempotency_ttl_s: float = Field(
+        86400, gt=0, description="an Idempotency-Key's answer is replayed for this long, then the key is new again"
+    )
+    audit_retention_days: float | None = Field(
+        None, ge=0, description="audit events older than this are pruned; none: keep all"
+    )
+    prune_interval_s: float = Field(60, gt=0, description="how often each process prunes the store")
     sync_interval_s: float = Field(
         0.2, gt=0, le=60, description="how often the change feed is read (the backstop interval on PostgreSQL)"
     )

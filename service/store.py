@@ -9,6 +9,7 @@ that has seen number n has seen every number below it).
 import logging
 import re
 from dataclasses import dataclass
+from datetime import timedelta
 
 import numpy as np
 from sqlalchemy import delete, func, select, text
@@ -39,6 +40,7 @@ class NewEmbedding:
 class Idempotency:
     key: str
     request_sha256: str
+    ttl_s: float = 86400.0  # FASTADAPT_IDEMPOTENCY_TTL_S
 
 
 def _serialize(session: Session) -> None:
@@ -67,13 +69,32 @@ def record_refusal(session: Session, caller: Caller, action: str, target: str, o
 
 
 def stored_answer(session: Session, caller: Caller, idem: Idempotency) -> dict | None:
-    """The answer an earlier request with this Idempotency-Key got, if any."""
+    """The answer an earlier request with this Idempotency-Key got, if any, while it is younger
+    than its time to live and the version it made still exists; otherwise the key is new again
+    (a retry after a delete must not be told of a version that GET and /predict no longer know)."""
     found = session.get(IdempotentAnswer, (caller.name, idem.key))
     if found is None:
+        return None
+    if found.created_at < utcnow() - timedelta(seconds=idem.ttl_s) or not _version_exists(session, found.response):
+        session.delete(found)
+        session.flush()
         return None
     if found.request_sha256 != idem.request_sha256:
         raise IdempotencyConflict(idem.key)
     return found.response
+
+
+def _version_exists(session: Session, answer: dict) -> bool:
+    q = (
+        select(Embedding.id)
+        .join(User)
+        .where(
+            Embedding.user_id == answer.get("user_id"),
+            Embedding.version == answer.get("version"),
+            User.deleted_at.is_(None),
+        )
+    )
+    return session.scalar(q) is not None
 
 
 def add_embedding(
@@ -345,6 +366,29 @@ def revoke_key(session: Session, name: str, actor: str) -> bool:
 
 
 # The change feed -------------------------------------------------------------------------------
+def prune(session: Session, change_retention_s: float, idempotency_ttl_s: float, audit_days: float | None) -> int:
+    """Delete change-feed entries older than the retention (never the newest), expired idempotent
+    answers and, where a retention is set, old audit events, in one transaction. Pruned changes
+    leave a `pruned` entry whose version is the last seq deleted: a process that had not read up to
+    it has missed changes and reloads everything. Returns the changes deleted."""
+    now = utcnow()
+    with session.begin():
+        _serialize(session)
+        newest = session.scalar(select(func.max(Change.seq)))
+        old = Change.at < now - timedelta(seconds=change_retention_s)
+        upto = session.scalar(select(func.max(Change.seq)).where(old, Change.seq < newest)) if newest else None
+        deleted = 0
+        if upto is not None:
+            deleted = session.execute(delete(Change).where(Change.seq <= upto)).rowcount
+            _change(session, "pruned", "", upto)
+        session.execute(
+            delete(IdempotentAnswer).where(IdempotentAnswer.created_at < now - timedelta(seconds=idempotency_ttl_s))
+        )
+        if audit_days is not None:
+            session.execute(delete(AuditEvent).where(AuditEvent.at < now - timedelta(days=audit_days)))
+    return deleted
+
+
 def last_change(session: Session) -> int:
     return int(session.scalar(select(func.max(Change.seq))) or 0)
 

@@ -53,7 +53,7 @@ def _init(settings_fields: dict, adapts: bool, parent: int) -> None:
     torch.set_num_threads(settings.torch_threads)
     engine = make_engine(settings.database_url, 2, settings.db_pool_timeout_s, settings.db_connect_timeout_s)
     _state.update(model=Model(settings.checkpoint), sessions=session_factory(engine, write=True))
-    _state["keep"] = settings.keep_versions
+    _state.update(keep=settings.keep_versions, idem_ttl=settings.idempotency_ttl_s)
 
 
 def _ready() -> bool:
@@ -66,7 +66,7 @@ def adapt(raw: bytes, content_type: str, idem_key: str | None, caller: tuple[str
 
     s = _state
     return adapt_request(
-        raw, content_type, idem_key, s["model"], s["contract"], s["sessions"], Caller(*caller), s["keep"]
+        raw, content_type, idem_key, s["model"], s["contract"], s["sessions"], Caller(*caller), s["keep"], s["idem_ttl"]
     )
 
 

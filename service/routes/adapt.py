@@ -49,7 +49,14 @@ async def adapt(request: Request, runtime: RuntimeDep, settings: SettingsDep, ca
         outcome = await loop.run_in_executor(state.workers, workers.adapt, *args, (caller.name, caller.role))
     else:
         outcome = await run_in_threadpool(
-            adapt_request, *args, runtime.model, state.contract, state.write_sessions, caller, settings.keep_versions
+            adapt_request,
+            *args,
+            runtime.model,
+            state.contract,
+            state.write_sessions,
+            caller,
+            settings.keep_versions,
+            settings.idempotency_ttl_s,
         )
     if outcome.user_id:
         note_user(request, outcome.user_id)

@@ -3,7 +3,6 @@ documented, and a process that falls behind a prune reloads and converges."""
 
 import time
 
-import pytest
 from sqlalchemy import func, select
 
 from service.db import make_engine, session_factory
@@ -55,8 +54,7 @@ def test_idempotent_answers_expire_and_the_audit_trail_keeps_what_its_setting_sa
     until(lambda: _count(store_url, AuditEvent) == 0, timeout=10)  # 0 days: nothing kept
 
 
-@pytest.mark.parametrize("days", [None])
-def test_the_audit_trail_is_kept_by_default(make_client, store_url, support, days):
+def test_the_audit_trail_is_kept_by_default(make_client, store_url, support):
     client = make_client(prune_interval_s=0.2)
     assert client.post("/adapt", json={"user_id": "k", "support": support}).status_code == 200
     time.sleep(0.5)
