@@ -15,7 +15,6 @@ import multiprocessing
 import os
 import platform
 import socket
-import struct
 import subprocess
 import sys
 import tempfile
@@ -29,13 +28,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 
-from bench_service import RawClient, free_port  # noqa: E402
-from bench_stream import RawWebSocket, paced  # noqa: E402
+from bench_service import RawClient, binary_support, free_port  # noqa: E402
+from bench_stream import RawWebSocket, loop_thread_seconds, paced  # noqa: E402
 from bench_tick_floor import compute, echo  # noqa: E402
 
 from research.simulated import simulate_dataset  # noqa: E402
-
-SUPPORT_HEADER = struct.Struct("<4sIHHHBB")  # service/binary.py
 
 
 def serve(env: dict, plane: str, cores: str | None = None) -> tuple[subprocess.Popen, str]:
@@ -70,11 +67,6 @@ def serve(env: dict, plane: str, cores: str | None = None) -> tuple[subprocess.P
     raise RuntimeError(f"the {plane} server did not start")
 
 
-def binary_support(user_id: str, s: dict) -> bytes:
-    rows = np.concatenate([np.asarray(s[k], "<f4") for k in ("state", "robot", "human", "next_human")], 1)
-    return SUPPORT_HEADER.pack(b"FAS1", len(rows), 12, 2, 2, 0, len(user_id)) + user_id.encode() + rows.tobytes()
-
-
 # The disturbing clients, each run in a process of its own until `stop` is set ----------------
 def disturbing(fn, *args) -> None:
     """A disturbing client stands for load that reaches the server from other machines: on this
@@ -89,6 +81,8 @@ def adapter(url: str, key: str, body: bytes, cores: set | None, stop, count) -> 
         os.sched_setaffinity(0, cores)
     client = RawClient(url, key)
     request = client.request("/adapt", body)
+    if body.startswith(b"FAS1"):
+        request = request.replace(b"application/json", b"application/vnd.fastadapt.support", 1)
     while not stop.is_set():
         assert client.send(request)[0] == 200
         count.value += 1
@@ -291,6 +285,8 @@ def main() -> None:
             "idle": (all_url, None),
             "a second client adapts 1,000 samples (JSON) in a loop, one `all` process": (
                 all_url, (adapter, (all_url, op, adapt_body, None))),
+            "a second client adapts 1,000 samples (binary) in a loop, one `all` process": (
+                all_url, (adapter, (all_url, op, binary_support("other", support), None))),
             "the same adapts to a control-plane process (pinned to core 1), the robot on a predict-plane one": (
                 predict_url, (adapter, (control_url, op, adapt_body, {1}))),
             "a hostile client sends the worst bodies the limits allow": (all_url, (hostile, (all_url, rb, bodies))),
@@ -300,6 +296,7 @@ def main() -> None:
         }  # fmt: skip
         results = {name: [] for name in conditions}
         rates = {name: [] for name in conditions}
+        loop_cpu = {name: [] for name in conditions}  # (seconds of the robot's server's loop thread, requests)
         floors = []
         for _ in range(a.rounds):  # interleaved, so a slow spell of the machine hits every condition
             floors.append(floor(a.seconds))
@@ -313,9 +310,11 @@ def main() -> None:
                     proc = multiprocessing.Process(target=disturbing, args=(fn, *args, *extra))
                     proc.start()
                     time.sleep(1)
-                t, before = time.perf_counter(), count.value
+                server = {all_url: procs[0], predict_url: procs[1]}[url]
+                t, before, cpu = time.perf_counter(), count.value, loop_thread_seconds(server.pid)
                 results[name].append(robot(url, rb, predict_body, frame, a.requests, a.seconds))
                 rates[name].append((count.value - before) / (time.perf_counter() - t))
+                loop_cpu[name].append((loop_thread_seconds(server.pid) - cpu, count.value - before))
                 stop.set()
                 if proc is not None:
                     proc.join(60)
@@ -331,18 +330,22 @@ def main() -> None:
         f"--people {a.people} --rounds {a.rounds}\n"
     )
     floor_late = float(np.mean(floors))
-    print("| condition | disturbing requests/s | /predict p50 ms | p99 ms | max ms | p99 ÷ idle | "
-          "1 kHz stream late % | late ÷ floor |")  # fmt: skip
-    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    print("| condition | disturbing requests/s | robot's server loop CPU ms a disturbing request | /predict p50 ms | "
+          "p99 ms | max ms | p99 ÷ idle | 1 kHz stream late % | late ÷ floor |")  # fmt: skip
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    idle_cpu = sum(c for c, _ in loop_cpu["idle"]) / len(loop_cpu["idle"])  # the robot's own share
     floor_name = "the machine's floor: a loopback echo beside a computing process"
-    print(f"| {floor_name} | | | | | | {100 * floor_late:.3f} % | 1.00 |")
+    print(f"| {floor_name} | | | | | | | {100 * floor_late:.3f} % | 1.00 |")
     idle_p99 = np.percentile(np.concatenate([ms for ms, _, _ in results["idle"]]), 99)
     for name, runs in results.items():
         ms = np.concatenate([m for m, _, _ in runs])
         late = sum(n for _, n, _ in runs) / sum(t for _, _, t in runs)
         p99 = np.percentile(ms, 99)
+        extra = sum(c - idle_cpu for c, _ in loop_cpu[name]) / max(1, sum(n for _, n in loop_cpu[name]))
+        per = f"{extra * 1e3:.2f}" if name != "idle" else ""
         print(
-            f"| {name} | {np.mean(rates[name]):,.0f} | {np.percentile(ms, 50):.3f} | {p99:.3f} | {ms.max():.1f} | "
+            f"| {name} | {np.mean(rates[name]):,.0f} | {per} | {np.percentile(ms, 50):.3f} | {p99:.3f} | "
+            f"{ms.max():.1f} | "
             f"{p99 / idle_p99:.2f} | {100 * late:.3f} % | {late / floor_late if floor_late else float('inf'):.2f} |"
         )
     print("\n| hostile body (robot key) | slowest answer ms |\n|---|---:|")

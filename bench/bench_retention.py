@@ -20,8 +20,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 
-from bench_isolation import binary_support, serve  # noqa: E402
-from bench_service import RawClient  # noqa: E402
+from bench_isolation import serve  # noqa: E402
+from bench_service import RawClient, binary_support  # noqa: E402
 
 from research.simulated import simulate_dataset  # noqa: E402
 from service import store  # noqa: E402

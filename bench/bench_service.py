@@ -20,6 +20,7 @@ import platform
 import re
 import shutil
 import socket
+import struct
 import subprocess
 import sys
 import tempfile
@@ -35,6 +36,13 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from research.simulated import simulate_dataset  # noqa: E402
+
+
+def binary_support(user_id: str, s: dict) -> bytes:
+    """The binary /adapt body (README, "Binary support")."""
+    rows = np.concatenate([np.asarray(s[k], "<f4") for k in ("state", "robot", "human", "next_human")], 1)
+    head = struct.pack("<4sIHHHBB", b"FAS1", len(rows), 12, 2, 2, 0, len(user_id))
+    return head + user_id.encode() + rows.tobytes()
 
 
 class RawClient:
@@ -98,10 +106,14 @@ def start(app: str, env: dict, access_log: bool = False) -> tuple[subprocess.Pop
     raise RuntimeError(f"{app} did not start")
 
 
-def latencies(url: str, path: str, body: dict, n: int, key: str | None = None) -> np.ndarray:
-    """Milliseconds per round trip from the raw client, after a warm-up."""
+def latencies(url: str, path: str, body: dict | bytes, n: int, key: str | None = None) -> np.ndarray:
+    """Milliseconds per round trip from the raw client, after a warm-up; a bytes body is sent as the
+    binary support (service/binary.py)."""
     client = RawClient(url, key)
-    request = client.request(path, json.dumps(body).encode())
+    if isinstance(body, bytes):
+        request = client.request(path, body).replace(b"application/json", b"application/vnd.fastadapt.support", 1)
+    else:
+        request = client.request(path, json.dumps(body).encode())
     try:
         for _ in range(min(200, n)):
             client.send(request)
@@ -231,6 +243,9 @@ def main() -> None:
         for n in (100, 1000, 5000):
             body = {"user_id": f"a{n}", "support": support(n)}
             lat[f"/adapt, {n:,} samples"] = latencies(svc_url, "/adapt", body, 30, key)
+        lat["/adapt, 1,000 samples, binary support"] = latencies(
+            svc_url, "/adapt", binary_support("bench-bin", support(1000)), 30, key
+        )
         other = {"user_id": "other", "support": support(1000)}
         lat[WHILE_ADAPTING] = while_adapting(svc_url, one, other, a.requests, key)
         load = None
@@ -291,7 +306,10 @@ def main() -> None:
         )
     p99 = {k: np.percentile(lat[k], 99) for k in ("/predict (async handler)", "/predict, auth off")}
     print(f"/predict p99, auth on - auth off: {p99['/predict (async handler)'] - p99['/predict, auth off']:+.3f} ms")
-    print(f"medians: /adapt 1,000 = {np.median(lat['/adapt, 1,000 samples']):.1f} ms")
+    print(
+        f"medians: /adapt 1,000 = {np.median(lat['/adapt, 1,000 samples']):.1f} ms (JSON), "
+        f"{np.median(lat['/adapt, 1,000 samples, binary support']):.1f} ms (binary)"
+    )
 
 
 if __name__ == "__main__":

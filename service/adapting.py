@@ -1,7 +1,7 @@
 """One /adapt request from its bytes to its answer: strict parsing, the checks, the adaptation, and
 the write (with its audit record and change-feed entry), or the refusal (audited too).
 
-It runs in a separate process by default (`adapt_worker`): parsing 1,000 rows and the adaptation
+It runs in a worker process by default (`service.workers`): parsing 1,000 rows and the adaptation
 hold the interpreter lock for tens of milliseconds, which would stall every /predict and stream
 message of the server meanwhile. With FASTADAPT_ADAPT_PROCESSES=0 it runs in the server's threads.
 """
