@@ -212,7 +212,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             app.state.keys,
             settings.sync_interval_s,
             listen_url,
-            on_sync=lambda: (gauges(), prune()),
+            # The predict plane writes nothing, not even housekeeping: the control plane prunes.
+            on_sync=gauges if settings.plane == "predict" else lambda: (gauges(), prune()),
             on_error=observe.STORE_ERRORS.labels("change_feed").inc,
         )
         feed.load()

@@ -100,28 +100,36 @@ class ChangeFeed:
             for kind, subject, version in changes:
                 if kind == "delete":
                     self.runtime.forget(subject, version)
-            if behind:
+            if len(behind) > _MANY:
                 with self.sessions() as s:
-                    many = len(behind) > _MANY
-                    for row in store.serving_rows(s, self.runtime.model.version, None if many else list(behind)):
+                    for row in store.serving_rows(s, self.runtime.model.version):
                         self.runtime.remember(row)
+            elif behind:
+                for row in self._read(store.serving_of, self.runtime.model.version, list(behind)):
+                    self.runtime.remember(row)
             if any(kind == "key" for kind, _, _ in changes):
                 with self.sessions() as s:
                     self.keys.replace(store.active_keys(s))
             self.seq = self._last
             return len(changes)
 
-    def _changes_after(self, seq: int) -> list[tuple[str, str, int | None]]:
+    def _read(self, query, *args) -> list:
+        """`query(connection, *args)` on the connection the polls keep open, in a read transaction
+        of its own (ended, so the next read sees new commits)."""
         try:
             if self._conn is None:
                 self._conn = self.engine.connect()
-            rows = self._conn.execute(_CHANGES, {"seq": seq}).all()
-            self._conn.rollback()  # end the read transaction: the next poll must see new commits
+            rows = query(self._conn, *args)
+            self._conn.rollback()
         except Exception:
             if self._conn is not None:
                 self._conn.invalidate()
                 self._conn = None
             raise
+        return rows
+
+    def _changes_after(self, seq: int) -> list[tuple[str, str, int | None]]:
+        rows = self._read(lambda conn: conn.execute(_CHANGES, {"seq": seq}).all())
         if rows:
             self._last = rows[-1][0]
         return [(kind, subject, version) for _, kind, subject, version in rows]

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from datetime import timedelta
 
 import numpy as np
-from sqlalchemy import delete, func, select, text
+from sqlalchemy import Connection, Select, and_, bindparam, delete, func, or_, select, text
 from sqlalchemy.exc import IntegrityError, SQLAlchemyError
 from sqlalchemy.orm import Session, undefer
 
@@ -260,6 +260,33 @@ def serving_rows(session: Session, model_version: str, user_ids: list[str] | Non
     if user_ids is not None:
         latest = latest.where(User.id.in_(user_ids))
     return rows + [r for r in session.scalars(latest) if r.user_id not in have]
+
+
+def _serving_of() -> Select:
+    """serving_rows for a few people as one prebuilt Core statement: the change feed runs it for
+    each change another process wrote, and building the ORM query anew cost its thread (and the
+    interpreter lock) more than the query itself."""
+    e, u, ours = Embedding.__table__, User.__table__, Embedding.__table__.alias("ours")
+    newest_ours = (
+        select(func.max(ours.c.version))
+        .where(ours.c.user_id == e.c.user_id, ours.c.model_version == bindparam("model"))
+        .scalar_subquery()
+    )
+    return (
+        select(e.c.user_id, e.c.version, e.c.model_version, e.c.vector, e.c.created_at)
+        .join_from(e, u, u.c.id == e.c.user_id)
+        .where(u.c.deleted_at.is_(None), e.c.user_id.in_(bindparam("users", expanding=True)))
+        .where(or_(e.c.version == newest_ours, and_(newest_ours.is_(None), e.c.version == u.c.current_version)))
+    )
+
+
+SERVING_OF = _serving_of()
+
+
+def serving_of(conn: Connection, model_version: str, user_ids: list[str]) -> list:
+    """What serving_rows gives for `user_ids`, as rows of (user_id, version, model_version, vector,
+    created_at)."""
+    return conn.execute(SERVING_OF, {"model": model_version, "users": user_ids}).all()
 
 
 def delete_user(session: Session, user_id: str, caller: Caller) -> int | None:

@@ -1,0 +1,37 @@
+"""The change feed's lean query gives what the full reload gives, for every kind of person."""
+
+import numpy as np
+
+from service import store
+from service.access import Caller
+from service.db import make_engine, session_factory
+from service.migrate import upgrade_to_head
+
+SUPPORT = {k: np.zeros((10, w), np.float32) for k, w in (("state", 12), ("robot", 2), ("human", 2), ("next_human", 2))}
+
+
+def test_serving_of_matches_serving_rows(store_url):
+    engine = make_engine(store_url)
+    upgrade_to_head(engine)
+    sessions, caller = session_factory(engine, write=True), Caller("t", "operator")
+
+    def add(user, model):
+        new = store.NewEmbedding(np.random.rand(32), model, 1, 0.5, SUPPORT)
+        with sessions() as s:
+            store.add_embedding(s, user, new, caller, 10, lambda row: {})
+
+    add("ours-only", "A")
+    add("ours-only", "A")
+    add("ours-then-other", "A")
+    add("ours-then-other", "B")  # newest is another model's: A's newest is served
+    add("other-only", "B")  # none of A: its newest of any model, to say which it has
+    add("other-only", "B")
+    add("deleted", "A")
+    with sessions() as s:
+        store.delete_user(s, "deleted", caller)
+    users = ["ours-only", "ours-then-other", "other-only", "deleted", "nobody"]
+    with sessions() as s:
+        full = {(r.user_id, r.version, r.model_version) for r in store.serving_rows(s, "A", users)}
+    with engine.connect() as conn:
+        lean = {(r.user_id, r.version, r.model_version) for r in store.serving_of(conn, "A", users)}
+    assert lean == full == {("ours-only", 2, "A"), ("ours-then-other", 1, "A"), ("other-only", 2, "B")}
