@@ -296,7 +296,6 @@ def main() -> None:
         }  # fmt: skip
         results = {name: [] for name in conditions}
         rates = {name: [] for name in conditions}
-        loop_cpu = {name: [] for name in conditions}  # (seconds of the robot's server's loop thread, requests)
         floors = []
         for _ in range(a.rounds):  # interleaved, so a slow spell of the machine hits every condition
             floors.append(floor(a.seconds))
@@ -310,15 +309,31 @@ def main() -> None:
                     proc = multiprocessing.Process(target=disturbing, args=(fn, *args, *extra))
                     proc.start()
                     time.sleep(1)
-                server = {all_url: procs[0], predict_url: procs[1]}[url]
-                t, before, cpu = time.perf_counter(), count.value, loop_thread_seconds(server.pid)
+                t, before = time.perf_counter(), count.value
                 results[name].append(robot(url, rb, predict_body, frame, a.requests, a.seconds))
                 rates[name].append((count.value - before) / (time.perf_counter() - t))
-                loop_cpu[name].append((loop_thread_seconds(server.pid) - cpu, count.value - before))
                 stop.set()
                 if proc is not None:
                     proc.join(60)
                     assert proc.exitcode == 0, f"{name}: the disturbing client failed"
+        # What one /adapt costs the thread that answers the robots, with no robot traffic at all.
+        serving_cpu = {}
+        for name, target, robot_side, body in (
+            ("JSON, one `all` process", all_url, procs[0], adapt_body),
+            ("binary, one `all` process", all_url, procs[0], binary_support("other", support)),
+            ("binary, to the control plane (the predict plane's loop)", control_url, procs[1],
+             binary_support("other", support)),
+        ):  # fmt: skip
+            stop.clear()
+            count.value = 0
+            proc = multiprocessing.Process(target=disturbing, args=(adapter, target, op, body, None, stop, count))
+            proc.start()
+            time.sleep(1)
+            cpu, before = loop_thread_seconds(robot_side.pid), count.value
+            time.sleep(a.seconds)
+            serving_cpu[name] = (loop_thread_seconds(robot_side.pid) - cpu) / max(1, count.value - before)
+            stop.set()
+            proc.join(60)
     finally:
         for p in procs:
             p.terminate()
@@ -330,24 +345,23 @@ def main() -> None:
         f"--people {a.people} --rounds {a.rounds}\n"
     )
     floor_late = float(np.mean(floors))
-    print("| condition | disturbing requests/s | robot's server loop CPU ms a disturbing request | /predict p50 ms | "
-          "p99 ms | max ms | p99 ÷ idle | 1 kHz stream late % | late ÷ floor |")  # fmt: skip
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
-    idle_cpu = sum(c for c, _ in loop_cpu["idle"]) / len(loop_cpu["idle"])  # the robot's own share
+    print("| condition | disturbing requests/s | /predict p50 ms | p99 ms | max ms | p99 ÷ idle | "
+          "1 kHz stream late % | late ÷ floor |")  # fmt: skip
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
     floor_name = "the machine's floor: a loopback echo beside a computing process"
-    print(f"| {floor_name} | | | | | | | {100 * floor_late:.3f} % | 1.00 |")
+    print(f"| {floor_name} | | | | | | {100 * floor_late:.3f} % | 1.00 |")
     idle_p99 = np.percentile(np.concatenate([ms for ms, _, _ in results["idle"]]), 99)
     for name, runs in results.items():
         ms = np.concatenate([m for m, _, _ in runs])
         late = sum(n for _, n, _ in runs) / sum(t for _, _, t in runs)
         p99 = np.percentile(ms, 99)
-        extra = sum(c - idle_cpu for c, _ in loop_cpu[name]) / max(1, sum(n for _, n in loop_cpu[name]))
-        per = f"{extra * 1e3:.2f}" if name != "idle" else ""
         print(
-            f"| {name} | {np.mean(rates[name]):,.0f} | {per} | {np.percentile(ms, 50):.3f} | {p99:.3f} | "
-            f"{ms.max():.1f} | "
+            f"| {name} | {np.mean(rates[name]):,.0f} | {np.percentile(ms, 50):.3f} | {p99:.3f} | {ms.max():.1f} | "
             f"{p99 / idle_p99:.2f} | {100 * late:.3f} % | {late / floor_late if floor_late else float('inf'):.2f} |"
         )
+    print("\n| /adapt, 1,000 samples, no robot traffic | CPU ms of the robots' serving thread an /adapt |\n|---|---:|")
+    for name, seconds in serving_cpu.items():
+        print(f"| {name} | {seconds * 1e3:.2f} |")
     print("\n| hostile body (robot key) | slowest answer ms |\n|---|---:|")
     for i, name in enumerate(bodies):
         print(f"| {name} | {worst[i]:.1f} |")
