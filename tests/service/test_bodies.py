@@ -17,6 +17,12 @@ JSON = {"content-type": "application/json"}
 
 
 @pytest.fixture
+def store_url(tmp_path):
+    """SQLite only: parsing does not depend on the store."""
+    return f"sqlite:///{tmp_path / 'store.db'}"
+
+
+@pytest.fixture
 def adapted(client, support):
     assert client.post("/adapt", json={"user_id": "p", "support": support}).status_code == 200
     return client

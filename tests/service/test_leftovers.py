@@ -14,6 +14,12 @@ from tests.service.live import live_server
 from tests.service.servers import server_processes, until
 
 
+@pytest.fixture
+def store_url(tmp_path):
+    """SQLite only: ids are checked before the store is reached."""
+    return f"sqlite:///{tmp_path / 'store.db'}"
+
+
 def _descendants(pid: int) -> set[int]:
     """Every process under `pid`, from /proc."""
     parents = {}
