@@ -293,6 +293,8 @@ def main() -> None:
             "a stream client floods frames": (all_url, (flooder, (all_url, rb, frame))),
             f"a dashboard loops /users/{{id}}/similar and /dashboard/map ({a.people} people)": (
                 all_url, (dashboard, (all_url, dash, people))),
+            "the same dashboard on the control plane, the robot on the predict plane": (
+                predict_url, (dashboard, (control_url, dash, people))),
         }  # fmt: skip
         results = {name: [] for name in conditions}
         rates = {name: [] for name in conditions}
