@@ -30,7 +30,7 @@ sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 
 from bench_service import RawClient, binary_support, free_port  # noqa: E402
 from bench_stream import RawWebSocket, loop_thread_seconds, paced  # noqa: E402
-from bench_tick_floor import compute, echo  # noqa: E402
+from bench_tick_floor import compute, start_echo  # noqa: E402
 
 from research.simulated import simulate_dataset  # noqa: E402
 
@@ -182,26 +182,7 @@ def robot(url: str, key: str, predict_body: bytes, frame: bytes, requests: int, 
 
 def floor(seconds: float) -> float:
     """bench_tick_floor.py's echo beside a computing process: the late share of ticks."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    server = multiprocessing.Process(target=echo, args=(port, 0), daemon=True)
-    server.start()
-    for _ in range(100):
-        try:
-            sock = socket.create_connection(("127.0.0.1", port))
-            break
-        except ConnectionRefusedError:
-            time.sleep(0.05)
-    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-    message = b"x" * 44
-
-    def ask():
-        sock.sendall(message)
-        got = 0
-        while got < len(message):
-            got += len(sock.recv(4096))
-
+    server, sock, ask = start_echo()
     stop = multiprocessing.Event()
     busy = multiprocessing.Process(target=compute, args=(stop,))
     busy.start()

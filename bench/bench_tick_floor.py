@@ -53,6 +53,32 @@ def pump(stop) -> None:
         out.sendall(message)
 
 
+def start_echo(realtime: int = 0):
+    """The echo in a process of its own and a connection to it: (process, socket, ask), where
+    ask() sends one 44-byte message (a binary stream frame's size) and reads it back."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = multiprocessing.Process(target=echo, args=(port, realtime), daemon=True)
+    server.start()
+    for _ in range(100):
+        try:
+            sock = socket.create_connection(("127.0.0.1", port))
+            break
+        except ConnectionRefusedError:
+            time.sleep(0.05)
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    message = b"x" * 44
+
+    def ask():
+        sock.sendall(message)
+        got = 0
+        while got < len(message):
+            got += len(sock.recv(4096))
+
+    return server, sock, ask
+
+
 def spin_until(due: float) -> None:
     while time.perf_counter() < due:
         pass
@@ -77,26 +103,7 @@ def main() -> None:
     rows = {"waking on time, no message": paced(lambda: None, a.seconds)}
     if not a.realtime:  # a real-time task spinning for a minute would meet the kernel's RT throttle
         rows["spinning instead of sleeping, no message"] = paced(lambda: None, a.seconds, wait=spin_until)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    server = multiprocessing.Process(target=echo, args=(port, a.realtime), daemon=True)
-    server.start()
-    for _ in range(100):
-        try:
-            sock = socket.create_connection(("127.0.0.1", port))
-            break
-        except ConnectionRefusedError:
-            time.sleep(0.05)
-    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-    message = b"x" * 44  # the size of a binary stream frame
-
-    def ask():
-        sock.sendall(message)
-        got = 0
-        while got < len(message):
-            got += len(sock.recv(4096))
-
+    server, sock, ask = start_echo(a.realtime)
     rows["a loopback echo from a second process"] = paced(ask, a.seconds)
     for name, work in (
         ("the echo beside a process that computes (niceness 10, as adapting)", compute),
