@@ -28,7 +28,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 
-from bench_service import RawClient, binary_support, free_port  # noqa: E402
+from bench_service import RawClient, binary_support, free_port, ready  # noqa: E402
 from bench_stream import RawWebSocket, loop_thread_seconds, paced  # noqa: E402
 from bench_tick_floor import compute, start_echo  # noqa: E402
 
@@ -55,16 +55,7 @@ def serve(env: dict, plane: str, cores: str | None = None) -> tuple[subprocess.P
         cwd=ROOT,
         env={**os.environ, **env},
     )
-    url = f"http://127.0.0.1:{port}"
-    for _ in range(600):
-        try:
-            if httpx.get(url + "/readyz", timeout=1).status_code == 200:
-                return proc, url
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.1)
-    proc.kill()
-    raise RuntimeError(f"the {plane} server did not start")
+    return proc, ready(proc, port, f"the {plane} server")
 
 
 # The disturbing clients, each run in a process of its own until `stop` is set ----------------

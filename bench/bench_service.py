@@ -95,15 +95,21 @@ def start(app: str, env: dict, access_log: bool = False) -> tuple[subprocess.Pop
         stdout=subprocess.DEVNULL if access_log else None,
         stderr=subprocess.DEVNULL if access_log else None,
     )
+    return proc, ready(proc, port, app)
+
+
+def ready(proc: subprocess.Popen, port: int, what: str) -> str:
+    """The server's URL once /readyz answers 200 (a minute at most)."""
     url = f"http://127.0.0.1:{port}"
     for _ in range(600):
         try:
             if httpx.get(url + "/readyz", timeout=1).status_code == 200:
-                return proc, url
+                return url
         except httpx.HTTPError:
-            time.sleep(0.1)
+            pass
+        time.sleep(0.1)
     proc.kill()
-    raise RuntimeError(f"{app} did not start")
+    raise RuntimeError(f"{what} did not start")
 
 
 def latencies(url: str, path: str, body: dict | bytes, n: int, key: str | None = None) -> np.ndarray:
