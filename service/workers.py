@@ -23,7 +23,9 @@ def die_with(parent: int) -> None:
     import threading
     import time
 
-    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    libc = ctypes.CDLL(None, use_errno=True)
+    if hasattr(libc, "prctl"):  # Linux; elsewhere the watchdog alone
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
 
     def watch():
         while os.getppid() == parent:
