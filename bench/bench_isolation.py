@@ -28,7 +28,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 
-from bench_service import RawClient, binary_support, free_port, ready  # noqa: E402
+from bench_service import RawClient, binary_support, free_port, latencies, ready  # noqa: E402
 from bench_stream import RawWebSocket, loop_thread_seconds, paced  # noqa: E402
 from bench_tick_floor import compute, start_echo  # noqa: E402
 
@@ -154,17 +154,9 @@ def dashboard(url: str, key: str, people: list[str], stop, count) -> None:
 
 
 # The robot's view ------------------------------------------------------------------------
-def robot(url: str, key: str, predict_body: bytes, frame: bytes, requests: int, seconds: float) -> dict:
-    http = RawClient(url, key)
-    request = http.request("/predict", predict_body)
-    for _ in range(200):
-        http.send(request)
-    ms = np.empty(requests)
-    for i in range(requests):
-        t = time.perf_counter()
-        assert http.send(request)[0] == 200
-        ms[i] = (time.perf_counter() - t) * 1e3
-    http.close()
+def robot(url: str, key: str, one: dict, frame: bytes, requests: int, seconds: float) -> tuple:
+    """(/predict round-trip ms, late ticks, ticks) of the robot's client."""
+    ms = latencies(url, "/predict", one, requests, key)
     ws = RawWebSocket(url, "/predict/stream?user_id=robot", key)
     ticks, late, worst = paced(lambda: ws.ask(frame), seconds)
     ws.close()
@@ -246,7 +238,6 @@ def main() -> None:
         procs += [predict_proc, control_proc]
         time.sleep(1)  # the planes' feeds have every person
 
-        predict_body = json.dumps(one).encode()
         adapt_body = json.dumps({"user_id": "other", "support": support}).encode()
         stop = multiprocessing.Event()
         count = multiprocessing.Value("i", 0)
@@ -284,7 +275,7 @@ def main() -> None:
                     proc.start()
                     time.sleep(1)
                 t, before = time.perf_counter(), count.value
-                results[name].append(robot(url, rb, predict_body, frame, a.requests, a.seconds))
+                results[name].append(robot(url, rb, one, frame, a.requests, a.seconds))
                 rates[name].append((count.value - before) / (time.perf_counter() - t))
                 stop.set()
                 if proc is not None:

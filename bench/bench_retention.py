@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 
 from bench_isolation import serve  # noqa: E402
-from bench_service import RawClient, binary_support  # noqa: E402
+from bench_service import binary_support, latencies  # noqa: E402
 
 from research.simulated import simulate_dataset  # noqa: E402
 from service import store  # noqa: E402
@@ -53,18 +53,6 @@ def table_size(url: str) -> int:
 
     with session_factory(make_engine(url))() as s:
         return s.scalar(select(func.count()).select_from(Change))
-
-
-def adapt_latencies(url: str, key: str, body: bytes, n: int) -> np.ndarray:
-    client = RawClient(url, key)
-    request = client.request("/adapt", body).replace(b"application/json", b"application/vnd.fastadapt.support")
-    ms = np.empty(n)
-    for i in range(n):
-        t = time.perf_counter()
-        assert client.send(request)[0] == 200
-        ms[i] = (time.perf_counter() - t) * 1e3
-    client.close()
-    return ms
 
 
 def main() -> None:
@@ -110,12 +98,10 @@ def main() -> None:
         servers[name] = (proc, server_url, json.loads(Path(env["FASTADAPT_KEY_FILE"]).read_text())["operator"])
     lat = {name: [] for name in servers}
     try:
-        for _, u, k in servers.values():
-            adapt_latencies(u, k, body, 10)  # warm-up
         for r in range(a.rounds):
             for name in list(servers)[:: 1 if r % 2 == 0 else -1]:
                 _, u, k = servers[name]
-                lat[name].append(adapt_latencies(u, k, body, a.adapts))
+                lat[name].append(latencies(u, "/adapt", body, a.adapts, k))  # bytes: the binary form
     finally:
         for proc, _, _ in servers.values():
             proc.terminate()
