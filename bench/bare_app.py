@@ -4,10 +4,10 @@ the difference to the service is the model's own work."""
 
 from fastapi import APIRouter, FastAPI, Request, Response
 
-from service.access import open_to_all
-from service.inputs import parse_body
-from service.routes.raw import RawRoute
-from service.schemas import PredictRequest, PredictResponse
+from service.http.access import open_to_all
+from service.http.inputs import parse_body
+from service.http.raw import RawRoute
+from service.http.schemas import PredictRequest, PredictResponse
 
 app = FastAPI()
 CONSTANT = PredictResponse(next_human=[0.0, 0.0], embedding_version=1, model_version="constant")

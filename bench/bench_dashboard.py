@@ -24,9 +24,9 @@ sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 from bench_service import start  # noqa: E402
 
 from models.api import Model  # noqa: E402
-from service.db import make_engine  # noqa: E402
-from service.migrate import upgrade_to_head  # noqa: E402
-from service.orm import Change, Embedding, User  # noqa: E402
+from service.store.db import make_engine  # noqa: E402
+from service.store.migrate import upgrade_to_head  # noqa: E402
+from service.store.orm import Change, Embedding, User  # noqa: E402
 
 
 def fill(url: str, people: int) -> None:

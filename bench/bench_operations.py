@@ -33,12 +33,12 @@ from bench_service import RawClient, start, wrk  # noqa: E402
 
 from models.api import Model  # noqa: E402
 from research.simulated import simulate_dataset  # noqa: E402
-from service import store  # noqa: E402
-from service.access import Caller  # noqa: E402
-from service.db import make_engine, session_factory  # noqa: E402
-from service.migrate import upgrade_to_head  # noqa: E402
-from service.observe import Observe  # noqa: E402
-from service.readapt import readapt_all  # noqa: E402
+from service.domain.readapt import readapt_all  # noqa: E402
+from service.http.observe import Observe  # noqa: E402
+from service.store import queries  # noqa: E402
+from service.store.db import make_engine, session_factory  # noqa: E402
+from service.store.keys import Caller  # noqa: E402
+from service.store.migrate import upgrade_to_head  # noqa: E402
 
 PG = os.environ.get("FASTADAPT_BENCH_PG", "postgresql://postgres@127.0.0.1:5432/test")
 
@@ -47,10 +47,10 @@ def readapt_seconds(url: str, model: Model, support: dict, people: int) -> tuple
     engine = make_engine(url)
     upgrade_to_head(engine)
     sessions = session_factory(engine, write=True)
-    old = store.NewEmbedding(np.zeros(32), "an-older-model", 1.0, 1.0, support)
+    old = queries.NewEmbedding(np.zeros(32), "an-older-model", 1.0, 1.0, support)
     for i in range(people):
         with sessions() as s:
-            store.add_embedding(s, f"p{i:05d}", old, Caller("bench", "operator"), 100, lambda r: {})
+            queries.add_embedding(s, f"p{i:05d}", old, Caller("bench", "operator"), 100, lambda r: {})
     t = time.perf_counter()
     report = readapt_all(sessions, model, Caller("bench", "operator"), 100)
     seconds = time.perf_counter() - t

@@ -24,10 +24,10 @@ from bench_isolation import serve  # noqa: E402
 from bench_service import binary_support, latencies  # noqa: E402
 
 from research.simulated import simulate_dataset  # noqa: E402
-from service import store  # noqa: E402
-from service.access import Caller  # noqa: E402
-from service.db import make_engine, session_factory  # noqa: E402
-from service.orm import Change  # noqa: E402
+from service.store import queries  # noqa: E402
+from service.store.db import make_engine, session_factory  # noqa: E402
+from service.store.keys import Caller  # noqa: E402
+from service.store.orm import Change  # noqa: E402
 
 
 def writer(url: str, first: int, n: int, retention: float, done) -> None:
@@ -38,12 +38,12 @@ def writer(url: str, first: int, n: int, retention: float, done) -> None:
                (("state", 12), ("robot", 2), ("human", 2), ("next_human", 2))}  # fmt: skip
     caller, last = Caller("bench", "operator"), time.monotonic()
     for i in range(first, first + n):
-        new = store.NewEmbedding(rng.normal(size=32), "bench", 1.0, 0.5, support)
+        new = queries.NewEmbedding(rng.normal(size=32), "bench", 1.0, 0.5, support)
         with sessions() as s:
-            store.add_embedding(s, f"u{i % 5000}", new, caller, 3, lambda row: {})
+            queries.add_embedding(s, f"u{i % 5000}", new, caller, 3, lambda row: {})
         if time.monotonic() - last > 1:
             with sessions() as s:
-                store.prune(s, retention, 86400, None)
+                queries.prune(s, retention, 86400, None)
             last = time.monotonic()
         done.value += 1
 
@@ -65,7 +65,7 @@ def main() -> None:
     tmp = tempfile.mkdtemp()
     url = f"sqlite:///{tmp}/writes.db"
     store_engine = make_engine(url)
-    from service.migrate import upgrade_to_head
+    from service.store.migrate import upgrade_to_head
 
     upgrade_to_head(store_engine)
     done = multiprocessing.Value("i", 0)

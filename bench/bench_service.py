@@ -114,7 +114,7 @@ def ready(proc: subprocess.Popen, port: int, what: str) -> str:
 
 def latencies(url: str, path: str, body: dict | bytes, n: int, key: str | None = None) -> np.ndarray:
     """Milliseconds per round trip from the raw client, after a warm-up; a bytes body is sent as the
-    binary support (service/binary.py)."""
+    binary support (service/http/binary.py)."""
     client = RawClient(url, key)
     if isinstance(body, bytes):
         request = client.request(path, body).replace(b"application/json", b"application/vnd.fastadapt.support", 1)

@@ -4,12 +4,12 @@ handler, to measure which handler style the hot path should use."""
 from fastapi import APIRouter, Request
 from starlette.concurrency import run_in_threadpool
 
-from service.access import allowed
 from service.app import create_app
-from service.inputs import parse_body
-from service.routes.predict import answer
-from service.routes.raw import RawRoute
-from service.schemas import PredictRequest
+from service.http.access import allowed
+from service.http.inputs import parse_body
+from service.http.raw import RawRoute
+from service.http.routes.predict import answer
+from service.http.schemas import PredictRequest
 
 app = create_app()
 router = APIRouter(route_class=RawRoute)

@@ -1,7 +1,7 @@
 from alembic import context
 from sqlalchemy import create_engine
 
-from service.orm import Base
+from service.store.orm import Base
 
 config = context.config
 target = Base.metadata

@@ -6,9 +6,9 @@ from alembic.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy import inspect, text
 
-from service.db import make_engine
-from service.migrate import alembic_config, upgrade_to_head
-from service.orm import Base
+from service.store.db import make_engine
+from service.store.migrate import alembic_config, upgrade_to_head
+from service.store.orm import Base
 
 
 def test_upgrading_an_empty_database_gives_the_orm_schema(store_url):
@@ -33,7 +33,7 @@ def _upgrade_to(engine, revision: str) -> None:
 def test_a_database_of_the_first_revision_keeps_its_rows_through_the_upgrade(make_client, support, store_url):
     import numpy as np
 
-    from service.store import pack_support
+    from service.store.queries import pack_support
 
     engine = make_engine(store_url)
     _upgrade_to(engine, "0001")

@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fastadapt import SETTING_FLAGS, main
+from fastadapt import main
 from models.normalization import Normalizer
+from research.cli import SETTING_FLAGS
 from research.data import save_npz
 from research.methods import METHODS, config_for, make
 from research.methods.config import OVERRIDES, MethodConfig

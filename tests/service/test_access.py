@@ -7,9 +7,9 @@ import stat
 import pytest
 
 from fastadapt import main
-from service import store
-from service.db import make_engine, session_factory
 from service.settings import Settings
+from service.store import queries
+from service.store.db import make_engine, session_factory
 
 KINDS = ("none", "unknown", "revoked", "robot", "dashboard", "operator")
 
@@ -29,9 +29,9 @@ def keyed(make_client, store_url):
     client = make_client()
     sessions = session_factory(make_engine(store_url), write=True)
     with sessions() as s:
-        revoked = store.create_key(s, "old-robot", "robot", "test")
+        revoked = queries.create_key(s, "old-robot", "robot", "test")
     with sessions() as s:
-        assert store.revoke_key(s, "old-robot", "test")
+        assert queries.revoke_key(s, "old-robot", "test")
     client.app.state.feed.catch_up()  # what the feed thread does within its interval
     keys = {**client.keys, "none": None, "unknown": "fa_" + "x" * 43, "revoked": revoked}
     return client, keys
@@ -100,14 +100,14 @@ def test_a_revoked_key_stops_working_in_a_running_server_within_the_feed_interva
     client = make_client(sync_interval_s=0.05)
     sessions = session_factory(make_engine(store_url), write=True)
     with sessions() as s:
-        key = store.create_key(s, "cell-3", "robot", "test")
+        key = queries.create_key(s, "cell-3", "robot", "test")
     auth = {"Authorization": f"Bearer {key}"}
     deadline = time.monotonic() + 5
     while client.post("/predict", json={}, headers=auth).status_code == 401 and time.monotonic() < deadline:
         time.sleep(0.02)
     assert client.post("/predict", json={}, headers=auth).status_code == 422  # admitted, then bad input
     with sessions() as s:
-        store.revoke_key(s, "cell-3", "test")
+        queries.revoke_key(s, "cell-3", "test")
     while client.post("/predict", json={}, headers=auth).status_code != 401 and time.monotonic() < deadline:
         time.sleep(0.02)
     assert client.post("/predict", json={}, headers=auth).status_code == 401

@@ -8,9 +8,9 @@ import struct
 import numpy as np
 import pytest
 
-from service.binary import HEADER, MAGIC, MEDIA_TYPE
 from service.errors import BadInput
-from service.inputs import MAX_DEPTH, MAX_TOKENS, scan_keys
+from service.http.binary import HEADER, MAGIC, MEDIA_TYPE
+from service.http.inputs import MAX_DEPTH, MAX_TOKENS, scan_keys
 
 ROW = {"state": [0.0] * 12, "robot": [0.0, 0.0], "human": [0.0, 0.0]}
 JSON = {"content-type": "application/json"}

@@ -1,4 +1,4 @@
-from clients.demo import api_key, run
+from research.demo import api_key, run
 from tests.service.live import live_server
 
 

@@ -143,26 +143,16 @@ def test_unsafe_settings_fail_fast(tmp_path, trained):
         Settings(checkpoint=trained, port=70000)
 
 
-def test_corrupted_checkpoint_stops_start_up(make_client, trained, tmp_path):
-    bad = tmp_path / "bad"
-    for suffix in (".safetensors", ".json"):
-        shutil.copy(trained.with_suffix(suffix), bad.with_suffix(suffix))
-    w = bad.with_suffix(".safetensors")
-    w.write_bytes(w.read_bytes()[:-10])
-    with pytest.raises(checkpoint.CheckpointError):
-        make_client(checkpoint=bad)
-
-
 def test_support_set_is_kept_exactly(client, support, store_url):
     from sqlalchemy import create_engine
     from sqlalchemy.orm import Session
 
-    from service import store
+    from service.store import queries
 
     client.post("/adapt", json={"user_id": "kept", "support": support})
     engine = create_engine(store_url)
     with Session(engine) as s:
-        row = store.current_embedding(s, "kept")
-        back = store.unpack_support(row)
+        row = queries.current_embedding(s, "kept")
+        back = queries.unpack_support(row)
     for k in support:
         assert np.array_equal(back[k], np.asarray(support[k], np.float32))

@@ -2,10 +2,10 @@
 
 import numpy as np
 
-from service import store
-from service.access import Caller
-from service.db import make_engine, session_factory
-from service.migrate import upgrade_to_head
+from service.store import queries
+from service.store.db import make_engine, session_factory
+from service.store.keys import Caller
+from service.store.migrate import upgrade_to_head
 
 SUPPORT = {k: np.zeros((10, w), np.float32) for k, w in (("state", 12), ("robot", 2), ("human", 2), ("next_human", 2))}
 
@@ -16,9 +16,9 @@ def test_serving_of_matches_serving_rows(store_url):
     sessions, caller = session_factory(engine, write=True), Caller("t", "operator")
 
     def add(user, model):
-        new = store.NewEmbedding(np.random.rand(32), model, 1, 0.5, SUPPORT)
+        new = queries.NewEmbedding(np.random.rand(32), model, 1, 0.5, SUPPORT)
         with sessions() as s:
-            store.add_embedding(s, user, new, caller, 10, lambda row: {})
+            queries.add_embedding(s, user, new, caller, 10, lambda row: {})
 
     add("ours-only", "A")
     add("ours-only", "A")
@@ -28,10 +28,10 @@ def test_serving_of_matches_serving_rows(store_url):
     add("other-only", "B")
     add("deleted", "A")
     with sessions() as s:
-        store.delete_user(s, "deleted", caller)
+        queries.delete_user(s, "deleted", caller)
     users = ["ours-only", "ours-then-other", "other-only", "deleted", "nobody"]
     with sessions() as s:
-        full = {(r.user_id, r.version, r.model_version) for r in store.serving_rows(s, "A", users)}
+        full = {(r.user_id, r.version, r.model_version) for r in queries.serving_rows(s, "A", users)}
     with engine.connect() as conn:
-        lean = {(r.user_id, r.version, r.model_version) for r in store.serving_of(conn, "A", users)}
+        lean = {(r.user_id, r.version, r.model_version) for r in queries.serving_of(conn, "A", users)}
     assert lean == full == {("ours-only", 2, "A"), ("ours-then-other", 1, "A"), ("other-only", 2, "B")}

@@ -8,8 +8,9 @@ import httpx
 import pytest
 from websockets.sync.client import connect
 
-from service.access import Caller, KeyRing, key_hash
+from service.domain.access import KeyRing
 from service.errors import Unauthorized
+from service.store.keys import Caller, key_hash
 from tests.service.live import live_server
 from tests.service.servers import server_processes, until
 

@@ -13,7 +13,7 @@ import numpy as np
 from prometheus_client.parser import text_string_to_metric_families
 from sqlalchemy import text
 
-from service.db import make_engine
+from service.store.db import make_engine
 from tests.service.live import free_port
 from tests.service.servers import ROOT, server_processes, wait_ready
 

@@ -5,8 +5,8 @@ import time
 
 from sqlalchemy import func, select
 
-from service.db import make_engine, session_factory
-from service.orm import AuditEvent, Change
+from service.store.db import make_engine, session_factory
+from service.store.orm import AuditEvent, Change
 from tests.service.servers import until
 
 

@@ -3,6 +3,7 @@ test in this one may already have frozen the heap or set the BLAS threads)."""
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -65,3 +66,40 @@ def test_start_up_freezes_its_heap_and_holds_blas_to_its_setting(probe):
 def test_the_service_serves_without_the_research_code(probe):
     r = probe
     assert r["ready"]["status"] == "ready" and r["research"] == []
+
+
+def _corrupted(trained: Path, tmp_path: Path) -> Path:
+    bad = tmp_path / "bad"
+    for suffix in (".safetensors", ".json"):
+        shutil.copy(trained.with_suffix(suffix), bad.with_suffix(suffix))
+    w = bad.with_suffix(".safetensors")
+    w.write_bytes(w.read_bytes()[:-10])
+    return bad
+
+
+@pytest.mark.parametrize(
+    "variable, value",
+    [
+        ("FASTADAPT_CHECKPOINT", "CORRUPTED"),
+        ("FASTADAPT_DATABASE_URL", "postgresql+psycopg://nobody@127.0.0.1:1/none"),
+        ("FASTADAPT_PORT", "70000"),
+    ],
+)
+def test_every_way_to_start_fails_with_the_same_one_line(variable, value, trained, tmp_path):
+    """`fastadapt serve`, `uvicorn --factory` and the app factory itself (as the tests and the
+    processes of `serve --workers N` call it) share one start-up path."""
+    value = str(_corrupted(trained, tmp_path)) if value == "CORRUPTED" else value
+    env = {**os.environ, "FASTADAPT_DATABASE_URL": f"sqlite:///{tmp_path / 's.db'}", variable: value}
+    starts = {
+        "serve": [sys.executable, "-m", "fastadapt", "serve"],
+        "uvicorn": [sys.executable, "-m", "uvicorn", "--factory", "service.app:create_app"],
+        "factory": [sys.executable, "-c", "from service.app import create_app; create_app()"],
+    }
+    lines = {}
+    for name, command in starts.items():
+        out = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+        assert out.returncode != 0, name
+        lines[name] = out.stderr.strip().splitlines()
+    assert all(len(v) == 1 for v in lines.values()), lines
+    assert lines["serve"] == lines["uvicorn"] == lines["factory"]
+    assert lines["serve"][0].startswith(f"error: {variable}")

@@ -1,40 +1,14 @@
 """API keys by role. A robot controller predicts; a dashboard reads; an operator may do both and
-also writes. Every route declares its role with `allowed(...)` (enforced and written into the
-OpenAPI document); /healthz and /readyz are `open_to_all()`.
+also writes.
 
 The check is a dictionary lookup of the key's SHA-256 in memory (no database on the hot path); the
 process reloads its key ring from the store whenever the change feed reports a key change.
 """
 
-import hashlib
-import secrets
-from dataclasses import dataclass
-
-from fastapi import Depends, Request
-
-from service.errors import Forbidden, Unauthorized, documented
-
-ROLES = ("robot", "dashboard", "operator")
-SCHEME = "ApiKey"  # the name of the security scheme in the OpenAPI document
-KEY_PREFIX = "fa_"
-
-
-@dataclass(frozen=True)
-class Caller:
-    name: str  # the key's name, as the audit trail records it
-    role: str
-
+from service.errors import Forbidden, Unauthorized
+from service.store.keys import ROLES, Caller, key_hash
 
 ANONYMOUS = Caller("anonymous", "operator")  # every caller when auth is off (loopback only)
-
-
-def new_key() -> str:
-    """256 random bits, URL-safe."""
-    return KEY_PREFIX + secrets.token_urlsafe(32)
-
-
-def key_hash(key: str) -> str:
-    return hashlib.sha256(key.encode()).hexdigest()
 
 
 def roles_for(role: str) -> list[str]:
@@ -85,35 +59,9 @@ class KeyRing:
             seen[value] = found
         return found
 
-    def check(self, request: Request, roles: list[str]) -> Caller:
-        caller = self.caller(request.scope["headers"])
+    def check(self, headers, roles: list[str]) -> Caller:
+        """The caller of these raw headers if their role is among `roles`."""
+        caller = self.caller(headers)
         if caller.role not in roles:
             raise Forbidden(roles, caller.name, caller.role)
         return caller
-
-
-class _Require:
-    def __init__(self, roles: list[str]):
-        self.roles = roles
-
-    async def __call__(self, request: Request) -> None:
-        request.state.caller = request.app.state.keys.check(request, self.roles)
-
-
-def allowed(role: str, openapi_extra: dict | None = None, errors: tuple[int, ...] = ()) -> dict:
-    """Route keyword arguments for a route of `role`: the check, and its documentation (with more
-    `openapi_extra` and error `responses` of the route's own)."""
-    roles = roles_for(role)
-    return {
-        "dependencies": [Depends(_Require(roles))],
-        "openapi_extra": {"x-roles": roles, "security": [{SCHEME: []}], **(openapi_extra or {})},
-        "responses": documented(401, 403, 422, 503, *(errors or ())),
-    }
-
-
-def open_to_all() -> dict:
-    return {"openapi_extra": {"x-roles": [], "security": []}}
-
-
-async def get_caller(request: Request) -> Caller:
-    return request.state.caller

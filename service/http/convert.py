@@ -2,8 +2,8 @@
 
 from fastapi.encoders import jsonable_encoder
 
-from service.orm import AuditEvent, Embedding, User
-from service.schemas import AuditEventOut, EmbeddingOut, UserSummary
+from service.http.schemas import AuditEventOut, EmbeddingOut, UserSummary
+from service.store.orm import AuditEvent, Embedding, User
 
 
 def embedding_out(row: Embedding) -> EmbeddingOut:

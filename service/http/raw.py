@@ -33,7 +33,7 @@ class RawRoute(APIRoute):
             return endpoint
 
         async def checked(request: Request):
-            request.app.state.keys.check(request, roles)
+            request.app.state.keys.check(request.scope["headers"], roles)
             return await endpoint(request)
 
         return checked

@@ -6,16 +6,14 @@ import sys
 import time
 from dataclasses import dataclass, field
 
-import numpy as np
 from sqlalchemy.orm import Session, sessionmaker
 
 from models.api import Model
 from models.contract import INPUTS
-from service import store
-from service.access import Caller
-from service.adapting import adapt_support
-from service.orm import Embedding
-from service.routes.convert import embedding_json
+from service.domain.adapting import adapt_support, usable
+from service.store import queries
+from service.store.keys import Caller
+from service.store.orm import Embedding
 
 
 class CannotReadapt(Exception):
@@ -29,28 +27,31 @@ class ReadaptReport:
     changed: list[str] = field(default_factory=list)  # re-adapted or deleted meanwhile: run again
 
 
-def readapt_row(model: Model, row: Embedding) -> store.NewEmbedding:
+def readapt_row(model: Model, row: Embedding) -> queries.NewEmbedding:
     """The new model's embedding of a stored version's support set."""
     if {k: row.support_dims.get(k) for k in INPUTS} != model.dims:
         raise CannotReadapt(f"its support has widths {row.support_dims}, the model takes {model.dims}")
-    support = store.unpack_support(row)
+    support = queries.unpack_support(row)
     phi, report = adapt_support(model, support)
-    if not (np.isfinite(phi).all() and np.isfinite([report.support_mse_before, report.support_mse_after]).all()):
+    if not usable(phi, report):
         raise CannotReadapt("adaptation gave non-finite numbers for its support")
-    return store.NewEmbedding(phi, model.version, report.support_mse_before, report.support_mse_after, support)
+    return queries.NewEmbedding(phi, model.version, report.support_mse_before, report.support_mse_after, support)
 
 
-def readapt_one(sessions: sessionmaker[Session], model: Model, user_id: str, caller: Caller, keep_versions: int):
-    """Re-adapt one person from the support of their newest version. Returns (row, answer); row is
-    None when the person changed meanwhile or does not exist; raises CannotReadapt."""
+def readapt_one(
+    sessions: sessionmaker[Session], model: Model, user_id: str, caller: Caller, keep_versions: int, answer=None
+):
+    """Re-adapt one person from the support of their newest version. Returns (row, answer(row));
+    row is None when the person changed meanwhile or does not exist; raises CannotReadapt."""
+    answer = answer or (lambda _row: {})
     with sessions() as s:
-        row = store.embedding_with_support(s, user_id)
+        row = queries.embedding_with_support(s, user_id)
     if row is None:
         return None, {}
     new = readapt_row(model, row)
     with sessions() as s:
-        return store.add_embedding(
-            s, user_id, new, caller, keep_versions, embedding_json, action="readapt", only_if_version=row.version
+        return queries.add_embedding(
+            s, user_id, new, caller, keep_versions, answer, action="readapt", only_if_version=row.version
         )
 
 
@@ -58,7 +59,7 @@ def readapt_all(sessions, model: Model, caller: Caller, keep_versions: int, prog
     """Everyone whose newest embedding is of another model. Resumable: whoever is done is skipped
     the next time, so a stopped run picks up where it was."""
     with sessions() as s:
-        todo = store.newest_of_others(s, model.version)
+        todo = queries.newest_of_others(s, model.version)
     report = ReadaptReport()
     for i, (user_id, _) in enumerate(todo):
         try:

@@ -26,7 +26,7 @@ from prometheus_client import (
 from prometheus_client.core import HistogramMetricFamily
 from prometheus_client.utils import floatToGoString
 
-from service.access import allowed, open_to_all
+from service.http.access import allowed, open_to_all
 
 access_log = logging.getLogger("fastadapt.access")
 log = logging.getLogger("fastadapt")

@@ -3,10 +3,10 @@ from fastapi.responses import JSONResponse
 from sqlalchemy import text
 from sqlalchemy.exc import SQLAlchemyError
 
-from service import store
-from service.access import allowed, open_to_all
-from service.deps import RuntimeDep, SessionDep
-from service.schemas import ModelInfo
+from service.http.access import allowed, open_to_all
+from service.http.deps import RuntimeDep, SessionDep
+from service.http.schemas import ModelInfo
+from service.store import queries
 
 router = APIRouter(tags=["health"])
 
@@ -24,7 +24,7 @@ def readyz(request: Request, runtime: RuntimeDep, session: SessionDep):
         session.execute(text("SELECT 1"))
     except SQLAlchemyError:
         return _unready("the database does not answer")
-    revision = store.schema_revision(session)
+    revision = queries.schema_revision(session)
     if revision != request.app.state.schema_head:
         return _unready(f"the database schema is at {revision or 'nothing'}, not {request.app.state.schema_head}")
     if not request.app.state.feed.healthy:

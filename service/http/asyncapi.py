@@ -2,8 +2,8 @@
 model widths the route uses. `fastadapt asyncapi` writes asyncapi.json; a test keeps it current."""
 
 from models.contract import INPUTS
-from service.inputs import InputContract
-from service.routes import stream
+from service.http.inputs import InputContract
+from service.http.routes import stream
 
 
 def asyncapi(contract: InputContract) -> dict:

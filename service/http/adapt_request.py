@@ -1,7 +1,7 @@
-"""One /adapt request from its bytes to its answer: strict parsing, the checks, the adaptation, and
-the write (with its audit record and change-feed entry), or the refusal (audited too).
+"""One /adapt request from its bytes to its answer: strict parsing and the checks here, then the
+domain's adaptation and write (service/domain/adapting.py), or the refusal (audited too).
 
-It runs in a worker process by default (`service.workers`): parsing 1,000 rows and the adaptation
+It runs in a worker process by default (`service.http.workers`): parsing 1,000 rows and the adaptation
 hold the interpreter lock for tens of milliseconds, which would stall every /predict and stream
 message of the server meanwhile. With FASTADAPT_ADAPT_PROCESSES=0 it runs in the server's threads.
 """
@@ -9,7 +9,6 @@ message of the server meanwhile. With FASTADAPT_ADAPT_PROCESSES=0 it runs in the
 import hashlib
 import json
 import re
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,13 +16,16 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from models.api import Model
 from models.contract import GROUPS
-from service import binary, store
-from service.access import Caller
+from service.domain.adapting import adapted, record_refusal, store_version
+from service.domain.runtime import NewVersion
 from service.errors import BadInput, ServiceError
-from service.inputs import InputContract, parse_json
-from service.routes.convert import embedding_json
-from service.runtime import NewVersion
-from service.schemas import AdaptRequest
+from service.http import binary
+from service.http.convert import embedding_json
+from service.http.errors import HEADERS, error_body, status_of
+from service.http.inputs import InputContract, parse_json
+from service.http.schemas import AdaptRequest
+from service.store import queries
+from service.store.keys import Caller
 
 IDEMPOTENCY_KEY = re.compile(r"^[\x21-\x7e]{1,128}$")  # printable ASCII, no spaces
 
@@ -45,11 +47,6 @@ class Outcome:
 def as_json(body: dict) -> bytes:
     """JSON as the service's JSONResponse writes it."""
     return json.dumps(body, ensure_ascii=False, allow_nan=False, separators=(",", ":")).encode()
-
-
-def adapt_support(model: Model, support: dict[str, np.ndarray]):
-    """φ and its report from a checked support set (episode ids, if any, mark where windows restart)."""
-    return model.adapt(*(support[k] for k in GROUPS), episode=support.get("episode"))
 
 
 def read_support(contract: InputContract, content_type: str, raw: bytes):
@@ -93,20 +90,10 @@ def adapt_request(
             raise BadInput("Idempotency-Key", "must be 1 to 128 printable ASCII characters without spaces")
         user_id, support = read_support(contract, content_type, raw)
         support = checked_support(contract, support)
-        t0 = time.perf_counter()
-        phi, report = adapt_support(model, support)
-        seconds = time.perf_counter() - t0
-        if not (np.isfinite(phi).all() and np.isfinite([report.support_mse_before, report.support_mse_after]).all()):
-            raise BadInput("support", "adaptation gave non-finite numbers for this batch: it is not usable data")
+        new, seconds = adapted(model, support)
     except ServiceError as e:
-        with sessions() as s:
-            store.record_refusal(s, caller, "adapt", user_id, e.code)
-        return Outcome(e.status, as_json({"error": e.code, "message": e.message, **e.detail}), e.headers, user_id)
-    idem = store.Idempotency(idem_key, hashlib.sha256(raw).hexdigest(), idem_ttl_s) if idem_key else None
-    new = store.NewEmbedding(phi, model.version, report.support_mse_before, report.support_mse_after, support)
-    with sessions() as s:
-        row, answer = store.add_embedding(s, user_id, new, caller, keep_versions, embedding_json, idem)
-    stored = None
-    if row is not None:
-        stored = NewVersion(row.user_id, row.version, row.model_version, list(row.vector), row.created_at)
+        record_refusal(sessions, caller, user_id, e.code)
+        return Outcome(status_of(e), as_json(error_body(e)), HEADERS.get(type(e)), user_id)
+    idem = queries.Idempotency(idem_key, hashlib.sha256(raw).hexdigest(), idem_ttl_s) if idem_key else None
+    stored, answer = store_version(sessions, user_id, new, caller, keep_versions, embedding_json, idem)
     return Outcome(200, as_json(answer), None, user_id, stored, seconds, len(support["state"]))

@@ -5,13 +5,13 @@ import orjson
 from fastapi import APIRouter, Request, Response
 from starlette.concurrency import run_in_threadpool
 
-from service import workers
-from service.access import allowed
-from service.inputs import batch_body, documented_body, parse_body
-from service.observe import note_user
-from service.routes.raw import RawRoute
-from service.runtime import Runtime
-from service.schemas import PredictBatchRequest, PredictBatchResponse, PredictRequest, PredictResponse
+from service.domain.runtime import Runtime
+from service.http import workers
+from service.http.access import allowed
+from service.http.inputs import batch_body, documented_body, parse_body
+from service.http.observe import note_user
+from service.http.raw import RawRoute
+from service.http.schemas import PredictBatchRequest, PredictBatchResponse, PredictRequest, PredictResponse
 
 # The hot path; each choice is measured in docs/BENCHMARKS.md. The handlers are async: a few
 # microseconds of numpy and no I/O, so they run on the event loop rather than paying a thread-pool

@@ -1,5 +1,5 @@
 """The processes that do a request's heavy work off the serving interpreter: /adapt
-(service.adapting) and the parsing of large /predict/batch bodies. Each has its own interpreter
+(service/http/adapt_request.py) and the parsing of large /predict/batch bodies. Each has its own interpreter
 lock (and, where it adapts, its own model and store connection): on the event loop, or even in a
 thread of the server, that work would stall every /predict and stream message meanwhile.
 Started with the server (spawned, so they share no state with it) and stopped after the requests
@@ -36,7 +36,7 @@ def die_with(parent: int) -> None:
 
 
 def _init(settings_fields: dict, adapts: bool, parent: int) -> None:
-    from service.inputs import InputContract
+    from service.http.inputs import InputContract
     from service.settings import Settings
 
     die_with(parent)
@@ -50,7 +50,7 @@ def _init(settings_fields: dict, adapts: bool, parent: int) -> None:
     import torch
 
     from models.api import Model
-    from service.db import make_engine, session_factory
+    from service.store.db import make_engine, session_factory
 
     torch.set_num_threads(settings.torch_threads)
     engine = make_engine(settings.database_url, 2, settings.db_pool_timeout_s, settings.db_connect_timeout_s)
@@ -63,8 +63,8 @@ def _ready() -> bool:
 
 
 def adapt(raw: bytes, content_type: str, idem_key: str | None, caller: tuple[str, str]):
-    from service.access import Caller
-    from service.adapting import adapt_request
+    from service.http.adapt_request import adapt_request
+    from service.store.keys import Caller
 
     s = _state
     return adapt_request(
@@ -74,7 +74,7 @@ def adapt(raw: bytes, content_type: str, idem_key: str | None, caller: tuple[str
 
 def batch(raw: bytes, content_type: str):
     """A /predict/batch body → (user id, rows, recent rows); its errors are raised as they are."""
-    from service.inputs import batch_body
+    from service.http.inputs import batch_body
 
     return batch_body(_state["contract"], content_type, raw)
 

@@ -4,13 +4,13 @@ from fastapi import APIRouter, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
-from service import binary, observe, workers
-from service.access import allowed
-from service.adapting import IDEMPOTENCY_KEY, adapt_request
-from service.deps import CallerDep, RuntimeDep, SettingsDep
-from service.inputs import documented_body
-from service.observe import note_user
-from service.schemas import AdaptRequest, EmbeddingOut
+from service.http import binary, observe, workers
+from service.http.access import allowed
+from service.http.adapt_request import IDEMPOTENCY_KEY, adapt_request
+from service.http.deps import CallerDep, RuntimeDep, SettingsDep
+from service.http.inputs import documented_body
+from service.http.observe import note_user
+from service.http.schemas import AdaptRequest, EmbeddingOut
 
 router = APIRouter(tags=["adapt"])
 
@@ -40,7 +40,7 @@ IDEMPOTENCY_HEADER = {
 )
 async def adapt(request: Request, runtime: RuntimeDep, settings: SettingsDep, caller: CallerDep):
     """Adapt the model to a user from a support batch and store the embedding as a new version."""
-    # Decoding, checks, adaptation and the write run in an adapt process (service/adapting.py):
+    # Decoding, checks, adaptation and the write run in an adapt process (service/http/adapt_request.py):
     # on the event loop, or even in a thread of this process, they would stall every /predict.
     raw, headers, state = await request.body(), request.headers, request.app.state
     args = (raw, headers.get("content-type", ""), headers.get("idempotency-key"))

@@ -7,11 +7,11 @@ are on both; `all` (the default) is one process that serves everything.
 A process answers a route of the other plane with 421 and says where it is served."""
 
 from fastapi import APIRouter, FastAPI, Request, WebSocket
-from fastapi.responses import JSONResponse
 from fastapi.routing import APIWebSocketRoute
 from starlette.routing import Route, WebSocketRoute
 
-from service.routes import adapt, audit, dashboard, health, predict, stream, users
+from service.http.errors import WrongPlane, error_response
+from service.http.routes import adapt, audit, dashboard, health, predict, stream, users
 
 PLANES = ("all", "predict", "control")
 # /predict first: routers are matched in order, and every router tried costs the hot path.
@@ -34,23 +34,22 @@ def refuse(app: FastAPI, routers: tuple[APIRouter, ...], plane: str, elsewhere: 
     other = "control" if plane == "predict" else "predict"
     where = f"the {other} plane" + (f" ({elsewhere})" if elsewhere else "")
 
-    def body(method: str, path: str) -> dict:
-        return {
-            "error": "wrong_plane",
-            "message": f"{method} {path} is served by {where}: this process serves the {plane} plane",
-            "plane": plane,
+    def refusal(method: str, path: str) -> WrongPlane:
+        return WrongPlane(
+            f"{method} {path} is served by {where}: this process serves the {plane} plane",
+            plane=plane,
             **({"served_at": elsewhere} if elsewhere else {}),
-        }
+        )
 
     def http(path: str):
         async def endpoint(request: Request):
-            return JSONResponse(body(request.method, path), status_code=421)
+            return error_response(refusal(request.method, path))
 
         return endpoint
 
     def ws(path: str):
         async def endpoint(websocket: WebSocket):
-            await websocket.send_denial_response(JSONResponse(body("GET", path), status_code=421))
+            await websocket.send_denial_response(error_response(refusal("GET", path)))
 
         return endpoint
 

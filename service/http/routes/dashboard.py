@@ -9,12 +9,11 @@ import orjson
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import FileResponse, Response
 
-from service import store
-from service.access import allowed, open_to_all
-from service.deps import RuntimeDep, SessionDep
-from service.embedding_space import nearest
+from service.domain.embedding_space import nearest
 from service.errors import UnknownUser
-from service.schemas import (
+from service.http.access import allowed, open_to_all
+from service.http.deps import RuntimeDep, SessionDep
+from service.http.schemas import (
     AdaptationReport,
     DayCount,
     EmbeddingMapOut,
@@ -23,6 +22,7 @@ from service.schemas import (
     SimilarOut,
     SummaryOut,
 )
+from service.store import queries
 
 PAGE = Path(__file__).parent.parent / "dashboard"
 router = APIRouter(tags=["dashboard"])
@@ -100,9 +100,9 @@ def reports(
     limit: int = Query(100, ge=1, le=1000),
 ):
     """The adaptation report of every version kept, oldest first."""
-    if store.get_user(session, user_id) is None:
+    if queries.get_user(session, user_id) is None:
         raise UnknownUser(user_id)
-    rows, total = store.history(session, user_id, offset, limit)
+    rows, total = queries.history(session, user_id, offset, limit)
     out = [
         AdaptationReport(
             version=r.version,
@@ -122,7 +122,7 @@ def reports(
 @router.get("/dashboard/summary", response_model=SummaryOut, **allowed("dashboard"))
 def summary(session: SessionDep, runtime: RuntimeDep):
     """People, versions, adaptations per day, and the median gain of adaptation over φ = 0."""
-    s = store.summary(session)
+    s = queries.summary(session)
     gains = [gain(b, a) for b, a in s["current"]]
     return SummaryOut(
         model_version=runtime.model.version,

@@ -2,13 +2,13 @@ from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
-from service import store
-from service.access import allowed
-from service.deps import CallerDep, RuntimeDep, SessionDep, SettingsDep, WriteSessionDep
+from service.domain.readapt import CannotReadapt, readapt_one
 from service.errors import BadInput, Conflict, UnknownUser
-from service.readapt import CannotReadapt, readapt_one
-from service.routes.convert import embedding_out, user_summary
-from service.schemas import EmbeddingOut, History, UserDetail, UserPage
+from service.http.access import allowed
+from service.http.convert import embedding_json, embedding_out, user_summary
+from service.http.deps import CallerDep, RuntimeDep, SessionDep, SettingsDep, WriteSessionDep
+from service.http.schemas import EmbeddingOut, History, UserDetail, UserPage
+from service.store import queries
 
 router = APIRouter(prefix="/users", tags=["users"])
 Offset = Query(0, ge=0, le=2**31 - 1)
@@ -21,14 +21,14 @@ def list_users(
     limit: int = Query(50, ge=1, le=500),
     q: str = Query("", max_length=128, description="only ids that contain this text"),
 ):
-    users, total = store.list_users(session, offset, limit, q)
+    users, total = queries.list_users(session, offset, limit, q)
     return UserPage(users=[user_summary(u) for u in users], total=total, offset=offset, limit=limit)
 
 
 @router.get("/{user_id}", response_model=UserDetail, **allowed("dashboard", errors=(404,)))
 def get_user(user_id: str, session: SessionDep):
     """The user's current embedding and its adaptation report (with the key that made it)."""
-    user, row = store.get_user(session, user_id), store.current_embedding(session, user_id)
+    user, row = queries.get_user(session, user_id), queries.current_embedding(session, user_id)
     if user is None or row is None:
         raise UnknownUser(user_id)
     return UserDetail(**user_summary(user).model_dump(), current=embedding_out(row))
@@ -37,9 +37,9 @@ def get_user(user_id: str, session: SessionDep):
 @router.get("/{user_id}/embeddings", response_model=History, **allowed("dashboard", errors=(404,)))
 def get_history(user_id: str, session: SessionDep, offset: int = Offset, limit: int = Query(100, ge=1, le=1000)):
     """The versions kept (FASTADAPT_KEEP_VERSIONS), oldest first, a page at a time."""
-    if store.get_user(session, user_id) is None:
+    if queries.get_user(session, user_id) is None:
         raise UnknownUser(user_id)
-    rows, total = store.history(session, user_id, offset, limit)
+    rows, total = queries.history(session, user_id, offset, limit)
     return History(
         user_id=user_id, embeddings=[embedding_out(r) for r in rows], total=total, offset=offset, limit=limit
     )
@@ -52,13 +52,13 @@ async def readapt_user(user_id: str, request: Request, runtime: RuntimeDep, sett
     sessions = request.app.state.write_sessions
     try:
         row, answer = await run_in_threadpool(
-            readapt_one, sessions, runtime.model, user_id, caller, settings.keep_versions
+            readapt_one, sessions, runtime.model, user_id, caller, settings.keep_versions, embedding_json
         )
     except CannotReadapt as e:
         raise BadInput("support", f"cannot re-adapt {user_id!r}: {e}") from None
     if row is None:
         with request.app.state.read_sessions() as s:
-            if store.get_user(s, user_id) is None:
+            if queries.get_user(s, user_id) is None:
                 raise UnknownUser(user_id)
         raise Conflict(f"user {user_id!r} changed while re-adapting: try again")
     runtime.remember(row)
@@ -68,7 +68,7 @@ async def readapt_user(user_id: str, request: Request, runtime: RuntimeDep, sett
 @router.delete("/{user_id}", status_code=204, **allowed("operator", errors=(404,)))
 def delete_user(user_id: str, session: WriteSessionDep, runtime: RuntimeDep, caller: CallerDep):
     """Remove the user, every embedding version and support set."""
-    version = store.delete_user(session, user_id, caller)
+    version = queries.delete_user(session, user_id, caller)
     if version is None:
         raise UnknownUser(user_id)
     runtime.forget(user_id, version)

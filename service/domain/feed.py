@@ -13,10 +13,10 @@ import threading
 from sqlalchemy import Engine, text
 from sqlalchemy.orm import Session, sessionmaker
 
-from service import store
-from service.access import KeyRing
-from service.runtime import Runtime
-from service.store import CHANNEL
+from service.domain.access import KeyRing
+from service.domain.runtime import Runtime
+from service.store import queries
+from service.store.queries import CHANNEL
 
 log = logging.getLogger("fastadapt.feed")
 _MANY = 500  # above this many users changed at once, reload every current embedding
@@ -24,13 +24,13 @@ _CHANGES = text("SELECT seq, kind, subject, version FROM changes WHERE seq > :se
 
 
 def pruner(sessions: sessionmaker[Session], settings):
-    """The store's housekeeping (store.prune) with the settings' retentions; a failure is logged
+    """The store's housekeeping (queries.prune) with the settings' retentions; a failure is logged
     and tried again at the next interval."""
 
     def prune() -> None:
         try:
             with sessions() as s:
-                store.prune(s, settings.change_retention_s, settings.idempotency_ttl_s, settings.audit_retention_days)
+                queries.prune(s, settings.change_retention_s, settings.idempotency_ttl_s, settings.audit_retention_days)
         except Exception as e:  # the store went away: the feed says so; pruning waits
             log.warning("pruning the store failed (%s); trying again later", type(e).__name__)
 
@@ -72,12 +72,12 @@ class ChangeFeed:
         """Start-up: everything current. The sequence is read first, so a write that commits while
         this loads is applied again by the next catch-up rather than missed."""
         with self.sessions() as s:
-            self.seq = store.last_change(s)
-            rows = store.serving_rows(s, self.runtime.model.version)
+            self.seq = queries.last_change(s)
+            rows = queries.serving_rows(s, self.runtime.model.version)
             for row in rows:
                 self.runtime.remember(row)
             self.runtime.keep_only({row.user_id for row in rows})  # a reload also forgets the deleted
-            self.keys.replace(store.active_keys(s))
+            self.keys.replace(queries.active_keys(s))
 
     def catch_up(self) -> int:
         """Apply every change after the last one applied; returns how many. The poll is one small
@@ -102,14 +102,14 @@ class ChangeFeed:
                     self.runtime.forget(subject, version)
             if len(behind) > _MANY:
                 with self.sessions() as s:
-                    for row in store.serving_rows(s, self.runtime.model.version):
+                    for row in queries.serving_rows(s, self.runtime.model.version):
                         self.runtime.remember(row)
             elif behind:
-                for row in self._read(store.serving_of, self.runtime.model.version, list(behind)):
+                for row in self._read(queries.serving_of, self.runtime.model.version, list(behind)):
                     self.runtime.remember(row)
             if any(kind == "key" for kind, _, _ in changes):
                 with self.sessions() as s:
-                    self.keys.replace(store.active_keys(s))
+                    self.keys.replace(queries.active_keys(s))
             self.seq = self._last
             return len(changes)
 

@@ -23,7 +23,7 @@ import numpy as np
 
 from models.contract import GROUPS, width_of
 from service.errors import BadInput
-from service.schemas import USER_ID_PATTERN
+from service.http.schemas import USER_ID_PATTERN
 
 MEDIA_TYPE = "application/vnd.fastadapt.support"
 MAGIC = b"FAS1"

@@ -1,17 +1,18 @@
-"""Apply the Alembic migrations (migrations/) to a database."""
+"""Apply the Alembic migrations (migrations/) to a database. The scripts are found by their
+package's location, not imported: migrations/env.py imports the store's tables, not the reverse."""
 
+from importlib.util import find_spec
 from pathlib import Path
 
 from alembic import command
 from alembic.config import Config
 from sqlalchemy import Engine, text
 
-import migrations
-from service.db import WRITE
+from service.store.db import WRITE
 
 MIGRATION_LOCK = 7_241_002
 
-SCRIPTS = Path(migrations.__file__).parent
+SCRIPTS = Path(find_spec("migrations").origin).parent
 
 
 def alembic_config(url: str | None = None) -> Config:

@@ -14,7 +14,7 @@ from threadpoolctl import threadpool_limits
 from models.api import Model
 from models.history import join_windows
 from service.errors import StaleEmbedding, UnknownUser
-from service.orm import Embedding
+from service.store.orm import Embedding
 
 
 class NewVersion(NamedTuple):

@@ -6,9 +6,10 @@ from typing import Annotated
 from fastapi import Depends, Request
 from sqlalchemy.orm import Session
 
-from service.access import Caller, get_caller
-from service.runtime import Runtime
+from service.domain.runtime import Runtime
+from service.http.access import get_caller
 from service.settings import Settings
+from service.store.keys import Caller
 
 
 # async although they do no I/O: FastAPI runs a sync dependency in the thread pool, and that hop

@@ -17,9 +17,9 @@ from sqlalchemy.exc import IntegrityError, SQLAlchemyError
 from sqlalchemy.orm import Session, undefer
 
 from models.contract import GROUPS, INPUTS, width_of
-from service.access import Caller, key_hash, new_key
 from service.errors import IdempotencyConflict
-from service.orm import ApiKey, AuditEvent, Change, Embedding, IdempotentAnswer, User, utcnow
+from service.store.keys import Caller, key_hash, new_key
+from service.store.orm import ApiKey, AuditEvent, Change, Embedding, IdempotentAnswer, User, utcnow
 
 log = logging.getLogger("fastadapt.store")
 _WRITE_LOCK = 7_241_001

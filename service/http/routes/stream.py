@@ -12,16 +12,16 @@ import time
 import numpy as np
 import orjson
 from fastapi import APIRouter, WebSocket
-from fastapi.responses import JSONResponse
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from models.contract import INPUTS
 from models.history import join_windows
-from service import observe
-from service.access import roles_for
-from service.errors import BadInput, ForeignOrigin, InvalidBody, ServiceError, StaleEmbedding, UnknownUser
-from service.inputs import parse_json
-from service.schemas import USER_ID_PATTERN, StreamRow
+from service.domain.access import roles_for
+from service.errors import BadInput, ServiceError, StaleEmbedding, UnknownUser
+from service.http import observe
+from service.http.errors import ForeignOrigin, InvalidBody, error_response
+from service.http.inputs import parse_json
+from service.http.schemas import USER_ID_PATTERN, StreamRow
 
 router = APIRouter()
 ROLES = roles_for("robot")
@@ -39,7 +39,7 @@ async def predict_stream(ws: WebSocket):
     runtime, contract = app.state.runtime, app.state.contract
     user_id = ws.query_params.get("user_id", "")
     try:
-        app.state.keys.check(ws, ROLES)
+        app.state.keys.check(ws.scope["headers"], ROLES)
         origin = ws.headers.get("origin")
         if origin is not None and origin not in app.state.stream_origins:
             raise ForeignOrigin(origin)  # a browser page of another site, with a key it was given
@@ -47,8 +47,7 @@ async def predict_stream(ws: WebSocket):
             raise BadInput("user_id", "a query parameter of 1 to 128 of A-Z a-z 0-9 _ . @ -, not only dots")
         user = runtime.cached(user_id)
     except ServiceError as e:  # refused at the handshake, with the HTTP status and body of the API
-        body = {"error": e.code, "message": e.message, **e.detail}
-        return await ws.send_denial_response(JSONResponse(body, status_code=e.status, headers=e.headers))
+        return await ws.send_denial_response(error_response(e))
     await ws.accept()
     observe.STREAMS_OPEN.inc()
     width = sum(contract.dims[g] for g in INPUTS)

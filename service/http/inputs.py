@@ -18,8 +18,9 @@ from pydantic import BaseModel, ValidationError
 
 from models import checkpoint
 from models.contract import GROUPS, INPUTS, width_of
-from service.errors import BadInput, InvalidBody, UnsupportedMediaType
-from service.schemas import PredictBatchRequest
+from service.errors import BadInput
+from service.http.errors import InvalidBody, UnsupportedMediaType
+from service.http.schemas import PredictBatchRequest
 
 M = TypeVar("M", bound=BaseModel)
 RANGE_SDS = 1000.0

@@ -1,0 +1,308 @@
+"""The research subcommands: datasets (simulate, import-csv, sim-report), training and assessment
+(train, assess), the comparison of methods (evaluate, curves, results) and the demo. Each parser
+sits beside its handler; the handlers import the research code when they run."""
+
+import json
+import sys
+from pathlib import Path
+
+
+class UsageError(SystemExit):
+    """A bad argument: the command ends with this one line (exit status 2 under `fastadapt`)."""
+
+    def __init__(self, message: str):
+        super().__init__(f"error: {message}")
+
+
+def add_commands(sub) -> None:
+    adders = (_add_simulate, _add_import_csv, _add_sim_report, _add_train, _add_assess, _add_evaluate)
+    for add in (*adders, _add_curves, _add_results, _add_demo):
+        add(sub)
+
+
+# `train` flags that override a method's settings (research.methods.config.OVERRIDES), with types.
+SETTING_FLAGS = {
+    "k_users": int,
+    "n_support": int,
+    "n_query": int,
+    "outer_lr": float,
+    "lambda_init": float,
+    "lambda_bias": float,
+    "target": str,
+    "inner_steps": int,
+    "decay": float,
+    "inner_lr": float,
+    "train_inner_lr": float,
+    "embedding_dim": int,
+    "state_width": int,
+    "robot_width": int,
+    "human_width": int,
+    "hidden": int,
+    "encoder_hidden": int,
+    "history": int,
+}
+
+
+def _add_simulate(sub) -> None:
+    s = sub.add_parser("simulate", help="generate a simulated population as .npz")
+    s.add_argument("--users", type=int, default=20)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--trials-min", type=int, default=80)
+    s.add_argument("--trials-max", type=int, default=88)
+    s.add_argument("--out", required=True)
+    s.add_argument("--plot", metavar="DIR", help="also render an episode and users' trajectories as PNG")
+    s.set_defaults(run=_simulate)
+
+
+def _simulate(a):
+    from tqdm import tqdm
+
+    from research.data import save_npz
+    from research.simulated import simulate_dataset
+
+    d = simulate_dataset(
+        a.users,
+        seed=a.seed,
+        trials=(a.trials_min, a.trials_max),
+        progress=lambda it: tqdm(it, desc="simulate", unit="step"),
+    )
+    save_npz(d, a.out)
+    trials = len(set(zip(d.user, d.episode, strict=True)))
+    print(f"wrote {a.out}: {len(d)} timesteps, {len(d.users)} users, {trials} trials")
+    if a.plot:
+        from research.figures import plot_population
+
+        for p in plot_population(d, a.plot):
+            print(f"wrote {p}")
+
+
+def _add_import_csv(sub) -> None:
+    s = sub.add_parser("import-csv", help="convert recorded logs (CSV) to the dataset format")
+    s.add_argument("file")
+    s.add_argument("--out", required=True)
+    s.set_defaults(run=_import_csv)
+
+
+def _import_csv(a):
+    from research.data import import_csv, save_npz
+
+    d = import_csv(a.file)
+    save_npz(d, a.out)
+    print(f"wrote {a.out}: {len(d)} timesteps, {len(d.users)} users, dims {d.dims}")
+
+
+def _add_sim_report(sub) -> None:
+    s = sub.add_parser("sim-report", help="predictability and individual differences of a dataset")
+    s.add_argument("--data", required=True)
+    s.add_argument("--json", help="also write the numbers as JSON")
+    s.add_argument(
+        "--hidden-intent",
+        action="store_true",
+        help="simulate the dataset again from its seed and also fit with the users' hidden intent",
+    )
+    s.set_defaults(run=_sim_report)
+
+
+def _sim_report(a):
+    from research.data import load_npz
+    from research.sim_report import hidden_intent_line, markdown, report
+
+    d = load_npz(a.data)
+    r = report(d)
+    print(markdown(r))
+    if a.hidden_intent:
+        from research.simulated import hidden_intent
+
+        r["with_hidden_intent"] = report(d, extra=hidden_intent(d))
+        print("\n" + hidden_intent_line(r["with_hidden_intent"]))
+    if a.json:
+        Path(a.json).write_text(json.dumps(r, indent=2))
+
+
+def _add_train(sub) -> None:
+    s = sub.add_parser("train", help="meta-train a method and write a checkpoint")
+    s.add_argument("--data", required=True)
+    s.add_argument("--method", default="ours", help="a row of Table I (research/methods)")
+    s.add_argument("--steps", type=int, default=20000, help="meta-updates")
+    s.add_argument("--out", required=True, help="checkpoint path without suffix: DIR/NAME")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--users", default="", help="comma-separated user ids to use (default: all of --data)")
+    s.add_argument("--val-users", default="", help="comma-separated user ids held out for validation")
+    s.add_argument("--val-every", type=int, default=2000)
+    s.add_argument("--log", help="append validation rows (JSON lines) to this file")
+    for name, kind in SETTING_FLAGS.items():
+        flag = "--" + name.replace("_", "-")
+        s.add_argument(flag, type=kind, help="override the method's setting (research/methods/config.py)")
+    s.add_argument("--threads", type=int, default=2, help="torch threads")
+    s.add_argument("--device", default="cpu", help="torch device: cpu or cuda (where a GPU is lent)")
+    s.set_defaults(run=_train)
+
+
+def _train(a):
+    import torch
+
+    from research.data import load_npz
+    from research.methods import config_for, make
+    from research.training import train
+
+    torch.set_num_threads(a.threads)
+    overrides = {k: getattr(a, k) for k in SETTING_FLAGS if getattr(a, k) is not None}
+    try:
+        cfg = config_for(a.method, **overrides)
+        method = make(a.method, cfg)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    d = load_npz(a.data)
+    if a.users:
+        users = [int(u) for u in a.users.split(",")]
+        missing = sorted(set(users) - set(d.users.tolist()))
+        if missing:
+            raise UsageError(f"--users {missing} are not in {a.data}")
+        d = d.of_users(users)
+    val = [int(u) for u in a.val_users.split(",")] if a.val_users else []
+    unknown = sorted(set(val) - set(d.users.tolist()))
+    if unknown:
+        raise UsageError(f"--val-users {unknown} are not in {a.data}")
+    _, _, info, version = train(
+        d,
+        method,
+        a.steps,
+        seed=a.seed,
+        val_users=val,
+        val_every=a.val_every,
+        out=a.out,
+        log_path=a.log,
+        data_name=str(a.data),
+        device=a.device,
+    )
+    t = info["training"]
+    print(
+        f"wrote {a.out}.safetensors/.json: model version {version}, {t['steps']} meta-updates "
+        f"in {t['seconds']} s ({t['meta_updates_per_second']}/s)"
+    )
+
+
+def _add_assess(sub) -> None:
+    s = sub.add_parser("assess", help="adapted vs population vs zero-velocity MSE of a checkpoint on a dataset")
+    s.add_argument("--checkpoint", required=True)
+    s.add_argument("--data", required=True)
+    s.add_argument("--repeats", type=int, default=5, help="support/query draws per user")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--threads", type=int, default=2)
+    s.add_argument("--record", action="store_true", help="write the summary into the checkpoint's JSON")
+    s.set_defaults(run=_assess)
+
+
+def _assess(a):
+    import torch
+
+    from models import checkpoint
+    from research.assess import assess, markdown, summary
+
+    torch.set_num_threads(a.threads)
+    r = assess(a.checkpoint, a.data, repeats=a.repeats, seed=a.seed)
+    print(markdown(r))
+    if a.record:
+        checkpoint.update_info(a.checkpoint, evaluation=summary(r, a.data, a.repeats, a.seed))
+        print(f"recorded in {a.checkpoint}.json")
+
+
+def _add_evaluate(sub) -> None:
+    s = sub.add_parser("evaluate", help="cross-validated comparison of methods (the paper's Table I)")
+    s.add_argument("--data", required=True)
+    s.add_argument("--methods", default="all", help="'all' or comma-separated names")
+    s.add_argument("--config", choices=["cpu", "paper", "test"], default="cpu", help="preset protocol")
+    s.add_argument("--folds", type=int)
+    s.add_argument("--steps", type=int, help="meta-updates per model")
+    s.add_argument("--seeds", type=int)
+    s.add_argument("--repeats", type=int, help="support/query draws per test user")
+    s.add_argument("--jobs", type=int, help="cells trained in parallel (one torch thread each)")
+    s.add_argument("--device", help="torch device for training and evaluation: cpu (default) or cuda")
+    s.add_argument("--analysis", action="store_true", help="also the data-needs sweep and the embedding analysis")
+    s.add_argument("--out", required=True)
+    s.set_defaults(run=_evaluate)
+
+
+def _evaluate(a):
+    from dataclasses import replace
+
+    from research.evaluation import PRESETS, evaluate
+    from research.methods import TABLE_I
+
+    proto = PRESETS[a.config]
+    for k in ("folds", "steps", "seeds", "repeats", "jobs", "device"):
+        if getattr(a, k) is not None:
+            proto = replace(proto, **{k: getattr(a, k)})
+    methods = list(TABLE_I) if a.methods == "all" else a.methods.split(",")
+    unknown = sorted(set(methods) - set(TABLE_I))
+    if unknown:
+        raise UsageError(f"unknown methods {unknown}; choose from {list(TABLE_I)}")
+    result = evaluate(a.data, a.out, methods, proto)
+    print((Path(a.out) / "table.md").read_text())
+    if a.analysis:
+        from research.analysis import data_needs, embedding_analysis
+
+        print(data_needs(a.data, a.out, proto))
+        print(embedding_analysis(a.data, a.out, proto))
+    return result
+
+
+def _add_curves(sub) -> None:
+    s = sub.add_parser("curves", help="learning curves: MSE on unseen people against meta-updates (resumable)")
+    s.add_argument("--data", required=True, help="the training population")
+    s.add_argument("--eval-data", required=True, help="the people to evaluate on (another population)")
+    s.add_argument("--methods", default="all", help="'all' (the issue's seven and fine-tuning) or comma-separated")
+    s.add_argument("--budgets", default="1000,2000,5000,10000,20000", help="meta-updates at which to evaluate")
+    s.add_argument("--train-users", default="", help="comma-separated ids (default 0-16)")
+    s.add_argument("--repeats", type=int, default=5, help="support/query draws per person")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--jobs", type=int, default=2, help="training runs in parallel (one torch thread each)")
+    s.add_argument("--out", required=True)
+    s.set_defaults(run=_curves)
+
+
+def _curves(a):
+    from research import curves
+
+    methods = list(curves.METHODS) if a.methods == "all" else a.methods.split(",")
+    unknown = sorted(set(methods) - set(curves.METHODS) - set(curves.EXTRA))
+    if unknown:
+        raise UsageError(f"unknown methods {unknown}; choose from {[*curves.METHODS, *curves.EXTRA]}")
+    budgets = tuple(int(b) for b in a.budgets.split(","))
+    users = [int(u) for u in a.train_users.split(",")] if a.train_users else list(range(17))
+    result = curves.learning_curves(a.data, a.eval_data, a.out, methods, budgets, users, a.repeats, a.seed, a.jobs)
+    print(curves.markdown(result))
+    curves.plot(result, Path(a.out) / "learning_curves.png")
+
+
+def _add_results(sub) -> None:
+    s = sub.add_parser("results", help="regenerate docs/RESULTS.md's tables and figures from the committed outputs")
+    s.add_argument("--check", action="store_true", help="only report blocks that differ (exit 1), write nothing")
+    s.set_defaults(run=_results)
+
+
+def _results(a):
+    from research.results import regenerate
+
+    changed = regenerate(write=not a.check)
+    if a.check and changed:
+        print(f"docs/RESULTS.md differs from the committed run outputs in: {', '.join(changed)}", file=sys.stderr)
+        return 1
+    print(f"regenerated {', '.join(changed)}" if changed else "docs/RESULTS.md matches the committed run outputs")
+    return 0
+
+
+def _add_demo(sub) -> None:
+    s = sub.add_parser("demo", help="adapt an unseen simulated user on a running service and replay a trial")
+    s.add_argument("--url", default="http://127.0.0.1:8000")
+    s.add_argument("--seed", type=int, default=2026)
+    s.add_argument("--steps", type=int, default=600, help="timesteps of the trial to replay")
+    s.add_argument("--key", help="an operator key (default: $FASTADAPT_API_KEY, else the key file)")
+    s.add_argument("--key-file", default="fastadapt.keys.json", help="the key file a first start wrote")
+    s.set_defaults(run=_demo)
+
+
+def _demo(a):
+    from research.demo import api_key, run
+
+    run(a.url, api_key(a.key, a.key_file), seed=a.seed, steps=a.steps)

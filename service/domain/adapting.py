@@ -1,0 +1,56 @@
+"""Registration: a person's checked support set → their embedding, stored as their next version
+with its audit record and change-feed entry in one transaction; and re-adaptation's building block."""
+
+import time
+
+import numpy as np
+from sqlalchemy.orm import Session, sessionmaker
+
+from models.api import Model
+from models.contract import GROUPS
+from service.domain.runtime import NewVersion
+from service.errors import BadInput
+from service.store import queries
+from service.store.keys import Caller
+
+
+def adapt_support(model: Model, support: dict[str, np.ndarray]):
+    """φ and its report from a checked support set (episode ids, if any, mark where windows restart)."""
+    return model.adapt(*(support[k] for k in GROUPS), episode=support.get("episode"))
+
+
+def usable(phi: np.ndarray, report) -> bool:
+    return bool(np.isfinite(phi).all() and np.isfinite([report.support_mse_before, report.support_mse_after]).all())
+
+
+def adapted(model: Model, support: dict[str, np.ndarray]) -> tuple[queries.NewEmbedding, float]:
+    """The embedding of a support set, ready to store, and the seconds the adaptation took."""
+    t0 = time.perf_counter()
+    phi, report = adapt_support(model, support)
+    seconds = time.perf_counter() - t0
+    if not usable(phi, report):
+        raise BadInput("support", "adaptation gave non-finite numbers for this batch: it is not usable data")
+    new = queries.NewEmbedding(phi, model.version, report.support_mse_before, report.support_mse_after, support)
+    return new, seconds
+
+
+def store_version(
+    sessions: sessionmaker[Session],
+    user_id: str,
+    new: queries.NewEmbedding,
+    caller: Caller,
+    keep_versions: int,
+    answer,
+    idem: queries.Idempotency | None = None,
+) -> tuple[NewVersion | None, dict]:
+    """Store the next version; (what the cache must learn, or None for a replayed answer; the answer)."""
+    with sessions() as s:
+        row, body = queries.add_embedding(s, user_id, new, caller, keep_versions, answer, idem)
+    if row is None:
+        return None, body
+    return NewVersion(row.user_id, row.version, row.model_version, list(row.vector), row.created_at), body
+
+
+def record_refusal(sessions: sessionmaker[Session], caller: Caller, user_id: str, code: str) -> None:
+    with sessions() as s:
+        queries.record_refusal(s, caller, "adapt", user_id, code)

@@ -1,0 +1,139 @@
+"""Every error answer of the API, in one place: the status of each typed error (service/errors.py),
+the errors of HTTP itself, and the one body they all have: {error, message, ...details}."""
+
+from fastapi.encoders import jsonable_encoder
+from fastapi.responses import JSONResponse
+
+from service.errors import (
+    BadInput,
+    Conflict,
+    Forbidden,
+    IdempotencyConflict,
+    ServiceError,
+    StaleEmbedding,
+    StoreUnavailable,
+    Unauthorized,
+    UnknownUser,
+)
+
+
+class InvalidBody(ServiceError):
+    """A body that fails its schema, in the form of FastAPI's 422 (`validation_body`), and one
+    that can travel out of a worker process."""
+
+    code = "bad_input"
+
+    @classmethod
+    def of(cls, errors: list[dict]) -> "InvalidBody":
+        body = validation_body(errors)
+        return cls(body["message"], field=body["field"], errors=body["errors"])
+
+
+class ForeignOrigin(ServiceError):
+    code = "forbidden_origin"
+
+    def __init__(self, origin: str):
+        super().__init__(
+            f"a page of {origin[:100]!r} may not open this stream: add the origin to FASTADAPT_STREAM_ORIGINS"
+        )
+
+
+class UnsupportedMediaType(ServiceError):
+    code = "unsupported_media_type"
+
+    def __init__(self, got: str):
+        super().__init__(f"the body must be JSON: send content-type application/json (got {got or 'none'!r})")
+
+
+class BodyTooLarge(ServiceError):
+    code = "body_too_large"
+
+    def __init__(self, max_bytes: int):
+        super().__init__(f"request body over {max_bytes} bytes: send fewer rows")
+
+
+class WrongPlane(ServiceError):
+    code = "wrong_plane"
+
+
+class NotFound(ServiceError):
+    code = "not_found"
+
+
+class MethodNotAllowed(ServiceError):
+    code = "method_not_allowed"
+
+
+class Internal(ServiceError):
+    code = "internal"
+
+
+STATUS: dict[type[ServiceError], int] = {
+    BadInput: 422,
+    InvalidBody: 422,
+    Unauthorized: 401,
+    Forbidden: 403,
+    ForeignOrigin: 403,
+    UnknownUser: 404,
+    NotFound: 404,
+    MethodNotAllowed: 405,
+    StaleEmbedding: 409,
+    Conflict: 409,
+    IdempotencyConflict: 409,
+    BodyTooLarge: 413,
+    UnsupportedMediaType: 415,
+    WrongPlane: 421,
+    Internal: 500,
+    StoreUnavailable: 503,
+}
+HEADERS: dict[type[ServiceError], dict[str, str]] = {Unauthorized: {"WWW-Authenticate": "Bearer"}}
+
+DESCRIPTIONS = {
+    401: "no, unknown or revoked API key",
+    403: "a key of a role this route does not admit",
+    404: "unknown user (adapt first) or no such route",
+    409: "embedding from another model version, or an Idempotency-Key reused with another body",
+    413: "body over the size limit",
+    415: "the body is not application/json",
+    422: "bad input; `field` names it",
+    503: "the database cannot be reached; nothing was stored",
+}
+
+
+def status_of(exc: ServiceError) -> int:
+    return next((STATUS[c] for c in type(exc).__mro__ if c in STATUS), 400)
+
+
+def error_body(exc: ServiceError) -> dict:
+    return {"error": exc.code, "message": exc.message, **exc.detail}
+
+
+def error_response(exc: ServiceError, headers: dict[str, str] | None = None) -> JSONResponse:
+    extra = next((HEADERS[c] for c in type(exc).__mro__ if c in HEADERS), None)
+    return JSONResponse(error_body(exc), status_code=status_of(exc), headers={**(extra or {}), **(headers or {})})
+
+
+async def handle(_request, exc: ServiceError) -> JSONResponse:
+    return error_response(exc)
+
+
+def documented(*codes: int) -> dict:
+    """`responses` for routes that can answer these error statuses, all in the ErrorOut form."""
+    from service.http.schemas import ErrorOut
+
+    return {c: {"model": ErrorOut, "description": DESCRIPTIONS[c]} for c in codes}
+
+
+def validation_body(errors: list[dict]) -> dict:
+    """A 422 in the API's form from pydantic's errors: the first one names the field; the input
+    itself is never echoed."""
+    first = errors[0]
+    loc = first["loc"][1:] if first["loc"][:1] in (("body",), ("query",), ("path",), ("header",)) else first["loc"]
+    field = ".".join(str(p) for p in loc) or "body"  # a body that is not JSON at all has no location
+    clean = [{k: v for k, v in e.items() if k != "input"} for e in errors]
+    return {
+        "error": "bad_input",
+        "field": field,
+        "message": f"{field}: {first['msg']}",
+        "errors": jsonable_encoder(clean),
+    }

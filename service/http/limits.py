@@ -1,0 +1,55 @@
+"""Each route's body limit: over it, 413 before the body is read (or as a chunked one streams in)."""
+
+from service.http.errors import BodyTooLarge, error_response
+
+
+class BodyLimit:
+    """Answer 413 to a body over its route's limit, by its Content-Length or, for a chunked body,
+    as it streams in."""
+
+    def __init__(self, app, limits: dict[str, int], default: int):
+        self.app, self.limits, self.default = app, limits, default
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        max_bytes = self.limits.get(scope["path"], self.default)
+        length = None
+        for k, v in scope["headers"]:
+            if k == b"content-length":
+                length = v
+                break
+        if length is not None and length.isdigit():
+            if int(length) > max_bytes:
+                return await self._reject(send, max_bytes)
+            return await self.app(scope, receive, send)  # the server reads no more than Content-Length
+        seen = 0
+
+        async def limited_receive():
+            nonlocal seen
+            message = await receive()
+            seen += len(message.get("body", b""))
+            if seen > max_bytes:
+                raise _TooLarge
+            return message
+
+        try:
+            await self.app(scope, limited_receive, send)
+        except _TooLarge:
+            await self._reject(send, max_bytes)
+
+    async def _reject(self, send, max_bytes: int):
+        await error_response(BodyTooLarge(max_bytes))({"type": "http"}, None, send)
+
+
+class _TooLarge(Exception):
+    pass
+
+
+def document_limits(spec: dict, limits: dict[str, int], default: int) -> dict:
+    """Each operation with a body states its limit (`x-max-body-bytes`; over it, 413)."""
+    for path, operations in spec["paths"].items():
+        for operation in operations.values():
+            if "requestBody" in operation:
+                operation["x-max-body-bytes"] = limits.get(path, default)
+    return spec

@@ -1,0 +1,221 @@
+"""The one way a server starts, whoever starts it (`fastadapt serve`, `uvicorn --factory
+service.app:create_app`, the processes of `serve --workers N`, the tests): `prepare` checks
+everything that can be wrong before anything serves, and fails with one line; `start` and `stop`
+are the app's lifespan."""
+
+import gc
+import json
+import logging
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from fastapi import FastAPI
+from pydantic import ValidationError
+from sqlalchemy import Engine, text
+from sqlalchemy.exc import SQLAlchemyError
+
+from models.api import Model
+from models.contract import ContractError
+from service.domain.access import KeyRing
+from service.domain.embedding_space import SpaceCache
+from service.domain.feed import ChangeFeed, pruner
+from service.domain.runtime import Runtime
+from service.http import observe, workers
+from service.http.routes import dashboard
+from service.settings import Settings
+from service.store import queries
+from service.store.db import make_engine, session_factory
+from service.store.keys import ROLES
+from service.store.migrate import upgrade_to_head
+
+log = logging.getLogger("fastadapt")
+# A thread that holds the interpreter lock (a dashboard's query in the thread pool, the feed, the
+# adapt pool's pickling) keeps the event loop's thread waiting until the switch interval ends:
+# 5 ms by default, five ticks of a 1 kHz control loop.
+SWITCH_INTERVAL_S = 0.0005
+
+
+class StartupError(SystemExit):
+    """A setting, argument, checkpoint or store that a server or command cannot use. Uncaught, it
+    ends the process with its one line (Python prints a SystemExit's message), also inside
+    uvicorn's factory call; `fastadapt` prints it and exits with 2."""
+
+    def __init__(self, message: str):
+        super().__init__(f"error: {message}")
+        self.message = message
+
+    def __str__(self) -> str:
+        return self.message
+
+
+@dataclass
+class Prepared:
+    settings: Settings
+    model: Model
+    engine: Engine
+
+
+def load_settings(overrides: dict | None = None) -> Settings:
+    """FASTADAPT_* settings (and overrides), or a StartupError naming each bad one by its variable."""
+    try:
+        return Settings(**(overrides or {}))
+    except ValidationError as e:
+        name = lambda err: "FASTADAPT_" + ("_".join(str(p) for p in err["loc"]).upper() or "SETTINGS")  # noqa: E731
+        raise StartupError("; ".join(f"{name(err)}: {err['msg']}" for err in e.errors())) from None
+
+
+def load_model(settings: Settings) -> Model:
+    try:
+        return Model(settings.checkpoint)
+    except (ContractError, OSError) as e:  # a CheckpointError names the file
+        raise StartupError(f"FASTADAPT_CHECKPOINT: {e}") from None
+
+
+def open_store(settings: Settings, pool_size: int | None = None) -> Engine:
+    """The store, reachable and migrated to this code's schema."""
+    engine = make_engine(
+        settings.database_url,
+        pool_size or settings.db_pool_size,
+        settings.db_pool_timeout_s,
+        settings.db_connect_timeout_s,
+    )
+    try:
+        with engine.connect() as conn:
+            conn.execute(text("SELECT 1"))
+        upgrade_to_head(engine)
+    except SQLAlchemyError as e:
+        engine.dispose()
+        reason = str(e.orig if getattr(e, "orig", None) is not None else e).splitlines()[0][:200]
+        raise StartupError(f"FASTADAPT_DATABASE_URL: cannot open the database ({type(e).__name__}: {reason})") from None
+    return engine
+
+
+def check_realtime(priority: int) -> None:
+    """The real-time class needs CAP_SYS_NICE: find out now rather than after loading everything."""
+    if not priority:
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except PermissionError:
+        raise StartupError(
+            f"FASTADAPT_REALTIME_PRIORITY={priority} needs CAP_SYS_NICE (root, or setcap cap_sys_nice on python)"
+        ) from None
+
+
+def prepare(settings: Settings | None = None) -> Prepared:
+    settings = settings or load_settings()
+    check_realtime(settings.realtime_priority)
+    return Prepared(settings, load_model(settings), open_store(settings))
+
+
+def preflight(settings: Settings) -> None:
+    """`prepare`'s checks alone, for a supervisor whose worker processes prepare for themselves."""
+    check_realtime(settings.realtime_priority)
+    load_model(settings)
+    open_store(settings, pool_size=1).dispose()
+
+
+def start(app: FastAPI, prepared: Prepared) -> None:
+    """The lifespan's start: the cache, the keys, the change feed, the worker processes."""
+    settings, engine = prepared.settings, prepared.engine
+    if os.environ.get(workers.SUPERVISOR) == str(os.getppid()):  # a process of `serve --workers N`
+        workers.die_with(os.getppid())
+    runtime = Runtime(prepared.model, settings.torch_threads, settings.blas_threads)
+    app.state.runtime, app.state.engine = runtime, engine
+    app.state.read_sessions = session_factory(engine)
+    app.state.write_sessions = session_factory(engine, write=True)
+    app.state.keys = KeyRing(enabled=settings.auth)
+    if settings.auth:
+        _first_keys(app, settings)
+    app.state.feed = _feed(app, settings, runtime)
+    observe.MODEL.labels(runtime.model.version, runtime.model.info["method"]).set(1)
+    observe.update_gauges(runtime)
+    app.state.embedding_space = SpaceCache(runtime, dashboard.map_json(runtime.model.version))
+    app.state.workers = (
+        workers.start(settings, settings.adapt_processes, adapts=settings.plane != "predict")
+        if settings.adapt_processes
+        else None
+    )
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    # Everything loaded so far lives as long as the process. Freezing it keeps the collector's
+    # full passes from walking torch's and the model's objects: they cost /adapt 150 ms spikes.
+    gc.freeze()
+    if settings.realtime_priority:
+        realtime(settings.realtime_priority)
+
+
+def stop(app: FastAPI) -> None:
+    if app.state.workers is not None:
+        app.state.workers.shutdown(wait=True)
+    app.state.feed.stop()
+    app.state.engine.dispose()
+
+
+def _first_keys(app: FastAPI, settings: Settings) -> None:
+    with app.state.write_sessions() as session:
+        first = queries.create_first_keys(session, ROLES, actor="first-start")
+    if first:
+        path = settings.resolved_key_file()
+        write_key_file(path, first)
+        log.warning("no API keys in the store: made one per role; they are in %s (mode 0600)", path)
+
+
+def _feed(app: FastAPI, settings: Settings, runtime: Runtime) -> ChangeFeed:
+    engine = app.state.engine
+    listen = engine.url.set(drivername="postgresql") if engine.dialect.name == "postgresql" else None
+    gauges = _every(5.0, lambda: observe.update_gauges(runtime))
+    prune = _every(settings.prune_interval_s, pruner(app.state.write_sessions, settings))
+    feed = ChangeFeed(
+        engine,
+        app.state.read_sessions,
+        runtime,
+        app.state.keys,
+        settings.sync_interval_s,
+        listen.render_as_string(hide_password=False) if listen is not None else None,
+        # The predict plane writes nothing, not even housekeeping: the control plane prunes.
+        on_sync=gauges if settings.plane == "predict" else lambda: (gauges(), prune()),
+        on_error=observe.STORE_ERRORS.labels("change_feed").inc,
+    )
+    feed.load()
+    feed.start()
+    return feed
+
+
+def _every(seconds: float, fn):
+    """fn, at most once per `seconds`."""
+    last = [0.0]
+
+    def call():
+        now = time.monotonic()
+        if now - last[0] >= seconds:
+            last[0] = now
+            fn()
+
+    return call
+
+
+def write_key_file(path: Path, keys: dict[str, str]) -> None:
+    """The first start's keys, readable by the owner only (the file is written whole or not at all)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        json.dump(keys, f, indent=2)
+    os.chmod(tmp, 0o600)
+    os.replace(tmp, path)
+
+
+def realtime(priority: int) -> None:
+    """Run this thread, the event loop's, in the real-time class: the kernel then hands it a core as
+    soon as a message arrives instead of after another task's time slice. RESET_ON_FORK keeps
+    every thread and process started later (adapt processes, the thread pool) in the normal class."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
+    except PermissionError:
+        raise StartupError(
+            f"FASTADAPT_REALTIME_PRIORITY={priority} needs CAP_SYS_NICE (root, or setcap cap_sys_nice on python)"
+        ) from None
