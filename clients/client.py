@@ -9,10 +9,13 @@ Deletes and re-adaptations are not retried. Timeouts are set per kind of call (`
 """
 
 import asyncio
+import functools
+import inspect
 import json
 import struct
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass
 from urllib.parse import quote
 
@@ -88,8 +91,24 @@ def _prediction(body: dict) -> Prediction:
     return Prediction(body["next_human"], body["embedding_version"], body["model_version"])
 
 
-class _Requests:
-    """What each call sends: (method, path, keyword arguments for httpx, whether to retry)."""
+@dataclass(frozen=True)
+class Call:
+    """One request: what it sends, whether it is safe to repeat, and how its answer reads."""
+
+    method: str
+    path: str
+    kw: dict
+    retry: bool
+    read: Callable = lambda body: body
+
+
+def _user(user_id: str, suffix: str = "") -> str:
+    return f"/users/{quote(user_id, safe='')}{suffix}"
+
+
+class _API:
+    """Every call of the API, defined once: `Client` and `AsyncClient` are both made from these
+    (`_made_from_api`), so they cannot drift apart."""
 
     def __init__(self, timeouts: Timeouts):
         self.t = timeouts
@@ -97,72 +116,97 @@ class _Requests:
     def _timeout(self, seconds):
         return httpx.Timeout(seconds, connect=self.t.connect)
 
-    def adapt(self, support: bytes, idempotency_key):
+    def _get(self, path, params=None) -> Call:
+        return Call("GET", path, {"params": params, "timeout": self._timeout(self.t.read)}, True)
+
+    def _write(self, method, path) -> Call:
+        return Call(method, path, {"timeout": self._timeout(self.t.adapt)}, False)
+
+    def adapt(self, user_id, state, robot, human, next_human, idempotency_key: str | None = None, episode=None):
+        """Register a person from a support batch; returns the stored embedding. `episode`: an id per
+        row (rows in time order), where a history model's windows restart."""
         headers = {"Idempotency-Key": idempotency_key or uuid.uuid4().hex, "Content-Type": SUPPORT_MEDIA}
-        return "POST", "/adapt", {"content": support, "headers": headers, "timeout": self._timeout(self.t.adapt)}, True
+        body = _support(user_id, state, robot, human, next_human, episode)
+        return Call(
+            "POST", "/adapt", {"content": body, "headers": headers, "timeout": self._timeout(self.t.adapt)}, True
+        )
 
-    def predict(self, path, body):
-        return "POST", path, {"json": body, "timeout": self._timeout(self.t.predict)}, True
+    def predict(self, user_id, state, robot, human, recent=None):
+        """The next position for one row, as a Prediction."""
+        body = _predict_body(user_id, state, robot, human, recent)
+        return Call("POST", "/predict", {"json": body, "timeout": self._timeout(self.t.predict)}, True, _prediction)
 
-    def get(self, path, params=None):
-        return "GET", path, {"params": params, "timeout": self._timeout(self.t.read)}, True
+    def predict_batch(self, user_id, state, robot, human, recent=None):
+        """The next positions for rows in order, as one Prediction."""
+        body = _predict_body(user_id, state, robot, human, recent)
+        kw = {"json": body, "timeout": self._timeout(self.t.predict)}
+        return Call("POST", "/predict/batch", kw, True, _prediction)
 
-    def write(self, method, path):
-        return method, path, {"timeout": self._timeout(self.t.adapt)}, False
+    def users(self, offset=0, limit=50):
+        return self._get("/users", {"offset": offset, "limit": limit})
+
+    def user(self, user_id):
+        return self._get(_user(user_id))
+
+    def history(self, user_id, offset=0, limit=100):
+        return self._get(_user(user_id, "/embeddings"), {"offset": offset, "limit": limit})
+
+    def delete(self, user_id):
+        return self._write("DELETE", _user(user_id))
+
+    def readapt(self, user_id):
+        return self._write("POST", _user(user_id, "/readapt"))
+
+    def model(self):
+        return self._get("/model")
+
+    def audit(self, offset=0, limit=50):
+        return self._get("/audit", {"offset": offset, "limit": limit})
 
 
+CALLS = ("adapt", "predict", "predict_batch", "users", "user", "history", "delete", "readapt", "model", "audit")
+
+
+def _made_from_api(cls):
+    """Give a client class one method per call of _API, sync or async as its `_send` is."""
+    for name in CALLS:
+        spec = getattr(_API, name)
+        if inspect.iscoroutinefunction(cls._send):
+
+            async def method(self, *args, _spec=spec, **kwargs):
+                call = _spec(self._api, *args, **kwargs)
+                return call.read(await self._send(call))
+        else:
+
+            def method(self, *args, _spec=spec, **kwargs):
+                call = _spec(self._api, *args, **kwargs)
+                return call.read(self._send(call))
+
+        setattr(cls, name, functools.wraps(spec)(method))
+    return cls
+
+
+@_made_from_api
 class Client:
+    """The API's calls (see CALLS; each one's documentation is on _API) and `stream`."""
+
     def __init__(
         self, base_url: str, key: str, timeouts: Timeouts = Timeouts(), retries: int = 3, backoff_s: float = 0.05
     ):
         self.base_url, self.key, self.retries, self.backoff_s = base_url.rstrip("/"), key, retries, backoff_s
-        self.timeouts, self._r = timeouts, _Requests(timeouts)
+        self.timeouts, self._api = timeouts, _API(timeouts)
         self._http = httpx.Client(base_url=self.base_url, headers={"Authorization": f"Bearer {key}"})
 
-    def _call(self, method, path, kw, retry):
-        for attempt in range(self.retries + 1 if retry else 1):
+    def _send(self, call: Call):
+        for attempt in range(self.retries + 1 if call.retry else 1):
             try:
-                r = self._http.request(method, path, **kw)
-                if not (retry and r.status_code in RETRY_STATUS and attempt < self.retries):
+                r = self._http.request(call.method, call.path, **call.kw)
+                if not (call.retry and r.status_code in RETRY_STATUS and attempt < self.retries):
                     return _answer(r)
             except httpx.TransportError:
-                if not retry or attempt == self.retries:
+                if not call.retry or attempt == self.retries:
                     raise
             time.sleep(self.backoff_s * 2**attempt)
-
-    def adapt(self, user_id, state, robot, human, next_human, idempotency_key: str | None = None, episode=None) -> dict:
-        """`episode`: an id per row (rows in time order), where a history model's windows restart."""
-        support = _support(user_id, state, robot, human, next_human, episode)
-        return self._call(*self._r.adapt(support, idempotency_key))
-
-    def predict(self, user_id, state, robot, human, recent=None) -> Prediction:
-        body = _predict_body(user_id, state, robot, human, recent)
-        return _prediction(self._call(*self._r.predict("/predict", body)))
-
-    def predict_batch(self, user_id, state, robot, human, recent=None) -> Prediction:
-        body = _predict_body(user_id, state, robot, human, recent)
-        return _prediction(self._call(*self._r.predict("/predict/batch", body)))
-
-    def users(self, offset=0, limit=50) -> dict:
-        return self._call(*self._r.get("/users", {"offset": offset, "limit": limit}))
-
-    def user(self, user_id) -> dict:
-        return self._call(*self._r.get(f"/users/{quote(user_id, safe='')}"))
-
-    def history(self, user_id, offset=0, limit=100) -> dict:
-        return self._call(*self._r.get(f"/users/{user_id}/embeddings", {"offset": offset, "limit": limit}))
-
-    def delete(self, user_id) -> None:
-        self._call(*self._r.write("DELETE", f"/users/{user_id}"))
-
-    def readapt(self, user_id) -> dict:
-        return self._call(*self._r.write("POST", f"/users/{user_id}/readapt"))
-
-    def model(self) -> dict:
-        return self._call(*self._r.get("/model"))
-
-    def audit(self, offset=0, limit=50) -> dict:
-        return self._call(*self._r.get("/audit", {"offset": offset, "limit": limit}))
 
     def stream(self, user_id: str, binary: bool = True) -> "Stream":
         return Stream(self, user_id, binary)
@@ -252,6 +296,7 @@ class Stream:
         self.close()
 
 
+@_made_from_api
 class AsyncClient:
     """The same calls as Client, awaited."""
 
@@ -259,52 +304,19 @@ class AsyncClient:
         self, base_url: str, key: str, timeouts: Timeouts = Timeouts(), retries: int = 3, backoff_s: float = 0.05
     ):
         self.base_url, self.key, self.retries, self.backoff_s = base_url.rstrip("/"), key, retries, backoff_s
-        self.timeouts, self._r = timeouts, _Requests(timeouts)
+        self.timeouts, self._api = timeouts, _API(timeouts)
         self._http = httpx.AsyncClient(base_url=self.base_url, headers={"Authorization": f"Bearer {key}"})
 
-    async def _call(self, method, path, kw, retry):
-        for attempt in range(self.retries + 1 if retry else 1):
+    async def _send(self, call: Call):
+        for attempt in range(self.retries + 1 if call.retry else 1):
             try:
-                r = await self._http.request(method, path, **kw)
-                if not (retry and r.status_code in RETRY_STATUS and attempt < self.retries):
+                r = await self._http.request(call.method, call.path, **call.kw)
+                if not (call.retry and r.status_code in RETRY_STATUS and attempt < self.retries):
                     return _answer(r)
             except httpx.TransportError:
-                if not retry or attempt == self.retries:
+                if not call.retry or attempt == self.retries:
                     raise
             await asyncio.sleep(self.backoff_s * 2**attempt)
-
-    async def adapt(
-        self, user_id, state, robot, human, next_human, idempotency_key: str | None = None, episode=None
-    ) -> dict:
-        """`episode`: an id per row (rows in time order), where a history model's windows restart."""
-        support = _support(user_id, state, robot, human, next_human, episode)
-        return await self._call(*self._r.adapt(support, idempotency_key))
-
-    async def predict(self, user_id, state, robot, human, recent=None) -> Prediction:
-        body = _predict_body(user_id, state, robot, human, recent)
-        return _prediction(await self._call(*self._r.predict("/predict", body)))
-
-    async def predict_batch(self, user_id, state, robot, human, recent=None) -> Prediction:
-        body = _predict_body(user_id, state, robot, human, recent)
-        return _prediction(await self._call(*self._r.predict("/predict/batch", body)))
-
-    async def users(self, offset=0, limit=50) -> dict:
-        return await self._call(*self._r.get("/users", {"offset": offset, "limit": limit}))
-
-    async def user(self, user_id) -> dict:
-        return await self._call(*self._r.get(f"/users/{user_id}"))
-
-    async def history(self, user_id, offset=0, limit=100) -> dict:
-        return await self._call(*self._r.get(f"/users/{user_id}/embeddings", {"offset": offset, "limit": limit}))
-
-    async def delete(self, user_id) -> None:
-        await self._call(*self._r.write("DELETE", f"/users/{user_id}"))
-
-    async def readapt(self, user_id) -> dict:
-        return await self._call(*self._r.write("POST", f"/users/{user_id}/readapt"))
-
-    async def model(self) -> dict:
-        return await self._call(*self._r.get("/model"))
 
     async def stream(self, user_id: str, binary: bool = True) -> "AsyncStream":
         s = AsyncStream(self, user_id, binary)
