@@ -66,6 +66,18 @@ class BadInput(FastadaptError):
         return self.body.get("field", "")
 
 
+class WrongPlane(FastadaptError):
+    """421: this server serves the other plane; `served_at` is where, if the server was told."""
+
+    @property
+    def served_at(self) -> str | None:
+        return self.body.get("served_at")
+
+
+class MethodNotAllowed(FastadaptError):
+    """405: the route takes other methods (the Allow header lists them)."""
+
+
 class StoreUnavailable(FastadaptError):
     """503: the database cannot be reached; nothing was stored. Safe to retry."""
 
@@ -85,8 +97,11 @@ class StreamClosed(Exception):
 _BY_CODE = {
     "unauthorized": NotAuthorized,
     "forbidden": Forbidden,
+    "forbidden_origin": Forbidden,
     "unknown_user": UnknownUser,
     "not_found": NotFound,
+    "method_not_allowed": MethodNotAllowed,
+    "wrong_plane": WrongPlane,
     "stale_embedding": StaleEmbedding,
     "idempotency_conflict": Conflict,
     "conflict": Conflict,
@@ -94,6 +109,7 @@ _BY_CODE = {
     "unsupported_media_type": UnsupportedMediaType,
     "bad_input": BadInput,
     "store_unavailable": StoreUnavailable,
+    "internal": ServerError,
 }
 
 

@@ -2,7 +2,7 @@ import numpy as np
 
 from airhockey import simulate_population
 from airhockey import table as T
-from airhockey.physics import collide_mallet, collide_rim, crossing_y, damp
+from airhockey.physics import collide_mallet, collide_rim, crossing_y
 
 
 def test_puck_stays_on_table_in_a_whole_population():
@@ -15,12 +15,19 @@ def test_puck_stays_on_table_in_a_whole_population():
     assert np.all(pop.state[:, 4] >= T.MALLET_RADIUS - 1e-6)
 
 
-def test_speed_decays_between_contacts():
-    rng = np.random.default_rng(0)
-    vel = rng.normal(size=(100, 2))
-    rate = rng.uniform(*T.PUCK_DAMPING, 100)
-    slower = damp(vel, rate, T.DT)
-    assert np.all(np.linalg.norm(slower, axis=1) < np.linalg.norm(vel, axis=1))
+def test_a_gliding_puck_loses_speed_at_its_trials_damping_rate():
+    """Between contacts the puck keeps its direction and its speed falls by exp(−rate·dt) a step,
+    with the rate of T.PUCK_DAMPING."""
+    pop = simulate_population(n_users=2, seed=4, trials=(3, 3))
+    same = (pop.user[1:] == pop.user[:-1]) & (pop.episode[1:] == pop.episode[:-1])
+    v0, v1 = pop.state[:-1, 10:12][same], pop.state[1:, 10:12][same]
+    speed0, speed1 = np.linalg.norm(v0, axis=1), np.linalg.norm(v1, axis=1)
+    cross = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
+    glide = (speed0 > 0.05) & (np.abs(cross) < 1e-9 * speed0 * speed1) & (np.sum(v0 * v1, axis=1) > 0)
+    assert glide.sum() > 100
+    ratio = speed1[glide] / speed0[glide]
+    low, high = np.exp(-T.PUCK_DAMPING[1] * T.DT), np.exp(-T.PUCK_DAMPING[0] * T.DT)
+    assert np.all((ratio >= low - 1e-6) & (ratio <= high + 1e-6)), (ratio.min(), ratio.max(), low, high)
 
 
 def test_rim_collisions_never_add_energy():
@@ -66,7 +73,8 @@ def test_simulation_is_deterministic_for_a_seed_and_differs_across_seeds():
     b = simulate_population(n_users=2, seed=7, trials=(2, 2))
     c = simulate_population(n_users=2, seed=8, trials=(2, 2))
     assert np.array_equal(a.state, b.state) and np.array_equal(a.next_human, b.next_human)
-    assert len(a.state) != len(c.state) or not np.array_equal(a.state, c.state)
+    n = min(len(a.state), len(c.state))
+    assert not np.allclose(a.state[:n], c.state[:n])
 
 
 def test_next_human_is_the_following_handle_position_within_a_trial():

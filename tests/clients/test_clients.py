@@ -51,3 +51,13 @@ def test_every_call_of_both_clients_against_a_real_server(trained, small_dataset
     assert again["version"] == 2 and seen == (2, 2) and model == p.model_version
     assert {"adapt", "readapt"} <= set(trail)
     assert [u["user_id"] for u in after["users"]] == ["ann@cell.1"]
+
+
+def test_every_error_code_the_service_sends_has_its_client_exception():
+    from clients import errors
+    from service.http.errors import STATUS
+
+    for error, status in STATUS.items():
+        got = errors.error_for(status, {"error": error.code, "message": "m"})
+        assert type(got) not in (errors.FastadaptError, errors.ServerError) or status >= 500, error.code
+        assert got.status == status

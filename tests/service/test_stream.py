@@ -1,7 +1,6 @@
 """/predict/stream over a real server, through the client library."""
 
 import base64
-import math
 import os
 import socket
 import threading
@@ -12,8 +11,8 @@ import numpy as np
 import pytest
 from websockets.sync.client import connect
 
-from clients.client import Client
-from clients.errors import BadInput, Forbidden, NotAuthorized, StaleEmbedding, StreamClosed, UnknownUser
+from clients.client import ANSWER_HEADER, Client
+from clients.errors import BadInput, Forbidden, NotAuthorized, StreamClosed, UnknownUser
 from tests.service.conftest import support_of
 from tests.service.live import live_server
 from tests.service.servers import until
@@ -102,8 +101,9 @@ def test_every_bad_frame_is_answered_and_the_stream_lives_on(live, operator, sma
             answer = ws.recv()
             assert isinstance(answer, str) and '"error":"bad_input"' in answer, (frame[:40], answer)
         ws.send(good.tobytes())
-        assert isinstance(ws.recv(), bytes)  # still alive
-    assert not math.isnan(good.sum())
+        alive = np.frombuffer(ws.recv(), "<f4", offset=ANSWER_HEADER.size)  # still alive, and right
+    http = operator.predict("b", s["state"][0], s["robot"][0], s["human"][0])
+    assert np.allclose(alive, http.next_human, atol=1e-5)
 
 
 def test_the_handshake_refuses_with_the_apis_errors(live, operator, small_dataset, trained_again, tmp_path):
@@ -231,7 +231,8 @@ def test_client_errors_for_every_documented_status(live, operator, small_dataset
         operator.adapt(
             "k", s["state"][:50], s["robot"][:50], s["human"][:50], s["next_human"][:50], idempotency_key="same"
         )
-    big = np.zeros((10_001, 12))
-    with pytest.raises((BodyTooLarge, BadInput)):
-        operator.predict_batch("k", big, np.zeros((10_001, 2)), np.zeros((10_001, 2)))
-    assert not isinstance(StaleEmbedding(409, {}), BadInput)
+    with pytest.raises(BadInput) as e:  # within the body limit, over the row limit
+        operator.predict_batch("k", np.zeros((10_001, 12)), np.zeros((10_001, 2)), np.zeros((10_001, 2)))
+    assert e.value.field == "state"
+    with pytest.raises(BodyTooLarge):  # over /predict/batch's 8 MiB
+        operator.predict_batch("k", np.full((150_000, 12), 0.5), np.zeros((150_000, 2)), np.zeros((150_000, 2)))
