@@ -2,7 +2,7 @@
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup serve test lint results
+.PHONY: setup serve test test-fast lint results
 
 setup: $(VENV)/.installed
 
@@ -21,6 +21,12 @@ test: setup
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
 	$(BIN)/python -m pytest
+
+# The edit-test loop: no server processes, no PostgreSQL, no browser (the tests marked `full`).
+test-fast: setup
+	$(BIN)/ruff check .
+	$(BIN)/lint-imports
+	$(BIN)/python -m pytest -q -m "not full"
 
 lint: setup
 	$(BIN)/ruff check .

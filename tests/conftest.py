@@ -99,6 +99,15 @@ def pg_schema_url(database_url: str) -> str:
     return f"{database_url}?options=-csearch_path%3D{schema}"
 
 
+def pytest_collection_modifyitems(items):
+    """Everything on PostgreSQL belongs to the full suite (`make test`); the fast loop
+    (`make test-fast`) runs the same tests on SQLite only."""
+    for item in items:
+        params = getattr(getattr(item, "callspec", None), "params", {})
+        if params.get("store_url") == "postgresql" or "pg_database" in item.fixturenames:
+            item.add_marker(pytest.mark.full)
+
+
 @pytest.fixture(params=["sqlite", "postgresql"])
 def store_url(request, tmp_path):
     """The store every service test runs against: a SQLite file, and a real PostgreSQL server."""

@@ -4,6 +4,8 @@ same methods with the same signatures, and both work against a real server."""
 import asyncio
 import inspect
 
+import pytest
+
 from clients.client import CALLS, AsyncClient, Client
 from tests.service.conftest import support_of
 from tests.service.live import live_server
@@ -22,6 +24,7 @@ def test_the_sync_and_async_clients_expose_the_same_calls():
         assert not inspect.iscoroutinefunction(sync[name]) and inspect.iscoroutinefunction(not_sync[name])
 
 
+@pytest.mark.full
 def test_every_call_of_both_clients_against_a_real_server(trained, small_dataset, tmp_path):
     s = support_of(small_dataset, 5)
     row = (s["state"][0], s["robot"][0], s["human"][0])

@@ -42,6 +42,7 @@ def evaluated(small_dataset, tmp_path_factory):
     return out
 
 
+@pytest.mark.full
 def test_every_method_runs_under_the_protocol(evaluated, small_dataset):
     result = json.loads((evaluated / "run" / "results.json").read_text())
     rows = result["rows"]
@@ -69,6 +70,7 @@ def test_every_method_runs_under_the_protocol(evaluated, small_dataset):
     assert sorted(int(u) for u in cell["per_user"]) == cell["test_users"]
 
 
+@pytest.mark.full
 def test_the_analysis_runs_on_the_kept_checkpoints(evaluated, capsys):
     run = evaluated / "run"
     assert (
@@ -80,6 +82,7 @@ def test_the_analysis_runs_on_the_kept_checkpoints(evaluated, capsys):
     assert (run / "data_needs.json").exists() and (run / "embeddings.json").exists()
 
 
+@pytest.mark.full
 def test_a_run_resumes_where_it_stopped(evaluated):
     run = evaluated / "run"
     cell = run / "cells" / "maml_f1_s0.json"

@@ -14,6 +14,8 @@ from tests.service.conftest import support_of
 from tests.service.live import live_server
 from tests.service.servers import until
 
+pytestmark = pytest.mark.full  # headless Chromium: not in make test-fast
+
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
 

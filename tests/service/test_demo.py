@@ -1,5 +1,9 @@
+import pytest
+
 from research.demo import api_key, run
 from tests.service.live import live_server
+
+pytestmark = pytest.mark.full  # a whole demo run against a live server: not in make test-fast
 
 
 def test_demo_against_a_real_server_on_loopback(trained, tmp_path):

@@ -47,6 +47,7 @@ def _alive(pid: int) -> bool:
         return False
 
 
+@pytest.mark.full
 def test_a_killed_server_leaves_no_process_behind(trained, tmp_path):
     db = f"sqlite:///{tmp_path / 'k.db'}"
     with server_processes(1, db, trained, tmp_path / "keys.json", adapt_processes=1) as (_, _, procs):
@@ -136,6 +137,7 @@ def test_ids_made_only_of_dots_are_refused(client, support, user_id):
     assert client.get("/users").json()["total"] == 1
 
 
+@pytest.mark.full
 def test_the_workers_die_with_a_server_whose_children_are_listed(trained, tmp_path):
     """The same through `--workers 2`: uvicorn's supervisor, its workers and their adapt processes."""
     db = f"sqlite:///{tmp_path / 'w.db'}"

@@ -10,6 +10,7 @@ import time
 
 import httpx
 import numpy as np
+import pytest
 from prometheus_client.parser import text_string_to_metric_families
 from sqlalchemy import text
 
@@ -26,6 +27,7 @@ def _row(support, i=0):
     return {k: support[k][i] for k in ("state", "robot", "human")}
 
 
+@pytest.mark.full
 def test_metrics_scrape_and_json_logs_from_a_real_server(trained, tmp_path, support):
     port = free_port()
     env = {
@@ -79,6 +81,7 @@ def test_metrics_scrape_and_json_logs_from_a_real_server(trained, tmp_path, supp
     assert str(support["state"][0][0]) not in out  # no support data
 
 
+@pytest.mark.full
 def test_metrics_of_all_workers_meet_in_one_scrape(store_url, trained, tmp_path, support):
     with server_processes(1, store_url, trained, tmp_path / "keys.json", workers=2, sync_interval_s=0.1) as (
         urls,
@@ -118,6 +121,7 @@ def test_without_metrics_answers_still_carry_a_request_id(make_client):
     assert c.get("/model", headers={"X-Request-ID": "bad id\x7f"}).headers["x-request-id"] != "bad id\x7f"
 
 
+@pytest.mark.full
 def test_sigterm_in_the_middle_of_adapts_loses_nothing_acknowledged(store_url, trained, tmp_path, small_dataset):
     from tests.service.conftest import support_of
 

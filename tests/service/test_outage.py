@@ -18,6 +18,8 @@ from service.store.db import make_engine, session_factory
 from tests.service.live import free_port
 from tests.service.servers import server_processes, until
 
+pytestmark = pytest.mark.full  # real server processes: not in make test-fast
+
 
 class Cluster:
     def __init__(self):

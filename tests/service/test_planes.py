@@ -11,6 +11,8 @@ from websockets.sync.client import connect
 
 from tests.service.servers import server_processes, until
 
+pytestmark = pytest.mark.full  # real server processes: not in make test-fast
+
 BOUND_S = 2.0  # generous against the 0.1 s interval used here: CI machines stall
 ROW = {"state": [0.0] * 12, "robot": [0.0, 0.0], "human": [0.0, 0.0]}
 

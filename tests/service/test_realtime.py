@@ -8,6 +8,8 @@ import pytest
 
 from tests.service.servers import server_processes
 
+pytestmark = pytest.mark.full  # real server processes: not in make test-fast
+
 
 def _policies(pid: int) -> dict[int, int]:
     return {int(t): os.sched_getscheduler(int(t)) for t in os.listdir(f"/proc/{pid}/task")}

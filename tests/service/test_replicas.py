@@ -7,6 +7,8 @@ import pytest
 
 from tests.service.servers import server_processes, until
 
+pytestmark = pytest.mark.full  # real server processes: not in make test-fast
+
 BOUND_S = 2.0  # generous against the 0.1 s interval used here: CI machines stall
 
 

@@ -17,6 +17,8 @@ from schemathesis.specs.openapi.checks import (
 
 from tests.service.live import live_server
 
+pytestmark = pytest.mark.full  # a fuzzing run: not in make test-fast
+
 EXAMPLES = 30  # per operation
 # What the contract promises. Left out: "schema-valid data is accepted", because one rule is not
 # in the schema's language: the groups of a support or batch must have the same number of rows.

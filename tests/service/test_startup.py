@@ -56,6 +56,7 @@ def probe(tmp_path_factory) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.full
 def test_start_up_freezes_its_heap_and_holds_blas_to_its_setting(probe):
     r = probe
     assert r["before"] == {"frozen": 0, "blas": [2]}
@@ -63,6 +64,7 @@ def test_start_up_freezes_its_heap_and_holds_blas_to_its_setting(probe):
     assert r["after"]["blas"] == [1]
 
 
+@pytest.mark.full
 def test_the_service_serves_without_the_research_code(probe):
     r = probe
     assert r["ready"]["status"] == "ready" and r["research"] == []
@@ -85,6 +87,7 @@ def _corrupted(trained: Path, tmp_path: Path) -> Path:
         ("FASTADAPT_PORT", "70000"),
     ],
 )
+@pytest.mark.full
 def test_every_way_to_start_fails_with_the_same_one_line(variable, value, trained, tmp_path):
     """`fastadapt serve`, `uvicorn --factory` and the app factory itself (as the tests and the
     processes of `serve --workers N` call it) share one start-up path."""

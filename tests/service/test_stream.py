@@ -18,9 +18,10 @@ from tests.service.live import live_server
 from tests.service.servers import until
 
 
-@pytest.fixture
-def live(trained, tmp_path):
-    db = f"sqlite:///{tmp_path / 's.db'}"
+@pytest.fixture(scope="module")
+def live(trained, tmp_path_factory):
+    """One server for the module (each test has its own people)."""
+    db = f"sqlite:///{tmp_path_factory.mktemp('stream') / 's.db'}"
     with live_server(checkpoint=trained, database_url=db, sync_interval_s=0.05, stream_send_timeout_s=1) as (url, keys):
         yield url, keys
 
@@ -39,14 +40,14 @@ def _rows(d, user, n):
 
 @pytest.mark.parametrize("binary", [True, False])
 def test_answers_come_in_order_and_match_http(operator, small_dataset, binary):
-    s = support_of(small_dataset, 5)
-    operator.adapt("o", s["state"], s["robot"], s["human"], s["next_human"])
+    s, who = support_of(small_dataset, 5), f"o-{binary}"
+    operator.adapt(who, s["state"], s["robot"], s["human"], s["next_human"])
     state, robot, human = _rows(small_dataset, 5, 50)
-    with operator.stream("o", binary=binary) as stream:
+    with operator.stream(who, binary=binary) as stream:
         got = [stream.predict(state[i], robot[i], human[i]) for i in range(50)]
     assert [p.seq for p in got] == list(range(50))
     for i in (0, 17, 49):
-        http = operator.predict("o", state[i], robot[i], human[i])
+        http = operator.predict(who, state[i], robot[i], human[i])
         assert np.allclose(got[i].next_human, http.next_human, atol=1e-5)
         assert got[i].model_version == http.model_version and got[i].embedding_version == 1
 
@@ -143,6 +144,7 @@ def _frame(payload: bytes) -> bytes:
     return bytes([0x82, 0x80 | len(payload)]) + mask + masked
 
 
+@pytest.mark.full
 def test_a_client_that_stops_reading_is_dropped(trained, tmp_path, small_dataset):
     # Unpaced, so that the answers fill the socket's buffers in seconds, not minutes.
     db = f"sqlite:///{tmp_path / 'r.db'}"
@@ -177,6 +179,7 @@ def _stops_reading(live, operator, small_dataset):
     sock.close()
 
 
+@pytest.mark.full
 def test_a_flooding_connection_is_paced_and_the_others_are_answered_meanwhile(live, operator, small_dataset):
     url, keys = live
     s = support_of(small_dataset, 5)
