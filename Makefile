@@ -2,7 +2,7 @@
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup serve test test-fast lint results
+.PHONY: setup serve test test-fast lint results migration
 
 setup: $(VENV)/.installed
 
@@ -35,3 +35,7 @@ lint: setup
 # Every table and figure of docs/RESULTS.md from the run outputs committed under docs/ (no training).
 results: setup
 	$(BIN)/fastadapt results
+
+# The next migration from the ORM's changes: make migration MESSAGE="add a column"
+migration: setup
+	$(BIN)/python -m service.store.migrate "$(MESSAGE)"

@@ -148,7 +148,7 @@ class _API:
     def user(self, user_id):
         return self._get(_user(user_id))
 
-    def history(self, user_id, offset=0, limit=100):
+    def versions(self, user_id, offset=0, limit=100):
         return self._get(_user(user_id, "/embeddings"), {"offset": offset, "limit": limit})
 
     def delete(self, user_id):
@@ -164,7 +164,7 @@ class _API:
         return self._get("/audit", {"offset": offset, "limit": limit})
 
 
-CALLS = ("adapt", "predict", "predict_batch", "users", "user", "history", "delete", "readapt", "model", "audit")
+CALLS = ("adapt", "predict", "predict_batch", "users", "user", "versions", "delete", "readapt", "model", "audit")
 
 
 def _made_from_api(cls):

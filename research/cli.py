@@ -251,7 +251,9 @@ def _add_curves(sub) -> None:
     s = sub.add_parser("curves", help="learning curves: MSE on unseen people against meta-updates (resumable)")
     s.add_argument("--data", required=True, help="the training population")
     s.add_argument("--eval-data", required=True, help="the people to evaluate on (another population)")
-    s.add_argument("--methods", default="all", help="'all' (the issue's seven and fine-tuning) or comma-separated")
+    s.add_argument(
+        "--methods", default="all", help="'all' (the main rows of Table I and fine-tuning) or comma-separated"
+    )
     s.add_argument("--budgets", default="1000,2000,5000,10000,20000", help="meta-updates at which to evaluate")
     s.add_argument("--train-users", default="", help="comma-separated ids (default 0-16)")
     s.add_argument("--repeats", type=int, default=5, help="support/query draws per person")

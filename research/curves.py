@@ -25,7 +25,7 @@ from research.training import train
 
 METHODS = ("supervised_fixed", "supervised_finetuned", "reptile", "cavia", "maml", "ours_no_ue_init",
            "ours_no_bias_reduction", "ours")  # fmt: skip
-EXTRA = ("ours_history", "maml_at_training_rate")  # not in the list: ask for them with --methods
+EXTRA = ("ours_history", "maml_at_training_rate")  # not in 'all': ask for them with --methods
 RATIO_TOP = 1.6  # the ratio plot's upper limit
 BUDGETS = (1000, 2000, 5000, 10000, 20000, 60000)
 # Slowest first, so two workers finish together (measured meta-updates per second, one thread).

@@ -70,7 +70,7 @@ def train(
         opt.load_state_dict(saved["opt"])
         rng.bit_generator.state = saved["rng"]
         torch.set_rng_state(saved["torch_rng"].cpu())
-        start, history, spent = saved["step"], saved["history"], saved["seconds"]
+        start, history, spent = saved["step"], saved["validation_log"], saved["seconds"]
     log = open(log_path, "a") if log_path else None  # noqa: SIM115
     t0 = time.perf_counter() - spent
     bar = tqdm(range(start + 1, steps + 1), desc=f"train {method.name}", disable=not progress, mininterval=2)
@@ -138,7 +138,7 @@ def describe(d, method, train_users, val_users, steps, seed, seconds, history, d
             "method_config": method.cfg.to_dict(),
             "code_revision": code_revision(),
             "torch": torch.__version__,
-            "history": list(history),
+            "validation_log": list(history),
         }
     }
 
@@ -153,7 +153,7 @@ def save_state(path, net, opt, rng, step, history, seconds) -> None:
         "rng": rng.bit_generator.state,
         "torch_rng": torch.get_rng_state(),
         "step": step,
-        "history": history,
+        "validation_log": history,
         "seconds": seconds,
     }
     torch.save(state, path.with_suffix(".tmp"))

@@ -128,7 +128,7 @@ class UserDetail(UserSummary):
     current: EmbeddingOut
 
 
-class History(BaseModel):
+class Versions(BaseModel):
     """A page of a user's versions, oldest first; `total` counts the versions kept."""
 
     user_id: str

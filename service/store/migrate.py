@@ -39,3 +39,38 @@ def head_revision() -> str:
     from alembic.script import ScriptDirectory
 
     return ScriptDirectory.from_config(alembic_config()).get_current_head()
+
+
+def new_revision(message: str, directory: Path = SCRIPTS / "versions") -> Path:
+    """Write the next migration, `NNNN_<message>.py` (alembic's file name): what autogenerate finds between the ORM
+    (service/store/orm.py) and a scratch SQLite database at the current head. Read it and edit it
+    before committing: autogenerate misses renames and server defaults."""
+    import os
+    import tempfile
+
+    from alembic.script import ScriptDirectory
+
+    from service.store.db import make_engine
+
+    cfg = alembic_config()
+    head = ScriptDirectory.from_config(cfg).get_current_head()
+    cfg.set_main_option("path_separator", "os")
+    cfg.set_main_option(
+        "version_locations", os.pathsep.join(dict.fromkeys([str(SCRIPTS / "versions"), str(directory)]))
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        engine = make_engine(f"sqlite:///{Path(tmp) / 'head.db'}")
+        upgrade_to_head(engine)
+        with engine.begin() as conn:
+            cfg.attributes["connection"] = conn
+            script = command.revision(
+                cfg, message, autogenerate=True, rev_id=f"{int(head) + 1:04d}", version_path=str(directory)
+            )
+        engine.dispose()
+    return Path(script.path)
+
+
+if __name__ == "__main__":  # python -m service.store.migrate "what changes" (make migration MESSAGE=...)
+    import sys
+
+    print(f"wrote {new_revision(' '.join(sys.argv[1:]) or 'change')}")

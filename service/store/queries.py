@@ -224,7 +224,7 @@ def current_embedding(session: Session, user_id: str) -> Embedding | None:
     ).one_or_none()
 
 
-def history(session: Session, user_id: str, offset: int, limit: int) -> tuple[list[Embedding], int]:
+def versions(session: Session, user_id: str, offset: int, limit: int) -> tuple[list[Embedding], int]:
     where = Embedding.user_id == user_id
     total = session.scalar(select(func.count()).select_from(Embedding).where(where))
     rows = session.scalars(select(Embedding).where(where).order_by(Embedding.version).offset(offset).limit(limit))

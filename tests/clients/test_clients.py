@@ -41,7 +41,7 @@ def test_every_call_of_both_clients_against_a_real_server(trained, small_dataset
                 p = await c.predict("bob@cell.1", *row)
                 batch = await c.predict_batch("bob@cell.1", s["state"][:3], s["robot"][:3], s["human"][:3])
                 again = await c.readapt("bob@cell.1")
-                seen = (await c.users())["total"], (await c.history("bob@cell.1"))["total"]
+                seen = (await c.users())["total"], (await c.versions("bob@cell.1"))["total"]
                 trail = [e["action"] for e in (await c.audit())["events"]]
                 model = (await c.model())["model_version"]
                 await c.delete("bob@cell.1")

@@ -77,3 +77,14 @@ def test_sqlite_runs_in_wal_mode_with_foreign_keys(tmp_path):
         assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
         assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
         assert conn.exec_driver_sql("PRAGMA busy_timeout").scalar() == 10_000
+
+
+def test_a_new_revision_follows_the_head_and_finds_nothing_when_the_orm_has_not_changed(tmp_path):
+    from service.store.migrate import head_revision, new_revision
+
+    path = new_revision("Nothing: yet!", directory=tmp_path)
+    text = path.read_text()
+    assert path.name == f"{int(head_revision()) + 1:04d}_nothing_yet.py"
+    assert f'down_revision = "{head_revision()}"' in text or f"down_revision = '{head_revision()}'" in text
+    upgrade = text[text.index("def upgrade") : text.index("def downgrade")]
+    assert "op." not in upgrade  # the ORM and the migrations agree

@@ -81,6 +81,6 @@ def test_a_pickle_is_never_loaded(trained, tmp_path):
 
 def test_short_training_beats_zero_velocity(trained):
     doc = json.loads(trained.with_suffix(".json").read_text())
-    last = doc["training"]["history"][-1]
+    last = doc["training"]["validation_log"][-1]
     assert last["val_adapted_mse"] < last["val_zero_velocity_mse"] / 5
     assert np.isfinite(last["val_population_mse"])

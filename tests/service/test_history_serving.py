@@ -56,7 +56,7 @@ def test_adapt_reads_the_support_as_episodes(served, small_dataset):
     with pytest.raises(ValueError, match="episode"):  # the client's binary body cannot even say it
         client.adapt("ep", small_dataset.state[s], small_dataset.robot[s], small_dataset.human[s],
                      small_dataset.next_human[s], episode=small_dataset.episode[s][:-1])  # fmt: skip
-    assert client.history("ep")["total"] == 2
+    assert client.versions("ep")["total"] == 2
 
 
 def test_predict_batch_and_stream_read_the_steps_before(served, small_dataset):

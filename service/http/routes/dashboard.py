@@ -102,7 +102,7 @@ def reports(
     """The adaptation report of every version kept, oldest first."""
     if queries.get_user(session, user_id) is None:
         raise UnknownUser(user_id)
-    rows, total = queries.history(session, user_id, offset, limit)
+    rows, total = queries.versions(session, user_id, offset, limit)
     out = [
         AdaptationReport(
             version=r.version,

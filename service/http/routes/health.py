@@ -48,5 +48,5 @@ async def model_info(request: Request, runtime: RuntimeDep):
         adaptation=m.adapt_cfg.to_dict(),
         target=m.norm.target,
         input_bounds=request.app.state.contract.bounds,
-        training={k: v for k, v in m.info.get("training", {}).items() if k != "history"},
+        training={k: v for k, v in m.info.get("training", {}).items() if k != "validation_log"},
     )

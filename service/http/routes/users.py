@@ -7,7 +7,7 @@ from service.errors import BadInput, Conflict, UnknownUser
 from service.http.access import allowed
 from service.http.convert import embedding_json, embedding_out, user_summary
 from service.http.deps import CallerDep, RuntimeDep, SessionDep, SettingsDep, WriteSessionDep
-from service.http.schemas import EmbeddingOut, History, UserDetail, UserPage
+from service.http.schemas import EmbeddingOut, UserDetail, UserPage, Versions
 from service.store import queries
 
 router = APIRouter(prefix="/users", tags=["users"])
@@ -34,13 +34,13 @@ def get_user(user_id: str, session: SessionDep):
     return UserDetail(**user_summary(user).model_dump(), current=embedding_out(row))
 
 
-@router.get("/{user_id}/embeddings", response_model=History, **allowed("dashboard", errors=(404,)))
-def get_history(user_id: str, session: SessionDep, offset: int = Offset, limit: int = Query(100, ge=1, le=1000)):
+@router.get("/{user_id}/embeddings", response_model=Versions, **allowed("dashboard", errors=(404,)))
+def get_versions(user_id: str, session: SessionDep, offset: int = Offset, limit: int = Query(100, ge=1, le=1000)):
     """The versions kept (FASTADAPT_KEEP_VERSIONS), oldest first, a page at a time."""
     if queries.get_user(session, user_id) is None:
         raise UnknownUser(user_id)
-    rows, total = queries.history(session, user_id, offset, limit)
-    return History(
+    rows, total = queries.versions(session, user_id, offset, limit)
+    return Versions(
         user_id=user_id, embeddings=[embedding_out(r) for r in rows], total=total, offset=offset, limit=limit
     )
 
