@@ -133,7 +133,9 @@ def main() -> None:
     row = {k: getattr(d, k)[1500].tolist() for k in ("state", "robot", "human")}
     binary = np.concatenate([d.state[1500], d.robot[1500], d.human[1500]]).astype("<f4").tobytes()
     tmp = tempfile.mkdtemp()
-    env = {"FASTADAPT_DATABASE_URL": f"sqlite:///{tmp}/stream.db"}
+    # Unpaced: the one-connection rows send as fast as answers come back, which the default pace
+    # (FASTADAPT_STREAM_MAX_RATE_HZ, 2,000 a second) would cap; the 1 kHz loop is under it anyway.
+    env = {"FASTADAPT_DATABASE_URL": f"sqlite:///{tmp}/stream.db", "FASTADAPT_STREAM_MAX_RATE_HZ": "1000000"}
     if a.realtime:
         env["FASTADAPT_REALTIME_PRIORITY"] = str(a.realtime)
     proc, url = start("sync_variant:app", env)

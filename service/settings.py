@@ -11,6 +11,7 @@ from sqlalchemy.exc import ArgumentError
 
 from models import checkpoint
 from models.api import SHIPPED
+from models.quality import QualitySettings
 
 
 def is_loopback(host: str) -> bool:
@@ -109,6 +110,21 @@ class Settings(BaseSettings):
     sync_interval_s: float = Field(
         0.2, gt=0, le=60, description="how often the change feed is read (the backstop interval on PostgreSQL)"
     )
+    quality_window_s: float = Field(
+        10.0, gt=0, le=3600, description="live quality: the rolling window of each person's scored stream rows"
+    )
+    quality_min_rows: int = Field(200, ge=1, description="live quality: fewer rows in the window give no verdict")
+    drift_factor: float = Field(
+        3.0, gt=1, description="a person is in drift when their live MSE stays above this × their support MSE ..."
+    )
+    drift_hold_s: float = Field(3.0, ge=0, le=3600, description="... for this long (and leaves it after as long below)")
+    live_buffer_rows: int = Field(
+        2000, ge=0, le=100_000, description="the most recent stream rows kept per person for readapt from live rows"
+    )
+    auto_readapt: bool = Field(False, description="re-adapt a person from their live rows when they enter drift")
+    auto_readapt_interval_s: float = Field(
+        300, gt=0, description="automatic re-adaptations of one person at most once per this many seconds"
+    )
 
     @field_validator("database_url")
     @classmethod
@@ -134,6 +150,15 @@ class Settings(BaseSettings):
         if not self.auth and not is_loopback(self.host):
             raise ValueError(f"auth can be turned off only on a loopback host, not {self.host!r}")
         return self
+
+    def quality(self) -> QualitySettings:
+        return QualitySettings(
+            window_s=self.quality_window_s,
+            min_rows=self.quality_min_rows,
+            drift_factor=self.drift_factor,
+            drift_hold_s=self.drift_hold_s,
+            buffer_rows=self.live_buffer_rows,
+        )
 
     def resolved_metrics_role(self) -> str | None:
         """None when /metrics is open."""

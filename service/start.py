@@ -3,9 +3,11 @@ service.app:create_app`, the processes of `serve --workers N`, the tests): `prep
 everything that can be wrong before anything serves, and fails with one line; `start` and `stop`
 are the app's lifespan."""
 
+import asyncio
 import gc
 import json
 import logging
+import math
 import os
 import sys
 import time
@@ -22,13 +24,16 @@ from models.contract import ContractError
 from service.domain.access import KeyRing
 from service.domain.embedding_space import SpaceCache
 from service.domain.feed import ChangeFeed, pruner
+from service.domain.quality import LiveQuality, record_drift
+from service.domain.readapt import CannotReadapt, readapt_live
 from service.domain.runtime import Runtime
+from service.errors import ServiceError
 from service.http import observe, workers
 from service.http.routes import dashboard
 from service.settings import Settings
 from service.store import queries
 from service.store.db import make_engine, session_factory
-from service.store.keys import ROLES
+from service.store.keys import ROLES, Caller
 from service.store.migrate import upgrade_to_head
 
 log = logging.getLogger("fastadapt")
@@ -36,6 +41,7 @@ log = logging.getLogger("fastadapt")
 # adapt pool's pickling) keeps the event loop's thread waiting until the switch interval ends:
 # 5 ms by default, five ticks of a 1 kHz control loop.
 SWITCH_INTERVAL_S = 0.0005
+AUTO_READAPT = Caller("live-quality", "operator")  # who the audit trail says made an automatic re-adaptation
 
 
 class StartupError(SystemExit):
@@ -133,7 +139,8 @@ def start(app: FastAPI, prepared: Prepared) -> None:
         _first_keys(app, settings)
     app.state.feed = _feed(app, settings, runtime)
     observe.MODEL.labels(runtime.model.version, runtime.model.info["method"]).set(1)
-    observe.update_gauges(runtime)
+    app.state.quality = _live_quality(app, settings, runtime)
+    observe.update_gauges(runtime, app.state.quality)
     app.state.embedding_space = SpaceCache(runtime, dashboard.map_json(runtime.model.version))
     app.state.workers = (
         workers.start(settings, settings.adapt_processes, adapts=settings.plane != "predict")
@@ -167,7 +174,7 @@ def _first_keys(app: FastAPI, settings: Settings) -> None:
 def _feed(app: FastAPI, settings: Settings, runtime: Runtime) -> ChangeFeed:
     engine = app.state.engine
     listen = engine.url.set(drivername="postgresql") if engine.dialect.name == "postgresql" else None
-    gauges = _every(5.0, lambda: observe.update_gauges(runtime))
+    gauges = _every(5.0, lambda: observe.update_gauges(runtime, app.state.quality))
     prune = _every(settings.prune_interval_s, pruner(app.state.write_sessions, settings))
     feed = ChangeFeed(
         engine,
@@ -183,6 +190,62 @@ def _feed(app: FastAPI, settings: Settings, runtime: Runtime) -> ChangeFeed:
     feed.load()
     feed.start()
     return feed
+
+
+def _live_quality(app: FastAPI, settings: Settings, runtime: Runtime) -> LiveQuality:
+    """Live quality with its metrics, audit events (not on the predict plane, which writes nothing)
+    and, if asked, re-adaptation on drift (at most once per person per interval)."""
+    loop = asyncio.get_running_loop()
+    last_auto: dict[str, float] = {}
+    writes = settings.plane != "predict"
+
+    def on_scored(rows: int, ratio: float | None) -> None:
+        observe.LIVE_ROWS.inc(rows)
+        if ratio is not None:
+            observe.LIVE_RATIO.observe(ratio)
+
+    def on_drift(user_id: str, event: str, report: dict) -> None:
+        observe.DRIFT_EVENTS.labels(event).inc()
+        log.warning(
+            "%s %s drift: live MSE %.3g, support MSE %.3g", user_id, event, report["live_mse"], report["support_mse"]
+        )
+        if writes:
+            loop.run_in_executor(None, record_drift, app.state.write_sessions, user_id, event, report)
+        now = time.monotonic()
+        if event == "entered" and writes and settings.auto_readapt:
+            if now - last_auto.get(user_id, -math.inf) >= settings.auto_readapt_interval_s:
+                last_auto[user_id] = now
+                loop.create_task(_auto_readapt(app, settings, user_id))
+
+    quality = LiveQuality(runtime, settings.quality(), on_drift, on_scored)
+    runtime.on_forget.append(quality.forget)
+    return quality
+
+
+async def _auto_readapt(app: FastAPI, settings: Settings, user_id: str) -> None:
+    from starlette.concurrency import run_in_threadpool
+
+    runtime = app.state.runtime
+    try:
+        user = runtime.cached(user_id)
+        support = app.state.quality.live_support(user_id)
+        row, _ = await run_in_threadpool(
+            readapt_live,
+            app.state.write_sessions,
+            runtime.model,
+            user_id,
+            user.embedding_version,
+            support,
+            settings.min_support,
+            AUTO_READAPT,
+            settings.keep_versions,
+        )
+    except (ServiceError, CannotReadapt, SQLAlchemyError) as e:
+        log.warning("could not re-adapt %s from live rows: %s", user_id, e)
+        return
+    if row is not None:
+        runtime.remember(row)
+        log.warning("re-adapted %s from %d live rows: version %d", user_id, len(support["state"]), row.version)
 
 
 def _every(seconds: float, fn):

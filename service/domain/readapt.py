@@ -55,6 +55,40 @@ def readapt_one(
         )
 
 
+def readapt_live(
+    sessions: sessionmaker[Session],
+    model: Model,
+    user_id: str,
+    version: int,
+    support: dict,
+    min_rows: int,
+    caller: Caller,
+    keep_versions: int,
+    answer=None,
+):
+    """Re-adapt one person from their live rows (service/domain/quality.py `live_support`), stored
+    as the new version's support set. Returns (row, answer(row)); row is None when the person is no
+    longer at `version`; raises CannotReadapt with too few rows."""
+    n = len(support.get("state", ()))
+    if n < min_rows:
+        raise CannotReadapt(f"{n} live rows in this process, {min_rows} needed: stream the person's rows first")
+    phi, report = adapt_support(model, support)
+    if not usable(phi, report):
+        raise CannotReadapt("adaptation gave non-finite numbers for the live rows")
+    new = queries.NewEmbedding(phi, model.version, report.support_mse_before, report.support_mse_after, support)
+    with sessions() as s:
+        return queries.add_embedding(
+            s,
+            user_id,
+            new,
+            caller,
+            keep_versions,
+            answer or (lambda _row: {}),
+            action="readapt_live",
+            only_if_version=version,
+        )
+
+
 def readapt_all(sessions, model: Model, caller: Caller, keep_versions: int, progress=None) -> ReadaptReport:
     """Everyone whose newest embedding is of another model. Resumable: whoever is done is skipped
     the next time, so a stopped run picks up where it was."""

@@ -26,6 +26,7 @@ class NewVersion(NamedTuple):
     model_version: str
     vector: list[float]
     created_at: datetime
+    support_mse_after: float
 
 
 @dataclass(frozen=True)
@@ -35,6 +36,7 @@ class CachedUser:
     model_version: str
     created_at: float  # Unix time the embedding was made
     phi: np.ndarray | None = None  # the embedding itself, for the dashboard's map and neighbours
+    support_mse: float = float("nan")  # its MSE on its own support set, what live quality is held to
 
 
 class Runtime:
@@ -51,6 +53,7 @@ class Runtime:
         self._deleted: dict[str, int] = {}
         self._lock = threading.Lock()
         self.generation = 0  # counts changes of the served embeddings (the dashboard's map cache)
+        self.on_forget: list = []  # called with a user id after it is forgotten (live quality's buffers)
 
     # The cache -----------------------------------------------------------------------------
     def remember(self, row: Embedding | NewVersion) -> None:
@@ -69,7 +72,7 @@ class Runtime:
             if newer:
                 phi = np.asarray(row.vector, np.float32) if ours else None
                 self._users[row.user_id] = CachedUser(
-                    bias, row.version, row.model_version, row.created_at.timestamp(), phi
+                    bias, row.version, row.model_version, row.created_at.timestamp(), phi, row.support_mse_after
                 )
                 self.generation += 1
 
@@ -80,6 +83,8 @@ class Runtime:
             if old is not None and old.embedding_version <= up_to_version:
                 del self._users[user_id]
                 self.generation += 1
+        for hook in self.on_forget:
+            hook(user_id)
 
     def keep_only(self, user_ids: set[str]) -> None:
         """Forget everyone not in `user_ids` (a reload of the whole store)."""

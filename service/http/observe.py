@@ -96,11 +96,21 @@ MODEL = Gauge(
 STORE_ERRORS = Counter("fastadapt_store_errors_total", "Database errors", ["where"])
 STREAMS_OPEN = Gauge("fastadapt_streams_open", "Open /predict/stream connections", multiprocess_mode="livesum")
 STREAMS_DROPPED = Counter("fastadapt_streams_dropped_total", "Streams dropped because the client stopped reading")
+LIVE_ROWS = Counter("fastadapt_live_rows_scored_total", "Stream rows scored against the position that followed")
+LIVE_RATIO = Histogram(
+    "fastadapt_live_mse_ratio",
+    "A person's live MSE over their support MSE, at each scored batch",
+    buckets=(0.5, 1, 1.5, 2, 3, 5, 10, 30),
+)
+DRIFT_EVENTS = Counter("fastadapt_drift_events_total", "People entering or leaving drift", ["event"])
+IN_DRIFT = Gauge("fastadapt_people_in_drift", "People in drift in this process", multiprocess_mode="livesum")
 
 
-def update_gauges(runtime) -> None:
+def update_gauges(runtime, quality=None) -> None:
     """The gauges of this process, from its cache (the feed thread and each scrape call it)."""
     PEOPLE.set(len(runtime))
+    if quality is not None:
+        IN_DRIFT.set(quality.in_drift())
     ages = runtime.embedding_ages()
     if len(ages):
         AGE.labels("oldest").set(float(ages.max()))
@@ -117,7 +127,7 @@ def metrics_router(role: str | None) -> APIRouter:
     @router.get("/metrics", response_class=Response, **access)
     async def metrics(request: Request) -> Response:
         """Prometheus metrics of every worker of this server."""
-        update_gauges(request.app.state.runtime)
+        update_gauges(request.app.state.runtime, request.app.state.quality)
         if os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
             registry = CollectorRegistry()
             multiprocess.MultiProcessCollector(registry)

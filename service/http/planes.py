@@ -11,13 +11,13 @@ from fastapi.routing import APIWebSocketRoute
 from starlette.routing import Route, WebSocketRoute
 
 from service.http.errors import WrongPlane, error_response
-from service.http.routes import adapt, audit, dashboard, health, predict, stream, users
+from service.http.routes import adapt, audit, dashboard, health, predict, quality, stream, users
 
 PLANES = ("all", "predict", "control")
 # /predict first: routers are matched in order, and every router tried costs the hot path.
 PREDICT: tuple[APIRouter, ...] = (predict.router, stream.router)
 CONTROL: tuple[APIRouter, ...] = (adapt.router, dashboard.router, users.router, audit.router)
-BOTH: tuple[APIRouter, ...] = (health.router,)
+BOTH: tuple[APIRouter, ...] = (health.router, quality.router)
 
 
 def served(plane: str) -> tuple[tuple[APIRouter, ...], tuple[APIRouter, ...]]:

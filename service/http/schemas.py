@@ -6,7 +6,7 @@ and writes them into the OpenAPI document.
 """
 
 from datetime import datetime
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -169,6 +169,50 @@ class ModelInfo(BaseModel):
         description="each group's values must lie within ± this bound: |mean| + 1000 sd of the model's normalization"
     )
     training: dict
+
+
+class DriftOut(BaseModel):
+    state: Literal["no_data", "warming_up", "ok", "drift"] = Field(
+        description="no_data: no stream row scored yet; warming_up: fewer than FASTADAPT_QUALITY_MIN_ROWS in the "
+        "window; drift: live MSE above factor × support MSE for hold_s"
+    )
+    for_s: float | None = Field(description="seconds in the current state (ok or drift)")
+    factor: float
+    hold_s: float
+
+
+class QualityOut(BaseModel):
+    """A person's live prediction error on the streams this process answers, in the paper's metric
+    (normalized position MSE), under their current embedding version."""
+
+    user_id: str
+    embedding_version: int
+    support_mse: float = Field(description="the version's MSE on its own support set, stored at adaptation")
+    live_mse: float | None = Field(description="over the window: each answer against the position that followed")
+    live_mse_population: float | None = Field(description="the same rows predicted with φ = 0")
+    live_gain: float | None = Field(description="1 − live_mse / live_mse_population")
+    rows_in_window: int
+    rows_scored: int = Field(description="rows scored under this version in this process")
+    scored_for_s: float | None = Field(description="seconds since the first of them")
+    drift: DriftOut
+    window_s: float
+    buffered_rows: int = Field(description="recent rows kept for POST /users/{id}/readapt with source live")
+    process: dict = Field(description="the process that answered (pid, plane): each process scores its own streams")
+
+
+class QualityPage(BaseModel):
+    """Everyone this process has scored and still serves, those in drift first."""
+
+    people: list[QualityOut]
+    process: dict
+
+
+class ReadaptRequest(Body):
+    source: Literal["stored", "live"] = Field(
+        "stored",
+        description="stored: the support set of the newest version; live: the rows this process's streams "
+        "buffered for the person (those since drift began, if in drift)",
+    )
 
 
 class ErrorOut(BaseModel):

@@ -273,7 +273,7 @@ def _serving_of() -> Select:
         .scalar_subquery()
     )
     return (
-        select(e.c.user_id, e.c.version, e.c.model_version, e.c.vector, e.c.created_at)
+        select(e.c.user_id, e.c.version, e.c.model_version, e.c.vector, e.c.created_at, e.c.support_mse_after)
         .join_from(e, u, u.c.id == e.c.user_id)
         .where(u.c.deleted_at.is_(None), e.c.user_id.in_(bindparam("users", expanding=True)))
         .where(or_(e.c.version == newest_ours, and_(newest_ours.is_(None), e.c.version == u.c.current_version)))
@@ -285,7 +285,7 @@ SERVING_OF = _serving_of()
 
 def serving_of(conn: Connection, model_version: str, user_ids: list[str]) -> list:
     """What serving_rows gives for `user_ids`, as rows of (user_id, version, model_version, vector,
-    created_at)."""
+    created_at, support_mse_after)."""
     return conn.execute(SERVING_OF, {"model": model_version, "users": user_ids}).all()
 
 

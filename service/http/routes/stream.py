@@ -56,7 +56,8 @@ async def predict_stream(ws: WebSocket):
     state = {"sending_since": None}
     send_timeout = app.state.settings.stream_send_timeout_s
     main = asyncio.current_task()
-    watcher = asyncio.create_task(_watch(ws, runtime, user_id, state, send_timeout, main))
+    scoring = app.state.quality.connection(user_id, user)  # live quality (service/domain/quality.py)
+    watcher = asyncio.create_task(_watch(ws, runtime, user_id, state, send_timeout, main, scoring))
     history = runtime.model.history
     past = np.zeros((0, width), np.float32)
     seq = -1
@@ -80,10 +81,12 @@ async def predict_stream(ws: WebSocket):
                     ws, state, text=orjson.dumps({"seq": seq, "error": e.code, **e.detail, "message": e.message})
                 )
                 continue
+            raw = x
             if history > 1:  # this connection's last steps: one episode, from the first message on
                 past = np.vstack([past, x])[-history:]
                 x = join_windows(past, runtime.model.dims, history, 1)[0]
             nxt = runtime.folded.predict_joined(user.bias, x)
+            scoring.add(raw, x, nxt, user)
             switched = user.embedding_version != last_version
             last_version = user.embedding_version
             if binary:
@@ -114,6 +117,7 @@ async def predict_stream(ws: WebSocket):
             pass
     finally:
         watcher.cancel()
+        scoring.flush()
         observe.STREAMS_OPEN.dec()
 
 
@@ -173,12 +177,14 @@ async def _send(ws: WebSocket, state: dict, text: bytes | None = None, data: byt
     state["sending_since"] = None
 
 
-async def _watch(ws: WebSocket, runtime, user_id: str, state: dict, send_timeout: float, main) -> None:
+async def _watch(ws: WebSocket, runtime, user_id: str, state: dict, send_timeout: float, main, scoring) -> None:
     """Close the stream when its person is deleted (or moves to another model) even while the
-    client sends nothing, and drop a client whose answers have stopped draining."""
+    client sends nothing, drop a client whose answers have stopped draining, and score the rows
+    held (a slow control loop's rows are scored within WATCH_S, not only every batch)."""
     loop = asyncio.get_running_loop()
     while True:
         await asyncio.sleep(WATCH_S)
+        scoring.flush()
         since = state["sending_since"]
         if since is not None and loop.time() - since > send_timeout:
             state["dropped"] = True  # the send is stuck behind a full buffer: the client stopped reading

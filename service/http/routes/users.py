@@ -2,12 +2,12 @@ from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
-from service.domain.readapt import CannotReadapt, readapt_one
+from service.domain.readapt import CannotReadapt, readapt_live, readapt_one
 from service.errors import BadInput, Conflict, UnknownUser
 from service.http.access import allowed
 from service.http.convert import embedding_json, embedding_out, user_summary
 from service.http.deps import CallerDep, RuntimeDep, SessionDep, SettingsDep, WriteSessionDep
-from service.http.schemas import EmbeddingOut, UserDetail, UserPage, Versions
+from service.http.schemas import EmbeddingOut, ReadaptRequest, UserDetail, UserPage, Versions
 from service.store import queries
 
 router = APIRouter(prefix="/users", tags=["users"])
@@ -46,14 +46,38 @@ def get_versions(user_id: str, session: SessionDep, offset: int = Offset, limit:
 
 
 @router.post("/{user_id}/readapt", response_model=EmbeddingOut, **allowed("operator", errors=(404, 409)))
-async def readapt_user(user_id: str, request: Request, runtime: RuntimeDep, settings: SettingsDep, caller: CallerDep):
-    """Re-adapt the person to this server's model from the support set of their newest version,
-    stored as a new version. 422 names why a support set cannot be re-adapted (e.g. other widths)."""
+async def readapt_user(
+    user_id: str,
+    request: Request,
+    runtime: RuntimeDep,
+    settings: SettingsDep,
+    caller: CallerDep,
+    body: ReadaptRequest | None = None,
+):
+    """Re-adapt the person to this server's model, stored as a new version: from the support set of
+    their newest version (`source` stored, the default), or from the rows this process's streams
+    buffered for them (`live`; they become the new version's support set). 422 names why it
+    cannot be done (other widths, too few live rows)."""
     sessions = request.app.state.write_sessions
     try:
-        row, answer = await run_in_threadpool(
-            readapt_one, sessions, runtime.model, user_id, caller, settings.keep_versions, embedding_json
-        )
+        if body is not None and body.source == "live":
+            version = runtime.cached(user_id).embedding_version
+            row, answer = await run_in_threadpool(
+                readapt_live,
+                sessions,
+                runtime.model,
+                user_id,
+                version,
+                request.app.state.quality.live_support(user_id),
+                settings.min_support,
+                caller,
+                settings.keep_versions,
+                embedding_json,
+            )
+        else:
+            row, answer = await run_in_threadpool(
+                readapt_one, sessions, runtime.model, user_id, caller, settings.keep_versions, embedding_json
+            )
     except CannotReadapt as e:
         raise BadInput("support", f"cannot re-adapt {user_id!r}: {e}") from None
     if row is None:

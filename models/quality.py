@@ -1,0 +1,165 @@
+"""Live prediction quality: each answered prediction scored against the position that the next row
+of the same episode reports, in the paper's metric (normalized position MSE, models/metrics.py),
+beside the population prediction (φ = 0) on the same rows; a rolling window per person, a drift
+state, and a bounded buffer of the most recent rows. Pure numpy, with the time passed in, so the
+service and the experiments run the same code.
+
+An episode's rows are consecutive steps: the row of step t+1 holds `human` at t+1, which is what
+the prediction of step t was about. Rows of different episodes are never paired.
+"""
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class QualitySettings:
+    window_s: float = 10.0  # the rolling window of live MSE
+    min_rows: int = 200  # fewer scored rows in the window: no verdict yet
+    drift_factor: float = 3.0  # in drift: live MSE above this × the support MSE ...
+    drift_hold_s: float = 3.0  # ... for this long (and out of it: at or below, as long)
+    buffer_rows: int = 2000  # the most recent rows kept per person, for re-adapting from them
+    batch_rows: int = 64  # rows scored together (the population prediction is one matrix product)
+
+
+class Window:
+    """Sums of squared errors in one-second buckets over the last `seconds`: adding and reading
+    cost the same however many rows arrive."""
+
+    def __init__(self, seconds: float):
+        self.n = max(1, int(np.ceil(seconds)))
+        self.start = np.full(self.n, -np.inf)  # each bucket's second
+        self.sums = np.zeros((self.n, 3))  # adapted squared error, population squared error, rows
+
+    def add(self, now: float, adapted: float, population: float, rows: int) -> None:
+        second = np.floor(now)
+        i = int(second) % self.n
+        if self.start[i] != second:
+            self.start[i], self.sums[i] = second, 0.0
+        self.sums[i] += (adapted, population, rows)
+
+    def totals(self, now: float) -> np.ndarray:
+        live = self.start > np.floor(now) - self.n
+        return self.sums[live].sum(0)
+
+
+class PersonQuality:
+    """One person's live scores under one embedding version, and their drift state."""
+
+    def __init__(self, version: int, support_mse: float, settings: QualitySettings, now: float):
+        self.version, self.support_mse, self.s = version, support_mse, settings
+        self.window = Window(settings.window_s)
+        self.scored = 0  # rows scored under this version
+        self.since: float | None = None  # when the first of them was scored
+        self.in_drift = False
+        self.drift_since: float | None = None  # when the current state began
+        self.onset: float | None = None  # in drift: when the live MSE crossed the threshold
+        self._crossed: float | None = None  # when the ratio last crossed the threshold
+        self.created = now
+
+    def add(self, now: float, adapted_sq: np.ndarray, population_sq: np.ndarray) -> str | None:
+        """Scores of rows (squared normalized errors, mean over position dims); returns "entered"
+        or "left" when the drift state changes."""
+        if not len(adapted_sq):
+            return None
+        self.window.add(now, float(adapted_sq.sum()), float(population_sq.sum()), len(adapted_sq))
+        self.scored += len(adapted_sq)
+        self.since = now if self.since is None else self.since
+        return self._update(now)
+
+    def live(self, now: float) -> tuple[float | None, float | None, int]:
+        """(live MSE, live φ = 0 MSE, rows) over the window."""
+        adapted, population, rows = self.window.totals(now)
+        if not rows:
+            return None, None, 0
+        return adapted / rows, population / rows, int(rows)
+
+    def state(self, now: float) -> str:
+        if self.in_drift:
+            return "drift"
+        return "ok" if self.live(now)[2] >= self.s.min_rows else "warming_up"
+
+    def _update(self, now: float) -> str | None:
+        mse, _, rows = self.live(now)
+        if rows < self.s.min_rows:
+            return None
+        above = mse > self.s.drift_factor * self.support_mse
+        if above == self.in_drift:  # agrees with the state: no crossing pending
+            self._crossed = None
+            return None
+        if self._crossed is None:
+            self._crossed = now
+        if now - self._crossed < self.s.drift_hold_s:
+            return None
+        self.in_drift, self.drift_since = above, now
+        self.onset, self._crossed = (self._crossed if above else None), None
+        return "entered" if above else "left"
+
+
+class RowBuffer:
+    """The most recent scored rows of one person: inputs, the position that followed, and the
+    episode (connection) each came from, oldest first."""
+
+    def __init__(self, rows: int):
+        self.rows: deque = deque(maxlen=rows)
+
+    def extend(self, now: float, raw: np.ndarray, following: np.ndarray, episode: int) -> None:
+        for x, y in zip(raw, following, strict=True):
+            self.rows.append((x, y, episode, now))
+
+    def arrays(self, since: float = -np.inf) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(inputs (N, ds + dr + dh), next positions (N, dh), episode ids (N,)) of the rows scored
+        at or after `since`."""
+        rows = [r for r in self.rows if r[3] >= since]
+        if not rows:
+            return np.zeros((0, 0), np.float32), np.zeros((0, 0), np.float32), np.zeros(0, np.int64)
+        x, y, e, _ = zip(*rows, strict=True)
+        return np.stack(x), np.stack(y), np.asarray(e, np.int64)
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+
+class EpisodeScorer:
+    """One episode's (a stream connection's) pending rows: each answered prediction waits for the
+    next row, then the pairs are scored in batches.
+
+    `add(raw, x, prediction)`: `raw` is the row as sent (state, robot, human), `x` what the model
+    read (the joined row, or its window for a history model), `prediction` the answer. The human
+    position sits at `human_slice` of `raw`."""
+
+    def __init__(self, x_width: int, raw_width: int, human_slice: slice, batch_rows: int):
+        self.h = human_slice
+        dh = human_slice.stop - human_slice.start
+        self.x = np.zeros((batch_rows + 1, x_width), np.float32)
+        self.raw = np.zeros((batch_rows + 1, raw_width), np.float32)
+        self.pred = np.zeros((batch_rows + 1, dh), np.float32)
+        self.n = 0  # rows held; all but the last are waiting to be scored with their follower
+
+    def restart(self) -> None:
+        """Drop what is held (the person's embedding changed: its predictions are not this one's)."""
+        self.n = 0
+
+    def add(self, raw: np.ndarray, x: np.ndarray, prediction: np.ndarray) -> bool:
+        """Hold a row; True when a batch is ready (`take`)."""
+        self.raw[self.n], self.x[self.n], self.pred[self.n] = raw, x, prediction
+        self.n += 1
+        return self.n == len(self.x)
+
+    def take(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """(raw rows, model inputs, predictions, the positions that followed) of every row whose
+        follower has arrived; the last row stays, waiting for its own."""
+        if self.n < 2:
+            return None
+        k = self.n - 1
+        out = (self.raw[:k].copy(), self.x[:k].copy(), self.pred[:k].copy(), self.raw[1 : k + 1, self.h].copy())
+        self.raw[0], self.x[0], self.pred[0] = self.raw[k], self.x[k], self.pred[k]
+        self.n = 1
+        return out
+
+
+def squared_errors(pred: np.ndarray, truth: np.ndarray, human_std: np.ndarray) -> np.ndarray:
+    """Per row, the paper's normalized squared error (mean over the position's dims)."""
+    return (((np.asarray(pred, np.float64) - truth) / human_std) ** 2).mean(-1)

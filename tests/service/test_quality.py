@@ -1,0 +1,151 @@
+"""Live quality over a real server: stream rows are scored against the position that the next row
+of the same connection reports; drift; re-adaptation from the live rows; deletes clear them."""
+
+import time
+
+import httpx
+import numpy as np
+import pytest
+
+from clients.client import Client
+from models.api import Model
+from tests.service.conftest import support_of
+from tests.service.live import live_server
+
+
+def _episode(d, user, episode, n=None):
+    r = np.flatnonzero((d.user == user) & (d.episode == episode))[:n]
+    return d.state[r], d.robot[r], d.human[r]
+
+
+def _offline(pred, human, std):
+    """The paper's metric of each answer against the next row's position, computed here."""
+    return float((((np.asarray(pred[:-1], np.float64) - human[1:]) / std) ** 2).mean())
+
+
+@pytest.fixture
+def server(trained, tmp_path):
+    db = f"sqlite:///{tmp_path / 'q.db'}"
+    settings = {"quality_window_s": 60, "quality_min_rows": 50, "drift_hold_s": 0.3, "stream_max_rate_hz": 1e6}
+    with live_server(checkpoint=trained, database_url=db, **settings) as (url, keys):
+        with Client(url, keys["operator"]) as c:
+            yield url, keys, c
+
+
+def _quality(url, keys, user):
+    r = httpx.get(f"{url}/users/{user}/quality", headers={"Authorization": f"Bearer {keys['dashboard']}"})
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def test_live_mse_is_the_offline_mse_of_the_same_rows(server, small_dataset, trained):
+    url, keys, c = server
+    s = support_of(small_dataset, 5)
+    c.adapt("p", s["state"], s["robot"], s["human"], s["next_human"])
+    state, robot, human = _episode(small_dataset, 5, 3, 300)
+    with c.stream("p") as stream:
+        answers = [stream.predict(state[i], robot[i], human[i]).next_human for i in range(len(state))]
+    time.sleep(0.3)  # the connection's end scores what it held
+    q = _quality(url, keys, "p")
+    model = Model(trained)
+    std = model.norm.std["human"]
+    population = model.predict(model.zero_embedding(), state, robot, human)
+    assert q["rows_scored"] == q["rows_in_window"] == len(state) - 1
+    assert q["live_mse"] == pytest.approx(_offline(answers, human, std), rel=1e-4)
+    assert q["live_mse_population"] == pytest.approx(_offline(population, human, std), rel=1e-3)
+    assert q["support_mse"] == pytest.approx(c.user("p")["current"]["support_mse_after"])
+    assert q["drift"]["state"] == "ok" and q["process"]["plane"] == "all"
+    assert q["buffered_rows"] == len(state) - 1
+
+
+def test_nothing_is_scored_across_connections(server, small_dataset):
+    url, keys, c = server
+    s = support_of(small_dataset, 5)
+    c.adapt("two", s["state"], s["robot"], s["human"], s["next_human"])
+    state, robot, human = _episode(small_dataset, 5, 4, 200)
+    for part in (slice(0, 100), slice(100, 200)):
+        with c.stream("two") as stream:
+            for i in range(part.start, part.stop):
+                stream.predict(state[i], robot[i], human[i])
+    time.sleep(0.3)
+    assert _quality(url, keys, "two")["rows_scored"] == 99 + 99  # not the pair (99, 100)
+
+
+def test_another_persons_rows_enter_drift_and_live_rows_readapt_to_them(tmp_path, small_dataset):
+    """On the shipped model, which tells these people apart (the small test model hardly does)."""
+    # A one-second window (the rows come faster than a robot's): it holds one person's rows.
+    db = f"sqlite:///{tmp_path / 'q.db'}"
+    fast = {"quality_window_s": 1, "quality_min_rows": 50, "drift_hold_s": 0.3, "stream_max_rate_hz": 1e6}
+    with live_server(database_url=db, **fast) as (url, keys), Client(url, keys["operator"]) as c:
+        _drift_and_readapt(url, keys, c, small_dataset)
+
+
+def _drift_and_readapt(url, keys, c, small_dataset, other_user=2):
+    s = support_of(small_dataset, 5, n=1000)
+    c.adapt("d", s["state"], s["robot"], s["human"], s["next_human"])
+    own, other = _episode(small_dataset, 5, 5, 400), _episode(small_dataset, other_user, 5)
+    with c.stream("d") as stream:
+        for i in range(len(own[0])):
+            stream.predict(own[0][i], own[1][i], own[2][i])
+    time.sleep(0.2)
+    assert _quality(url, keys, "d")["drift"]["state"] == "ok"
+    time.sleep(1.0)  # the window empties
+    t0, entered = time.monotonic(), None
+    with c.stream("d") as stream:  # the same id, another body
+        for i in range(len(other[0])):
+            stream.predict(other[0][i], other[1][i], other[2][i])
+            if entered is None and i % 50 == 0 and _quality(url, keys, "d")["drift"]["state"] == "drift":
+                entered = time.monotonic() - t0
+    q = _quality(url, keys, "d")
+    assert q["drift"]["state"] == "drift" and entered is not None, q
+    # The documented bound: the window fills with the new rows, then the hold (and a batch's wait).
+    assert entered < q["window_s"] + q["drift"]["hold_s"] + 0.5, entered
+    trail = c.audit()["events"]
+    assert any(e["action"] == "drift" and e["target"] == "d" and e["outcome"] == "entered" for e in trail)
+    metrics = httpx.get(url + "/metrics").text
+    assert 'fastadapt_drift_events_total{event="entered"}' in metrics
+    # Re-adapt from the live rows (those since the drift began), then stream another trial of theirs.
+    r = httpx.post(
+        f"{url}/users/d/readapt", json={"source": "live"}, headers={"Authorization": f"Bearer {keys['operator']}"}
+    )
+    assert r.status_code == 200, r.text
+    new = r.json()
+    assert new["version"] == 2 and new["created_by"] == "operator" and new["n_support"] >= 50
+    stale_mse = q["live_mse"]
+    time.sleep(1.0)
+    nxt = _episode(small_dataset, other_user, 4)
+    with c.stream("d") as stream:
+        for i in range(len(nxt[0])):
+            stream.predict(nxt[0][i], nxt[1][i], nxt[2][i])
+    time.sleep(0.3)
+    after = _quality(url, keys, "d")
+    assert after["embedding_version"] == 2 and after["live_mse"] < stale_mse
+    # The rows stored as the new version's support: readapt from them (stored) works too.
+    again = httpx.post(f"{url}/users/d/readapt", headers={"Authorization": f"Bearer {keys['operator']}"})
+    assert again.status_code == 200 and again.json()["n_support"] == new["n_support"]
+
+
+def test_a_delete_clears_the_persons_live_rows(server, small_dataset):
+    url, keys, c = server
+    s = support_of(small_dataset, 5)
+    c.adapt("gone", s["state"], s["robot"], s["human"], s["next_human"])
+    state, robot, human = _episode(small_dataset, 5, 2, 100)
+    with c.stream("gone") as stream:
+        for i in range(len(state)):
+            stream.predict(state[i], robot[i], human[i])
+    time.sleep(0.3)
+    assert _quality(url, keys, "gone")["buffered_rows"] == 99
+    c.delete("gone")
+    c.adapt("gone", s["state"], s["robot"], s["human"], s["next_human"])  # back, as a new version
+    q = _quality(url, keys, "gone")
+    assert q["buffered_rows"] == 0 and q["rows_scored"] == 0 and q["drift"]["state"] == "no_data"
+    r = httpx.post(
+        f"{url}/users/gone/readapt", json={"source": "live"}, headers={"Authorization": f"Bearer {keys['operator']}"}
+    )
+    assert r.status_code == 422 and "live rows" in r.json()["message"]
+
+
+def test_quality_answers_404_for_nobody(server):
+    url, keys, _ = server
+    r = httpx.get(f"{url}/users/nobody/quality", headers={"Authorization": f"Bearer {keys['dashboard']}"})
+    assert r.status_code == 404 and r.json()["error"] == "unknown_user"
