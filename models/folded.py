@@ -61,12 +61,21 @@ class FoldedPredictor:
 
     def predict_joined(self, bias: np.ndarray, x: np.ndarray) -> np.ndarray:
         """The same from float32 rows [state, robot, human] already joined (the serving path)."""
+        return self.predict_keeping(bias, x)[0]
+
+    def predict_keeping(self, bias: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """predict_joined, and the φ-independent part of its last hidden layer (W_h h), from which
+        `head` gives the prediction under another bias for two small matmuls (live quality's φ = 0)."""
         z = x
         for w, b in self._layers:
             z = np.maximum(z @ w + b, 0.0)
-        z = np.maximum(z @ self._w2h + bias, 0.0)
-        out = z @ self._wo + self._bo
-        return x[..., -self._human_dim :] + out if self._residual else out
+        a = z @ self._w2h
+        return self.head(a, bias, x[..., -self._human_dim :]), a
+
+    def head(self, a: np.ndarray, bias: np.ndarray, human: np.ndarray) -> np.ndarray:
+        """The prediction from predict_keeping's W_h h, a bias, and the current human position."""
+        out = np.maximum(a + bias, 0.0) @ self._wo + self._bo
+        return human + out if self._residual else out
 
 
 def _block_diag(mats: list[np.ndarray]) -> np.ndarray:

@@ -99,36 +99,41 @@ class PersonQuality:
 
 
 class RowBuffer:
-    """The most recent scored rows of one person: inputs, the position that followed, and the
-    episode (connection) each came from, oldest first."""
+    """The most recent scored rows of one person (at most `rows`, whole batches): inputs, the
+    position that followed, and the episode (connection) each came from, oldest first."""
 
     def __init__(self, rows: int):
-        self.rows: deque = deque(maxlen=rows)
+        self.max_rows, self.n = rows, 0
+        self.batches: deque = deque()  # (time, raw rows, following positions, episode)
 
     def extend(self, now: float, raw: np.ndarray, following: np.ndarray, episode: int) -> None:
-        for x, y in zip(raw, following, strict=True):
-            self.rows.append((x, y, episode, now))
+        self.batches.append((now, raw, following, episode))
+        self.n += len(raw)
+        while self.batches and self.n - len(self.batches[0][1]) >= self.max_rows:
+            self.n -= len(self.batches.popleft()[1])
 
     def arrays(self, since: float = -np.inf) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(inputs (N, ds + dr + dh), next positions (N, dh), episode ids (N,)) of the rows scored
-        at or after `since`."""
-        rows = [r for r in self.rows if r[3] >= since]
-        if not rows:
+        """(inputs (N, ds + dr + dh), next positions (N, dh), episode ids (N,)) of the last
+        `rows` rows scored at or after `since`."""
+        kept = [b for b in self.batches if b[0] >= since]
+        if not kept:
             return np.zeros((0, 0), np.float32), np.zeros((0, 0), np.float32), np.zeros(0, np.int64)
-        x, y, e, _ = zip(*rows, strict=True)
-        return np.stack(x), np.stack(y), np.asarray(e, np.int64)
+        x = np.concatenate([b[1] for b in kept])[-self.max_rows :]
+        y = np.concatenate([b[2] for b in kept])[-self.max_rows :]
+        e = np.concatenate([np.full(len(b[1]), b[3], np.int64) for b in kept])[-self.max_rows :]
+        return x, y, e
 
     def __len__(self) -> int:
-        return len(self.rows)
+        return min(self.n, self.max_rows)
 
 
 class EpisodeScorer:
     """One episode's (a stream connection's) pending rows: each answered prediction waits for the
     next row, then the pairs are scored in batches.
 
-    `add(raw, x, prediction)`: `raw` is the row as sent (state, robot, human), `x` what the model
-    read (the joined row, or its window for a history model), `prediction` the answer. The human
-    position sits at `human_slice` of `raw`."""
+    `add(raw, x, prediction)`: `raw` is the row as sent (state, robot, human), `x` what the
+    population prediction needs of it (models/folded.py `predict_keeping`'s W_h h), `prediction`
+    the answer. The human position sits at `human_slice` of `raw`."""
 
     def __init__(self, x_width: int, raw_width: int, human_slice: slice, batch_rows: int):
         self.h = human_slice

@@ -110,6 +110,7 @@ class Settings(BaseSettings):
     sync_interval_s: float = Field(
         0.2, gt=0, le=60, description="how often the change feed is read (the backstop interval on PostgreSQL)"
     )
+    live_quality: bool = Field(True, description="score each stream answer against the next row (live quality)")
     quality_window_s: float = Field(
         10.0, gt=0, le=3600, description="live quality: the rolling window of each person's scored stream rows"
     )

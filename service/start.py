@@ -218,6 +218,7 @@ def _live_quality(app: FastAPI, settings: Settings, runtime: Runtime) -> LiveQua
                 loop.create_task(_auto_readapt(app, settings, user_id))
 
     quality = LiveQuality(runtime, settings.quality(), on_drift, on_scored)
+    quality.enabled = settings.live_quality
     runtime.on_forget.append(quality.forget)
     return quality
 

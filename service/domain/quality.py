@@ -35,12 +35,13 @@ class LiveQuality:
         `on_scored(rows, live MSE ÷ support MSE or None)` after each batch (for the metrics)."""
         self.runtime, self.s, self.clock = runtime, settings, clock
         self.on_drift, self.on_scored = on_drift, on_scored
+        self.enabled = True
         model = runtime.model
         self.human_std = model.norm.std["human"].astype(np.float64)
         self.zero_bias = runtime.folded.bias_for(model.zero_embedding())
         dims = model.dims
         self.raw_width = sum(dims[g] for g in INPUTS)
-        self.x_width = self.raw_width * model.history
+        self.x_width = self.zero_bias.shape[-1]  # W_h h, the φ-independent part of the last hidden layer
         start = dims["state"] + dims["robot"]
         self.human = slice(start, start + dims["human"])
         self.people: dict[str, PersonQuality] = {}
@@ -51,6 +52,8 @@ class LiveQuality:
 
     def connection(self, user_id: str, user: CachedUser) -> "StreamScoring":
         """A new stream connection: its own episode, never paired with another's rows."""
+        if not self.enabled:
+            return NoScoring()
         scorer = EpisodeScorer(self.x_width, self.raw_width, self.human, self.s.batch_rows)
         return StreamScoring(self, user_id, user.embedding_version, next(self._episodes), scorer)
 
@@ -59,9 +62,10 @@ class LiveQuality:
         batch = scorer.take()
         if batch is None:
             return
-        raw, x, pred, following = batch
+        raw, a, pred, following = batch
         adapted = squared_errors(pred, following, self.human_std)
-        population = squared_errors(self.runtime.folded.predict_joined(self.zero_bias, x), following, self.human_std)
+        population_pred = self.runtime.folded.head(a, self.zero_bias, raw[:, self.human])
+        population = squared_errors(population_pred, following, self.human_std)
         now = self.clock()
         with self._lock:
             person = self.people.get(user_id)
@@ -149,11 +153,12 @@ class StreamScoring:
     def __init__(self, book: LiveQuality, user_id: str, version: int, episode: int, scorer: EpisodeScorer):
         self.book, self.user_id, self.version, self.episode, self.scorer = book, user_id, version, episode, scorer
 
-    def add(self, raw: np.ndarray, x: np.ndarray, prediction: np.ndarray, user: CachedUser) -> None:
+    def add(self, raw: np.ndarray, a: np.ndarray, prediction: np.ndarray, user: CachedUser) -> None:
+        """`a`: the answer's W_h h (models/folded.py `predict_keeping`)."""
         if user.embedding_version != self.version:  # re-registered mid-stream: start over
             self.scorer.restart()
             self.version = user.embedding_version
-        if self.scorer.add(raw, x, prediction):
+        if self.scorer.add(raw, a, prediction):
             self.book.score(self.user_id, user, self.episode, self.scorer)
 
     def flush(self) -> None:
@@ -163,6 +168,16 @@ class StreamScoring:
             return
         if user.embedding_version == self.version:
             self.book.score(self.user_id, user, self.episode, self.scorer)
+
+
+class NoScoring:
+    """FASTADAPT_LIVE_QUALITY=false: the stream scores nothing."""
+
+    def add(self, raw, a, prediction, user) -> None:
+        pass
+
+    def flush(self) -> None:
+        pass
 
 
 def record_drift(sessions, user_id: str, event: str, report: dict) -> None:

@@ -85,8 +85,8 @@ async def predict_stream(ws: WebSocket):
             if history > 1:  # this connection's last steps: one episode, from the first message on
                 past = np.vstack([past, x])[-history:]
                 x = join_windows(past, runtime.model.dims, history, 1)[0]
-            nxt = runtime.folded.predict_joined(user.bias, x)
-            scoring.add(raw, x, nxt, user)
+            nxt, a = runtime.folded.predict_keeping(user.bias, x)
+            scoring.add(raw, a, nxt, user)
             switched = user.embedding_version != last_version
             last_version = user.embedding_version
             if binary:
