@@ -18,6 +18,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))
 sys.path.insert(0, str(Path(__file__).parent.parent))
 
+from datetime import UTC
+
 from bench_service import RawClient, binary_support, start  # noqa: E402
 from bench_stream import RawWebSocket, loop_thread_seconds  # noqa: E402
 from timing import timed  # noqa: E402
@@ -29,7 +31,7 @@ def in_process(d, n: int) -> float:
     """µs a message of the scoring code alone: a real LiveQuality on the shipped model, fed the
     episode's rows with their answers and W_h h as the stream feeds them."""
     import time
-    from datetime import datetime, timezone
+    from datetime import datetime
 
     from models.api import Model
     from models.quality import QualitySettings
@@ -39,7 +41,7 @@ def in_process(d, n: int) -> float:
     model = Model()
     runtime = Runtime(model, 1, 1)
     phi, report = model.adapt(d.state[:1000], d.robot[:1000], d.human[:1000], d.next_human[:1000])
-    runtime.remember(NewVersion("s", 1, model.version, list(phi), datetime.now(timezone.utc), report.support_mse_after))
+    runtime.remember(NewVersion("s", 1, model.version, list(phi), datetime.now(UTC), report.support_mse_after))
     user = runtime.cached("s")
     x = np.concatenate([d.state, d.robot, d.human], 1).astype(np.float32)
     answers, a = runtime.folded.predict_keeping(user.bias, x)
