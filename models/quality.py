@@ -25,23 +25,23 @@ class QualitySettings:
 
 
 class Window:
-    """Sums of squared errors in one-second buckets over the last `seconds`: adding and reading
-    cost the same however many rows arrive."""
+    """Sums of squared errors in `buckets` slices of the last `seconds` (so the window spans 90 to
+    100 % of it): adding and reading cost the same however many rows arrive."""
 
-    def __init__(self, seconds: float):
-        self.n = max(1, int(np.ceil(seconds)))
-        self.start = np.full(self.n, -np.inf)  # each bucket's second
+    def __init__(self, seconds: float, buckets: int = 10):
+        self.n, self.width = buckets, seconds / buckets
+        self.start = np.full(self.n, -np.inf)  # each bucket's slice number
         self.sums = np.zeros((self.n, 3))  # adapted squared error, population squared error, rows
 
     def add(self, now: float, adapted: float, population: float, rows: int) -> None:
-        second = np.floor(now)
-        i = int(second) % self.n
-        if self.start[i] != second:
-            self.start[i], self.sums[i] = second, 0.0
+        k = np.floor(now / self.width)
+        i = int(k) % self.n
+        if self.start[i] != k:
+            self.start[i], self.sums[i] = k, 0.0
         self.sums[i] += (adapted, population, rows)
 
     def totals(self, now: float) -> np.ndarray:
-        live = self.start > np.floor(now) - self.n
+        live = self.start > np.floor(now / self.width) - self.n
         return self.sums[live].sum(0)
 
 
@@ -168,3 +168,29 @@ class EpisodeScorer:
 def squared_errors(pred: np.ndarray, truth: np.ndarray, human_std: np.ndarray) -> np.ndarray:
     """Per row, the paper's normalized squared error (mean over the position's dims)."""
     return (((np.asarray(pred, np.float64) - truth) / human_std) ** 2).mean(-1)
+
+
+class Scoring:
+    """What scoring needs of the model: its folded predictor, the population bias (φ = 0) and the
+    position's standard deviation (the metric's normalization)."""
+
+    def __init__(self, folded, zero_bias: np.ndarray, human_std: np.ndarray, human_slice: slice):
+        self.folded, self.zero_bias, self.human_std, self.human = folded, zero_bias, human_std, human_slice
+
+    def scorer(self, raw_width: int, batch_rows: int) -> EpisodeScorer:
+        return EpisodeScorer(self.zero_bias.shape[-1], raw_width, self.human, batch_rows)
+
+    def score(self, scorer: EpisodeScorer):
+        """(raw rows, following positions, adapted squared errors, population squared errors) of
+        the rows whose follower has arrived, or None."""
+        batch = scorer.take()
+        if batch is None:
+            return None
+        raw, a, pred, following = batch
+        population = self.folded.head(a, self.zero_bias, raw[:, self.human])
+        return (
+            raw,
+            following,
+            squared_errors(pred, following, self.human_std),
+            squared_errors(population, following, self.human_std),
+        )

@@ -15,7 +15,7 @@ import numpy as np
 from sqlalchemy.exc import SQLAlchemyError
 
 from models.contract import INPUTS
-from models.quality import EpisodeScorer, PersonQuality, QualitySettings, RowBuffer, squared_errors
+from models.quality import EpisodeScorer, PersonQuality, QualitySettings, RowBuffer, Scoring
 from service.domain.runtime import CachedUser, Runtime
 from service.store import queries
 
@@ -37,13 +37,11 @@ class LiveQuality:
         self.on_drift, self.on_scored = on_drift, on_scored
         self.enabled = True
         model = runtime.model
-        self.human_std = model.norm.std["human"].astype(np.float64)
-        self.zero_bias = runtime.folded.bias_for(model.zero_embedding())
         dims = model.dims
         self.raw_width = sum(dims[g] for g in INPUTS)
-        self.x_width = self.zero_bias.shape[-1]  # W_h h, the φ-independent part of the last hidden layer
         start = dims["state"] + dims["robot"]
-        self.human = slice(start, start + dims["human"])
+        zero_bias = runtime.folded.bias_for(model.zero_embedding())
+        self.scoring = Scoring(runtime.folded, zero_bias, model.norm.std["human"], slice(start, start + dims["human"]))
         self.people: dict[str, PersonQuality] = {}
         self.buffers: dict[str, RowBuffer] = {}
         self.scored_total = 0
@@ -54,18 +52,15 @@ class LiveQuality:
         """A new stream connection: its own episode, never paired with another's rows."""
         if not self.enabled:
             return NoScoring()
-        scorer = EpisodeScorer(self.x_width, self.raw_width, self.human, self.s.batch_rows)
+        scorer = self.scoring.scorer(self.raw_width, self.s.batch_rows)
         return StreamScoring(self, user_id, user.embedding_version, next(self._episodes), scorer)
 
     def score(self, user_id: str, user: CachedUser, episode: int, scorer: EpisodeScorer) -> None:
         """Score the rows whose follower has arrived."""
-        batch = scorer.take()
-        if batch is None:
+        scored = self.scoring.score(scorer)
+        if scored is None:
             return
-        raw, a, pred, following = batch
-        adapted = squared_errors(pred, following, self.human_std)
-        population_pred = self.runtime.folded.head(a, self.zero_bias, raw[:, self.human])
-        population = squared_errors(population_pred, following, self.human_std)
+        raw, following, adapted, population = scored
         now = self.clock()
         with self._lock:
             person = self.people.get(user_id)
