@@ -1,6 +1,6 @@
 """2-D haptic air hockey with robot guidance and a population of simulated users."""
 
-from airhockey.simulate import Population, simulate_population
+from airhockey.simulate import Drift, Population, simulate_population
 from airhockey.users import UserParams, sample_users
 
-__all__ = ["Population", "UserParams", "sample_users", "simulate_population"]
+__all__ = ["Drift", "Population", "UserParams", "sample_users", "simulate_population"]

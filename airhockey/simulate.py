@@ -15,6 +15,25 @@ NOISE_CORRELATION = 0.03  # s, motor noise is low-pass (not white) like muscle f
 HAPTIC_DELAY = 0.06  # s, long-latency reflex: how late the user answers the guidance force
 
 
+@dataclass(frozen=True)
+class Drift:
+    """People who change within one sitting: from trial `after` on, each of `users` either tires
+    ("fatigue": reflexes slower by `slower`×, compliance to the guidance × `compliance`, a slower
+    equilibrium point and a noisier hand) or becomes another person ("switch": the parameters and
+    tactic of user (u + 1) mod n). The random draws are those of the population without drift, so
+    the same seed gives the same trials up to the change."""
+
+    users: tuple[int, ...]
+    after: int
+    kind: str = "fatigue"
+    slower: float = 1.6
+    compliance: float = 0.4
+
+    def __post_init__(self):
+        if self.kind not in ("fatigue", "switch"):
+            raise ValueError(f"drift kind is fatigue or switch, not {self.kind!r}")
+
+
 @dataclass
 class Population:
     """The data contract's arrays (models/contract.py) plus the truth behind them."""
@@ -29,6 +48,7 @@ class Population:
     seed: int
     noise_floor_mse: np.ndarray  # (N, 2) variance of next_human caused by motor noise alone
     intent_offset: np.ndarray  # (N, 2) equilibrium point minus handle: the hidden part of the push
+    drift: Drift | None = None
 
 
 def handle_to_table(h: np.ndarray) -> np.ndarray:
@@ -51,10 +71,11 @@ def simulate_population(
     steps_mean: float = 905.0,
     steps_sd: float = 40.0,
     progress: Callable | None = None,
+    drift: Drift | None = None,
 ) -> Population:
     """Simulate n_users, each with a uniform number of trials in `trials` (inclusive).
 
-    `progress`, if given, wraps the time loop (e.g. tqdm).
+    `progress`, if given, wraps the time loop (e.g. tqdm). `drift`: people who change (Drift).
     """
     rng = np.random.default_rng(seed)
     users = sample_users(n_users, rng)
@@ -66,11 +87,20 @@ def simulate_population(
     t_max = int(length.max())
 
     up = users  # per-lane views of the user's parameters
-    mass, stiff, damp_u = up.arm_mass[lane_user], up.stiffness[lane_user], up.damping[lane_user]
-    vigor, comp, gain = up.vigor_time[lane_user], up.compliance[lane_user], up.noise_gain[lane_user]
-    delay = np.round(up.reaction_delay[lane_user] / T.DT).astype(int)
+    changed = np.zeros(len(lane_user), bool) if drift is None else np.isin(lane_user, drift.users)
+    changed &= lane_episode >= (drift.after if drift else 0)
+    source = np.where(changed, (lane_user + 1) % n_users, lane_user) if drift and drift.kind == "switch" else lane_user
+    mass, stiff, damp_u = up.arm_mass[source], up.stiffness[source], up.damping[source]
+    vigor, comp, gain = up.vigor_time[source], up.compliance[source], up.noise_gain[source]
+    reaction = up.reaction_delay[source]
+    if drift is not None and drift.kind == "fatigue":
+        reaction = np.where(changed, reaction * drift.slower, reaction)
+        vigor = np.where(changed, vigor * drift.slower, vigor)
+        gain = np.where(changed, gain * drift.slower, gain)
+        comp = np.where(changed, comp * drift.compliance, comp)
+    delay = np.round(reaction / T.DT).astype(int)
     haptic_delay = round(HAPTIC_DELAY / T.DT)
-    tactic = up.tactic(lane_user)
+    tactic = up.tactic(source)
     opp = sample_opponents(n, rng)
     opp_delay = np.round(opp.reaction_delay / T.DT).astype(int)
     guide = planner_tactic(n)
@@ -168,6 +198,7 @@ def simulate_population(
         seed=seed,
         noise_floor_mse=noise_var.transpose(1, 0, 2)[valid],
         intent_offset=flat[:, 18:20],
+        drift=drift,
     )
 
 

@@ -18,7 +18,7 @@ import numpy as np
 class QualitySettings:
     window_s: float = 10.0  # the rolling window of live MSE
     min_rows: int = 200  # fewer scored rows in the window: no verdict yet
-    drift_factor: float = 3.0  # in drift: live MSE above this × the support MSE ...
+    drift_factor: float = 1.5  # in drift: the window's median MSE above this × the support MSE ...
     drift_hold_s: float = 3.0  # ... for this long (and out of it: at or below, as long)
     buffer_rows: int = 2000  # the most recent rows kept per person, for re-adapting from them
     batch_rows: int = 64  # rows scored together (the population prediction is one matrix product)
@@ -43,6 +43,12 @@ class Window:
     def totals(self, now: float) -> np.ndarray:
         live = self.start > np.floor(now / self.width) - self.n
         return self.sums[live].sum(0)
+
+    def median(self, now: float) -> float:
+        """The median of the slices' MSEs: one slice with a burst of large errors (the puck hit)
+        moves it little, which makes it a steadier test of drift than the mean."""
+        live = (self.start > np.floor(now / self.width) - self.n) & (self.sums[:, 2] > 0)
+        return float(np.median(self.sums[live, 0] / self.sums[live, 2])) if live.any() else 0.0
 
 
 class PersonQuality:
@@ -82,10 +88,9 @@ class PersonQuality:
         return "ok" if self.live(now)[2] >= self.s.min_rows else "warming_up"
 
     def _update(self, now: float) -> str | None:
-        mse, _, rows = self.live(now)
-        if rows < self.s.min_rows:
+        if self.live(now)[2] < self.s.min_rows:
             return None
-        above = mse > self.s.drift_factor * self.support_mse
+        above = self.window.median(now) > self.s.drift_factor * self.support_mse
         if above == self.in_drift:  # agrees with the state: no crossing pending
             self._crossed = None
             return None

@@ -16,7 +16,7 @@ class UsageError(SystemExit):
 
 def add_commands(sub) -> None:
     adders = (_add_simulate, _add_import_csv, _add_sim_report, _add_train, _add_assess, _add_evaluate)
-    for add in (*adders, _add_curves, _add_results, _add_demo):
+    for add in (*adders, _add_curves, _add_results, _add_drift, _add_demo):
         add(sub)
 
 
@@ -292,6 +292,27 @@ def _results(a):
         return 1
     print(f"regenerated {', '.join(changed)}" if changed else "docs/RESULTS.md matches the committed run outputs")
     return 0
+
+
+def _add_drift(sub) -> None:
+    s = sub.add_parser("drift", help="what live quality sees of simulated people who tire or switch (RESULTS §11)")
+    s.add_argument("--checkpoint", default=None, help="checkpoint stem (default: the shipped model)")
+    s.add_argument("--users", type=int, default=20)
+    s.add_argument("--seed", type=int, default=21)
+    s.add_argument("--out", required=True, help="a JSON file of every person's numbers")
+    s.set_defaults(run=_drift)
+
+
+def _drift(a):
+    import torch
+
+    from models.api import SHIPPED
+    from research.drift import markdown, sweep
+
+    torch.set_num_threads(1)
+    doc = sweep(a.checkpoint or SHIPPED, a.users, a.seed)
+    Path(a.out).write_text(json.dumps(doc, indent=1) + "\n")
+    print(markdown(doc))
 
 
 def _add_demo(sub) -> None:

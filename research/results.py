@@ -69,6 +69,12 @@ def embeddings(figures: Path | None) -> str:
     return identification_line(result) + ".\n"
 
 
+def drift(figures: Path | None) -> str:
+    from research.drift import markdown
+
+    return markdown(_json("drift.json"))
+
+
 GENERATORS = {
     "sim-report": sim_report,
     "table1": table1,
@@ -77,6 +83,7 @@ GENERATORS = {
     "curves": curves,
     "history-choice": history_choice,
     "embeddings": embeddings,
+    "drift": drift,
 }
 
 

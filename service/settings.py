@@ -116,7 +116,10 @@ class Settings(BaseSettings):
     )
     quality_min_rows: int = Field(200, ge=1, description="live quality: fewer rows in the window give no verdict")
     drift_factor: float = Field(
-        3.0, gt=1, description="a person is in drift when their live MSE stays above this × their support MSE ..."
+        1.5,
+        gt=1,
+        description="a person is in drift when the median of their live MSE's one-tenth slices of the window "
+        "stays above this × their support MSE ...",
     )
     drift_hold_s: float = Field(3.0, ge=0, le=3600, description="... for this long (and leaves it after as long below)")
     live_buffer_rows: int = Field(

@@ -25,3 +25,16 @@ def test_records_round_trip():
     back = UserParams.from_records(users.to_records())
     for name in RANGES:
         assert np.array_equal(getattr(back, name), getattr(users, name))
+
+
+def test_a_drifting_person_changes_only_from_the_trial_of_the_change():
+    from airhockey import Drift, simulate_population
+
+    base = simulate_population(n_users=3, seed=5, trials=(3, 3))
+    for kind in ("fatigue", "switch"):
+        drifting = simulate_population(n_users=3, seed=5, trials=(3, 3), drift=Drift(users=(0,), after=1, kind=kind))
+        same = (base.user != 0) | (base.episode < 1)
+        assert len(drifting.state) == len(base.state) and drifting.drift.kind == kind
+        assert np.array_equal(drifting.state[same], base.state[same])  # before the change, and everyone else
+        assert np.array_equal(drifting.next_human[same], base.next_human[same])
+        assert not np.allclose(drifting.next_human[~same], base.next_human[~same])

@@ -4,6 +4,7 @@ server with simulated people adapted. Screenshots of the three views go to $FAST
 
 import os
 import shutil
+import time
 from pathlib import Path
 
 import pytest
@@ -98,3 +99,47 @@ def test_the_dashboard_lists_searches_opens_and_maps_people(browser, trained, sm
         assert page.evaluate("document.activeElement.tagName") == "BUTTON"
         assert not violations, violations  # the page's own scripts and styles keep to its policy
         page.close()
+
+
+def test_people_in_drift_come_first_on_the_dashboard(browser, small_dataset, tmp_path):
+    """On the shipped model (which tells these people apart): one person's id streams another
+    body's rows and enters drift; the page lists them first, marked, beside their stored report."""
+    shots = Path(os.environ.get("FASTADAPT_ARTIFACTS", tmp_path))
+    shots.mkdir(parents=True, exist_ok=True)
+    db = f"sqlite:///{tmp_path / 'drift.db'}"
+    fast = {"quality_window_s": 1, "quality_min_rows": 50, "drift_hold_s": 0.3, "drift_factor": 3.0}
+    with (
+        live_server(database_url=db, stream_max_rate_hz=1e6, **fast) as (url, keys),
+        Client(url, keys["operator"]) as c,
+    ):
+        for user, body in (("cell1-anna", 5), ("cell2-ben", 2)):
+            s = support_of(small_dataset, body, n=1000)
+            c.adapt(user, s["state"], s["robot"], s["human"], s["next_human"])
+        for user, body in (("cell2-ben", 2), ("cell1-anna", 2)):  # anna's id, ben's body
+            r = (small_dataset.user == body) & (small_dataset.episode == 5)
+            with c.stream(user) as stream:
+                for x, y, z in zip(small_dataset.state[r], small_dataset.robot[r], small_dataset.human[r], strict=True):
+                    stream.predict(x, y, z)
+                    time.sleep(0.001)  # about a robot's 1 kHz: the drift's hold passes while rows come
+        until(lambda: c.user("cell1-anna") and _state(url, keys, "cell1-anna") == "drift")
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page.goto(url + "/dashboard")
+        page.fill("#key", keys["dashboard"])
+        page.press("#key", "Enter")
+        page.wait_for_selector("#live-rows tr")
+        first = page.locator("#live-rows tr").first
+        expect(first).to_have_class("drift")
+        assert first.locator("td").first.inner_text() == "cell1-anna"
+        assert page.locator("#live-rows tr").count() == 2
+        expect(page.locator("#live-info")).to_contain_text("1 in drift")
+        page.screenshot(path=str(shots / "dashboard_drift.png"), full_page=True)
+        page.click("#live-rows tr >> text=cell1-anna")
+        expect(page.locator("#person-live")).to_contain_text("drift")
+        page.close()
+
+
+def _state(url: str, keys: dict, user: str) -> str:
+    import httpx
+
+    r = httpx.get(f"{url}/users/{user}/quality", headers={"Authorization": f"Bearer {keys['dashboard']}"})
+    return r.json()["drift"]["state"]

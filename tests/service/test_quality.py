@@ -75,8 +75,11 @@ def test_another_persons_rows_enter_drift_and_live_rows_readapt_to_them(tmp_path
     """On the shipped model, which tells these people apart (the small test model hardly does)."""
     # A one-second window (the rows come faster than a robot's): it holds one person's rows.
     db = f"sqlite:///{tmp_path / 'q.db'}"
-    fast = {"quality_window_s": 1, "quality_min_rows": 50, "drift_hold_s": 0.3, "stream_max_rate_hz": 1e6}
-    with live_server(database_url=db, **fast) as (url, keys), Client(url, keys["operator"]) as c:
+    fast = {"quality_window_s": 1, "quality_min_rows": 50, "drift_hold_s": 0.3, "drift_factor": 3.0}
+    with (
+        live_server(database_url=db, stream_max_rate_hz=1e6, **fast) as (url, keys),
+        Client(url, keys["operator"]) as c,
+    ):
         _drift_and_readapt(url, keys, c, small_dataset)
 
 

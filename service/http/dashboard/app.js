@@ -81,6 +81,31 @@ async function loadPeople() {
   $("next").disabled = last >= page.total;
 }
 
+function exp(x) { return x === null || x === undefined ? "–" : x.toExponential(3); }
+
+// Live quality is each process's own: this page shows what the process it talks to scored.
+async function loadQuality() {
+  const page = await api("/dashboard/quality");
+  const rows = $("live-rows");
+  rows.replaceChildren();
+  for (const q of page.people) {
+    const tr = document.createElement("tr");
+    if (q.drift.state === "drift") tr.className = "drift";
+    const link = text("a", q.user_id);
+    link.href = `#person/${encodeURIComponent(q.user_id)}`;
+    const td = document.createElement("td");
+    td.append(link);
+    const ratio = q.live_mse === null ? "–" : (q.live_mse / q.support_mse).toFixed(2);
+    tr.append(td, text("td", q.drift.state.replace("_", " ")), text("td", exp(q.live_mse)), text("td", exp(q.support_mse)),
+      text("td", ratio), text("td", pct(q.live_gain)), text("td", q.rows_in_window));
+    rows.append(tr);
+  }
+  const drifting = page.people.filter((q) => q.drift.state === "drift").length;
+  $("live-info").textContent = page.people.length
+    ? `${page.people.length} people streamed to this process (pid ${page.process.pid}), ${drifting} in drift`
+    : "nobody streamed to this process yet";
+}
+
 async function openPerson(userId) {
   show("person");
   state.selected = userId;
@@ -108,6 +133,13 @@ async function openPerson(userId) {
     list.append(li);
   }
   drawGains(reports.reports);
+  try {
+    const q = await api(`/users/${encodeURIComponent(userId)}/quality`);
+    $("person-live").textContent = q.live_mse === null ? "No live rows scored yet for this version." :
+      `Live MSE ${exp(q.live_mse)} against ${exp(q.support_mse)} on the support (${q.drift.state.replace("_", " ")}), ` +
+      `${q.rows_in_window} rows in the last ${q.window_s} s`;
+    $("person-live").className = q.drift.state === "drift" ? "error" : "";
+  } catch (e) { $("person-live").textContent = ""; }
 }
 
 function drawGains(reports) {
@@ -179,8 +211,11 @@ function route() {
   if (hash === "map") return openMap();
   show("people");
   loadSummary();
+  loadQuality();
   return loadPeople();
 }
+
+setInterval(() => { if (key() && !$("people").hidden) loadQuality().catch(() => {}); }, 2000);
 
 $("login").addEventListener("submit", (e) => {
   e.preventDefault();
