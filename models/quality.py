@@ -21,7 +21,7 @@ class QualitySettings:
     drift_factor: float = 1.5  # in drift: the window's median MSE above this × the support MSE ...
     drift_hold_s: float = 3.0  # ... for this long (and out of it: at or below, as long)
     buffer_rows: int = 2000  # the most recent rows kept per person, for re-adapting from them
-    batch_rows: int = 64  # rows scored together (the population prediction is one matrix product)
+    batch_rows: int = 256  # at most this many rows wait; the stream's watcher scores them every 0.1 s
 
 
 class Window:
@@ -136,38 +136,34 @@ class EpisodeScorer:
     """One episode's (a stream connection's) pending rows: each answered prediction waits for the
     next row, then the pairs are scored in batches.
 
-    `add(raw, x, prediction)`: `raw` is the row as sent (state, robot, human), `x` what the
+    `add(raw, a, prediction)`: `raw` is the row as sent (state, robot, human), `a` what the
     population prediction needs of it (models/folded.py `predict_keeping`'s W_h h), `prediction`
-    the answer. The human position sits at `human_slice` of `raw`."""
+    the answer. The human position sits at `human_slice` of `raw`. The arrays are kept as they
+    come (a list append per message) and stacked once a batch."""
 
-    def __init__(self, x_width: int, raw_width: int, human_slice: slice, batch_rows: int):
-        self.h = human_slice
-        dh = human_slice.stop - human_slice.start
-        self.x = np.zeros((batch_rows + 1, x_width), np.float32)
-        self.raw = np.zeros((batch_rows + 1, raw_width), np.float32)
-        self.pred = np.zeros((batch_rows + 1, dh), np.float32)
-        self.n = 0  # rows held; all but the last are waiting to be scored with their follower
+    def __init__(self, human_slice: slice, batch_rows: int):
+        self.h, self.batch_rows = human_slice, batch_rows
+        self.rows: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
 
     def restart(self) -> None:
         """Drop what is held (the person's embedding changed: its predictions are not this one's)."""
-        self.n = 0
+        self.rows = []
 
-    def add(self, raw: np.ndarray, x: np.ndarray, prediction: np.ndarray) -> bool:
+    def add(self, raw: np.ndarray, a: np.ndarray, prediction: np.ndarray) -> bool:
         """Hold a row; True when a batch is ready (`take`)."""
-        self.raw[self.n], self.x[self.n], self.pred[self.n] = raw, x, prediction
-        self.n += 1
-        return self.n == len(self.x)
+        self.rows.append((raw, a, prediction))
+        return len(self.rows) > self.batch_rows
 
     def take(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
-        """(raw rows, model inputs, predictions, the positions that followed) of every row whose
+        """(raw rows, their W_h h, predictions, the positions that followed) of every row whose
         follower has arrived; the last row stays, waiting for its own."""
-        if self.n < 2:
+        if len(self.rows) < 2:
             return None
-        k = self.n - 1
-        out = (self.raw[:k].copy(), self.x[:k].copy(), self.pred[:k].copy(), self.raw[1 : k + 1, self.h].copy())
-        self.raw[0], self.x[0], self.pred[0] = self.raw[k], self.x[k], self.pred[k]
-        self.n = 1
-        return out
+        rows, self.rows = self.rows, self.rows[-1:]
+        raw = np.stack([r[0] for r in rows])
+        a = np.stack([r[1] for r in rows[:-1]])
+        pred = np.stack([r[2] for r in rows[:-1]])
+        return raw[:-1], a, pred, raw[1:, self.h]
 
 
 def squared_errors(pred: np.ndarray, truth: np.ndarray, human_std: np.ndarray) -> np.ndarray:
@@ -182,8 +178,8 @@ class Scoring:
     def __init__(self, folded, zero_bias: np.ndarray, human_std: np.ndarray, human_slice: slice):
         self.folded, self.zero_bias, self.human_std, self.human = folded, zero_bias, human_std, human_slice
 
-    def scorer(self, raw_width: int, batch_rows: int) -> EpisodeScorer:
-        return EpisodeScorer(self.zero_bias.shape[-1], raw_width, self.human, batch_rows)
+    def scorer(self, batch_rows: int) -> EpisodeScorer:
+        return EpisodeScorer(self.human, batch_rows)
 
     def score(self, scorer: EpisodeScorer):
         """(raw rows, following positions, adapted squared errors, population squared errors) of

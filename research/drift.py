@@ -42,7 +42,6 @@ class Stream:
         self.scoring = Scoring(
             self.folded, self.folded.bias_for(model.zero_embedding()), model.norm.std["human"], human
         )
-        self.raw_width = sum(d[g] for g in INPUTS)
         self.person = PersonQuality(1, support_mse, settings, 0.0)
         self.buffer = RowBuffer(settings.buffer_rows)
         self.t, self.episodes, self.events = 0.0, 0, []
@@ -50,7 +49,7 @@ class Stream:
     def trial(self, pop, idx) -> None:
         x = np.concatenate([pop.state[idx], pop.robot[idx], pop.human[idx]], 1).astype(np.float32)
         answers, a = self.folded.predict_keeping(self.bias, x)
-        scorer, self.episodes = self.scoring.scorer(self.raw_width, self.s.batch_rows), self.episodes + 1
+        scorer, self.episodes = self.scoring.scorer(self.s.batch_rows), self.episodes + 1
         every = round(WATCH_S / DT)
         for i in range(len(x)):
             self.t += DT

@@ -38,7 +38,6 @@ class LiveQuality:
         self.enabled = True
         model = runtime.model
         dims = model.dims
-        self.raw_width = sum(dims[g] for g in INPUTS)
         start = dims["state"] + dims["robot"]
         zero_bias = runtime.folded.bias_for(model.zero_embedding())
         self.scoring = Scoring(runtime.folded, zero_bias, model.norm.std["human"], slice(start, start + dims["human"]))
@@ -52,7 +51,7 @@ class LiveQuality:
         """A new stream connection: its own episode, never paired with another's rows."""
         if not self.enabled:
             return NoScoring()
-        scorer = self.scoring.scorer(self.raw_width, self.s.batch_rows)
+        scorer = self.scoring.scorer(self.s.batch_rows)
         return StreamScoring(self, user_id, user.embedding_version, next(self._episodes), scorer)
 
     def score(self, user_id: str, user: CachedUser, episode: int, scorer: EpisodeScorer) -> None:

@@ -39,7 +39,7 @@ def test_a_short_excursion_does_not_enter_drift():
 
 
 def test_each_row_is_paired_with_the_next_one_of_its_episode():
-    s = EpisodeScorer(x_width=3, raw_width=4, human_slice=slice(2, 4), batch_rows=2)
+    s = EpisodeScorer(human_slice=slice(2, 4), batch_rows=2)
     raw = np.arange(20, dtype=np.float32).reshape(5, 4)
     ready = [s.add(raw[i], np.zeros(3), raw[i, 2:] + 100) for i in range(3)]
     assert ready == [False, False, True]

@@ -42,7 +42,7 @@ def _escaped_duplicate(body: dict, key: str) -> str:
 @pytest.mark.parametrize(
     "raw",
     [
-        b"{" * (1 << 20),  # the body of the issue: 1 MiB of braces
+        b"{" * (1 << 20),  # 1 MiB of braces
         b'{"user_id": "p", "state": ' + b"[" * 60_000,
         b'{"user_id": "p", "recent": ' + b'{"a": ' * 10_000,
         b'{"user_id": "p", "state": [' + b'"a", ' * 10_000 + b'"a"]}',
@@ -54,8 +54,8 @@ def _escaped_duplicate(body: dict, key: str) -> str:
 )
 def test_hostile_predict_bodies_are_refused_with_a_4xx(adapted, raw):
     r = adapted.post("/predict", content=raw, headers=JSON)
-    assert r.status_code in (413, 422), r.text
-    assert r.json()["error"] in ("bad_input", "body_too_large")
+    over = len(raw) > 64 * 1024  # /predict's limit: over it 413 before parsing, else 422 from the parser
+    assert (r.status_code, r.json()["error"]) == ((413, "body_too_large") if over else (422, "bad_input")), r.text
 
 
 def test_scan_bounds_are_the_documented_ones():

@@ -86,7 +86,6 @@ async def predict_stream(ws: WebSocket):
                 past = np.vstack([past, x])[-history:]
                 x = join_windows(past, runtime.model.dims, history, 1)[0]
             nxt, a = runtime.folded.predict_keeping(user.bias, x)
-            scoring.add(raw, a, nxt, user)
             switched = user.embedding_version != last_version
             last_version = user.embedding_version
             if binary:
@@ -101,6 +100,7 @@ async def predict_stream(ws: WebSocket):
                     "switched": switched,
                 }
                 await _send(ws, state, text=orjson.dumps(answer, option=orjson.OPT_SERIALIZE_NUMPY))
+            scoring.add(raw, a, nxt, user)  # after the answer is out: its bookkeeping never delays it
     except WebSocketDisconnect:
         return
     except RuntimeError:
