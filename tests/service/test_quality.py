@@ -23,9 +23,10 @@ def _offline(pred, human, std):
     return float((((np.asarray(pred[:-1], np.float64) - human[1:]) / std) ** 2).mean())
 
 
-@pytest.fixture
-def server(trained, tmp_path):
-    db = f"sqlite:///{tmp_path / 'q.db'}"
+@pytest.fixture(scope="module")
+def server(trained, tmp_path_factory):
+    """One server for the module's tests (each has its own people)."""
+    db = f"sqlite:///{tmp_path_factory.mktemp('quality') / 'q.db'}"
     settings = {"quality_window_s": 60, "quality_min_rows": 50, "drift_hold_s": 0.3, "stream_max_rate_hz": 1e6}
     with live_server(checkpoint=trained, database_url=db, **settings) as (url, keys):
         with Client(url, keys["operator"]) as c:
@@ -71,6 +72,7 @@ def test_nothing_is_scored_across_connections(server, small_dataset):
     assert _quality(url, keys, "two")["rows_scored"] == 99 + 99  # not the pair (99, 100)
 
 
+@pytest.mark.full
 def test_another_persons_rows_enter_drift_and_live_rows_readapt_to_them(tmp_path, small_dataset):
     """On the shipped model, which tells these people apart (the small test model hardly does)."""
     # A one-second window (the rows come faster than a robot's): it holds one person's rows.
