@@ -79,20 +79,11 @@ def _corrupted(trained: Path, tmp_path: Path) -> Path:
     return bad
 
 
-@pytest.mark.parametrize(
-    "variable, value",
-    [
-        ("FASTADAPT_CHECKPOINT", "CORRUPTED"),
-        ("FASTADAPT_DATABASE_URL", "postgresql+psycopg://nobody@127.0.0.1:1/none"),
-        ("FASTADAPT_PORT", "70000"),
-    ],
-)
 @pytest.mark.full
-def test_every_way_to_start_fails_with_the_same_one_line(variable, value, trained, tmp_path):
-    """`fastadapt serve`, `uvicorn --factory` and the app factory itself (as the tests and the
-    processes of `serve --workers N` call it) share one start-up path."""
-    value = str(_corrupted(trained, tmp_path)) if value == "CORRUPTED" else value
-    env = {**os.environ, "FASTADAPT_DATABASE_URL": f"sqlite:///{tmp_path / 's.db'}", variable: value}
+def test_every_way_to_start_fails_with_the_same_one_line(tmp_path):
+    """`fastadapt serve`, `uvicorn --factory` and the app factory itself (as the processes of
+    `serve --workers N` call it) share one start-up path: the same one line."""
+    env = {**os.environ, "FASTADAPT_DATABASE_URL": "postgresql+psycopg://nobody@127.0.0.1:1/none"}
     starts = {
         "serve": [sys.executable, "-m", "fastadapt", "serve"],
         "uvicorn": [sys.executable, "-m", "uvicorn", "--factory", "service.app:create_app"],
@@ -105,4 +96,24 @@ def test_every_way_to_start_fails_with_the_same_one_line(variable, value, traine
         lines[name] = out.stderr.strip().splitlines()
     assert all(len(v) == 1 for v in lines.values()), lines
     assert lines["serve"] == lines["uvicorn"] == lines["factory"]
-    assert lines["serve"][0].startswith(f"error: {variable}")
+    assert lines["serve"][0].startswith("error: FASTADAPT_DATABASE_URL: cannot open the database")
+
+
+@pytest.mark.parametrize(
+    "setting, value, line",
+    [
+        ("checkpoint", "CORRUPTED", "FASTADAPT_CHECKPOINT: "),
+        ("port", 70000, "FASTADAPT_PORT: "),
+        ("max_support", 0, "FASTADAPT_MAX_SUPPORT: "),
+    ],
+)
+def test_a_setting_or_checkpoint_it_cannot_use_stops_the_factory_with_its_line(setting, value, line, trained, tmp_path):
+    from service.app import create_app
+    from service.start import StartupError, load_settings
+
+    value = str(_corrupted(trained, tmp_path)) if value == "CORRUPTED" else value
+    overrides = {"database_url": f"sqlite:///{tmp_path / 's.db'}", setting: value}
+    with pytest.raises(StartupError) as e:
+        create_app(load_settings(overrides))
+    assert str(e.value).startswith(line) and "\n" not in str(e.value)
+    assert e.value.code == f"error: {e.value}"  # what Python prints when nobody catches it
