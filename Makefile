@@ -9,7 +9,7 @@ setup: $(VENV)/.installed
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
 	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e '.[research,dev]'
+	$(BIN)/pip install --quiet -e '.[research,dev,ray]'
 	touch $@
 
 serve: setup

@@ -220,6 +220,7 @@ def _add_evaluate(sub) -> None:
     s.add_argument("--device", help="torch device for training and evaluation: cpu (default) or cuda")
     s.add_argument("--analysis", action="store_true", help="also the data-needs sweep and the embedding analysis")
     s.add_argument("--out", required=True)
+    _executor_flags(s)
     s.set_defaults(run=_evaluate)
 
 
@@ -237,14 +238,28 @@ def _evaluate(a):
     unknown = sorted(set(methods) - set(TABLE_I))
     if unknown:
         raise UsageError(f"unknown methods {unknown}; choose from {list(TABLE_I)}")
-    result = evaluate(a.data, a.out, methods, proto)
+    result = evaluate(a.data, a.out, methods, proto, executor=a.executor, address=a.address, retries=a.retries)
     print((Path(a.out) / "table.md").read_text())
     if a.analysis:
         from research.analysis import data_needs, embedding_analysis
 
         print(data_needs(a.data, a.out, proto))
         print(embedding_analysis(a.data, a.out, proto))
-    return result
+    return _failures(result)
+
+
+def _failures(result: dict) -> int:
+    """Exit status 1 when a cell failed after its retries (each named above with its error)."""
+    if result["failed"]:
+        print(f"{len(result['failed'])} cells failed: {', '.join(result['failed'])}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _executor_flags(s) -> None:
+    s.add_argument("--executor", choices=["local", "ray"], default="local", help="a local process pool, or Ray")
+    s.add_argument("--address", help="with --executor ray: an existing cluster (host:port, ray://..., auto)")
+    s.add_argument("--retries", type=int, default=2, help="tries after a cell's first failure, before reporting it")
 
 
 def _add_curves(sub) -> None:
@@ -260,6 +275,7 @@ def _add_curves(sub) -> None:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--jobs", type=int, default=2, help="training runs in parallel (one torch thread each)")
     s.add_argument("--out", required=True)
+    _executor_flags(s)
     s.set_defaults(run=_curves)
 
 
@@ -272,9 +288,23 @@ def _curves(a):
         raise UsageError(f"unknown methods {unknown}; choose from {[*curves.METHODS, *curves.EXTRA]}")
     budgets = tuple(int(b) for b in a.budgets.split(","))
     users = [int(u) for u in a.train_users.split(",")] if a.train_users else list(range(17))
-    result = curves.learning_curves(a.data, a.eval_data, a.out, methods, budgets, users, a.repeats, a.seed, a.jobs)
+    result = curves.learning_curves(
+        a.data,
+        a.eval_data,
+        a.out,
+        methods,
+        budgets,
+        users,
+        a.repeats,
+        a.seed,
+        a.jobs,
+        executor=a.executor,
+        address=a.address,
+        retries=a.retries,
+    )
     print(curves.markdown(result))
     curves.plot(result, Path(a.out) / "learning_curves.png")
+    return _failures(result)
 
 
 def _add_results(sub) -> None:

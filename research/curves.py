@@ -10,7 +10,6 @@ reached (`state/METHOD.pt`), so a run cut short resumes where it stopped.
 
 import json
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +17,7 @@ import torch
 
 from models import checkpoint
 from research.data import load_npz
+from research.executors import Cell, run
 from research.methods import make, trained_as
 from research.protocol import evaluate_users
 from research.sampling import UserBatches
@@ -46,6 +46,7 @@ def run_method(
     evaluated_as: list[str],
     repeats: int,
     seed: int,
+    data_name: str | None = None,
 ) -> str:
     """Train `name` up to the largest budget (resuming), evaluating every budget's checkpoint as
     each method of `evaluated_as` (those that reuse this training run)."""
@@ -76,7 +77,7 @@ def run_method(
         max(pending),
         seed=seed,
         progress=False,
-        data_name=train_path,
+        data_name=data_name or train_path,
         milestones=tuple(budgets),
         on_milestone=on_milestone,
         state_path=out / "state" / f"{name}.pt",
@@ -119,7 +120,13 @@ def learning_curves(
     seed: int = 0,
     jobs: int = 2,
     log=print,
+    executor: str = "local",
+    address: str | None = None,
+    retries: int = 2,
+    progress: bool = True,
 ) -> dict:
+    """One cell a training run, on the executor (research/executors.py); `failed` in the result
+    names the runs that failed after their retries."""
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     if train_users is None:
@@ -128,13 +135,40 @@ def learning_curves(
     for m in methods:
         runs.setdefault(trained_as(m), []).append(m)
     order = sorted(runs, key=lambda r: -COST.get(r, 1))
-    args = (train_path, eval_data, out, budgets, train_users)
-    log(f"{len(order)} training runs to {max(budgets):,} updates with {jobs} jobs: {', '.join(order)}")
-    with ProcessPoolExecutor(jobs) as pool:
-        futures = [pool.submit(run_method, *args[:3], r, *args[3:], runs[r], repeats, seed) for r in order]
-        for f in futures:
-            log(f"{f.result()}: done")
-    return summarize(out_dir)
+    log(f"{len(order)} training runs to {max(budgets):,} updates: {', '.join(order)}")
+    cells = [
+        Cell(
+            r,
+            run_method,
+            {
+                "train_path": train_path,
+                "eval_data": eval_data,
+                "out": out,
+                "name": r,
+                "budgets": tuple(budgets),
+                "train_users": train_users,
+                "evaluated_as": runs[r],
+                "repeats": repeats,
+                "seed": seed,
+                "data_name": train_path,
+            },
+            data=("train_path", "eval_data"),
+            inputs=lambda o, r=r: _run_files(o, r, runs[r]),
+        )
+        for r in order
+    ]
+    report = run(cells, out, executor, jobs, address, retries, progress)
+    for name in report.results:
+        log(f"{name}: done")
+    for name, why in report.failed.items():
+        log(f"{name}: FAILED after {retries + 1} tries: {why}")
+    return {**summarize(out_dir), "failed": report.failed}
+
+
+def _run_files(out: Path, name: str, evaluated_as: list[str]) -> list[Path]:
+    """What a training run reads back to resume: its checkpoints, their evaluations, its state."""
+    files = [*(out / "checkpoints").glob(f"{name}_*"), out / "state" / f"{name}.pt"]
+    return files + [p for m in evaluated_as for p in (out / "evals").glob(f"{m}_*.json")]
 
 
 def load_evals(out_dir: Path) -> dict[str, dict[int, dict]]:

@@ -7,7 +7,6 @@ cell is a JSON file, so an interrupted run resumes where it stopped.
 
 import json
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -18,6 +17,7 @@ from models import checkpoint
 from models.metrics import zero_velocity_mse
 from models.normalization import Normalizer
 from research.data import Dataset, load_npz
+from research.executors import Cell, run
 from research.methods import METHODS, REFERENCE_ROWS, make, trained_as
 from research.protocol import evaluate_users
 from research.sampling import UserBatches
@@ -93,7 +93,11 @@ def checkpoint_stem(out: Path, method: str, fold: int, seed: int) -> Path:
     return out / "checkpoints" / f"{trained_as(method)}_f{fold}_s{seed}"
 
 
-def run_cell(data_path: str, out: str, method: str, fold: int, seed: int, proto: Protocol) -> dict:
+def run_cell(
+    data_path: str, out: str, method: str, fold: int, seed: int, proto: Protocol, data_name: str | None = None
+) -> dict:
+    """One cell of the table, written to `out`; `data_name` is what its checkpoint records as its
+    data (default `data_path`; an executor may run it on a copy elsewhere)."""
     torch.set_num_threads(1)
     out = Path(out)
     d = load_npz(data_path)
@@ -119,7 +123,7 @@ def run_cell(data_path: str, out: str, method: str, fold: int, seed: int, proto:
                 seed=seed,
                 out=keep,
                 progress=False,
-                data_name=data_path,
+                data_name=data_name or data_path,
                 device=proto.device,
             )
         data = UserBatches(d.of_users(test), norm, net.config.history, proto.device)
@@ -161,7 +165,20 @@ def reference_rows(d: Dataset, norm: Normalizer, test, method, rng, proto) -> di
     return out
 
 
-def evaluate(data_path: str, out: str, methods: list[str], proto: Protocol, log=print) -> dict:
+def evaluate(
+    data_path: str,
+    out: str,
+    methods: list[str],
+    proto: Protocol,
+    log=print,
+    executor: str = "local",
+    address: str | None = None,
+    retries: int = 2,
+    progress: bool = True,
+) -> dict:
+    """Every cell not yet written under `out`, on the executor (research/executors.py); the
+    table of every cell written. A cell that fails after its retries is reported in the result's
+    `failed` (name → error) while the others go on."""
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     todo = [
@@ -172,22 +189,43 @@ def evaluate(data_path: str, out: str, methods: list[str], proto: Protocol, log=
         if not cell_path(out_dir, m, f, s).exists()
     ]
     done = len(methods) * proto.folds * proto.seeds - len(todo)
-    log(f"{done} cells done, {len(todo)} to run with {proto.jobs} jobs")
-    # Cells that share a training run go in the same order, after the run they reuse.
-    todo.sort(key=lambda c: (c[1], c[2], c[0] in SHARED_TRAINING))
-    if proto.jobs > 1:
-        with ProcessPoolExecutor(proto.jobs) as pool:
-            futures = [
-                pool.submit(run_cell, data_path, out, m, f, s, proto) for m, f, s in todo if m not in SHARED_TRAINING
-            ]
-            for fut in futures:
-                c = fut.result()
-                log(f"{c['method']} fold {c['fold']} seed {c['seed']}: {c['mse']:.3e} ({c['seconds']} s)")
-        todo = [c for c in todo if c[0] in SHARED_TRAINING]
-    for m, f, s in todo:
-        c = run_cell(data_path, out, m, f, s, proto)
-        log(f"{c['method']} fold {c['fold']} seed {c['seed']}: {c['mse']:.3e} ({c['seconds']} s)")
-    return summarize(out_dir, methods, proto)
+    where = f"on Ray ({address or 'a local cluster'})" if executor == "ray" else f"with {proto.jobs} jobs"
+    log(f"{done} cells done, {len(todo)} to run {where}")
+    names = {(m, f, s): f"{m} fold {f} seed {s}" for m, f, s in todo}
+    cells = [
+        Cell(
+            names[m, f, s],
+            run_cell,
+            {
+                "data_path": data_path,
+                "out": out,
+                "method": m,
+                "fold": f,
+                "seed": s,
+                "proto": proto,
+                "data_name": data_path,
+            },
+            data=("data_path",),
+            inputs=lambda o, m=m, f=f, s=s: _checkpoint_files(o, m, f, s),
+            # Cells that share a training run come after the run they reuse.
+            after=names.get((trained_as(m), f, s)) if m in SHARED_TRAINING else None,
+            gpus=1.0 if proto.device.startswith("cuda") else 0.0,
+        )
+        for m, f, s in todo
+    ]
+    report = run(cells, out, executor, proto.jobs, address, retries, progress)
+    for name, c in report.results.items():
+        log(f"{name}: {c['mse']:.3e} ({c['seconds']} s)")
+    for name, why in report.failed.items():
+        log(f"{name}: FAILED after {retries + 1} tries: {why}")
+    return {**summarize(out_dir, methods, proto), "failed": report.failed}
+
+
+def _checkpoint_files(out: Path, method: str, fold: int, seed: int) -> list[Path]:
+    if method in REFERENCE_ROWS:  # computed without training
+        return []
+    stem = checkpoint_stem(out, method, fold, seed)
+    return [stem.with_suffix(".json"), stem.with_suffix(".safetensors")]
 
 
 def summarize(out_dir: Path, methods: list[str], proto: Protocol) -> dict:
