@@ -178,6 +178,13 @@ class Scoring:
     def __init__(self, folded, zero_bias: np.ndarray, human_std: np.ndarray, human_slice: slice):
         self.folded, self.zero_bias, self.human_std, self.human = folded, zero_bias, human_std, human_slice
 
+    @classmethod
+    def of(cls, model, folded) -> "Scoring":
+        """For a models.api.Model and its folded predictor; rows are [state, robot, human]."""
+        start = model.dims["state"] + model.dims["robot"]
+        human = slice(start, start + model.dims["human"])
+        return cls(folded, folded.bias_for(model.zero_embedding()), model.norm.std["human"], human)
+
     def scorer(self, batch_rows: int) -> EpisodeScorer:
         return EpisodeScorer(self.human, batch_rows)
 

@@ -127,6 +127,8 @@ def learning_curves(
 ) -> dict:
     """One cell a training run, on the executor (research/executors.py); `failed` in the result
     names the runs that failed after their retries."""
+    for path in (train_path, eval_data):
+        load_npz(path)  # a missing or unreadable file: one line now, not a failure of every run
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     if train_users is None:

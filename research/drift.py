@@ -36,12 +36,7 @@ class Stream:
         self.model, self.s = model, settings
         self.folded = model.folded()
         self.bias = self.folded.bias_for(phi)
-        d = model.dims
-        start = d["state"] + d["robot"]
-        human = slice(start, start + d["human"])
-        self.scoring = Scoring(
-            self.folded, self.folded.bias_for(model.zero_embedding()), model.norm.std["human"], human
-        )
+        self.scoring = Scoring.of(model, self.folded)
         self.person = PersonQuality(1, support_mse, settings, 0.0)
         self.buffer = RowBuffer(settings.buffer_rows)
         self.t, self.episodes, self.events = 0.0, 0, []

@@ -179,6 +179,7 @@ def evaluate(
     """Every cell not yet written under `out`, on the executor (research/executors.py); the
     table of every cell written. A cell that fails after its retries is reported in the result's
     `failed` (name → error) while the others go on."""
+    load_npz(data_path)  # a missing or unreadable file: one line now, not a failure of every cell
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     todo = [

@@ -17,6 +17,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from models.contract import INPUTS
 from models.quality import EpisodeScorer, PersonQuality, QualitySettings, RowBuffer, Scoring
 from service.domain.runtime import CachedUser, Runtime
+from service.errors import ServiceError
 from service.store import queries
 
 log = logging.getLogger("fastadapt.quality")
@@ -36,14 +37,9 @@ class LiveQuality:
         self.runtime, self.s, self.clock = runtime, settings, clock
         self.on_drift, self.on_scored = on_drift, on_scored
         self.enabled = True
-        model = runtime.model
-        dims = model.dims
-        start = dims["state"] + dims["robot"]
-        zero_bias = runtime.folded.bias_for(model.zero_embedding())
-        self.scoring = Scoring(runtime.folded, zero_bias, model.norm.std["human"], slice(start, start + dims["human"]))
+        self.scoring = Scoring.of(runtime.model, runtime.folded)
         self.people: dict[str, PersonQuality] = {}
         self.buffers: dict[str, RowBuffer] = {}
-        self.scored_total = 0
         self._episodes = itertools.count(1)
         self._lock = threading.Lock()  # the loop scores; the feed's thread forgets deleted people
 
@@ -69,7 +65,6 @@ class LiveQuality:
             if buffer is None:
                 buffer = self.buffers[user_id] = RowBuffer(self.s.buffer_rows)
             buffer.extend(now, raw, following, episode)
-            self.scored_total += len(adapted)
             event = person.add(now, adapted, population)
             live, _, rows = person.live(now)
         ratio = live / user.support_mse if rows >= self.s.min_rows and user.support_mse > 0 else None
@@ -117,7 +112,7 @@ class LiveQuality:
         for user_id in list(self.people):
             try:
                 out.append(self.report(user_id))
-            except Exception:  # noqa: BLE001 - deleted or moved to another model meanwhile
+            except ServiceError:  # deleted or moved to another model meanwhile
                 continue
         return sorted(out, key=lambda r: (r["drift"]["state"] != "drift", r["user_id"]))
 
@@ -158,7 +153,7 @@ class StreamScoring:
     def flush(self) -> None:
         try:
             user = self.book.runtime.cached(self.user_id)
-        except Exception:  # noqa: BLE001 - deleted or moved to another model: nothing to score for
+        except ServiceError:  # deleted or moved to another model: nothing to score for
             return
         if user.embedding_version == self.version:
             self.book.score(self.user_id, user, self.episode, self.scorer)

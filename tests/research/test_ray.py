@@ -2,6 +2,7 @@
 against the local executor: the same table, failures retried then reported, a killed run resumed."""
 
 import os
+import secrets
 import shutil
 import signal
 import subprocess
@@ -18,20 +19,27 @@ from tests.service.live import free_port
 pytestmark = pytest.mark.full  # a Ray cluster: not in make test-fast
 
 ROOT = Path(__file__).parent.parent.parent
+AUTH = ("RAY_AUTH_MODE", "RAY_AUTH_TOKEN")
 METHODS = "zero_velocity,supervised_fixed,supervised_finetuned,ours"
 RAY = shutil.which("ray", path=str(Path(sys.executable).parent))
 
 
 @pytest.fixture(scope="module")
 def cluster():
+    """A head of 2 CPUs, with a token of its own (newer Ray requires one; older Ray ignores it)."""
     if RAY is None:
         pytest.skip("ray is not installed (pip install '.[ray]')")
-    port = free_port()
+    port, saved = free_port(), {k: os.environ.get(k) for k in AUTH}
+    os.environ.update({"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(16)})  # the drivers' too
     start = [RAY, "start", "--head", "--num-cpus", "2", "--port", str(port), "--include-dashboard=false"]
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "PYTHONPATH": str(ROOT)}
-    subprocess.run(start + ["--disable-usage-stats"], check=True, capture_output=True, env=env, timeout=120)
-    yield f"127.0.0.1:{port}"
-    subprocess.run([RAY, "stop", "--force"], capture_output=True, timeout=120)
+    try:
+        subprocess.run(start + ["--disable-usage-stats"], check=True, capture_output=True, env=env, timeout=120)
+        yield f"127.0.0.1:{port}"
+    finally:
+        subprocess.run([RAY, "stop", "--force"], capture_output=True, timeout=120)
+        for k, v in saved.items():
+            os.environ.pop(k, None) if v is None else os.environ.__setitem__(k, v)
 
 
 @pytest.fixture(scope="module")

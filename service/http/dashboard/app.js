@@ -60,6 +60,14 @@ async function loadSummary() {
     `${pct(s.median_gain)}` + (last ? `; ${last.adaptations} adaptations on ${last.day}` : "");
 }
 
+function personCell(userId) {
+  const link = text("a", userId);
+  link.href = `#person/${encodeURIComponent(userId)}`;
+  const td = document.createElement("td");
+  td.append(link);
+  return td;
+}
+
 async function loadPeople() {
   const q = encodeURIComponent(state.query);
   const page = await api(`/users?offset=${state.offset}&limit=${PAGE}&q=${q}`);
@@ -68,11 +76,7 @@ async function loadPeople() {
   rows.replaceChildren();
   for (const u of page.users) {
     const tr = document.createElement("tr");
-    const link = text("a", u.user_id);
-    link.href = `#person/${encodeURIComponent(u.user_id)}`;
-    const td = document.createElement("td");
-    td.append(link);
-    tr.append(td, text("td", u.current_version), text("td", when(u.updated_at)));
+    tr.append(personCell(u.user_id), text("td", u.current_version), text("td", when(u.updated_at)));
     rows.append(tr);
   }
   const last = Math.min(state.offset + PAGE, page.total);
@@ -91,13 +95,9 @@ async function loadQuality() {
   for (const q of page.people) {
     const tr = document.createElement("tr");
     if (q.drift.state === "drift") tr.className = "drift";
-    const link = text("a", q.user_id);
-    link.href = `#person/${encodeURIComponent(q.user_id)}`;
-    const td = document.createElement("td");
-    td.append(link);
     const ratio = q.live_mse === null ? "–" : (q.live_mse / q.support_mse).toFixed(2);
-    tr.append(td, text("td", q.drift.state.replace("_", " ")), text("td", exp(q.live_mse)), text("td", exp(q.support_mse)),
-      text("td", ratio), text("td", pct(q.live_gain)), text("td", q.rows_in_window));
+    tr.append(personCell(q.user_id), text("td", q.drift.state.replace("_", " ")), text("td", exp(q.live_mse)),
+      text("td", exp(q.support_mse)), text("td", ratio), text("td", pct(q.live_gain)), text("td", q.rows_in_window));
     rows.append(tr);
   }
   const drifting = page.people.filter((q) => q.drift.state === "drift").length;
