@@ -117,7 +117,8 @@ class _Ray:
         self.ray, self.out = ray, Path(out)
         if address and address != "auto" and not address.startswith("ray://"):
             _reachable(address)
-        if not ray.is_initialized():
+        self.owned = not ray.is_initialized()  # then this run connects, and disconnects at the end
+        if self.owned:
             root = str(Path(__file__).resolve().parent.parent)  # this checkout, for a local cluster's workers
             try:
                 ray.init(address=address, log_to_driver=False, runtime_env={"env_vars": {"PYTHONPATH": root}})
@@ -148,7 +149,10 @@ class _Ray:
         return value
 
     def close(self):
-        pass
+        # A driver left connected to a cluster that later stops ends its own process (Ray's GCS
+        # timeout): disconnect now.
+        if self.owned:
+            self.ray.shutdown()
 
 
 def _in_scratch(fn: Callable, kwargs: dict, files: dict[str, bytes], data: dict[str, bytes]):

@@ -37,6 +37,9 @@ def cluster():
         subprocess.run(start + ["--disable-usage-stats"], check=True, capture_output=True, env=env, timeout=120)
         yield f"127.0.0.1:{port}"
     finally:
+        import ray
+
+        ray.shutdown()  # this process too must not stay a driver of a cluster that stops
         subprocess.run([RAY, "stop", "--force"], capture_output=True, timeout=120)
         for k, v in saved.items():
             os.environ.pop(k, None) if v is None else os.environ.__setitem__(k, v)
