@@ -44,6 +44,9 @@ class InputContract:
     max_recent: int
     joined_bound: np.ndarray  # the bound of each column of /predict's joined row
 
+    def __post_init__(self):  # the same bounds as Python floats, for /predict's row check
+        object.__setattr__(self, "_joined_bounds", tuple(self.joined_bound.tolist()))
+
     @classmethod
     def of(cls, normalization: dict, dims: dict[str, int], settings) -> "InputContract":
         mean, sd = normalization["mean"], normalization["std"]
@@ -86,11 +89,14 @@ class InputContract:
         for group, values in zip(INPUTS, (state, robot, human), strict=True):
             if len(values) != self.dims[group]:
                 raise BadInput(group, f"expected shape [{self.dims[group]}], got [{len(values)}]")
-        x = np.array(state + robot + human)  # float64: checked before the cast can overflow
-        if not (np.abs(x) <= self.joined_bound).all():
-            for group, values in zip(INPUTS, (state, robot, human), strict=True):
-                self.check_range(group, group, np.asarray(values))
-        return x.astype(np.float32)
+        x = state + robot + human
+        # Python floats compared one by one: for a 16-number row that is faster than building and
+        # reducing numpy arrays (the hot path's largest cost after the model). NaN fails it too.
+        for v, bound in zip(x, self._joined_bounds, strict=True):
+            if not -bound <= v <= bound:
+                for group, values in zip(INPUTS, (state, robot, human), strict=True):
+                    self.check_range(group, group, np.asarray(values))
+        return np.array(x, np.float32)  # checked first, so the cast cannot overflow
 
     def joined(self, prefix: str, body, n_rows: int) -> np.ndarray:
         """The body's state, robot and human arrays (n_rows each) checked and joined as float32 rows."""
