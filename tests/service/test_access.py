@@ -128,6 +128,7 @@ def test_with_auth_off_on_loopback_no_key_is_needed(make_client, support):
     assert r.status_code == 200 and r.json()["created_by"] == "anonymous"
 
 
+@pytest.mark.full
 def test_no_key_reaches_a_log_line(trained, tmp_path, support, caplog):
     import logging
 

@@ -1,6 +1,7 @@
 """A model switch without losing anyone: re-adaptation from the stored support sets."""
 
 import numpy as np
+import pytest
 
 from fastadapt import main
 from models.api import Model
@@ -16,6 +17,7 @@ def _row(support, i=10):
     return {k: support[k][i] for k in ("state", "robot", "human")}
 
 
+@pytest.mark.full
 def test_readapt_moves_everyone_to_the_new_model_and_both_models_keep_serving(
     make_client, store_url, small_dataset, trained, trained_again, capsys
 ):
@@ -54,6 +56,7 @@ def test_readapt_moves_everyone_to_the_new_model_and_both_models_keep_serving(
     assert "re-adapted 0 people" in capsys.readouterr().out
 
 
+@pytest.mark.full
 def test_readapt_one_person_over_http(make_client, small_dataset, trained_again):
     old = make_client()
     s = support_of(small_dataset, 3)

@@ -3,6 +3,7 @@ documented, and a process that falls behind a prune reloads and converges."""
 
 import time
 
+import pytest
 from sqlalchemy import func, select
 
 from service.store.db import make_engine, session_factory
@@ -19,6 +20,7 @@ def _row(support, i=0):
     return {k: support[k][i] for k in ("state", "robot", "human")}
 
 
+@pytest.mark.full
 def test_changes_are_pruned_and_a_process_behind_the_prune_reloads(make_client, store_url, support):
     fast = make_client(change_retention_s=0.5, prune_interval_s=0.2)
     slow = make_client(sync_interval_s=3.0, prune_interval_s=60)  # reads the feed rarely

@@ -107,6 +107,7 @@ def test_every_bad_frame_is_answered_and_the_stream_lives_on(live, operator, sma
     assert np.allclose(alive, http.next_human, atol=1e-5)
 
 
+@pytest.mark.full
 def test_the_handshake_refuses_with_the_apis_errors(live, operator, small_dataset, trained_again, tmp_path):
     url, keys = live
     with pytest.raises(NotAuthorized):
