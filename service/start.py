@@ -25,7 +25,7 @@ from service.domain.access import KeyRing
 from service.domain.embedding_space import SpaceCache
 from service.domain.feed import ChangeFeed, pruner
 from service.domain.quality import LiveQuality, record_drift
-from service.domain.readapt import CannotReadapt, readapt_live
+from service.domain.readapt import CannotReadapt
 from service.domain.runtime import Runtime
 from service.errors import ServiceError
 from service.http import observe, workers
@@ -215,7 +215,7 @@ def _live_quality(app: FastAPI, settings: Settings, runtime: Runtime) -> LiveQua
         if event == "entered" and writes and settings.auto_readapt:
             if now - last_auto.get(user_id, -math.inf) >= settings.auto_readapt_interval_s:
                 last_auto[user_id] = now
-                loop.create_task(_auto_readapt(app, settings, user_id))
+                loop.create_task(_auto_readapt(app, user_id))
 
     quality = LiveQuality(runtime, settings.quality(), on_drift, on_scored)
     quality.enabled = settings.live_quality
@@ -223,24 +223,12 @@ def _live_quality(app: FastAPI, settings: Settings, runtime: Runtime) -> LiveQua
     return quality
 
 
-async def _auto_readapt(app: FastAPI, settings: Settings, user_id: str) -> None:
-    from starlette.concurrency import run_in_threadpool
-
+async def _auto_readapt(app: FastAPI, user_id: str) -> None:
     runtime = app.state.runtime
     try:
-        user = runtime.cached(user_id)
+        version = runtime.cached(user_id).embedding_version
         support = app.state.quality.live_support(user_id)
-        row, _ = await run_in_threadpool(
-            readapt_live,
-            app.state.write_sessions,
-            runtime.model,
-            user_id,
-            user.embedding_version,
-            support,
-            settings.min_support,
-            AUTO_READAPT,
-            settings.keep_versions,
-        )
+        row, _ = await workers.readapt_off_loop(app.state, user_id, AUTO_READAPT, support, version)
     except (ServiceError, CannotReadapt, SQLAlchemyError) as e:
         log.warning("could not re-adapt %s from live rows: %s", user_id, e)
         return

@@ -48,10 +48,7 @@ def store_version(
         row, body = queries.add_embedding(s, user_id, new, caller, keep_versions, answer, idem)
     if row is None:
         return None, body
-    stored = NewVersion(
-        row.user_id, row.version, row.model_version, list(row.vector), row.created_at, row.support_mse_after
-    )
-    return stored, body
+    return NewVersion.of(row), body
 
 
 def record_refusal(sessions: sessionmaker[Session], caller: Caller, user_id: str, code: str) -> None:

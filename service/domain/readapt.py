@@ -11,6 +11,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from models.api import Model
 from models.contract import INPUTS
 from service.domain.adapting import adapt_support, usable
+from service.domain.runtime import NewVersion
 from service.store import queries
 from service.store.keys import Caller
 from service.store.orm import Embedding
@@ -87,6 +88,27 @@ def readapt_live(
             action="readapt_live",
             only_if_version=version,
         )
+
+
+def readapt_person(
+    sessions: sessionmaker[Session],
+    model: Model,
+    user_id: str,
+    caller: Caller,
+    keep_versions: int,
+    answer,
+    live: dict | None = None,
+    version: int | None = None,
+    min_rows: int = 1,
+) -> tuple[NewVersion | None, dict]:
+    """POST /users/{id}/readapt's work, from the stored support (`live` None) or from live rows
+    (the person at `version`): (what the cache must learn, or None; the answer). Picklable both
+    ways, so an adapt process can do it."""
+    if live is None:
+        row, body = readapt_one(sessions, model, user_id, caller, keep_versions, answer)
+    else:
+        row, body = readapt_live(sessions, model, user_id, version, live, min_rows, caller, keep_versions, answer)
+    return (None if row is None else NewVersion.of(row)), body
 
 
 def readapt_all(sessions, model: Model, caller: Caller, keep_versions: int, progress=None) -> ReadaptReport:

@@ -28,6 +28,10 @@ class NewVersion(NamedTuple):
     created_at: datetime
     support_mse_after: float
 
+    @classmethod
+    def of(cls, row: Embedding) -> "NewVersion":
+        return cls(row.user_id, row.version, row.model_version, list(row.vector), row.created_at, row.support_mse_after)
+
 
 @dataclass(frozen=True)
 class CachedUser:

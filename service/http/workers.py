@@ -1,7 +1,8 @@
 """The processes that do a request's heavy work off the serving interpreter: /adapt
-(service/http/adapt_request.py) and the parsing of large /predict/batch bodies. Each has its own interpreter
-lock (and, where it adapts, its own model and store connection): on the event loop, or even in a
-thread of the server, that work would stall every /predict and stream message meanwhile.
+(service/http/adapt_request.py), re-adaptations, and the parsing of large /predict/batch bodies.
+Each has its own interpreter lock (and, where it adapts, its own model and store connection): on
+the event loop, or even in a thread of the server, that work would stall every /predict and
+stream message meanwhile.
 Started with the server (spawned, so they share no state with it) and stopped after the requests
 in flight."""
 
@@ -69,6 +70,45 @@ def adapt(raw: bytes, content_type: str, idem_key: str | None, caller: tuple[str
     s = _state
     return adapt_request(
         raw, content_type, idem_key, s["model"], s["contract"], s["sessions"], Caller(*caller), s["keep"], s["idem_ttl"]
+    )
+
+
+def readapt(user_id: str, caller: tuple[str, str], live: dict | None, version: int | None, min_rows: int):
+    from service.domain.readapt import readapt_person
+    from service.http.convert import embedding_json
+    from service.store.keys import Caller
+
+    s = _state
+    return readapt_person(
+        s["sessions"], s["model"], user_id, Caller(*caller), s["keep"], embedding_json, live, version, min_rows
+    )
+
+
+async def readapt_off_loop(state, user_id: str, caller, live: dict | None = None, version: int | None = None):
+    """A re-adaptation in an adapt process (in a thread of this one without them): its torch and
+    store work would otherwise hold this interpreter while robots wait."""
+    import asyncio
+
+    from starlette.concurrency import run_in_threadpool
+
+    from service.domain.readapt import readapt_person
+    from service.http.convert import embedding_json
+
+    settings = state.settings
+    if state.workers is not None:
+        args = (user_id, (caller.name, caller.role), live, version, settings.min_support)
+        return await asyncio.get_running_loop().run_in_executor(state.workers, readapt, *args)
+    return await run_in_threadpool(
+        readapt_person,
+        state.write_sessions,
+        state.runtime.model,
+        user_id,
+        caller,
+        settings.keep_versions,
+        embedding_json,
+        live,
+        version,
+        settings.min_support,
     )
 
 

@@ -1,11 +1,11 @@
 from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import JSONResponse
-from starlette.concurrency import run_in_threadpool
 
-from service.domain.readapt import CannotReadapt, readapt_live, readapt_one
+from service.domain.readapt import CannotReadapt
 from service.errors import BadInput, Conflict, UnknownUser
+from service.http import workers
 from service.http.access import allowed
-from service.http.convert import embedding_json, embedding_out, user_summary
+from service.http.convert import embedding_out, user_summary
 from service.http.deps import CallerDep, RuntimeDep, SessionDep, SettingsDep, WriteSessionDep
 from service.http.schemas import EmbeddingOut, ReadaptRequest, UserDetail, UserPage, Versions
 from service.store import queries
@@ -58,26 +58,11 @@ async def readapt_user(
     their newest version (`source` stored, the default), or from the rows this process's streams
     buffered for them (`live`; they become the new version's support set). 422 names why it
     cannot be done (other widths, too few live rows)."""
-    sessions = request.app.state.write_sessions
+    state, live, version = request.app.state, None, None
+    if body is not None and body.source == "live":
+        version, live = runtime.cached(user_id).embedding_version, state.quality.live_support(user_id)
     try:
-        if body is not None and body.source == "live":
-            version = runtime.cached(user_id).embedding_version
-            row, answer = await run_in_threadpool(
-                readapt_live,
-                sessions,
-                runtime.model,
-                user_id,
-                version,
-                request.app.state.quality.live_support(user_id),
-                settings.min_support,
-                caller,
-                settings.keep_versions,
-                embedding_json,
-            )
-        else:
-            row, answer = await run_in_threadpool(
-                readapt_one, sessions, runtime.model, user_id, caller, settings.keep_versions, embedding_json
-            )
+        row, answer = await workers.readapt_off_loop(state, user_id, caller, live, version)
     except CannotReadapt as e:
         raise BadInput("support", f"cannot re-adapt {user_id!r}: {e}") from None
     if row is None:
