@@ -11,6 +11,7 @@ from clients.client import Client
 from models.api import Model
 from tests.service.conftest import support_of
 from tests.service.live import live_server
+from tests.service.servers import until
 
 
 def _episode(d, user, episode, n=None):
@@ -154,3 +155,24 @@ def test_quality_answers_404_for_nobody(server):
     url, keys, _ = server
     r = httpx.get(f"{url}/users/nobody/quality", headers={"Authorization": f"Bearer {keys['dashboard']}"})
     assert r.status_code == 404 and r.json()["error"] == "unknown_user"
+
+
+@pytest.mark.full
+def test_auto_readapt_makes_a_new_version_from_the_live_rows_on_drift(tmp_path, small_dataset):
+    db = f"sqlite:///{tmp_path / 'auto.db'}"
+    fast = {"quality_window_s": 1, "quality_min_rows": 50, "drift_hold_s": 0.3, "drift_factor": 3.0}
+    with (
+        live_server(database_url=db, stream_max_rate_hz=1e6, auto_readapt=True, **fast) as (url, keys),
+        Client(url, keys["operator"]) as c,
+    ):
+        s = support_of(small_dataset, 5, n=1000)
+        c.adapt("auto", s["state"], s["robot"], s["human"], s["next_human"])
+        other = _episode(small_dataset, 2, 5)
+        with c.stream("auto") as stream:
+            for i in range(len(other[0])):
+                stream.predict(other[0][i], other[1][i], other[2][i])
+                time.sleep(0.001)
+        until(lambda: c.user("auto")["current_version"] == 2)
+        current = c.user("auto")["current"]
+        assert current["created_by"] == "live-quality" and current["n_support"] >= 50
+        assert any(e["action"] == "readapt_live" and e["target"] == "auto" for e in c.audit()["events"])
