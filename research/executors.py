@@ -166,14 +166,13 @@ def _in_scratch(fn: Callable, kwargs: dict, files: dict[str, bytes], data: dict[
             (out / rel).write_bytes(content)
         for k, content in data.items():
             (root / f"{k}.npz").write_bytes(content)
-        before = {rel: content for rel, content in files.items()}
         value = fn(out=str(out), **kwargs, **{k: str(root / f"{k}.npz") for k in data})
         written = {}
         for path in out.rglob("*"):
             if path.is_file():
                 rel = str(path.relative_to(out))
                 content = path.read_bytes()
-                if before.get(rel) != content:
+                if files.get(rel) != content:
                     written[rel] = content
         return value, written
 
