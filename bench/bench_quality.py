@@ -106,9 +106,10 @@ def main() -> None:
         )
     print(f"\nthe scoring code alone, in-process: {in_process(d, 100_000):.2f} µs a message")
     diff = np.array(cpu["live quality on"]) - np.array(cpu["live quality off"])
+    q1, q3 = np.percentile(diff, [25, 75])
     print(
-        f"\nlive quality's CPU a message, per round (on − off): median {np.median(diff):.1f} µs "
-        f"({diff.min():.1f} to {diff.max():.1f})"
+        f"\nlive quality's CPU a message, per round (on − off): median {np.median(diff):.1f} µs, "
+        f"quartiles {q1:.1f} to {q3:.1f} ({diff.min():.1f} to {diff.max():.1f})"
     )
 
 

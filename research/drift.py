@@ -40,6 +40,7 @@ class Stream:
         self.person = PersonQuality(1, support_mse, settings, 0.0)
         self.buffer = RowBuffer(settings.buffer_rows)
         self.t, self.episodes, self.events = 0.0, 0, []
+        self.scores: list[tuple[float, float, int]] = []  # (time, squared errors' sum, rows) a batch
 
     def trial(self, pop, idx) -> None:
         x = np.concatenate([pop.state[idx], pop.robot[idx], pop.human[idx]], 1).astype(np.float32)
@@ -54,6 +55,7 @@ class Stream:
                     raw, following, adapted, population = scored
                     self.buffer.extend(self.t, raw, following, self.episodes)
                     event = self.person.add(self.t, adapted, population)
+                    self.scores.append((self.t, float(adapted.sum()), len(adapted)))
                     if event:
                         self.events.append((self.t, event))
 
@@ -63,6 +65,26 @@ class Stream:
         d = self.model.dims
         state, robot, human = np.split(x, np.cumsum([d[g] for g in INPUTS])[:-1], axis=1)
         return {"state": state, "robot": robot, "human": human, "next_human": following, "episode": episode}
+
+
+def window_spread(scores, seconds: float) -> float:
+    """The SD of log MSE over consecutive whole windows of `seconds` of a stream's scores: how
+    much a person's live error moves by itself, window to window, which a drift test must outrun."""
+    t, sq, rows = np.asarray(scores, np.float64).T
+    k = np.floor((t - 1e-9) / seconds).astype(int)
+    sq, rows = np.bincount(k, sq), np.bincount(k, rows)
+    whole = rows >= 0.9 * seconds / DT
+    return float(np.std(np.log(sq[whole] / rows[whole])))
+
+
+def live_rise(scores, change: float) -> float:
+    """MSE of the streamed rows after the change ÷ before it."""
+    t, sq, rows = np.asarray(scores, np.float64).T
+    after = t > change
+    return float((sq[after].sum() / rows[after].sum()) / (sq[~after].sum() / rows[~after].sum()))
+
+
+SPREAD_S = (5.0, 10.0)  # the windows whose spread `fastadapt drift` reports
 
 
 def one_person(model, drifting, steady, user: int, after: int, trials: int, settings, rng) -> dict:
@@ -75,6 +97,7 @@ def one_person(model, drifting, steady, user: int, after: int, trials: int, sett
     for k in range(after - 2, trials):
         calm.trial(steady, _rows(steady, user, [k]))
     out["false_alarm"] = any(e == "entered" for _, e in calm.events)
+    out["steady_spread"] = {f"{w:g}": window_spread(calm.scores, w) for w in SPREAD_S}
     # With it: the two trials before the change, then the trials after it.
     live = Stream(model, phi, report.support_mse_after, settings)
     for k in (after - 2, after - 1):
@@ -88,6 +111,7 @@ def one_person(model, drifting, steady, user: int, after: int, trials: int, sett
         if entered and "at_flag" not in readapted:
             readapted["at_flag"] = live.live_support()
     entered = [t for t, e in live.events if e == "entered" and t > change]
+    out["live_rise"] = live_rise(live.scores, change)
     out["flagged_after_s"] = entered[0] - change if entered else None
     readapted["after_3_trials"] = live.live_support() if entered else {}
     out["stale"] = _mse(model, phi, drifting, evaluation)
@@ -202,6 +226,17 @@ def markdown(doc: dict) -> str:
         grid.append(
             f"| {run['drift_factor']} | {run['drift_hold_s']} | {len(fast)} of {len(rose)} | {alarms} of {people} |"
         )
+    spread = [
+        "| change | steady stream, SD of log MSE between 5 s windows | between 10 s windows "
+        "| MSE rose ≥ 50 %: streamed MSE after the change ÷ before, median (min) | of them ≥ 1.5× |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for r in default["results"]:
+        sd = {w: [q["steady_spread"][f"{w:g}"] for q in r["people"]] for w in SPREAD_S}
+        rise = [q["live_rise"] for q in _rose(r)]
+        cells = [f"{np.median(v):.2f} ({min(v):.2f}–{max(v):.2f})" for v in sd.values()]
+        high = f"{sum(x >= 1.5 for x in rise)} of {len(rise)}"
+        spread.append(f"| {r['kind']} | {' | '.join(cells)} | {np.median(rise):.2f} ({min(rise):.2f}) | {high} |")
     return (
         "\n".join(lines)
         + "\n\nMedians over the people flagged (normalized MSE on the trials after those three):\n\n"
@@ -210,5 +245,8 @@ def markdown(doc: dict) -> str:
         + tail
         + "\n\nThe factor and hold against detection and false alarms (both kinds of change together):\n\n"
         + "\n".join(grid)
+        + "\n\nWhat any drift test has to work with: how far a steady person's live MSE moves by itself "
+        + f"(a rise by half is {np.log(1.5):.2f} in log), and how much it rose on the rows streamed:\n\n"
+        + "\n".join(spread)
         + "\n"
     )

@@ -105,6 +105,7 @@ def test_bad_sensor_settings_are_refused():
             Sensors(**bad)
 
 
+@pytest.mark.full  # seconds of simulation: not in make test-fast
 def test_a_dataset_with_sensors_records_them_and_its_hidden_intent_is_found_again():
     d = simulate_dataset(n_users=2, seed=4, trials=(2, 2), sensors=Sensors(latency=1))
     assert d.meta["sensors"]["latency"] == 1

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from airhockey.users import RANGES, UserParams, sample_users
 
@@ -27,6 +28,7 @@ def test_records_round_trip():
         assert np.array_equal(getattr(back, name), getattr(users, name))
 
 
+@pytest.mark.full  # seconds of simulation: not in make test-fast
 def test_a_drifting_person_changes_only_from_the_trial_of_the_change():
     from airhockey import Drift, simulate_population
 

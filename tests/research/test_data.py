@@ -75,6 +75,7 @@ def test_import_csv_errors_name_the_problem(tmp_path, header, rows, message):
         import_csv(tmp_path / "bad.csv")
 
 
+@pytest.mark.full  # seconds of simulation: not in make test-fast
 def test_simulate_command_writes_a_dataset_and_plots(tmp_path):
     out = tmp_path / "pop.npz"
     assert (

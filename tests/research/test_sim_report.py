@@ -14,6 +14,7 @@ def test_simulated_users_are_predictable_and_differ(small_dataset):
     assert r["own_mse"] < r["pooled_mse"]
 
 
+@pytest.mark.full  # seconds of simulation: not in make test-fast
 def test_the_users_hidden_intent_is_what_the_inputs_miss(small_dataset):
     seen, told = report(small_dataset), report(small_dataset, extra=hidden_intent(small_dataset))
     # Given the equilibrium point no method sees, a fit on the user's own trials explains far more,

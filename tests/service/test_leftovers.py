@@ -78,9 +78,10 @@ def test_a_key_revoked_during_a_lookup_is_refused_from_then_on():
         ring.caller(header)  # the memo of the new table never saw the key
 
 
-@pytest.fixture
-def live(trained, tmp_path):
-    db = f"sqlite:///{tmp_path / 's.db'}"
+@pytest.fixture(scope="module")
+def live(trained, tmp_path_factory):
+    """One server for the module's tests (each has its own people)."""
+    db = f"sqlite:///{tmp_path_factory.mktemp('leftovers') / 's.db'}"
     with live_server(
         log_level="info", checkpoint=trained, database_url=db, stream_origins=["https://cell.example"]
     ) as (
