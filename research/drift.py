@@ -6,7 +6,8 @@ the service runs (models/quality.py) with the service's default settings. Per pe
 is flagged after the change, the live MSE before it, after it with the stale embedding, and after
 re-adapting from the live rows (those since the drift began, as `readapt` with source live takes
 them), against an embedding adapted offline on 1,000 post-change samples. The same people without
-the change measure false alarms.
+the change measure false alarms, and how far their live MSE moves by itself between windows
+(`window_spread`), which bounds what any drift test can see within a given time.
 """
 
 import numpy as np
