@@ -68,7 +68,7 @@ def main_() -> None:
                 address = "127.0.0.1:6390" if executor == "ray" else None
                 wall, written = run_once(data, tmp / f"{executor}{r}", executor, methods, proto, address)
                 walls[executor].append(wall)
-                cells[executor] += written
+                cells[executor] += [w | {"round": r} for w in written]
                 print(f"{executor} round {r}: {wall:.0f} s", file=sys.stderr, flush=True)
     finally:
         subprocess.run([ray, "stop", "--force"], capture_output=True)
@@ -76,12 +76,24 @@ def main_() -> None:
     print(f"command: python bench/bench_executors.py {command}\n")
     n = len(cells["local"]) // a.rounds
     print(f"{n} cells ({proto.folds} folds, {proto.steps} meta-updates each), two at a time:\n")
-    print("| executor | wall s per run, each round | cell s, median (min–max) |")
-    print("|---|---:|---:|")
+    print("| executor | wall s per run, each round | cell s, median (min–max) | cell s, all cells |")
+    print("|---|---:|---:|---:|")
     for name in walls:
         c = np.array([w["seconds"] for w in cells[name]])
         rounds = ", ".join(f"{w:.1f}" for w in walls[name])
-        print(f"| {name} | {rounds} | {np.median(c):.1f} ({c.min():.1f}–{c.max():.1f}) |")
+        print(f"| {name} | {rounds} | {np.median(c):.1f} ({c.min():.1f}–{c.max():.1f}) | {c.sum():.0f} |")
+    # The same cell on both: its numbers must agree; its seconds give the engine's cost per cell.
+    local = {(w["cell"], w["round"]): w for w in cells["local"]}
+    pairs = [(local[(w["cell"], w["round"])], w) for w in cells["ray"]]
+    differ = sum({**a, "seconds": 0} != {**b, "seconds": 0} for a, b in pairs)
+    ratio = np.array([b["seconds"] / a["seconds"] for a, b in pairs if a["seconds"] > 5])
+    print(f"\ncells whose numbers differ between the executors: {differ} of {len(pairs)}")
+    if len(ratio):
+        q1, q3 = np.percentile(ratio, [25, 75])
+        print(
+            f"a cell's seconds on Ray ÷ on the pool, {len(ratio)} cells over 5 s: median {np.median(ratio):.2f} "
+            f"(quartiles {q1:.2f}–{q3:.2f})"
+        )
     # What a cell of each row costs (training and evaluation, one thread), both executors together.
     by_row = defaultdict(list)
     for written in cells.values():
