@@ -16,6 +16,7 @@ import sys
 import tempfile
 import time
 from collections import defaultdict
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -53,9 +54,9 @@ def main_() -> None:
         methods, proto = list(TABLE_I), PRESETS[a.config]
         command = f"--config {a.config} --data {data} --rounds {a.rounds}"
     else:
-        methods, proto = SMALL, type(PRESETS["test"])(**{**PRESETS["test"].__dict__, "steps": a.steps})
+        methods, proto = SMALL, replace(PRESETS["test"], steps=a.steps)
         command = f"--steps {a.steps} --rounds {a.rounds}"
-    proto = type(proto)(**{**proto.__dict__, "jobs": 2})
+    proto = replace(proto, jobs=2)
     ray = shutil.which("ray", path=str(Path(sys.executable).parent))
     os.environ.setdefault("RAY_AUTH_MODE", "token")  # Ray from 2.61 on needs one; older Ray ignores it
     os.environ.setdefault("RAY_AUTH_TOKEN", secrets.token_hex(16))
@@ -98,7 +99,7 @@ def main_() -> None:
     by_row = defaultdict(list)
     for written in cells.values():
         for w in written:
-            by_row[w["cell"].rsplit("_f", 1)[0]].append(w["seconds"])
+            by_row[w["method"]].append(w["seconds"])
     print("\n| row | cell s, median (min–max) | cells |")
     print("|---|---:|---:|")
     for row in methods:
