@@ -34,6 +34,7 @@ from bench_service import RawClient, start, wrk  # noqa: E402
 from models.api import Model  # noqa: E402
 from research.simulated import simulate_dataset  # noqa: E402
 from service.domain.readapt import readapt_all  # noqa: E402
+from service.domain.runtime import Models  # noqa: E402
 from service.http.observe import Observe  # noqa: E402
 from service.store import queries  # noqa: E402
 from service.store.db import make_engine, session_factory  # noqa: E402
@@ -52,7 +53,7 @@ def readapt_seconds(url: str, model: Model, support: dict, people: int) -> tuple
         with sessions() as s:
             queries.add_embedding(s, f"p{i:05d}", old, Caller("bench", "operator"), 100, lambda r: {})
     t = time.perf_counter()
-    report = readapt_all(sessions, model, Caller("bench", "operator"), 100)
+    report = readapt_all(sessions, Models(model), Caller("bench", "operator"), 100)
     seconds = time.perf_counter() - t
     engine.dispose()
     return seconds, len(report.done)

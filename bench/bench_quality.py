@@ -36,10 +36,10 @@ def in_process(d, n: int) -> float:
     from models.api import Model
     from models.quality import QualitySettings
     from service.domain.quality import LiveQuality
-    from service.domain.runtime import NewVersion, Runtime
+    from service.domain.runtime import Models, NewVersion, Runtime
 
     model = Model()
-    runtime = Runtime(model, 1, 1)
+    runtime = Runtime(Models(model), 1, 1)
     phi, report = model.adapt(d.state[:1000], d.robot[:1000], d.human[:1000], d.next_human[:1000])
     runtime.remember(NewVersion("s", 1, model.version, list(phi), datetime.now(UTC), report.support_mse_after))
     user = runtime.cached("s")

@@ -17,6 +17,7 @@ from models.history import segment_starts, window_rows
 from models.metrics import target_mse
 
 SHIPPED = Path(__file__).parent / "checkpoints" / "default"
+SHIPPED_HISTORY = SHIPPED.with_name("history")  # the same population, read through a window (H = 10)
 
 
 @dataclass

@@ -7,7 +7,7 @@ import os
 import sys
 from pathlib import Path
 
-from service.start import StartupError, load_model, load_settings, open_store, preflight
+from service.start import StartupError, load_models, load_settings, open_store, preflight
 
 
 def add_commands(sub) -> None:
@@ -138,10 +138,11 @@ def _readapt(a) -> int:
 
     settings = load_settings(_given(database_url=a.database_url, checkpoint=a.checkpoint))
     torch.set_num_threads(a.threads)
-    model = load_model(settings)
+    models = load_models(settings)
+    model = models.model
     sessions = _write_sessions(a.database_url)
     print(f"re-adapting everyone whose newest embedding is not of model {model.version}", file=sys.stderr)
-    r = readapt_all(sessions, model, Caller(_actor(), "operator"), settings.keep_versions, ProgressBar("readapt"))
+    r = readapt_all(sessions, models, Caller(_actor(), "operator"), settings.keep_versions, ProgressBar("readapt"))
     print(f"re-adapted {len(r.done)} people to model {model.version}")
     for user, why in sorted(r.failed.items()):
         print(f"could not re-adapt {user}: {why}")

@@ -10,7 +10,7 @@ from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError
 
 from models import checkpoint
-from models.api import SHIPPED
+from models.api import SHIPPED, SHIPPED_HISTORY
 from models.quality import QualitySettings
 
 
@@ -23,10 +23,23 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+def _checkpoint_exists(stem: Path) -> Path:
+    for path in checkpoint.paths(stem):
+        if not path.exists():
+            raise ValueError(f"checkpoint file {path} does not exist")
+    return stem
+
+
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="FASTADAPT_", extra="forbid")
 
     checkpoint: Path = Field(SHIPPED, description="checkpoint stem (NAME for NAME.safetensors + NAME.json)")
+    window_checkpoint: str = Field(
+        "auto",
+        description="a second model that reads a history window, answering the clients that feed it one for the "
+        "people registered with episodes: a checkpoint stem, none, or auto (the shipped history model beside a "
+        "one-step checkpoint, none beside one that reads a window itself)",
+    )
     database_url: str = Field("sqlite:///fastadapt.db", description="any SQLAlchemy URL")
     plane: Literal["all", "predict", "control"] = Field(
         "all",
@@ -142,9 +155,13 @@ class Settings(BaseSettings):
     @field_validator("checkpoint")
     @classmethod
     def _checkpoint_exists(cls, v: Path) -> Path:
-        for path in checkpoint.paths(v):
-            if not path.exists():
-                raise ValueError(f"checkpoint file {path} does not exist")
+        return _checkpoint_exists(v)
+
+    @field_validator("window_checkpoint")
+    @classmethod
+    def _window_checkpoint_exists(cls, v: str) -> str:
+        if v not in ("auto", "none"):
+            _checkpoint_exists(Path(v))
         return v
 
     @model_validator(mode="after")
@@ -154,6 +171,14 @@ class Settings(BaseSettings):
         if not self.auth and not is_loopback(self.host):
             raise ValueError(f"auth can be turned off only on a loopback host, not {self.host!r}")
         return self
+
+    def resolved_window_checkpoint(self, primary_history: int) -> Path | None:
+        """The window model's stem, or None to serve the checkpoint alone."""
+        if self.window_checkpoint == "none":
+            return None
+        if self.window_checkpoint == "auto":
+            return SHIPPED_HISTORY if primary_history == 1 else None
+        return Path(self.window_checkpoint)
 
     def quality(self) -> QualitySettings:
         return QualitySettings(

@@ -26,7 +26,7 @@ from service.domain.embedding_space import SpaceCache
 from service.domain.feed import ChangeFeed, pruner
 from service.domain.quality import LiveQuality, record_drift
 from service.domain.readapt import CannotReadapt
-from service.domain.runtime import Runtime
+from service.domain.runtime import Models, Runtime
 from service.errors import ServiceError
 from service.http import observe, workers
 from service.http.routes import dashboard
@@ -60,7 +60,7 @@ class StartupError(SystemExit):
 @dataclass
 class Prepared:
     settings: Settings
-    model: Model
+    models: Models
     engine: Engine
 
 
@@ -73,11 +73,31 @@ def load_settings(overrides: dict | None = None) -> Settings:
         raise StartupError("; ".join(f"{name(err)}: {err['msg']}" for err in e.errors())) from None
 
 
-def load_model(settings: Settings) -> Model:
+def load_models(settings: Settings) -> Models:
+    """The checkpoint and the window model beside it (FASTADAPT_WINDOW_CHECKPOINT), which must read
+    a window, take the same rows and stand beside a model that reads none."""
+    model = _load(settings.checkpoint, "FASTADAPT_CHECKPOINT")
+    stem = settings.resolved_window_checkpoint(model.history)
+    if stem is None:
+        return Models(model)
+    window = _load(stem, "FASTADAPT_WINDOW_CHECKPOINT")
+    why = None
+    if model.history > 1:
+        why = f"the checkpoint reads a window itself (history {model.history}): set none"
+    elif window.history == 1:
+        why = f"{stem} reads no window (history 1)"
+    elif window.dims != model.dims:
+        why = f"{stem} takes rows of widths {window.dims}, the checkpoint {model.dims}"
+    if why:
+        raise StartupError(f"FASTADAPT_WINDOW_CHECKPOINT: {why}")
+    return Models(model, window)
+
+
+def _load(stem, variable: str) -> Model:
     try:
-        return Model(settings.checkpoint)
+        return Model(stem)
     except (ContractError, OSError) as e:  # a CheckpointError names the file
-        raise StartupError(f"FASTADAPT_CHECKPOINT: {e}") from None
+        raise StartupError(f"{variable}: {e}") from None
 
 
 def open_store(settings: Settings, pool_size: int | None = None) -> Engine:
@@ -115,13 +135,13 @@ def check_realtime(priority: int) -> None:
 def prepare(settings: Settings | None = None) -> Prepared:
     settings = settings or load_settings()
     check_realtime(settings.realtime_priority)
-    return Prepared(settings, load_model(settings), open_store(settings))
+    return Prepared(settings, load_models(settings), open_store(settings))
 
 
 def preflight(settings: Settings) -> None:
     """`prepare`'s checks alone, for a supervisor whose worker processes prepare for themselves."""
     check_realtime(settings.realtime_priority)
-    load_model(settings)
+    load_models(settings)
     open_store(settings, pool_size=1).dispose()
 
 
@@ -130,7 +150,7 @@ def start(app: FastAPI, prepared: Prepared) -> None:
     settings, engine = prepared.settings, prepared.engine
     if os.environ.get(workers.SUPERVISOR) == str(os.getppid()):  # a process of `serve --workers N`
         workers.die_with(os.getppid())
-    runtime = Runtime(prepared.model, settings.torch_threads, settings.blas_threads)
+    runtime = Runtime(prepared.models, settings.torch_threads, settings.blas_threads)
     app.state.runtime, app.state.engine = runtime, engine
     app.state.read_sessions = session_factory(engine)
     app.state.write_sessions = session_factory(engine, write=True)
@@ -138,7 +158,8 @@ def start(app: FastAPI, prepared: Prepared) -> None:
     if settings.auth:
         _first_keys(app, settings)
     app.state.feed = _feed(app, settings, runtime)
-    observe.MODEL.labels(runtime.model.version, runtime.model.info["method"]).set(1)
+    for model in filter(None, (runtime.model, runtime.window)):
+        observe.MODEL.labels(model.version, model.info["method"]).set(1)
     app.state.quality = _live_quality(app, settings, runtime)
     observe.update_gauges(runtime, app.state.quality)
     app.state.embedding_space = SpaceCache(runtime, dashboard.map_json(runtime.model.version))

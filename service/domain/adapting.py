@@ -1,6 +1,7 @@
 """Registration: a person's checked support set → their embedding, stored as their next version
 with its audit record and change-feed entry in one transaction; and re-adaptation's building block."""
 
+import logging
 import time
 
 import numpy as np
@@ -8,10 +9,12 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from models.api import Model
 from models.contract import GROUPS
-from service.domain.runtime import NewVersion
+from service.domain.runtime import Models, NewVersion
 from service.errors import BadInput
 from service.store import queries
 from service.store.keys import Caller
+
+log = logging.getLogger("fastadapt")
 
 
 def adapt_support(model: Model, support: dict[str, np.ndarray]):
@@ -23,14 +26,36 @@ def usable(phi: np.ndarray, report) -> bool:
     return bool(np.isfinite(phi).all() and np.isfinite([report.support_mse_before, report.support_mse_after]).all())
 
 
-def adapted(model: Model, support: dict[str, np.ndarray]) -> tuple[queries.NewEmbedding, float]:
+def new_embedding(models: Models, support: dict[str, np.ndarray]) -> queries.NewEmbedding | None:
+    """A support set's embedding under the served model, ready to store (None if not usable), and
+    under the window model beside it where the support came with episodes: only then are its rows
+    known to be steps in time order, which a window reads."""
+    phi, report = adapt_support(models.model, support)
+    if not usable(phi, report):
+        return None
+    window = None
+    if models.window is not None and "episode" in support:
+        w_phi, w_report = adapt_support(models.window, support)
+        if usable(w_phi, w_report):
+            window = {
+                "model_version": models.window.version,
+                "vector": [float(v) for v in w_phi],
+                "support_mse_before": w_report.support_mse_before,
+                "support_mse_after": w_report.support_mse_after,
+            }
+        else:  # the served model's embedding still serves every client
+            log.warning("the window model gave non-finite numbers for a support set; stored without its embedding")
+    m = models.model
+    return queries.NewEmbedding(phi, m.version, report.support_mse_before, report.support_mse_after, support, window)
+
+
+def adapted(models: Models, support: dict[str, np.ndarray]) -> tuple[queries.NewEmbedding, float]:
     """The embedding of a support set, ready to store, and the seconds the adaptation took."""
     t0 = time.perf_counter()
-    phi, report = adapt_support(model, support)
+    new = new_embedding(models, support)
     seconds = time.perf_counter() - t0
-    if not usable(phi, report):
+    if new is None:
         raise BadInput("support", "adaptation gave non-finite numbers for this batch: it is not usable data")
-    new = queries.NewEmbedding(phi, model.version, report.support_mse_before, report.support_mse_after, support)
     return new, seconds
 
 

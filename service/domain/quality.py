@@ -37,7 +37,10 @@ class LiveQuality:
         self.runtime, self.s, self.clock = runtime, settings, clock
         self.on_drift, self.on_scored = on_drift, on_scored
         self.enabled = True
-        self.scoring = Scoring.of(runtime.model, runtime.folded)
+        # Each model's own: a stream's rows are scored by the model that answered them.
+        self.scorings = {runtime.model.version: Scoring.of(runtime.model, runtime.folded)}
+        if runtime.window is not None:
+            self.scorings[runtime.window.version] = Scoring.of(runtime.window, runtime.window_folded)
         self.people: dict[str, PersonQuality] = {}
         self.buffers: dict[str, RowBuffer] = {}
         self._episodes = itertools.count(1)
@@ -47,12 +50,12 @@ class LiveQuality:
         """A new stream connection: its own episode, never paired with another's rows."""
         if not self.enabled:
             return NoScoring()
-        scorer = self.scoring.scorer(self.s.batch_rows)
+        scorer = self.scorings[self.runtime.model.version].scorer(self.s.batch_rows)  # the rows' layout: both models'
         return StreamScoring(self, user_id, user.embedding_version, next(self._episodes), scorer)
 
     def score(self, user_id: str, user: CachedUser, episode: int, scorer: EpisodeScorer) -> None:
         """Score the rows whose follower has arrived."""
-        scored = self.scoring.score(scorer)
+        scored = self.scorings[user.model_version].score(scorer)
         if scored is None:
             return
         raw, following, adapted, population = scored
@@ -72,6 +75,10 @@ class LiveQuality:
         if event is not None:
             self.on_drift(user_id, event, self.report(user_id))
 
+    def streamed(self, user_id: str) -> CachedUser:
+        """The embedding a stream answers a person with (the window model's, where they have one)."""
+        return self.runtime.answering(self.runtime.cached(user_id), fed=True)[0]
+
     def forget(self, user_id: str) -> None:
         with self._lock:
             self.people.pop(user_id, None)
@@ -79,7 +86,7 @@ class LiveQuality:
 
     def report(self, user_id: str) -> dict:
         """What GET /users/{id}/quality answers (the person must be served: the caller checks)."""
-        now, user = self.clock(), self.runtime.cached(user_id)
+        now, user = self.clock(), self.streamed(user_id)
         with self._lock:
             person, buffer = self.people.get(user_id), self.buffers.get(user_id)
             if person is not None and person.version != user.embedding_version:
@@ -152,7 +159,7 @@ class StreamScoring:
 
     def flush(self) -> None:
         try:
-            user = self.book.runtime.cached(self.user_id)
+            user = self.book.streamed(self.user_id)
         except ServiceError:  # deleted or moved to another model: nothing to score for
             return
         if user.embedding_version == self.version:

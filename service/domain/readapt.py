@@ -8,10 +8,9 @@ from dataclasses import dataclass, field
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from models.api import Model
 from models.contract import INPUTS
-from service.domain.adapting import adapt_support, usable
-from service.domain.runtime import NewVersion
+from service.domain.adapting import new_embedding
+from service.domain.runtime import Models, NewVersion
 from service.store import queries
 from service.store.keys import Caller
 from service.store.orm import Embedding
@@ -28,19 +27,19 @@ class ReadaptReport:
     changed: list[str] = field(default_factory=list)  # re-adapted or deleted meanwhile: run again
 
 
-def readapt_row(model: Model, row: Embedding) -> queries.NewEmbedding:
+def readapt_row(models: Models, row: Embedding) -> queries.NewEmbedding:
     """The new model's embedding of a stored version's support set."""
-    if {k: row.support_dims.get(k) for k in INPUTS} != model.dims:
-        raise CannotReadapt(f"its support has widths {row.support_dims}, the model takes {model.dims}")
-    support = queries.unpack_support(row)
-    phi, report = adapt_support(model, support)
-    if not usable(phi, report):
+    dims = models.model.dims
+    if {k: row.support_dims.get(k) for k in INPUTS} != dims:
+        raise CannotReadapt(f"its support has widths {row.support_dims}, the model takes {dims}")
+    new = new_embedding(models, queries.unpack_support(row))
+    if new is None:
         raise CannotReadapt("adaptation gave non-finite numbers for its support")
-    return queries.NewEmbedding(phi, model.version, report.support_mse_before, report.support_mse_after, support)
+    return new
 
 
 def readapt_one(
-    sessions: sessionmaker[Session], model: Model, user_id: str, caller: Caller, keep_versions: int, answer=None
+    sessions: sessionmaker[Session], models: Models, user_id: str, caller: Caller, keep_versions: int, answer=None
 ):
     """Re-adapt one person from the support of their newest version. Returns (row, answer(row));
     row is None when the person changed meanwhile or does not exist; raises CannotReadapt."""
@@ -49,7 +48,7 @@ def readapt_one(
         row = queries.embedding_with_support(s, user_id)
     if row is None:
         return None, {}
-    new = readapt_row(model, row)
+    new = readapt_row(models, row)
     with sessions() as s:
         return queries.add_embedding(
             s, user_id, new, caller, keep_versions, answer, action="readapt", only_if_version=row.version
@@ -58,7 +57,7 @@ def readapt_one(
 
 def readapt_live(
     sessions: sessionmaker[Session],
-    model: Model,
+    models: Models,
     user_id: str,
     version: int,
     support: dict,
@@ -73,10 +72,9 @@ def readapt_live(
     n = len(support.get("state", ()))
     if n < min_rows:
         raise CannotReadapt(f"{n} live rows in this process, {min_rows} needed: stream the person's rows first")
-    phi, report = adapt_support(model, support)
-    if not usable(phi, report):
+    new = new_embedding(models, support)
+    if new is None:
         raise CannotReadapt("adaptation gave non-finite numbers for the live rows")
-    new = queries.NewEmbedding(phi, model.version, report.support_mse_before, report.support_mse_after, support)
     with sessions() as s:
         return queries.add_embedding(
             s,
@@ -92,7 +90,7 @@ def readapt_live(
 
 def readapt_person(
     sessions: sessionmaker[Session],
-    model: Model,
+    models: Models,
     user_id: str,
     caller: Caller,
     keep_versions: int,
@@ -105,21 +103,21 @@ def readapt_person(
     (the person at `version`): (what the cache must learn, or None; the answer). Picklable both
     ways, so an adapt process can do it."""
     if live is None:
-        row, body = readapt_one(sessions, model, user_id, caller, keep_versions, answer)
+        row, body = readapt_one(sessions, models, user_id, caller, keep_versions, answer)
     else:
-        row, body = readapt_live(sessions, model, user_id, version, live, min_rows, caller, keep_versions, answer)
+        row, body = readapt_live(sessions, models, user_id, version, live, min_rows, caller, keep_versions, answer)
     return (None if row is None else NewVersion.of(row)), body
 
 
-def readapt_all(sessions, model: Model, caller: Caller, keep_versions: int, progress=None) -> ReadaptReport:
+def readapt_all(sessions, models: Models, caller: Caller, keep_versions: int, progress=None) -> ReadaptReport:
     """Everyone whose newest embedding is of another model. Resumable: whoever is done is skipped
     the next time, so a stopped run picks up where it was."""
     with sessions() as s:
-        todo = queries.newest_of_others(s, model.version)
+        todo = queries.newest_of_others(s, models.model.version)
     report = ReadaptReport()
     for i, (user_id, _) in enumerate(todo):
         try:
-            row, _ = readapt_one(sessions, model, user_id, caller, keep_versions)
+            row, _ = readapt_one(sessions, models, user_id, caller, keep_versions)
             (report.done if row is not None else report.changed).append(user_id)
         except CannotReadapt as e:
             report.failed[user_id] = str(e)

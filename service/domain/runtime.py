@@ -1,5 +1,5 @@
-"""What lives in memory: the model, loaded once, and every user's current embedding folded into
-its bias vector, so /predict reads no database."""
+"""What lives in memory: the model (and the window model beside it, if served), loaded once, and
+every user's current embedding folded into its bias vector, so /predict reads no database."""
 
 import threading
 import time
@@ -12,9 +12,20 @@ import torch
 from threadpoolctl import threadpool_limits
 
 from models.api import Model
+from models.folded import FoldedPredictor
 from models.history import join_windows
 from service.errors import StaleEmbedding, UnknownUser
 from service.store.orm import Embedding
+
+
+@dataclass(frozen=True)
+class Models:
+    """The model a server serves and, beside it, a model that reads a history window: it answers
+    the clients that feed it a window (a stream, `recent`) for the people registered with episodes,
+    whose version then holds an embedding of each (docs/RESULTS.md §11, "The shipped default")."""
+
+    model: Model
+    window: Model | None = None
 
 
 class NewVersion(NamedTuple):
@@ -27,10 +38,19 @@ class NewVersion(NamedTuple):
     vector: list[float]
     created_at: datetime
     support_mse_after: float
+    window: dict | None = None  # the window model's embedding of the same support (queries.NewEmbedding)
 
     @classmethod
     def of(cls, row: Embedding) -> "NewVersion":
-        return cls(row.user_id, row.version, row.model_version, list(row.vector), row.created_at, row.support_mse_after)
+        return cls(
+            row.user_id,
+            row.version,
+            row.model_version,
+            list(row.vector),
+            row.created_at,
+            row.support_mse_after,
+            row.window,
+        )
 
 
 @dataclass(frozen=True)
@@ -41,16 +61,20 @@ class CachedUser:
     created_at: float  # Unix time the embedding was made
     phi: np.ndarray | None = None  # the embedding itself, for the dashboard's map and neighbours
     support_mse: float = float("nan")  # its MSE on its own support set, what live quality is held to
+    window: "CachedUser | None" = None  # the same version under the window model, where there is one
 
 
 class Runtime:
-    def __init__(self, model: Model, torch_threads: int, blas_threads: int):
+    def __init__(self, models: Models, torch_threads: int, blas_threads: int):
         torch.set_num_threads(torch_threads)
         # OpenBLAS splits even a 128 x 128 matrix-vector product across its threads; waking them
         # cost a lone /predict about 0.2 ms (docs/BENCHMARKS.md).
         threadpool_limits(blas_threads, user_api="blas")
-        self.model = model
-        self.folded = model.folded()
+        self.models = models
+        self.model, self.window = models.model, models.window
+        self.folded = self.model.folded()
+        self.window_folded = self.window.folded() if self.window is not None else None
+        self.history = max(self.model.history, self.window.history if self.window is not None else 1)
         self._users: dict[str, CachedUser] = {}
         # The last version of each deleted user: an embedding at or below it is never served again,
         # whichever order a delete and an adapt of the same person reach the cache in.
@@ -75,10 +99,21 @@ class Runtime:
                 newer = old is None or (old.bias is None and old.embedding_version < row.version)
             if newer:
                 phi = np.asarray(row.vector, np.float32) if ours else None
+                made = row.created_at.timestamp()
+                window = self._window_of(row, made) if ours else None
                 self._users[row.user_id] = CachedUser(
-                    bias, row.version, row.model_version, row.created_at.timestamp(), phi, row.support_mse_after
+                    bias, row.version, row.model_version, made, phi, row.support_mse_after, window
                 )
                 self.generation += 1
+
+    def _window_of(self, row, made: float) -> CachedUser | None:
+        w = row.window
+        if self.window is None or w is None or w["model_version"] != self.window.version:
+            return None
+        phi = np.asarray(w["vector"], np.float32)
+        return CachedUser(
+            self.window_folded.bias_for(phi), row.version, w["model_version"], made, phi, w["support_mse_after"]
+        )
 
     def forget(self, user_id: str, up_to_version: int) -> None:
         with self._lock:
@@ -124,14 +159,28 @@ class Runtime:
         return time.time() - np.array(made)
 
     # The math ------------------------------------------------------------------------------
-    def predict_steps(self, user_id: str, rows: np.ndarray, n: int) -> tuple[np.ndarray, CachedUser]:
-        """Joined, checked float32 rows in time order, of which the last n are asked about; with a
-        history model each reads its window from the rows before it."""
-        user = self.cached(user_id)
-        rows = rows[-(n + self.model.history - 1) :]
-        return self.folded.predict_joined(user.bias, join_windows(rows, self.model.dims, self.model.history, n)), user
+    def answering(self, user: CachedUser, fed: bool) -> tuple[CachedUser, FoldedPredictor, int]:
+        """Who answers a person: the window model's embedding where the client feeds a window and
+        the person has one, else this server's model's. (embedding, its predictor, its history H)."""
+        if fed and user.window is not None:
+            return user.window, self.window_folded, self.window.history
+        return user, self.folded, self.model.history
 
-    def predict_row(self, user_id: str, x: np.ndarray) -> tuple[np.ndarray, CachedUser]:
-        """/predict's path: one joined, checked float32 row [state, robot, human]."""
-        user = self.cached(user_id)
-        return self.folded.predict_joined(user.bias, x), user
+    def predict_steps(self, user_id: str, rows: np.ndarray, n: int, fed: bool = False) -> tuple[np.ndarray, CachedUser]:
+        """Joined, checked float32 rows in time order, of which the last n are asked about; with a
+        history model each reads its window from the rows before it. `fed`: the client sent the
+        steps before (`recent`), so the window model may answer (the embedding it answers with)."""
+        user, folded, history = self.answering(self.cached(user_id), fed)
+        rows = rows[-(n + history - 1) :]
+        return folded.predict_joined(user.bias, join_windows(rows, self.model.dims, history, n)), user
+
+    def predict_row(
+        self, user_id: str, x: np.ndarray, recent: np.ndarray | None = None
+    ) -> tuple[np.ndarray, CachedUser]:
+        """/predict's path: one joined, checked float32 row [state, robot, human], and the joined
+        rows before it if the client sent them."""
+        user, folded, history = self.answering(self.cached(user_id), recent is not None)
+        if history == 1:
+            return folded.predict_joined(user.bias, x), user
+        rows = x[None] if recent is None else np.vstack([recent[-(history - 1) :], x])
+        return folded.predict_joined(user.bias, join_windows(rows, self.model.dims, history, 1))[0], user

@@ -14,10 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 from sqlalchemy.orm import Session, sessionmaker
 
-from models.api import Model
 from models.contract import GROUPS
 from service.domain.adapting import adapted, record_refusal, store_version
-from service.domain.runtime import NewVersion
+from service.domain.runtime import Models, NewVersion
 from service.errors import BadInput, ServiceError
 from service.http import binary
 from service.http.convert import embedding_json
@@ -77,7 +76,7 @@ def adapt_request(
     raw: bytes,
     content_type: str,
     idem_key: str | None,
-    model: Model,
+    models: Models,
     contract: InputContract,
     sessions: sessionmaker[Session],
     caller: Caller,
@@ -90,7 +89,7 @@ def adapt_request(
             raise BadInput("Idempotency-Key", "must be 1 to 128 printable ASCII characters without spaces")
         user_id, support = read_support(contract, content_type, raw)
         support = checked_support(contract, support)
-        new, seconds = adapted(model, support)
+        new, seconds = adapted(models, support)
     except ServiceError as e:
         record_refusal(sessions, caller, user_id, e.code)
         return Outcome(status_of(e), as_json(error_body(e)), HEADERS.get(type(e)), user_id)

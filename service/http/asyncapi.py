@@ -85,9 +85,11 @@ def asyncapi(contract: InputContract) -> dict:
             "Origin not allowed, 404 unknown user, 409 stale embedding, 421 on a control-plane process, 422 bad "
             "user id). Each connection is answered one message per turn of the server's loop and at most "
             "FASTADAPT_STREAM_MAX_RATE_HZ messages a second; faster frames wait. With a model that reads a "
-            "history window (GET /model: history H > 1) a connection's rows are consecutive steps of one "
+            "history window (GET /model: history H > 1, or a window_model beside a one-step model, which answers "
+            "the stream of a person registered with episodes) a connection's rows are consecutive steps of one "
             "episode: each answer reads the last H rows sent on it (at first fewer: the window repeats the first "
-            f"row), so a new episode takes a new connection. Text messages over {stream.MAX_MESSAGE_BYTES} bytes "
+            "row), so a new episode takes a new connection; each answer names the model that gave it. "
+            f"Text messages over {stream.MAX_MESSAGE_BYTES} bytes "
             "are answered with an error. Close codes: " + "; ".join(f"{k}: {v}" for k, v in closes.items()) + ".",
         },
         "channels": {

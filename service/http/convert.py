@@ -2,7 +2,7 @@
 
 from fastapi.encoders import jsonable_encoder
 
-from service.http.schemas import AuditEventOut, EmbeddingOut, UserSummary
+from service.http.schemas import AuditEventOut, EmbeddingOut, UserSummary, WindowEmbeddingOut
 from service.store.orm import AuditEvent, Embedding, User
 
 
@@ -17,6 +17,18 @@ def embedding_out(row: Embedding) -> EmbeddingOut:
         n_support=row.n_support,
         created_at=row.created_at,
         created_by=row.created_by,
+        window=_window_out(row.window),
+    )
+
+
+def _window_out(w: dict | None) -> WindowEmbeddingOut | None:
+    if w is None:
+        return None
+    return WindowEmbeddingOut(
+        model_version=w["model_version"],
+        embedding=w["vector"],
+        support_mse_before=w["support_mse_before"],
+        support_mse_after=w["support_mse_after"],
     )
 
 

@@ -78,6 +78,8 @@ class InputContract:
             a = np.asarray(values, dtype=np.float64)
         except (ValueError, TypeError):
             raise BadInput(field, "must be a rectangular array of numbers") from None
+        if n_rows == 0 and a.shape == (0,):  # `[]`: no rows (`recent` at an episode's start)
+            a = a.reshape(0, width)
         if a.shape != ((n_rows, width) if n_rows >= 0 else (width,)):
             want = [n_rows, width] if n_rows >= 0 else [width]
             raise BadInput(field, f"expected shape {want}, got {list(a.shape)}")
@@ -101,7 +103,7 @@ class InputContract:
     def joined(self, prefix: str, body, n_rows: int) -> np.ndarray:
         """The body's state, robot and human arrays (n_rows each) checked and joined as float32 rows."""
         rows = [self.rows(f"{prefix}{k}", getattr(body, k), k, n_rows=n_rows) for k in INPUTS]
-        return np.concatenate(rows, 1).reshape(n_rows, -1)
+        return np.concatenate(rows, 1)
 
     def recent(self, recent) -> np.ndarray | None:
         """`recent`'s rows, checked like the others and joined; checked whatever the model, so what

@@ -32,14 +32,15 @@ class Support(Body):
     next_human: Rows
     episode: Annotated[list[EpisodeId], Field(fail_fast=True)] | None = Field(
         None,
-        description="for a model with a history window (GET /model `history` > 1): an id per row, rows in time "
-        "order; a new id starts a new episode, so no window reaches across. Without it the rows are one episode. "
-        "A one-step model ignores it.",
+        description="an id per row, rows in time order; a new id starts a new episode, so no window reaches across. "
+        "Read by a model with a history window (GET /model `history` > 1; without it the rows are one episode) and "
+        "by the window model beside a one-step one (GET /model `window_model`): only a support with it gets that "
+        "model's embedding too. A one-step model alone ignores it.",
     )
 
 
 class Recent(Body):
-    """The steps before this one, oldest first, for a model with a history window."""
+    """The steps before this one, oldest first, for a model that reads a history window."""
 
     state: Rows
     robot: Rows
@@ -48,15 +49,25 @@ class Recent(Body):
 
 RECENT = Field(
     None,
-    description="for a model with a history window H (GET /model `history`): the rows before the first one "
-    "asked about, oldest first, of the same episode. Only the last H - 1 are read; with fewer (an episode's start) "
-    "the window repeats the oldest row it has, as in training. A one-step model ignores them.",
+    description="the rows before the first one asked about, oldest first, of the same episode (none, `[]`, at its "
+    "start). A model with a history window H (GET /model `history`, or `window_model` beside a one-step model, "
+    "which answers a request that sends them for a person registered with episodes) reads the last H - 1; with "
+    "fewer the window repeats the oldest row it has, as in training. A one-step model alone ignores them.",
 )
 
 
 class AdaptRequest(Body):
     user_id: str = UserId
     support: Support
+
+
+class WindowEmbeddingOut(BaseModel):
+    """The same support set's embedding under the window model (GET /model `window_model`)."""
+
+    model_version: str
+    embedding: list[float]
+    support_mse_before: float
+    support_mse_after: float
 
 
 class EmbeddingOut(BaseModel):
@@ -69,6 +80,11 @@ class EmbeddingOut(BaseModel):
     n_support: int
     created_at: datetime
     created_by: str | None = Field(description="the name of the API key that made this version")
+    window: WindowEmbeddingOut | None = Field(
+        None,
+        description="where a window model is served beside the model and the support came with `episode`: its "
+        "embedding, which answers this version's stream and the requests that send `recent`",
+    )
 
 
 class PredictRequest(Body):
@@ -157,6 +173,13 @@ class AuditPage(BaseModel):
     limit: int
 
 
+class WindowModelInfo(BaseModel):
+    model_version: str
+    method: str
+    history: int = Field(description="steps of each input block one prediction reads")
+    training: dict
+
+
 class ModelInfo(BaseModel):
     model_version: str
     method: str
@@ -169,6 +192,11 @@ class ModelInfo(BaseModel):
         description="each group's values must lie within ± this bound: |mean| + 1000 sd of the model's normalization"
     )
     training: dict
+    window_model: WindowModelInfo | None = Field(
+        description="the model that reads a history window served beside this one (FASTADAPT_WINDOW_CHECKPOINT): it "
+        "answers a stream, and a /predict or /predict/batch that sends `recent`, for a person whose version holds "
+        "its embedding (registered with `support.episode`); null where none is served"
+    )
 
 
 class DriftOut(BaseModel):

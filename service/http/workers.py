@@ -50,12 +50,12 @@ def _init(settings_fields: dict, adapts: bool, parent: int) -> None:
         return
     import torch
 
-    from models.api import Model
+    from service.start import load_models
     from service.store.db import make_engine, session_factory
 
     torch.set_num_threads(settings.torch_threads)
     engine = make_engine(settings.database_url, 2, settings.db_pool_timeout_s, settings.db_connect_timeout_s)
-    _state.update(model=Model(settings.checkpoint), sessions=session_factory(engine, write=True))
+    _state.update(models=load_models(settings), sessions=session_factory(engine, write=True))
     _state.update(keep=settings.keep_versions, idem_ttl=settings.idempotency_ttl_s)
 
 
@@ -69,7 +69,15 @@ def adapt(raw: bytes, content_type: str, idem_key: str | None, caller: tuple[str
 
     s = _state
     return adapt_request(
-        raw, content_type, idem_key, s["model"], s["contract"], s["sessions"], Caller(*caller), s["keep"], s["idem_ttl"]
+        raw,
+        content_type,
+        idem_key,
+        s["models"],
+        s["contract"],
+        s["sessions"],
+        Caller(*caller),
+        s["keep"],
+        s["idem_ttl"],
     )
 
 
@@ -80,7 +88,7 @@ def readapt(user_id: str, caller: tuple[str, str], live: dict | None, version: i
 
     s = _state
     return readapt_person(
-        s["sessions"], s["model"], user_id, Caller(*caller), s["keep"], embedding_json, live, version, min_rows
+        s["sessions"], s["models"], user_id, Caller(*caller), s["keep"], embedding_json, live, version, min_rows
     )
 
 
@@ -101,7 +109,7 @@ async def readapt_off_loop(state, user_id: str, caller, live: dict | None = None
     return await run_in_threadpool(
         readapt_person,
         state.write_sessions,
-        state.runtime.model,
+        state.runtime.models,
         user_id,
         caller,
         settings.keep_versions,

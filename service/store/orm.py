@@ -77,6 +77,9 @@ class Embedding(Base):
     support: Mapped[bytes] = mapped_column(LargeBinary, deferred=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     created_by: Mapped[str | None] = mapped_column(String(64), default=None)  # the API key's name
+    # The window model's embedding of the same support, where a server serves one and the support
+    # came with episodes: {model_version, vector, support_mse_before, support_mse_after}.
+    window: Mapped[dict | None] = mapped_column(JSON, default=None)
 
     user: Mapped[User] = relationship(back_populates="embeddings")
 

@@ -34,6 +34,7 @@ class NewEmbedding:
     support_mse_before: float
     support_mse_after: float
     support: dict[str, np.ndarray]  # state, robot, human, next_human in raw units; episode ids if given
+    window: dict | None = None  # the window model's embedding (orm.Embedding.window), where there is one
 
 
 @dataclass
@@ -146,6 +147,7 @@ def add_embedding(
                     support=pack_support(new.support),
                     created_at=now,
                     created_by=caller.name,
+                    window=new.window,
                 )
                 session.add(row)
                 session.flush()
@@ -273,7 +275,9 @@ def _serving_of() -> Select:
         .scalar_subquery()
     )
     return (
-        select(e.c.user_id, e.c.version, e.c.model_version, e.c.vector, e.c.created_at, e.c.support_mse_after)
+        select(
+            e.c.user_id, e.c.version, e.c.model_version, e.c.vector, e.c.created_at, e.c.support_mse_after, e.c.window
+        )
         .join_from(e, u, u.c.id == e.c.user_id)
         .where(u.c.deleted_at.is_(None), e.c.user_id.in_(bindparam("users", expanding=True)))
         .where(or_(e.c.version == newest_ours, and_(newest_ours.is_(None), e.c.version == u.c.current_version)))
@@ -285,7 +289,7 @@ SERVING_OF = _serving_of()
 
 def serving_of(conn: Connection, model_version: str, user_ids: list[str]) -> list:
     """What serving_rows gives for `user_ids`, as rows of (user_id, version, model_version, vector,
-    created_at, support_mse_after)."""
+    created_at, support_mse_after, window)."""
     return conn.execute(SERVING_OF, {"model": model_version, "users": user_ids}).all()
 
 

@@ -9,8 +9,13 @@ from airhockey.sensors import measure
 from research.simulated import hidden_intent, simulate_dataset
 
 FIELDS = ("state", "robot", "human", "next_human", "user", "episode", "noise_floor_mse", "intent_offset")
-# simulate_population(3, seed=5, trials=(2, 3)) before the sensor model existed.
-BEFORE_SENSORS = "e65f8f800077ec30ee4d7e38668f2a8921f1793932eb79523db57dd3a1fa9e48"
+# simulate_population(3, seed=5, trials=(2, 3)) before the sensor model existed (commit 896d118~1),
+# on each kind of machine this project has run on: numpy's vectorized math functions round differently
+# from one CPU's instruction set to another's, so the last bits depend on the CPU, not only the code.
+BEFORE_SENSORS = {
+    "e65f8f800077ec30ee4d7e38668f2a8921f1793932eb79523db57dd3a1fa9e48",  # the machine of the sensor model's commit
+    "5cf3510d9a374f93b356dc65bdb5644fa80f663918666dc1f2512a980922775b",  # AMD EPYC, AVX2 (no AVX-512)
+}
 
 
 def digest(pop) -> str:
@@ -27,7 +32,7 @@ def exact_and_measured():
 
 
 def test_without_sensors_the_population_is_bit_for_bit_the_old_one(exact_and_measured):
-    assert digest(exact_and_measured[0]) == BEFORE_SENSORS
+    assert digest(exact_and_measured[0]) in BEFORE_SENSORS
 
 
 def test_sensors_change_only_what_the_handle_reports(exact_and_measured):

@@ -105,13 +105,17 @@ def test_every_way_to_start_fails_with_the_same_one_line(tmp_path):
         ("checkpoint", "CORRUPTED", "FASTADAPT_CHECKPOINT: "),
         ("port", 70000, "FASTADAPT_PORT: "),
         ("max_support", 0, "FASTADAPT_MAX_SUPPORT: "),
+        ("window_checkpoint", "/no/such/stem", "FASTADAPT_WINDOW_CHECKPOINT: "),
+        ("window_checkpoint", "ONE_STEP", "FASTADAPT_WINDOW_CHECKPOINT: "),  # it must read a window
     ],
 )
 def test_a_setting_or_checkpoint_it_cannot_use_stops_the_factory_with_its_line(setting, value, line, trained, tmp_path):
     from service.app import create_app
     from service.start import StartupError, load_settings
 
-    value = str(_corrupted(trained, tmp_path)) if value == "CORRUPTED" else value
+    value = {"CORRUPTED": lambda: str(_corrupted(trained, tmp_path)), "ONE_STEP": lambda: str(trained)}.get(
+        value, lambda: value
+    )()
     overrides = {"database_url": f"sqlite:///{tmp_path / 's.db'}", setting: value}
     with pytest.raises(StartupError) as e:
         create_app(load_settings(overrides))

@@ -51,7 +51,7 @@ async def adapt(request: Request, runtime: RuntimeDep, settings: SettingsDep, ca
         outcome = await run_in_threadpool(
             adapt_request,
             *args,
-            runtime.model,
+            runtime.models,
             state.contract,
             state.write_sessions,
             caller,

@@ -5,7 +5,7 @@ from sqlalchemy.exc import SQLAlchemyError
 
 from service.http.access import allowed, open_to_all
 from service.http.deps import RuntimeDep, SessionDep
-from service.http.schemas import ModelInfo
+from service.http.schemas import ModelInfo, WindowModelInfo
 from service.store import queries
 
 router = APIRouter(tags=["health"])
@@ -38,7 +38,7 @@ def _unready(reason: str) -> JSONResponse:
 
 @router.get("/model", response_model=ModelInfo, **allowed("dashboard"))
 async def model_info(request: Request, runtime: RuntimeDep):
-    m = runtime.model
+    m, w = runtime.model, runtime.window
     return ModelInfo(
         model_version=m.version,
         method=m.info["method"],
@@ -48,5 +48,14 @@ async def model_info(request: Request, runtime: RuntimeDep):
         adaptation=m.adapt_cfg.to_dict(),
         target=m.norm.target,
         input_bounds=request.app.state.contract.bounds,
-        training={k: v for k, v in m.info.get("training", {}).items() if k != "validation_log"},
+        training=_training(m),
+        window_model=None
+        if w is None
+        else WindowModelInfo(
+            model_version=w.version, method=w.info["method"], history=w.history, training=_training(w)
+        ),
     )
+
+
+def _training(m) -> dict:
+    return {k: v for k, v in m.info.get("training", {}).items() if k != "validation_log"}

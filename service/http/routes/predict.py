@@ -34,13 +34,8 @@ async def predict(request: Request) -> Response:
     note_user(request, body.user_id)
     contract, runtime = request.app.state.contract, request.app.state.runtime
     x = contract.row(body.state, body.robot, body.human)
-    recent = contract.recent(body.recent)
-    if runtime.model.history == 1:
-        nxt, user = runtime.predict_row(body.user_id, x)
-        return answer(nxt, user)
-    rows = x[None] if recent is None else np.vstack([recent, x])
-    nxt, user = runtime.predict_steps(body.user_id, rows, 1)
-    return answer(nxt[0], user)
+    nxt, user = runtime.predict_row(body.user_id, x, contract.recent(body.recent))
+    return answer(nxt, user)
 
 
 @router.post(
@@ -60,13 +55,13 @@ async def predict_batch(request: Request) -> Response:
         user_id, rows, recent = await run_in_threadpool(batch_body, state.contract, content_type, raw)
     note_user(request, user_id)
     runtime: Runtime = state.runtime
-    n = len(rows)
-    if runtime.model.history > 1 and recent is not None:
+    n, fed = len(rows), recent is not None
+    if fed:
         rows = np.vstack([recent, rows])
     if n <= INLINE_ROWS:
-        nxt, user = runtime.predict_steps(user_id, rows, n)
+        nxt, user = runtime.predict_steps(user_id, rows, n, fed)
     else:
-        nxt, user = await run_in_threadpool(runtime.predict_steps, user_id, rows, n)
+        nxt, user = await run_in_threadpool(runtime.predict_steps, user_id, rows, n, fed)
     return answer(nxt, user)
 
 

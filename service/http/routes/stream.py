@@ -51,14 +51,14 @@ async def predict_stream(ws: WebSocket):
     await ws.accept()
     observe.STREAMS_OPEN.inc()
     width = sum(contract.dims[g] for g in INPUTS)
-    version_bytes = bytes.fromhex(runtime.model.version)
+    version_bytes = {m.version: bytes.fromhex(m.version) for m in filter(None, (runtime.model, runtime.window))}
     last_version = user.embedding_version
     state = {"sending_since": None}
     send_timeout = app.state.settings.stream_send_timeout_s
     main = asyncio.current_task()
     scoring = app.state.quality.connection(user_id, user)  # live quality (service/domain/quality.py)
     watcher = asyncio.create_task(_watch(ws, runtime, user_id, state, send_timeout, main, scoring))
-    history = runtime.model.history
+    history = runtime.history  # the longest window either model reads
     past = np.zeros((0, width), np.float32)
     seq = -1
     pace = Pacer(app.state.settings.stream_max_rate_hz)
@@ -84,12 +84,16 @@ async def predict_stream(ws: WebSocket):
             raw = x
             if history > 1:  # this connection's last steps: one episode, from the first message on
                 past = np.vstack([past, x])[-history:]
-                x = join_windows(past, runtime.model.dims, history, 1)[0]
-            nxt, a = runtime.folded.predict_keeping(user.bias, x)
+            # The connection feeds a window: the window model answers a person who has its embedding.
+            user, folded, h = runtime.answering(user, fed=True)
+            if h > 1:
+                x = join_windows(past[-h:], runtime.model.dims, h, 1)[0]
+            nxt, a = folded.predict_keeping(user.bias, x)
             switched = user.embedding_version != last_version
             last_version = user.embedding_version
             if binary:
-                head = ANSWER_HEADER.pack(seq, user.embedding_version, SWITCHED if switched else 0, version_bytes)
+                flags = SWITCHED if switched else 0
+                head = ANSWER_HEADER.pack(seq, user.embedding_version, flags, version_bytes[user.model_version])
                 await _send(ws, state, data=head + nxt.astype("<f4").tobytes())
             else:
                 answer = {
