@@ -141,7 +141,8 @@ def _readapt(a) -> int:
     models = load_models(settings)
     model = models.model
     sessions = _write_sessions(a.database_url)
-    print(f"re-adapting everyone whose newest embedding is not of model {model.version}", file=sys.stderr)
+    also = f" (or lacks window model {models.window.version}'s, registered with episodes)" if models.window else ""
+    print(f"re-adapting everyone whose newest embedding is not of model {model.version}{also}", file=sys.stderr)
     r = readapt_all(sessions, models, Caller(_actor(), "operator"), settings.keep_versions, ProgressBar("readapt"))
     print(f"re-adapted {len(r.done)} people to model {model.version}")
     for user, why in sorted(r.failed.items()):

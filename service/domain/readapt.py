@@ -110,10 +110,12 @@ def readapt_person(
 
 
 def readapt_all(sessions, models: Models, caller: Caller, keep_versions: int, progress=None) -> ReadaptReport:
-    """Everyone whose newest embedding is of another model. Resumable: whoever is done is skipped
-    the next time, so a stopped run picks up where it was."""
+    """Everyone whose newest embedding is of another model (or lacks the window model's, where the
+    support came with episodes). Resumable: whoever is done is skipped the next time, so a stopped
+    run picks up where it was."""
+    window = models.window.version if models.window is not None else None
     with sessions() as s:
-        todo = queries.newest_of_others(s, models.model.version)
+        todo = queries.newest_of_others(s, models.model.version, window)
     report = ReadaptReport()
     for i, (user_id, _) in enumerate(todo):
         try:

@@ -172,16 +172,24 @@ def add_embedding(
     raise AssertionError("unreachable")
 
 
-def newest_of_others(session: Session, model_version: str) -> list[tuple[str, int]]:
-    """(user id, version) of every live user whose newest embedding is of another model: whom a
-    re-adaptation to `model_version` still has to do."""
+def newest_of_others(session: Session, model_version: str, window_version: str | None = None) -> list[tuple[str, int]]:
+    """(user id, version) of every live user whose newest embedding is of another model, or, where a
+    window model is given, was registered with episodes and lacks that model's embedding: whom a
+    re-adaptation to these models still has to do."""
     q = (
-        select(User.id, User.current_version)
+        select(User.id, User.current_version, Embedding.model_version, Embedding.support_dims, Embedding.window)
         .join(Embedding, (Embedding.user_id == User.id) & (Embedding.version == User.current_version))
-        .where(User.deleted_at.is_(None), Embedding.model_version != model_version)
+        .where(User.deleted_at.is_(None))
         .order_by(User.id)
     )
-    return [(u, v) for u, v in session.execute(q)]
+    todo = []
+    for user_id, version, model, dims, window in session.execute(q):
+        no_window = (
+            window_version is not None and "episode" in dims and (window or {}).get("model_version") != window_version
+        )
+        if model != model_version or no_window:
+            todo.append((user_id, version))
+    return todo
 
 
 def embedding_with_support(session: Session, user_id: str) -> Embedding | None:

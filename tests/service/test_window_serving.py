@@ -147,3 +147,26 @@ def test_by_default_the_shipped_history_model_stands_beside_a_one_step_checkpoin
     assert make_client().get("/model").json()["window_model"]["model_version"] == Model(SHIPPED_HISTORY).version
     assert make_client(window_checkpoint="none").get("/model").json()["window_model"] is None
     assert make_client(checkpoint=trained_history).get("/model").json()["window_model"] is None  # it reads one
+
+
+def test_readapt_gives_the_people_registered_with_episodes_a_new_window_model(
+    make_client, store_url, small_dataset, trained, trained_history, monkeypatch, capsys
+):
+    from fastadapt import main
+
+    d = small_dataset
+    one = make_client(window_checkpoint="none")
+    for user_id, user, episodes in (("eps", 4, True), ("rows", 3, False)):
+        s, _ = _rows(d, user)
+        support = {k: getattr(d, k)[s].tolist() for k in ("state", "robot", "human", "next_human")}
+        if episodes:
+            support["episode"] = d.episode[s].tolist()
+        assert one.post("/adapt", json={"user_id": user_id, "support": support}).json()["window"] is None
+    monkeypatch.setenv("FASTADAPT_WINDOW_CHECKPOINT", str(trained_history))
+    readapt = ["readapt", "--checkpoint", str(trained), "--database-url", store_url]
+    assert main(readapt) == 0
+    assert "re-adapted 1 people" in capsys.readouterr().out
+    both = make_client(window_checkpoint=str(trained_history))
+    assert both.get("/users/eps").json()["current"]["window"]["model_version"] == Model(trained_history).version
+    assert both.get("/users/rows").json()["current"]["version"] == 1  # no episodes: nothing for a window to read
+    assert main(readapt) == 0 and "re-adapted 0 people" in capsys.readouterr().out
