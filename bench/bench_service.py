@@ -39,10 +39,12 @@ from research.simulated import simulate_dataset  # noqa: E402
 
 
 def binary_support(user_id: str, s: dict) -> bytes:
-    """The binary /adapt body (README, "Binary support")."""
+    """The binary /adapt body (README, "Binary support"), with the episode ids if `s` has them."""
     rows = np.concatenate([np.asarray(s[k], "<f4") for k in ("state", "robot", "human", "next_human")], 1)
-    head = struct.pack("<4sIHHHBB", b"FAS1", len(rows), 12, 2, 2, 0, len(user_id))
-    return head + user_id.encode() + rows.tobytes()
+    flags = int("episode" in s)
+    head = struct.pack("<4sIHHHBB", b"FAS1", len(rows), 12, 2, 2, flags, len(user_id))
+    episode = np.asarray(s["episode"], "<i4").tobytes() if flags else b""
+    return head + user_id.encode() + rows.tobytes() + episode
 
 
 class RawClient:
