@@ -37,13 +37,17 @@ def measurement_error(exact: Path, measured: Path) -> dict:
     }
 
 
-def collect(runs: Path, folds: int = 5, data: Path = Path("data")) -> dict:
+def collect(runs: Path, folds: int = 5, data: Path = Path("data"), kept: dict | None = None) -> dict:
+    """The study from the runs' cells; a level or table whose runs are not here is taken from `kept`
+    (the study as last collected), so a machine can add one level without rerunning the others."""
+    kept = kept or {"sweep": []}
     sweep = []
     for name, (sensors, counts) in LEVELS.items():
         cells = runs / name / "cells"
         rows = [tuple(_mse(cells, m, f) for m in ("ours", "ours_history", "noise_floor")) for f in range(folds)]
         rows = [r for r in rows if None not in r]
         if not rows:
+            sweep += [r for r in kept["sweep"] if (r["sensors"], r["noise_counts"]) == (sensors, counts)]
             continue
         ours, hist, floor = np.array(rows).T
         ratio, excess = hist / ours, (hist - floor) / (ours - floor)
@@ -61,8 +65,11 @@ def collect(runs: Path, folds: int = 5, data: Path = Path("data")) -> dict:
                 "excess_ratio_sd": float(excess.std(ddof=1)) if len(excess) > 1 else 0.0,
             }
         )
-    device = json.loads((runs / "device" / "results.json").read_text())
-    error = measurement_error(data / "default.npz", data / "device.npz")
+    if (runs / "device" / "results.json").exists():
+        device = json.loads((runs / "device" / "results.json").read_text())
+        error = measurement_error(data / "default.npz", data / "device.npz")
+    else:
+        device, error = kept["device"], kept["measurement_error"]
     return {"sensors": Sensors().to_dict(), "measurement_error": error, "device": device, "sweep": sweep}
 
 
@@ -98,5 +105,6 @@ def markdown(doc: dict) -> str:
 
 if __name__ == "__main__":
     out = Path(sys.argv[2])
-    out.write_text(json.dumps(collect(Path(sys.argv[1])), indent=2) + "\n")
+    kept = json.loads(out.read_text()) if out.exists() else None
+    out.write_text(json.dumps(collect(Path(sys.argv[1]), kept=kept), indent=2) + "\n")
     print(f"wrote {out}")

@@ -3,7 +3,8 @@
 # recorded through a device's sensors, and the window's rows on it; then the same population at
 # other position-noise levels (in encoder counts; NOISE_LEVELS="0 4" adds the sensors without noise)
 # for ours with and without the window. The exact level is the window table's run
-# (runs/table1_window). Collected into docs/sensors.json (research/sensor_study.py).
+# (runs/table1_window). Collected into docs/sensors.json (research/sensor_study.py), which keeps the
+# levels and tables collected before whose runs are not on this machine.
 set -e
 JOBS=${JOBS:-1}
 fastadapt simulate --users 20 --seed 0 --sensors device --out data/device.npz
