@@ -50,12 +50,16 @@ def _init(settings_fields: dict, adapts: bool, parent: int) -> None:
         return
     import torch
 
-    from service.start import load_models
+    from models.api import Model
+    from service.domain.runtime import Models
     from service.store.db import make_engine, session_factory
 
     torch.set_num_threads(settings.torch_threads)
     engine = make_engine(settings.database_url, 2, settings.db_pool_timeout_s, settings.db_connect_timeout_s)
-    _state.update(models=load_models(settings), sessions=session_factory(engine, write=True))
+    model = Model(settings.checkpoint)  # the server checked both models before it started this process
+    window = settings.resolved_window_checkpoint(model.history)
+    models = Models(model, Model(window) if window is not None else None)
+    _state.update(models=models, sessions=session_factory(engine, write=True))
     _state.update(keep=settings.keep_versions, idem_ttl=settings.idempotency_ttl_s)
 
 
