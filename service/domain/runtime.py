@@ -166,12 +166,16 @@ class Runtime:
             return user.window, self.window_folded, self.window.history
         return user, self.folded, self.model.history
 
-    def predict_steps(self, user_id: str, rows: np.ndarray, n: int, fed: bool = False) -> tuple[np.ndarray, CachedUser]:
-        """Joined, checked float32 rows in time order, of which the last n are asked about; with a
-        history model each reads its window from the rows before it. `fed`: the client sent the
-        steps before (`recent`), so the window model may answer (the embedding it answers with)."""
-        user, folded, history = self.answering(self.cached(user_id), fed)
-        rows = rows[-(n + history - 1) :]
+    def predict_steps(
+        self, user_id: str, rows: np.ndarray, recent: np.ndarray | None = None
+    ) -> tuple[np.ndarray, CachedUser]:
+        """Joined, checked float32 rows in time order, each asked about, and the rows before them if
+        the client sent them (`recent`; then the window model may answer). With a history model
+        each row reads its window from the rows before it."""
+        user, folded, history = self.answering(self.cached(user_id), recent is not None)
+        n = len(rows)
+        if history > 1 and recent is not None:
+            rows = np.vstack([recent[-(history - 1) :], rows])
         return folded.predict_joined(user.bias, join_windows(rows, self.model.dims, history, n)), user
 
     def predict_row(

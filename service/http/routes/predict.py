@@ -1,6 +1,5 @@
 import asyncio
 
-import numpy as np
 import orjson
 from fastapi import APIRouter, Request, Response
 from starlette.concurrency import run_in_threadpool
@@ -55,13 +54,10 @@ async def predict_batch(request: Request) -> Response:
         user_id, rows, recent = await run_in_threadpool(batch_body, state.contract, content_type, raw)
     note_user(request, user_id)
     runtime: Runtime = state.runtime
-    n, fed = len(rows), recent is not None
-    if fed:
-        rows = np.vstack([recent, rows])
-    if n <= INLINE_ROWS:
-        nxt, user = runtime.predict_steps(user_id, rows, n, fed)
+    if len(rows) <= INLINE_ROWS:
+        nxt, user = runtime.predict_steps(user_id, rows, recent)
     else:
-        nxt, user = await run_in_threadpool(runtime.predict_steps, user_id, rows, n, fed)
+        nxt, user = await run_in_threadpool(runtime.predict_steps, user_id, rows, recent)
     return answer(nxt, user)
 
 
