@@ -215,7 +215,10 @@ class QualityOut(BaseModel):
 
     user_id: str
     embedding_version: int
-    support_mse: float = Field(description="the version's MSE on its own support set, stored at adaptation")
+    support_mse: float = Field(
+        description="the version's MSE on its own support set, stored at adaptation (of the embedding its streams are "
+        "answered with: the window model's where the person has one)"
+    )
     live_mse: float | None = Field(description="over the window: each answer against the position that followed")
     live_mse_population: float | None = Field(description="the same rows predicted with φ = 0")
     live_gain: float | None = Field(description="1 − live_mse / live_mse_population")
