@@ -95,7 +95,7 @@ def markdown(doc: dict) -> str:
             what, noise = "exact (the simulator's)", "–"
         else:
             n = r["noise_counts"]
-            what, noise = "device sensors", f"{n} count{'' if n == 1 else 's'} ({n * q * 1e3:.3f} mm)"
+            what, noise = "device sensors", f"{n} count{'' if n == 1 else 's'} ({n * q * 1e3:.3f} mm)" if n else "none"
         lines.append(
             f"| {what} | {noise} | {r['folds']} | {r['ours']:.3e} | {r['ours_history']:.3e} | {r['noise_floor']:.3e} | "
             f"{r['ratio']:.3f} ± {r['ratio_sd']:.3f} | {r['excess_ratio']:.3f} ± {r['excess_ratio_sd']:.3f} |"
