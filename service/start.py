@@ -158,8 +158,9 @@ def start(app: FastAPI, prepared: Prepared) -> None:
     if settings.auth:
         _first_keys(app, settings)
     app.state.feed = _feed(app, settings, runtime)
-    for model in filter(None, (runtime.model, runtime.window)):
-        observe.MODEL.labels(model.version, model.info["method"]).set(1)
+    for role, model in (("model", runtime.model), ("window", runtime.window)):
+        if model is not None:
+            observe.MODEL.labels(model.version, model.info["method"], role).set(1)
     app.state.quality = _live_quality(app, settings, runtime)
     observe.update_gauges(runtime, app.state.quality)
     app.state.embedding_space = SpaceCache(runtime, dashboard.map_json(runtime.model.version))

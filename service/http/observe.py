@@ -91,7 +91,10 @@ SUPPORT_ROWS = Histogram(
 PEOPLE = Gauge("fastadapt_people_cached", "People this process can serve", multiprocess_mode="max")
 AGE = Gauge("fastadapt_embedding_age_seconds", "Age of the served embeddings", ["stat"], multiprocess_mode="max")
 MODEL = Gauge(
-    "fastadapt_model_info", "The model served (value 1)", ["model_version", "method"], multiprocess_mode="max"
+    "fastadapt_model_info",
+    "The models served (value 1); role: model, or window for the window model beside it",
+    ["model_version", "method", "role"],
+    multiprocess_mode="max",
 )
 STORE_ERRORS = Counter("fastadapt_store_errors_total", "Database errors", ["where"])
 STREAMS_OPEN = Gauge("fastadapt_streams_open", "Open /predict/stream connections", multiprocess_mode="livesum")

@@ -65,8 +65,10 @@ def test_metrics_scrape_and_json_logs_from_a_real_server(trained, tmp_path, supp
         assert f["fastadapt_people_cached"].samples[0].value == 1
         ages = {s.labels["stat"]: s.value for s in f["fastadapt_embedding_age_seconds"].samples}
         assert 0 <= ages["median"] <= ages["oldest"] < 60
-        (info,) = f["fastadapt_model_info"].samples
-        assert info.labels["method"] == "ours" and len(info.labels["model_version"]) == 16
+        info = {s.labels["role"]: s.labels for s in f["fastadapt_model_info"].samples}
+        assert set(info) == {"model", "window"}  # the shipped history model beside the checkpoint
+        assert info["model"]["method"] == "ours" and len(info["model"]["model_version"]) == 16
+        assert info["window"]["model_version"] != info["model"]["model_version"]
         assert "fastadapt_store_errors" in f
     finally:
         proc.terminate()

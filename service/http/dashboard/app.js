@@ -48,7 +48,12 @@ async function health() {
     ready = r.ok ? "ready" : `not ready: ${body.reason}`;
   } catch (e) { ready = "unreachable"; }
   let model = "";
-  try { const m = await api("/model"); model = `model ${m.model_version} (${m.method})`; } catch (e) { /* login */ }
+  try {
+    const m = await api("/model");
+    model = `model ${m.model_version} (${m.method})`;
+    const w = m.window_model;
+    if (w) model += `, window model ${w.model_version} (H = ${w.history})`;
+  } catch (e) { /* login */ }
   $("service").textContent = `${model} · service ${ready}`;
   $("service").className = ready === "ready" ? "ok" : "error";
 }
