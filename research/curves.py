@@ -28,6 +28,7 @@ METHODS = ("supervised_fixed", "supervised_finetuned", "reptile", "cavia", "maml
 # Not in 'all': ask for them with --methods. 'window' is the main rows with the history window.
 WINDOW = tuple(m.name for m in WINDOW_ROWS if m.name.removesuffix("_history") in METHODS)
 EXTRA = ("ours_history", "maml_at_training_rate", *(m.name for m in WINDOW_ROWS if m.name != "ours_history"))
+EXTRA += ("maml_at_training_rate_history",)
 RATIO_TOP = 1.6  # the ratio plot's upper limit
 BUDGETS = (1000, 2000, 5000, 10000, 20000, 60000)
 # Slowest first, so two workers finish together (measured meta-updates per second, one thread).

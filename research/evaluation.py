@@ -51,6 +51,7 @@ LABELS = {
     "ours": "**Ours**",
     "ours_history": "Ours + history window (not in the paper)",
     "maml_at_training_rate": "MAML, evaluated at its training inner rate",
+    "maml_at_training_rate_history": "MAML + window, evaluated at its training inner rate",
     "oracle": "Oracle (true user parameters)",
     "noise_floor": "Simulator noise floor",
 }

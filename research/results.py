@@ -63,7 +63,8 @@ def curves(figures: Path | None) -> str:
 def curves_window(figures: Path | None) -> str:
     from research import curves as c
 
-    return c.markdown(c.summarize(DOCS / "curves", write=False, methods=(*c.WINDOW, "ours"), reference="ours_history"))
+    methods = (*c.WINDOW, "maml_at_training_rate_history", "ours")
+    return c.markdown(c.summarize(DOCS / "curves", write=False, methods=methods, reference="ours_history"))
 
 
 def sensors(figures: Path | None) -> str:

@@ -26,11 +26,19 @@ def with_window(cls: type[Method]) -> type[Method]:
 
 WINDOW_ROWS = tuple(with_window(m) for m in PAPER_ROWS)
 METHODS: dict[str, type[Method]] = {
-    m.name: m for m in (*PAPER_ROWS, WINDOW_ROWS[-1], Oracle, MAMLAtTrainingRate, *WINDOW_ROWS[:-1])
+    m.name: m
+    for m in (
+        *PAPER_ROWS,
+        WINDOW_ROWS[-1],
+        Oracle,
+        MAMLAtTrainingRate,
+        *WINDOW_ROWS[:-1],
+        with_window(MAMLAtTrainingRate),
+    )
 }
 # Rows computed without training.
 REFERENCE_ROWS = ("zero_velocity", "noise_floor")
-DIAGNOSTICS = ("maml_at_training_rate",)  # evaluated in the learning curves only
+DIAGNOSTICS = ("maml_at_training_rate", "maml_at_training_rate_history")  # evaluated in the learning curves only
 # The paper's rows, ours with the window and the oracle (`--methods all`); then every row with the
 # window (`--methods window`: Table I again, each ratio paired with ours_history).
 TABLE_I = ("zero_velocity", *(m.name for m in PAPER_ROWS), "ours_history", "oracle", "noise_floor")
