@@ -39,6 +39,7 @@ def _register(client, d, user_id, user, episodes=True):
     return client.adapt(user_id, *arrays, episode=d.episode[s] if episodes else None), arrays, d.episode[s], q
 
 
+@pytest.mark.full  # real server processes (an adapt process)
 def test_the_model_names_the_window_model_beside_it(served):
     client, one_step, window, _ = served
     info = client.model()
@@ -47,6 +48,7 @@ def test_the_model_names_the_window_model_beside_it(served):
     assert info["window_model"]["history"] == 4
 
 
+@pytest.mark.full  # real server processes (an adapt process)
 def test_a_person_registered_with_episodes_gets_both_embeddings(served, small_dataset):
     client, one_step, window, _ = served
     stored, arrays, episode, _ = _register(client, small_dataset, "both", 4)
@@ -65,6 +67,7 @@ def test_a_person_registered_with_episodes_gets_both_embeddings(served, small_da
     assert client.versions("both")["embeddings"][-1]["window"] == again["window"]
 
 
+@pytest.mark.full  # real server processes (an adapt process)
 def test_the_window_model_answers_where_the_client_feeds_a_window(served, small_dataset):
     client, one_step, window, _ = served
     d = small_dataset
@@ -95,6 +98,7 @@ def test_the_window_model_answers_where_the_client_feeds_a_window(served, small_
         assert {a.model_version for a in answers} == {window.version}
 
 
+@pytest.mark.full  # real server processes (an adapt process)
 def test_without_episodes_the_one_step_model_answers_every_call(served, small_dataset):
     client, one_step, _, _ = served
     d = small_dataset
@@ -110,6 +114,7 @@ def test_without_episodes_the_one_step_model_answers_every_call(served, small_da
     np.testing.assert_allclose(got, bare, atol=1e-5)
 
 
+@pytest.mark.full  # real server processes (an adapt process)
 def test_live_quality_holds_a_window_stream_to_the_window_embedding(served, small_dataset):
     client, _, _, _ = served
     d = small_dataset
@@ -123,6 +128,7 @@ def test_live_quality_holds_a_window_stream_to_the_window_embedding(served, smal
     assert report["rows_scored"] == len(q) - 1  # each row is scored once the next one has arrived
 
 
+@pytest.mark.full  # real server processes (an adapt process)
 def test_another_server_on_the_store_learns_both_through_the_change_feed(served, small_dataset):
     client, _, window, settings = served
     d = small_dataset
@@ -139,6 +145,23 @@ def test_another_server_on_the_store_learns_both_through_the_change_feed(served,
             assert (got.model_version, got.embedding_version) == (window.version, stored["version"])
             want = client.predict("elsewhere", d.state[q][5], d.robot[q][5], d.human[q][5], recent=recent)
             assert got.next_human == want.next_human
+
+
+def test_in_process_recent_is_answered_by_the_window_model(make_client, small_dataset, trained_history):
+    """The fast loop's check of the routing (the live servers above are in the full suite)."""
+    d, window = small_dataset, Model(trained_history)
+    client = make_client(window_checkpoint=str(trained_history))
+    s, q = _rows(d, 4)
+    support = {k: getattr(d, k)[s].tolist() for k in ("state", "robot", "human", "next_human")}
+    stored = client.post("/adapt", json={"user_id": "p", "support": support | {"episode": d.episode[s].tolist()}})
+    w_phi = np.asarray(stored.json()["window"]["embedding"])
+    want = window.predict(w_phi, d.state[q], d.robot[q], d.human[q])
+    row = {k: getattr(d, k)[q[9]].tolist() for k in ("state", "robot", "human")}
+    recent = {k: getattr(d, k)[q[:9]].tolist() for k in ("state", "robot", "human")}
+    got = client.post("/predict", json={"user_id": "p", **row, "recent": recent}).json()
+    assert got["model_version"] == window.version
+    np.testing.assert_allclose(got["next_human"], want[9], atol=1e-5)
+    assert client.post("/predict", json={"user_id": "p", **row}).json()["model_version"] != window.version
 
 
 def test_by_default_the_shipped_history_model_stands_beside_a_one_step_checkpoint(make_client, trained_history):
