@@ -51,8 +51,9 @@ RECENT = Field(
     None,
     description="the rows before the first one asked about, oldest first, of the same episode (no rows, each "
     "list `[]`, at its start). A model with a history window H (GET /model `history`, or `window_model` "
-    "beside a one-step model, which answers a request that sends them for a person registered with episodes) reads the last H - 1; with "
-    "fewer the window repeats the oldest row it has, as in training. A one-step model alone ignores them.",
+    "beside a one-step model, which answers a request that sends them for a person registered with "
+    "episodes) reads the last H - 1; with fewer the window repeats the oldest row it has, as in training. "
+    "A one-step model alone ignores them.",
 )
 
 
