@@ -8,6 +8,7 @@ import asyncio
 import re
 import struct
 import time
+from collections import deque
 
 import numpy as np
 import orjson
@@ -59,7 +60,7 @@ async def predict_stream(ws: WebSocket):
     scoring = app.state.quality.connection(user_id, user)  # live quality (service/domain/quality.py)
     watcher = asyncio.create_task(_watch(ws, runtime, user_id, state, send_timeout, main, scoring))
     history = runtime.history  # the longest window either model reads
-    past = np.zeros((0, width), np.float32)
+    past: deque[np.ndarray] = deque(maxlen=history)  # this connection's last rows; stacked only for a window
     seq = -1
     pace = Pacer(app.state.settings.stream_max_rate_hz)
     try:
@@ -82,12 +83,11 @@ async def predict_stream(ws: WebSocket):
                 )
                 continue
             raw = x
-            if history > 1:  # this connection's last steps: one episode, from the first message on
-                past = np.vstack([past, x])[-history:]
+            past.append(x)  # this connection's last steps: one episode, from the first message on
             # The connection feeds a window: the window model answers a person who has its embedding.
             user, folded, h = runtime.answering(user, fed=True)
             if h > 1:
-                x = join_windows(past[-h:], runtime.model.dims, h, 1)[0]
+                x = join_windows(np.stack(list(past)[-h:]), runtime.model.dims, h, 1)[0]
             nxt, a = folded.predict_keeping(user.bias, x)
             switched = user.embedding_version != last_version
             last_version = user.embedding_version
