@@ -70,8 +70,9 @@ class PredictionNet(nn.Module):
         return F.linear(h, w[:, : w.shape[1] - self.embedding_dim], self.integrate2.bias)
 
     def head_from_input(self, a: torch.Tensor, phi: torch.Tensor | None = None) -> torch.Tensor:
-        """a (..., B, hidden) from `head_input`; phi (..., 1, E) broadcast over its user's B samples."""
-        if self.embedding_dim:
+        """a (..., B, hidden) from `head_input`; phi (..., 1, E) broadcast over its user's B samples
+        (None: φ = 0, the population prediction)."""
+        if self.embedding_dim and phi is not None:
             a = a + phi @ self.integrate2.weight[:, -self.embedding_dim :].T
         return self.out(torch.relu(a))
 

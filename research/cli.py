@@ -248,7 +248,8 @@ def _add_evaluate(sub) -> None:
         "--methods",
         default="all",
         help="'all' (the paper's rows, ours with the window, the oracle), 'window' (every row with the "
-        "history window, ratios paired with ours_history) or comma-separated names",
+        "history window, ratios paired with ours_history), 'served' (the candidates for the served "
+        "model, paired with ours_history) or comma-separated names",
     )
     s.add_argument("--config", choices=["cpu", "paper", "test"], default="cpu", help="preset protocol")
     s.add_argument("--folds", type=int)
@@ -270,19 +271,19 @@ def _evaluate(a):
     from dataclasses import replace
 
     from research.evaluation import PRESETS, evaluate
-    from research.methods import TABLE_I, TABLE_I_WINDOW
+    from research.methods import SERVED, TABLE_I, TABLE_I_WINDOW
 
     proto = PRESETS[a.config]
     for k in ("folds", "steps", "seeds", "repeats", "jobs", "device"):
         if getattr(a, k) is not None:
             proto = replace(proto, **{k: getattr(a, k)})
-    named = {"all": TABLE_I, "window": TABLE_I_WINDOW}
+    named = {"all": TABLE_I, "window": TABLE_I_WINDOW, "served": SERVED}
     methods = list(named.get(a.methods) or a.methods.split(","))
-    rows = dict.fromkeys([*TABLE_I, *TABLE_I_WINDOW])
+    rows = dict.fromkeys([*TABLE_I, *TABLE_I_WINDOW, *SERVED])
     unknown = sorted(set(methods) - set(rows))
     if unknown:
         raise UsageError(f"unknown methods {unknown}; choose from {list(rows)}")
-    reference = a.paired_with or ("ours_history" if a.methods == "window" else "ours")
+    reference = a.paired_with or ("ours_history" if a.methods in ("window", "served") else "ours")
     if a.paired_with and reference not in methods:  # without it, a run without ours has no ratios
         raise UsageError(f"--paired-with {reference}: not among the methods evaluated")
     result = evaluate(

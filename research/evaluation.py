@@ -52,13 +52,16 @@ LABELS = {
     "ours_history": "Ours + history window (not in the paper)",
     "maml_at_training_rate": "MAML, evaluated at its training inner rate",
     "maml_at_training_rate_history": "MAML + window, evaluated at its training inner rate",
+    "reptile_bias_history": "Reptile + window, a person's 128-float bias adapted",
+    "ours_from_reptile_history": "Ours + window, started as Reptile",
     "oracle": "Oracle (true user parameters)",
     "noise_floor": "Simulator noise floor",
 }
 LABELS |= {f"{m}{WINDOWED}": f"{LABELS[m].strip('*')} + window" for m in PAPER_MSE if f"{m}{WINDOWED}" not in LABELS}
 # Trained once, evaluated as several rows.
 SHARED_TRAINING = {name for name, m in METHODS.items() if m.checkpoint_of}
-KEEP_CHECKPOINTS = {"ours", "cavia", "supervised_fixed"}  # reused by the data-needs sweep and Fig. 5
+# Reused by the data-needs sweep and Fig. 5, and by the rows evaluated from another's training.
+KEEP_CHECKPOINTS = {"ours", "cavia", "supervised_fixed", "reptile_history"}
 
 
 @dataclass

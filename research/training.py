@@ -76,6 +76,7 @@ def train(
     t0 = time.perf_counter() - spent
     bar = tqdm(range(start + 1, steps + 1), desc=f"train {method.name}", disable=not progress, mininterval=2)
     for step in bar:
+        method.begin_step(step, steps)
         support, query = method.sample(data, train_users, rng)
         if method.cfg.window_dropout:
             query = without_windows(query, method.cfg.widths.history, method.cfg.window_dropout, rng)

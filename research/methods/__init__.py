@@ -8,8 +8,8 @@ from research.methods.config import WINDOWED, MethodConfig, config_for
 from research.methods.maml import ANIL, MAML, MAMLAtTrainingRate
 from research.methods.mrn import MAMLMRN
 from research.methods.oracle import Oracle
-from research.methods.ours import Ours
-from research.methods.reptile import Reptile
+from research.methods.ours import Ours, OursFromReptile
+from research.methods.reptile import Reptile, ReptileBias
 from research.methods.supervised import FineTuned, Fixed
 
 PAPER_ROWS = (Fixed, FineTuned, MAML, Reptile, MAMLMRN, ANIL, CAVIA, OursNoInit, OursNoBiasReduction, Ours)
@@ -25,6 +25,8 @@ def with_window(cls: type[Method]) -> type[Method]:
 
 
 WINDOW_ROWS = tuple(with_window(m) for m in PAPER_ROWS)
+# Candidates for the served model (docs/RESULTS.md, "The served model"), all with the window.
+CANDIDATES = (with_window(ReptileBias), with_window(OursFromReptile))
 METHODS: dict[str, type[Method]] = {
     m.name: m
     for m in (
@@ -34,6 +36,9 @@ METHODS: dict[str, type[Method]] = {
         MAMLAtTrainingRate,
         *WINDOW_ROWS[:-1],
         with_window(MAMLAtTrainingRate),
+        ReptileBias,
+        OursFromReptile,
+        *CANDIDATES,
     )
 }
 # Rows computed without training.
@@ -43,6 +48,7 @@ DIAGNOSTICS = ("maml_at_training_rate", "maml_at_training_rate_history")  # eval
 # window (`--methods window`: Table I again, each ratio paired with ours_history).
 TABLE_I = ("zero_velocity", *(m.name for m in PAPER_ROWS), "ours_history", "oracle", "noise_floor")
 TABLE_I_WINDOW = ("zero_velocity", *(m.name for m in WINDOW_ROWS), "ours", "noise_floor")
+SERVED = ("ours_history", "reptile_history", *(m.name for m in CANDIDATES))  # `--methods served`
 
 
 def trained_as(name: str) -> str:

@@ -25,6 +25,9 @@ class Method:
     def prepare(self, data: UserBatches) -> None:
         """Hook before training or evaluation on `data` (the oracle reads the true parameters)."""
 
+    def begin_step(self, step: int, steps: int) -> None:
+        """Hook before meta-update `step` of `steps` (a method whose training has phases)."""
+
     def sample(self, data: UserBatches, users: np.ndarray, rng: np.random.Generator) -> tuple[Batch, Batch]:
         chosen = rng.choice(users, min(self.cfg.k_users, len(users)), replace=False)
         return data.random_pairs(chosen, self.cfg.n_support, self.cfg.n_query, rng)

@@ -13,6 +13,9 @@ LAMBDA_INIT, LAMBDA_BIAS, DECAY = 1.0, 1.0, 0.9
 # users only (scripts/choose_history.sh; docs/RESULTS.md, "A model that sees intention").
 HISTORY = 10
 WINDOWED = "_history"  # the suffix of a method's windowed variant
+# Not in the paper: reptile_bias's evaluation rate on the bias of integrating layer 2, and the
+# share of ours_from_reptile's meta-updates trained as Reptile (docs/RESULTS.md, "The served model").
+BIAS_LR, REPTILE_START = 0.05, 0.5
 
 
 @dataclass(frozen=True)
@@ -46,6 +49,8 @@ class MethodConfig:
     # With a history window: the fraction of query rows trained with their row alone repeated (what
     # the service reads from a client that sends no recent rows); 0 in the paper's protocol.
     window_dropout: float = 0.0
+    # ours_from_reptile: the fraction of the meta-updates trained as Reptile before Algorithm 1.
+    reptile_start: float = 0.0
 
     def __post_init__(self):
         if self.target not in TARGETS:
@@ -66,11 +71,11 @@ class MethodConfig:
 
 # Methods that adapt φ take 0.05 in both phases, with decay; those that adapt layer weights take
 # 0.01, except that MAML and ANIL train with 0.003. MAML + MRN (PAML) is not in that exception.
-_PHI = {"cavia", "ours", "ours_no_ue_init", "ours_no_bias_reduction"}
+_PHI = {"cavia", "ours", "ours_no_ue_init", "ours_no_bias_reduction", "ours_from_reptile"}
 _SLOW_TRAINING = {"maml", "anil", "maml_at_training_rate"}
 # Methods that use several users per meta-update take 200 samples from each of 5 users; the other
 # meta-learners one user's 1,000, and the supervised baselines 1,000 pooled rows.
-_SEVERAL_USERS = {"reptile", "ours", "ours_no_ue_init", "oracle"}
+_SEVERAL_USERS = {"reptile", "reptile_bias", "ours", "ours_no_ue_init", "ours_from_reptile", "oracle"}
 
 # The names a caller (the CLI's flags) may override, and what each sets.
 OVERRIDES = (
@@ -82,6 +87,7 @@ OVERRIDES = (
     "lambda_bias",
     "target",
     "window_dropout",
+    "reptile_start",
     "inner_steps",  # both inner loops
     "decay",  # both inner loops
     "inner_lr",  # evaluation and serving
@@ -102,8 +108,11 @@ def config_for(name: str, **overrides) -> MethodConfig:
     train_adapt = replace(adapt, lr=0.003) if name in _SLOW_TRAINING else adapt
     if name == "maml_at_training_rate":  # evaluated at that rate too
         adapt = train_adapt
+    if name == "reptile_bias":  # a person's 128 bias floats, at the rate chosen on training users
+        adapt = replace(adapt, lr=BIAS_LR)
     widths = Widths(history=HISTORY if windowed else 1)
-    return override(MethodConfig(k, n, n, train_adapt, adapt, widths=widths), **overrides)
+    warm = {"reptile_start": REPTILE_START} if name == "ours_from_reptile" else {}
+    return override(MethodConfig(k, n, n, train_adapt, adapt, widths=widths, **warm), **overrides)
 
 
 def override(cfg: MethodConfig, **overrides) -> MethodConfig:

@@ -5,6 +5,8 @@ import torch
 
 from models.adaptation import AdaptConfig, embed, mse
 from research.methods.base import Method
+from research.methods.config import config_for
+from research.methods.reptile import reptile_moves
 
 
 class Ours(Method):
@@ -55,3 +57,23 @@ def embed_as_written(net, support, cfg: AdaptConfig):
         phi = phi - lr * grad
         lr *= cfg.decay
     return phi0, phi
+
+
+class OursFromReptile(Ours):
+    """Ours whose predictor starts from Reptile's weights: the first `reptile_start` of the
+    meta-updates train the predictor as Reptile does (φ = 0, Reptile's inner rate and users per
+    update), the rest as Algorithm 1. One training run, the same budget of meta-updates."""
+
+    name = "ours_from_reptile"
+    _as_reptile = False
+
+    def begin_step(self, step, steps):
+        self._as_reptile = step <= self.cfg.reptile_start * steps
+
+    def meta_loss(self, net, support, query):
+        if not self._as_reptile:
+            return super().meta_loss(net, support, query)
+        p, a = net.predictor, config_for("reptile").train_adapt
+        moves = reptile_moves(p, support, query, a.steps, a.lr)
+        loss = sum((v * moves[n]).sum() for n, v in p.named_parameters())
+        return loss, {"move": float(sum(m.norm() ** 2 for m in moves.values()) ** 0.5)}

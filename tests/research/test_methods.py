@@ -150,3 +150,45 @@ def test_window_dropout_gives_a_fraction_of_query_rows_their_row_alone(small_dat
     assert 0.25 < changed.float().mean() < 0.35 and bool(alone[changed].all())
     assert torch.equal(d[~changed], w[~changed]) and torch.equal(dropped.target, q.target)
     assert torch.equal(without_windows(q, 5, 0.0, np.random.default_rng(1)).xs, q.xs)
+
+
+def test_reptile_bias_adapts_the_bias_of_integrating_layer_2_alone():
+    net, m = _net(use_embedding=False), make("reptile_bias")
+    s, q = _batch(1, 9, 6).index(0), _batch(1, 9, 7).index(0)
+    p = net.predictor
+    bias = p.integrate2.bias.detach().clone().requires_grad_(True)
+    for _ in range(m.cfg.adapt.steps):  # plain SGD on that one vector, written out
+        params = {**dict(p.named_parameters()), "integrate2.bias": bias}
+        (g,) = torch.autograd.grad(mse(predict_with(p, params, s), s.target).mean(), bias)
+        bias = (bias - m.cfg.adapt.lr * g).detach().requires_grad_(True)
+    expected = predict_with(p, {**dict(p.named_parameters()), "integrate2.bias": bias.detach()}, q)
+    assert torch.allclose(m.predict_adapted(net, s, q), expected, atol=1e-12)
+    assert not torch.allclose(expected, p(q.xs, q.xr, q.xh))  # the support moved it
+    assert m.checkpoint_of == "reptile"  # Reptile's training, unchanged
+
+
+def test_ours_from_reptile_trains_as_reptile_then_as_algorithm_1():
+    m, reptile, ours = make("ours_from_reptile"), make("reptile"), make("ours")
+    assert m.cfg.k_users == reptile.cfg.k_users == ours.cfg.k_users
+    support, query = _batch(3, 8, 8), _batch(3, 8, 9)
+
+    def grads(method, net, step):
+        method.begin_step(step, 100)
+        net.zero_grad()
+        method.meta_loss(net, support, query)[0].backward()
+        return {n: p.grad for n, p in net.named_parameters() if p.grad is not None}
+
+    early, late = grads(m, _net(), 1), grads(m, _net(), 100)
+    # Reptile's phase moves the predictor as Reptile moves the same weights without φ's columns.
+    net = _net()
+    plain = _net(use_embedding=False)
+    src = dict(net.predictor.named_parameters())
+    with torch.no_grad():
+        for n, p in plain.predictor.named_parameters():
+            p.copy_(src[n][..., : p.shape[-1]])
+    for n, g in grads(reptile, plain, 1).items():
+        assert torch.allclose(early[n][..., : g.shape[-1]], g, atol=1e-12), n
+    assert not early["predictor.integrate2.weight"][:, CFG.hidden :].any()  # φ = 0 in that phase
+    assert not any(n.startswith("init_net") for n in early)  # the initialization network waits
+    for n, g in grads(ours, _net(), 100).items():  # then Algorithm 1, exactly
+        assert torch.allclose(late[n], g, atol=1e-12), n
