@@ -46,7 +46,7 @@ def _serve(a) -> None:
     import uvicorn
 
     from service.app import create_app
-    from service.http import workers
+    from service.domain.offload import SUPERVISOR
 
     overrides = _given(
         host=a.host,
@@ -76,7 +76,7 @@ def _serve(a) -> None:
     preflight(settings)
     os.environ.update({f"FASTADAPT_{k.upper()}": str(v) for k, v in overrides.items()})
     os.environ.setdefault("PROMETHEUS_MULTIPROC_DIR", tempfile.mkdtemp(prefix="fastadapt-metrics-"))
-    os.environ[workers.SUPERVISOR] = str(os.getpid())  # the workers end with this process, however it ends
+    os.environ[SUPERVISOR] = str(os.getpid())  # the workers end with this process, however it ends
     uvicorn.run("service.app:create_app", factory=True, workers=a.workers, **run)
 
 

@@ -67,6 +67,17 @@ class Settings(BaseSettings):
         1, ge=0, le=16, description="processes that run /adapt, off the serving interpreter (0: the server's threads)"
     )
     adapt_nice: int = Field(10, ge=0, le=19, description="scheduling niceness of the adapt processes")
+    adapt_spare: bool = Field(
+        True,
+        description="keep a warm spare of the adapt processes (their memory again), which takes over at once "
+        "when one dies or hangs; false: calls answer 503 until new ones have started",
+    )
+    adapt_deadline_s: float = Field(
+        120, gt=0, le=3600, description="a task of an adapt process running past this is killed with its pool (503)"
+    )
+    adapt_queue_limit: int = Field(
+        64, ge=1, le=10_000, description="calls waiting for the adapt processes at most; more answer 503 (busy)"
+    )
     realtime_priority: int = Field(
         0,
         ge=0,
@@ -103,6 +114,16 @@ class Settings(BaseSettings):
     shutdown_timeout_s: float = Field(10, gt=0, le=600, description="on SIGTERM, wait this long for requests in flight")
     stream_send_timeout_s: float = Field(
         2.0, gt=0, le=60, description="a stream whose answers stop draining this long is dropped"
+    )
+    streams_per_key: int = Field(
+        16, ge=1, le=100_000, description="stream connections one API key may hold open at once; more get 429"
+    )
+    snapshot_interval_s: float = Field(
+        2.0,
+        ge=0,
+        le=3600,
+        description="the dashboard's snapshots of every person (map, similar) are rebuilt beside the serving loop "
+        "at most this often; the previous one is served meanwhile",
     )
     stream_max_rate_hz: float = Field(
         2000, gt=0, le=1e6, description="messages a second one stream connection is answered, at most (faster waits)"

@@ -24,11 +24,12 @@ from models.contract import ContractError
 from service.domain.access import KeyRing
 from service.domain.embedding_space import SpaceCache
 from service.domain.feed import ChangeFeed, pruner
+from service.domain.offload import SUPERVISOR, die_with
 from service.domain.quality import LiveQuality, record_drift
 from service.domain.readapt import CannotReadapt
 from service.domain.runtime import Models, Runtime
 from service.errors import ServiceError
-from service.http import observe, workers
+from service.http import adapt_processes, observe
 from service.http.routes import dashboard
 from service.settings import Settings
 from service.store import queries
@@ -148,8 +149,8 @@ def preflight(settings: Settings) -> None:
 def start(app: FastAPI, prepared: Prepared) -> None:
     """The lifespan's start: the cache, the keys, the change feed, the worker processes."""
     settings, engine = prepared.settings, prepared.engine
-    if os.environ.get(workers.SUPERVISOR) == str(os.getppid()):  # a process of `serve --workers N`
-        workers.die_with(os.getppid())
+    if os.environ.get(SUPERVISOR) == str(os.getppid()):  # a process of `serve --workers N`
+        die_with(os.getppid())
     runtime = Runtime(prepared.models, settings.torch_threads, settings.blas_threads)
     app.state.runtime, app.state.engine = runtime, engine
     app.state.read_sessions = session_factory(engine)
@@ -164,10 +165,14 @@ def start(app: FastAPI, prepared: Prepared) -> None:
     app.state.quality = _live_quality(app, settings, runtime)
     observe.update_gauges(runtime, app.state.quality)
     app.state.embedding_space = SpaceCache(runtime, dashboard.map_json(runtime.model.version))
-    app.state.workers = (
-        workers.start(settings, settings.adapt_processes, adapts=settings.plane != "predict")
-        if settings.adapt_processes
-        else None
+    app.state.offload = adapt_processes.start(
+        settings,
+        settings.plane != "predict",
+        runtime.models,
+        app.state.contract,
+        app.state.write_sessions,
+        on_restart=lambda why: observe.ADAPT_RESTARTS.labels(why.split(" ")[1]).inc(),
+        on_busy=observe.ADAPT_BUSY.inc,
     )
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     # Everything loaded so far lives as long as the process. Freezing it keeps the collector's
@@ -178,8 +183,7 @@ def start(app: FastAPI, prepared: Prepared) -> None:
 
 
 def stop(app: FastAPI) -> None:
-    if app.state.workers is not None:
-        app.state.workers.shutdown(wait=True)
+    app.state.offload.close()
     app.state.feed.stop()
     app.state.engine.dispose()
 
@@ -250,7 +254,9 @@ async def _auto_readapt(app: FastAPI, user_id: str) -> None:
     try:
         version = runtime.cached(user_id).embedding_version
         support = app.state.quality.live_support(user_id)
-        row, _ = await workers.readapt_off_loop(app.state, user_id, AUTO_READAPT, support, version)
+        row, _ = await app.state.offload.run(
+            adapt_processes.readapt, user_id, (AUTO_READAPT.name, AUTO_READAPT.role), support, version
+        )
     except (ServiceError, CannotReadapt, SQLAlchemyError) as e:
         log.warning("could not re-adapt %s from live rows: %s", user_id, e)
         return

@@ -4,6 +4,7 @@ the errors of HTTP itself, and the one body they all have: {error, message, ...d
 from fastapi.encoders import jsonable_encoder
 from fastapi.responses import JSONResponse
 
+from service.domain.offload import RETRY_AFTER_S, Busy, Restarting
 from service.errors import (
     BadInput,
     Conflict,
@@ -64,6 +65,13 @@ class MethodNotAllowed(ServiceError):
     code = "method_not_allowed"
 
 
+class TooManyStreams(ServiceError):
+    code = "too_many_streams"
+
+    def __init__(self, key_name: str, limit: int):
+        super().__init__(f"key {key_name!r} already holds {limit} open streams: close one first", limit=limit)
+
+
 class Internal(ServiceError):
     code = "internal"
 
@@ -85,8 +93,16 @@ STATUS: dict[type[ServiceError], int] = {
     WrongPlane: 421,
     Internal: 500,
     StoreUnavailable: 503,
+    Restarting: 503,
+    Busy: 503,
+    TooManyStreams: 429,
 }
-HEADERS: dict[type[ServiceError], dict[str, str]] = {Unauthorized: {"WWW-Authenticate": "Bearer"}}
+_RETRY = {"Retry-After": str(RETRY_AFTER_S)}
+HEADERS: dict[type[ServiceError], dict[str, str]] = {
+    Unauthorized: {"WWW-Authenticate": "Bearer"},
+    Restarting: _RETRY,
+    Busy: _RETRY,
+}
 
 DESCRIPTIONS = {
     401: "no, unknown or revoked API key",
@@ -96,7 +112,9 @@ DESCRIPTIONS = {
     413: "body over the size limit",
     415: "the body is not application/json",
     422: "bad input; `field` names it",
-    503: "the database cannot be reached; nothing was stored",
+    429: "this key holds as many open streams as it may (FASTADAPT_STREAMS_PER_KEY)",
+    503: "nothing was stored: the database cannot be reached (store_unavailable), or the adapt processes are "
+    "restarting (restarting) or full (busy), with Retry-After",
 }
 
 

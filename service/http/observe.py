@@ -97,6 +97,9 @@ MODEL = Gauge(
     multiprocess_mode="max",
 )
 STORE_ERRORS = Counter("fastadapt_store_errors_total", "Database errors", ["where"])
+ADAPT_RESTARTS = Counter("fastadapt_adapt_process_restarts_total", "Adapt-process pools replaced", ["why"])
+ADAPT_BUSY = Counter("fastadapt_adapt_queue_full_total", "Calls refused because the adapt queue was full")
+STREAMS_REFUSED = Counter("fastadapt_streams_refused_total", "Streams refused: the key held its most already")
 STREAMS_OPEN = Gauge("fastadapt_streams_open", "Open /predict/stream connections", multiprocess_mode="livesum")
 STREAMS_DROPPED = Counter("fastadapt_streams_dropped_total", "Streams dropped because the client stopped reading")
 LIVE_ROWS = Counter("fastadapt_live_rows_scored_total", "Stream rows scored against the position that followed")

@@ -65,3 +65,43 @@ def until(check, timeout: float = 10.0, every: float = 0.01) -> float:
             raise AssertionError(f"not true after {timeout} s")
         time.sleep(every)
     return time.monotonic() - t0
+
+
+def descendants(pid: int) -> set[int]:
+    """Every process under `pid`, from /proc."""
+    parents = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            parents[int(entry.name)] = int(stat.rsplit(")", 1)[1].split()[1])
+    found, todo = set(), [pid]
+    while todo:
+        p = todo.pop()
+        children = {c for c, parent in parents.items() if parent == p}
+        found |= children
+        todo += children
+    return found
+
+
+def alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def spawned_children(pid: int) -> list[int]:
+    """The live processes under `pid` that multiprocessing spawned (adapt processes, uvicorn's
+    server processes), without its resource tracker; oldest first."""
+    found = []
+    for c in sorted(descendants(pid)):
+        try:
+            cmd = Path(f"/proc/{c}/cmdline").read_bytes()
+        except OSError:
+            continue
+        if b"multiprocessing.spawn" in cmd and b"resource_tracker" not in cmd and alive(c):
+            found.append(c)
+    return found

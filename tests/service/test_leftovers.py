@@ -2,7 +2,6 @@
 
 import signal
 import time
-from pathlib import Path
 
 import httpx
 import pytest
@@ -12,7 +11,7 @@ from service.domain.access import KeyRing
 from service.errors import Unauthorized
 from service.store.keys import Caller, key_hash
 from tests.service.live import live_server
-from tests.service.servers import server_processes, until
+from tests.service.servers import alive, descendants, server_processes, until
 
 
 @pytest.fixture
@@ -21,42 +20,16 @@ def store_url(tmp_path):
     return f"sqlite:///{tmp_path / 'store.db'}"
 
 
-def _descendants(pid: int) -> set[int]:
-    """Every process under `pid`, from /proc."""
-    parents = {}
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                stat = (entry / "stat").read_text()
-            except OSError:
-                continue
-            parents[int(entry.name)] = int(stat.rsplit(")", 1)[1].split()[1])
-    found, todo = set(), [pid]
-    while todo:
-        p = todo.pop()
-        children = {c for c, parent in parents.items() if parent == p}
-        found |= children
-        todo += children
-    return found
-
-
-def _alive(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
-
-
 @pytest.mark.full
 def test_a_killed_server_leaves_no_process_behind(trained, tmp_path):
     db = f"sqlite:///{tmp_path / 'k.db'}"
     with server_processes(1, db, trained, tmp_path / "keys.json", adapt_processes=1) as (_, _, procs):
         server = procs[0]
-        children = _descendants(server.pid)
+        children = descendants(server.pid)
         assert children, "the server runs its adapt process"
         server.send_signal(signal.SIGKILL)  # as the OOM killer would
         server.wait(10)
-        until(lambda: not any(_alive(c) for c in children), timeout=10)
+        until(lambda: not any(alive(c) for c in children), timeout=10)
 
 
 def test_a_key_revoked_during_a_lookup_is_refused_from_then_on():
@@ -144,8 +117,8 @@ def test_the_workers_die_with_a_server_whose_children_are_listed(trained, tmp_pa
     db = f"sqlite:///{tmp_path / 'w.db'}"
     with server_processes(1, db, trained, tmp_path / "keys.json", workers=2, adapt_processes=1) as (_, _, procs):
         supervisor = procs[0]
-        tree = _descendants(supervisor.pid)
+        tree = descendants(supervisor.pid)
         assert len(tree) >= 4, tree  # two workers, an adapt process each (and resource trackers)
         supervisor.send_signal(signal.SIGKILL)
         supervisor.wait(10)
-        until(lambda: not any(_alive(c) for c in tree), timeout=15)
+        until(lambda: not any(alive(c) for c in tree), timeout=15)

@@ -1,13 +1,10 @@
-import asyncio
-
 from fastapi import APIRouter, Request
 from fastapi.responses import Response
-from starlette.concurrency import run_in_threadpool
 
-from service.http import binary, observe, workers
+from service.http import adapt_processes, binary, observe
 from service.http.access import allowed
-from service.http.adapt_request import IDEMPOTENCY_KEY, adapt_request
-from service.http.deps import CallerDep, RuntimeDep, SettingsDep
+from service.http.adapt_request import IDEMPOTENCY_KEY
+from service.http.deps import CallerDep, RuntimeDep
 from service.http.inputs import documented_body
 from service.http.observe import note_user
 from service.http.schemas import AdaptRequest, EmbeddingOut
@@ -36,28 +33,15 @@ IDEMPOTENCY_HEADER = {
 @router.post(
     "/adapt",
     response_model=EmbeddingOut,
-    **allowed("operator", {**adapt_body(), "parameters": [IDEMPOTENCY_HEADER]}, (409, 413, 415)),
+    **allowed("operator", {**adapt_body(), "parameters": [IDEMPOTENCY_HEADER]}, (409, 413, 415, 503)),
 )
-async def adapt(request: Request, runtime: RuntimeDep, settings: SettingsDep, caller: CallerDep):
+async def adapt(request: Request, runtime: RuntimeDep, caller: CallerDep):
     """Adapt the model to a user from a support batch and store the embedding as a new version."""
     # Decoding, checks, adaptation and the write run in an adapt process (service/http/adapt_request.py):
     # on the event loop, or even in a thread of this process, they would stall every /predict.
-    raw, headers, state = await request.body(), request.headers, request.app.state
-    args = (raw, headers.get("content-type", ""), headers.get("idempotency-key"))
-    if state.workers is not None:
-        loop = asyncio.get_running_loop()
-        outcome = await loop.run_in_executor(state.workers, workers.adapt, *args, (caller.name, caller.role))
-    else:
-        outcome = await run_in_threadpool(
-            adapt_request,
-            *args,
-            runtime.models,
-            state.contract,
-            state.write_sessions,
-            caller,
-            settings.keep_versions,
-            settings.idempotency_ttl_s,
-        )
+    raw, headers = await request.body(), request.headers
+    args = (raw, headers.get("content-type", ""), headers.get("idempotency-key"), (caller.name, caller.role))
+    outcome = await request.app.state.offload.run(adapt_processes.adapt, *args)
     if outcome.user_id:
         note_user(request, outcome.user_id)
     if outcome.adapt_seconds is not None:

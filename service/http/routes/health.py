@@ -29,6 +29,8 @@ def readyz(request: Request, runtime: RuntimeDep, session: SessionDep):
         return _unready(f"the database schema is at {revision or 'nothing'}, not {request.app.state.schema_head}")
     if not request.app.state.feed.healthy:
         return _unready("the change feed cannot read the database")
+    if request.app.state.offload.restarting:
+        return _unready("adapt processes restarting")
     return {"status": "ready", "model_version": runtime.model.version}
 
 

@@ -1,11 +1,9 @@
-import asyncio
-
 import orjson
 from fastapi import APIRouter, Request, Response
 from starlette.concurrency import run_in_threadpool
 
 from service.domain.runtime import Runtime
-from service.http import workers
+from service.http import adapt_processes
 from service.http.access import allowed
 from service.http.inputs import batch_body, documented_body, parse_body
 from service.http.observe import note_user
@@ -19,6 +17,7 @@ from service.http.schemas import PredictBatchRequest, PredictBatchResponse, Pred
 # rather than re-validated against the response model, which only documents it.
 router = APIRouter(tags=["predict"], route_class=RawRoute)
 ERRORS = (404, 409, 413, 415)
+BATCH_ERRORS = (*ERRORS, 503)  # a large body waits for the adapt processes, which may be full or restarting
 # Batch bodies over this many bytes are parsed by a worker process and predicted in a thread (numpy
 # releases the interpreter lock): parsing 1 MiB of JSON holds it for ~15 ms, which no robot
 # sharing the event loop should wait for.
@@ -40,18 +39,15 @@ async def predict(request: Request) -> Response:
 @router.post(
     "/predict/batch",
     response_model=PredictBatchResponse,
-    **allowed("robot", documented_body(PredictBatchRequest), ERRORS),
+    **allowed("robot", documented_body(PredictBatchRequest), BATCH_ERRORS),
 )
 async def predict_batch(request: Request) -> Response:
     """The same for a list of rows; predictions come back in order."""
     raw, content_type, state = await request.body(), request.headers.get("content-type", ""), request.app.state
     if len(raw) <= INLINE_BYTES:
         user_id, rows, recent = batch_body(state.contract, content_type, raw)
-    elif state.workers is not None:
-        loop = asyncio.get_running_loop()
-        user_id, rows, recent = await loop.run_in_executor(state.workers, workers.batch, raw, content_type)
-    else:  # no worker processes (FASTADAPT_ADAPT_PROCESSES=0): a thread of this one
-        user_id, rows, recent = await run_in_threadpool(batch_body, state.contract, content_type, raw)
+    else:
+        user_id, rows, recent = await state.offload.run(adapt_processes.batch, raw, content_type)
     note_user(request, user_id)
     runtime: Runtime = state.runtime
     if len(rows) <= INLINE_ROWS:

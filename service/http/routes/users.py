@@ -3,7 +3,7 @@ from fastapi.responses import JSONResponse
 
 from service.domain.readapt import CannotReadapt
 from service.errors import BadInput, Conflict, UnknownUser
-from service.http import workers
+from service.http import adapt_processes
 from service.http.access import allowed
 from service.http.convert import embedding_out, user_summary
 from service.http.deps import CallerDep, RuntimeDep, SessionDep, SettingsDep, WriteSessionDep
@@ -62,7 +62,9 @@ async def readapt_user(
     if body is not None and body.source == "live":
         version, live = runtime.cached(user_id).embedding_version, state.quality.live_support(user_id)
     try:
-        row, answer = await workers.readapt_off_loop(state, user_id, caller, live, version)
+        row, answer = await state.offload.run(
+            adapt_processes.readapt, user_id, (caller.name, caller.role), live, version
+        )
     except CannotReadapt as e:
         raise BadInput("support", f"cannot re-adapt {user_id!r}: {e}") from None
     if row is None:

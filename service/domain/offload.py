@@ -1,0 +1,218 @@
+"""The one seam for work that leaves the serving thread: `await offload.run(fn, *args)`, then
+`close()`. Behind it, a pool of spawned processes (each with its own interpreter lock, model and
+store connection) or, with no processes configured, threads of this one. Nothing else branches on
+which.
+
+A pool that breaks (a child killed: kill -9, the OOM killer, a native crash) or whose task runs past
+its deadline (a hung child, killed for it) is replaced at once by a warm spare started beside it
+(FASTADAPT_ADAPT_SPARE), and a new spare is made in the background; the calls the broken pool had
+accepted answer `Restarting` (503 with Retry-After) instead of waiting on it, and so does every
+call while no pool can take it (no spare, or a second failure before the new spare is warm). Calls beyond `queue_limit` in flight answer `Busy` (503) rather than queueing
+their bodies in memory without bound.
+
+Why not loky's reusable executor: the standard pool already notices a dead child at once
+(BrokenProcessPool); what it lacks is the replacement, a deadline and a bound, a few lines here,
+while loky would add a dependency and its own pickling without a per-task deadline either."""
+
+import asyncio
+import logging
+import multiprocessing
+import os
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+
+from service.errors import ServiceError
+
+log = logging.getLogger("fastadapt")
+SUPERVISOR = "FA_SUPERVISOR_PID"  # set by `serve --workers N` for its server processes
+RETRY_AFTER_S = 2
+
+
+class Restarting(ServiceError):
+    code = "restarting"
+
+    def __init__(self, why: str):
+        super().__init__(f"the adapt processes are restarting ({why}); nothing was stored: retry shortly")
+
+
+class Busy(ServiceError):
+    code = "busy"
+
+    def __init__(self, limit: int):
+        super().__init__(f"{limit} requests already wait for the adapt processes; nothing was stored: retry shortly")
+
+
+class Offload:
+    def __init__(
+        self,
+        processes: int,
+        initializer: Callable | None = None,
+        initargs: tuple = (),
+        deadline_s: float = 120.0,
+        queue_limit: int = 64,
+        on_restart: Callable[[str], None] = lambda why: None,
+        on_busy: Callable[[], None] = lambda: None,
+        spare: bool = True,
+    ):
+        self.processes, self.deadline_s, self.queue_limit = processes, deadline_s, queue_limit
+        self._initializer, self._initargs = initializer, initargs
+        self._on_restart, self._on_busy, self._keep_spare = on_restart, on_busy, spare
+        self._pool: ProcessPoolExecutor | None = None
+        self._spare: ProcessPoolExecutor | None = None
+        self._dead: list[ProcessPoolExecutor] = []  # pools to kill, in the keeper's thread
+        self._generation = 0  # which pool a call was handed to: only the first to see it fail replaces it
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._closed = False
+        self.in_flight = 0
+        self.restarting: str | None = None  # why, while no pool can take calls
+        if processes:
+            self._pool = self._new_pool()
+            # Every pool after the first is made by one thread that lives as long as the seam: the
+            # processes' parent-death signal follows the thread that started them, not the process.
+            self._keeper = threading.Thread(target=self._keep, name="fastadapt-offload", daemon=True)
+            self._keeper.start()
+            self._wake.set()
+
+    def _new_pool(self) -> ProcessPoolExecutor:
+        """A pool whose every process has started and run its initializer."""
+        pool = ProcessPoolExecutor(
+            self.processes,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=self._initializer,
+            initargs=self._initargs,
+        )
+        try:
+            for f in [pool.submit(_ready) for _ in range(self.processes)]:
+                f.result(timeout=120)
+        except BaseException:
+            _kill(pool)
+            raise
+        return pool
+
+    async def run(self, fn: Callable, *args):
+        """fn(*args) off the serving thread; its exceptions are raised here as they were raised."""
+        if self.restarting:
+            raise Restarting(self.restarting)
+        if self.in_flight >= self.queue_limit:
+            self._on_busy()
+            raise Busy(self.queue_limit)
+        self.in_flight += 1
+        try:
+            if not self.processes:  # threads cannot be killed: no deadline there
+                return await asyncio.get_running_loop().run_in_executor(None, fn, *args)
+            pool, generation = self._pool, self._generation
+            why = None
+            try:
+                future = asyncio.get_running_loop().run_in_executor(pool, fn, *args)
+                return await asyncio.wait_for(future, self.deadline_s)
+            except BrokenProcessPool:
+                why = "a process died"
+            except TimeoutError:
+                why = f"a task ran past {self.deadline_s:g} s"
+            except RuntimeError as e:  # submitted to a pool shut down for its replacement
+                if "shutdown" not in str(e):
+                    raise
+                why = "a process died"
+            self._replace(generation, why)
+            raise Restarting(why)
+        finally:
+            self.in_flight -= 1
+
+    def _replace(self, generation: int, why: str) -> None:
+        """Swap in the warm spare (or, without one, answer Restarting until the keeper has made a
+        pool); the broken or hung pool is killed. A second failure of one pool replaces nothing more."""
+        with self._lock:
+            if generation != self._generation or self._closed:
+                return
+            self._generation += 1
+            self._dead.append(self._pool)
+            self._pool, self._spare = self._spare, None
+            if self._pool is None:
+                self.restarting = why
+        log.error("adapt processes: %s; %s", why, "the spare took over" if self._pool else "starting new ones")
+        self._on_restart(why)
+        self._wake.set()
+
+    def _keep(self) -> None:
+        """Kills the pools replaced, makes a pool when none can take calls, and keeps a spare."""
+        while True:
+            self._wake.wait()
+            self._wake.clear()
+            with self._lock:
+                dead, self._dead = self._dead, []
+            for pool in dead:
+                _kill(pool)
+            if self._closed:
+                return
+            try:
+                if self._pool is None:
+                    t0 = time.perf_counter()
+                    pool = self._new_pool()
+                    with self._lock:
+                        self._pool, self.restarting = pool, None
+                    log.warning("adapt processes back after %.2f s", time.perf_counter() - t0)
+                if self._spare is None and self._keep_spare:
+                    spare = self._new_pool()
+                    with self._lock:
+                        if self._closed:
+                            self._dead.append(spare)
+                        else:
+                            self._spare = spare
+            except Exception as e:  # a process that cannot start (yet): try again rather than stay broken
+                log.error("adapt processes could not start (%s); retrying", e)
+                time.sleep(1.0)
+                self._wake.set()
+
+    def pids(self) -> list[int]:
+        pool = self._pool
+        return sorted(pool._processes) if pool is not None and pool._processes else []
+
+    def close(self) -> None:
+        """After the calls in flight; the spare and the pools replaced are killed."""
+        if not self.processes:
+            return
+        with self._lock:
+            self._closed = True
+            pool, spare = self._pool, self._spare
+            if spare is not None:
+                self._dead.append(spare)
+        self._wake.set()
+        self._keeper.join(130)
+        if pool is not None:
+            pool.shutdown(wait=True)
+
+
+def _ready() -> bool:
+    return True
+
+
+def _kill(pool: ProcessPoolExecutor) -> None:
+    """End every process of `pool` now (a hung one never returns) and drop its queued calls."""
+    for p in list((pool._processes or {}).values()):
+        if p.is_alive():
+            p.kill()
+    pool.shutdown(wait=False, cancel_futures=True)
+
+
+def die_with(parent: int) -> None:
+    """End this process when `parent` ends, however it ends (kill -9 included): the kernel's
+    parent-death signal, and a watchdog on the parent's pid in case the parent died before that
+    was set. Nothing of a server outlives it to hold the store or the memory: its adapt processes
+    call this, and so do the server processes of `serve --workers N` (on their supervisor)."""
+    import ctypes
+    import signal
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    if hasattr(libc, "prctl"):  # Linux; elsewhere the watchdog alone
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="fastadapt-watchdog", daemon=True).start()

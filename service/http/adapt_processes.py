@@ -1,0 +1,107 @@
+"""What runs in the adapt processes (FASTADAPT_ADAPT_PROCESSES; behind the seam of
+service/domain/offload.py): /adapt (service/http/adapt_request.py), re-adaptations, and the parsing
+of large /predict/batch bodies. Each process has its own interpreter lock (and, where it adapts,
+its own model and store connection): on the event loop, or even in a thread of the server, that
+work would stall every /predict and stream message meanwhile.
+
+The tasks read their context from `_context`: in a process, `initialize` builds it from the
+settings; with no processes, `use_in_this_process` fills it with the server's own objects, and the
+same tasks run in its threads."""
+
+import os
+
+from service.domain.offload import Offload, die_with
+
+_context: dict = {}
+
+
+def use_in_this_process(settings, models, contract, sessions) -> None:
+    _context.update(contract=contract, models=models, sessions=sessions, settings=settings)
+
+
+def initialize(settings_fields: dict, adapts: bool, parent: int) -> None:
+    from service.http.inputs import InputContract
+    from service.settings import Settings
+
+    die_with(parent)
+    settings = Settings(**settings_fields)
+    # Background work beside a control loop's predictions: where the cores are shared, the
+    # scheduler should favour the serving process.
+    os.nice(settings.adapt_nice)
+    contract = InputContract.of_checkpoint(settings.checkpoint, settings)
+    if not adapts:  # a predict-plane server's processes only parse
+        use_in_this_process(settings, None, contract, None)
+        return
+    import torch
+
+    from models.api import Model
+    from service.domain.runtime import Models
+    from service.store.db import make_engine, session_factory
+
+    torch.set_num_threads(settings.torch_threads)
+    engine = make_engine(settings.database_url, 2, settings.db_pool_timeout_s, settings.db_connect_timeout_s)
+    model = Model(settings.checkpoint)  # the server checked both models before it started this process
+    window = settings.resolved_window_checkpoint(model.history)
+    models = Models(model, Model(window) if window is not None else None)
+    use_in_this_process(settings, models, contract, session_factory(engine, write=True))
+
+
+def adapt(raw: bytes, content_type: str, idem_key: str | None, caller: tuple[str, str]):
+    from service.http.adapt_request import adapt_request
+    from service.store.keys import Caller
+
+    c, s = _context, _context["settings"]
+    return adapt_request(
+        raw,
+        content_type,
+        idem_key,
+        c["models"],
+        c["contract"],
+        c["sessions"],
+        Caller(*caller),
+        s.keep_versions,
+        s.idempotency_ttl_s,
+    )
+
+
+def readapt(user_id: str, caller: tuple[str, str], live: dict | None, version: int | None):
+    from service.domain.readapt import readapt_person
+    from service.http.convert import embedding_json
+    from service.store.keys import Caller
+
+    c, s = _context, _context["settings"]
+    return readapt_person(
+        c["sessions"],
+        c["models"],
+        user_id,
+        Caller(*caller),
+        s.keep_versions,
+        embedding_json,
+        live,
+        version,
+        s.min_support,
+    )
+
+
+def batch(raw: bytes, content_type: str):
+    """A /predict/batch body → (user id, rows, recent rows); its errors are raised as they are."""
+    from service.http.inputs import batch_body
+
+    return batch_body(_context["contract"], content_type, raw)
+
+
+def start(settings, adapts: bool, models, contract, sessions, on_restart, on_busy) -> Offload:
+    """The seam, its processes warmed (it returns once every one has started), or this process's
+    threads with FASTADAPT_ADAPT_PROCESSES=0."""
+    if not settings.adapt_processes:
+        use_in_this_process(settings, models, contract, sessions)
+    return Offload(
+        settings.adapt_processes,
+        initialize,
+        (settings.model_dump(), adapts, os.getpid()),
+        settings.adapt_deadline_s,
+        settings.adapt_queue_limit,
+        on_restart,
+        on_busy,
+        settings.adapt_spare,
+    )
