@@ -7,8 +7,9 @@ A pool that breaks (a child killed: kill -9, the OOM killer, a native crash) or 
 its deadline (a hung child, killed for it) is replaced at once by a warm spare started beside it
 (FASTADAPT_ADAPT_SPARE), and a new spare is made in the background; the calls the broken pool had
 accepted answer `Restarting` (503 with Retry-After) instead of waiting on it, and so does every
-call while no pool can take it (no spare, or a second failure before the new spare is warm). Calls beyond `queue_limit` in flight answer `Busy` (503) rather than queueing
-their bodies in memory without bound.
+call while no pool can take it (no spare, or a second failure before the new spare is warm).
+Calls beyond `queue_limit` in flight answer `Busy` (503) rather than queueing their bodies in
+memory without bound.
 
 Why not loky's reusable executor: the standard pool already notices a dead child at once
 (BrokenProcessPool); what it lacks is the replacement, a deadline and a bound, a few lines here,
