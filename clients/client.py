@@ -84,7 +84,7 @@ def _answer(r: httpx.Response):
             body = r.json()
         except ValueError:
             body = {"message": r.text[:200]}
-        raise error_for(r.status_code, body)
+        raise error_for(r.status_code, body, r.headers.get("retry-after"))
     return r.json() if r.content else None
 
 

@@ -82,6 +82,17 @@ class StoreUnavailable(FastadaptError):
     """503: the database cannot be reached; nothing was stored. Safe to retry."""
 
 
+class Unavailable(FastadaptError):
+    """503 `restarting` or `busy`: the adapt processes are restarting or full; nothing was stored.
+    Retry after `retry_after` seconds (the Retry-After header)."""
+
+    retry_after: float | None = None
+
+
+class TooManyStreams(FastadaptError):
+    """429: this key holds as many open streams as the server allows; close one first."""
+
+
 class ServerError(FastadaptError):
     """Any other 5xx."""
 
@@ -109,11 +120,20 @@ _BY_CODE = {
     "unsupported_media_type": UnsupportedMediaType,
     "bad_input": BadInput,
     "store_unavailable": StoreUnavailable,
+    "restarting": Unavailable,
+    "busy": Unavailable,
+    "too_many_streams": TooManyStreams,
     "internal": ServerError,
 }
 
 
-def error_for(status: int, body) -> FastadaptError:
+def error_for(status: int, body, retry_after: str | None = None) -> FastadaptError:
     body = body if isinstance(body, dict) else {"message": str(body)}
     cls = _BY_CODE.get(body.get("error")) or (ServerError if status >= 500 else FastadaptError)
-    return cls(status, body)
+    error = cls(status, body)
+    if isinstance(error, Unavailable) and retry_after is not None:
+        try:
+            error.retry_after = float(retry_after)
+        except ValueError:
+            pass
+    return error

@@ -43,6 +43,7 @@ def build_app(settings: Settings, lifespan=None) -> FastAPI:
         version="0.1.0",
         summary="Next-position prediction for physical human-robot interaction, adapted to each user.",
         lifespan=lifespan,
+        redirect_slashes=False,  # a redirect would be built from the client-chosen Host header
         docs_url=None,  # Swagger UI and ReDoc load from a CDN; the contract is /openapi.json
         redoc_url=None,
         # FastAPI's OpenTelemetry hooks look up providers on every request (~10 µs of /predict);

@@ -46,6 +46,13 @@ class Settings(BaseSettings):
         description="the routes this process serves: predict (/predict, /predict/batch, the stream), control "
         "(/adapt, users, readapt, audit, the dashboard) or all; health, /model and /metrics are on every plane",
     )
+    schema_wait_s: float = Field(
+        30,
+        ge=0,
+        le=3600,
+        description="the predict plane never migrates the store: it waits this long for a control plane to bring "
+        "the schema to its version, then refuses to start",
+    )
     plane_elsewhere_url: str | None = Field(
         None, description="where the other plane's routes are served, named in this process's 421 answers to them"
     )

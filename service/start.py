@@ -35,7 +35,7 @@ from service.settings import Settings
 from service.store import queries
 from service.store.db import make_engine, session_factory
 from service.store.keys import ROLES, Caller
-from service.store.migrate import upgrade_to_head
+from service.store.migrate import head_revision, upgrade_to_head
 
 log = logging.getLogger("fastadapt")
 # A thread that holds the interpreter lock (a dashboard's query in the thread pool, the feed, the
@@ -112,12 +112,42 @@ def open_store(settings: Settings, pool_size: int | None = None) -> Engine:
     try:
         with engine.connect() as conn:
             conn.execute(text("SELECT 1"))
-        upgrade_to_head(engine)
+        if settings.plane == "predict":
+            await_schema(engine, settings.schema_wait_s)
+        else:
+            upgrade_to_head(engine)
     except SQLAlchemyError as e:
         engine.dispose()
         reason = str(e.orig if getattr(e, "orig", None) is not None else e).splitlines()[0][:200]
         raise StartupError(f"FASTADAPT_DATABASE_URL: cannot open the database ({type(e).__name__}: {reason})") from None
     return engine
+
+
+def await_schema(engine: Engine, wait_s: float) -> None:
+    """The predict plane reads the schema and never writes it: it waits up to `wait_s` for the
+    store to be at this code's head (a control plane migrating it), then refuses to start."""
+    head, deadline = head_revision(), time.monotonic() + wait_s
+    while True:
+        with engine.connect() as conn:
+            revision = (
+                conn.execute(text("SELECT version_num FROM alembic_version")).scalar() if _has_schema(conn) else None
+            )
+        if revision == head:
+            return
+        if time.monotonic() >= deadline:
+            engine.dispose()
+            raise StartupError(
+                f"FASTADAPT_PLANE=predict: the store's schema is at {revision or 'nothing'}, not {head}, after "
+                f"{wait_s:g} s (FASTADAPT_SCHEMA_WAIT_S); the predict plane never migrates: start a control plane "
+                "of this version on the store first"
+            )
+        time.sleep(0.5)
+
+
+def _has_schema(conn) -> bool:
+    from sqlalchemy import inspect
+
+    return inspect(conn).has_table("alembic_version")
 
 
 def check_realtime(priority: int) -> None:
@@ -156,7 +186,8 @@ def start(app: FastAPI, prepared: Prepared) -> None:
     app.state.read_sessions = session_factory(engine)
     app.state.write_sessions = session_factory(engine, write=True)
     app.state.keys = KeyRing(enabled=settings.auth)
-    if settings.auth:
+    app.state.streams_by_key = {}  # key name → streams open
+    if settings.auth and settings.plane != "predict":  # the predict plane writes nothing
         _first_keys(app, settings)
     app.state.feed = _feed(app, settings, runtime)
     for role, model in (("model", runtime.model), ("window", runtime.window)):

@@ -48,10 +48,14 @@ def as_json(body: dict) -> bytes:
     return json.dumps(body, ensure_ascii=False, allow_nan=False, separators=(",", ":")).encode()
 
 
+def is_binary(content_type: str) -> bool:
+    return content_type.split(";", 1)[0].strip().lower() == binary.MEDIA_TYPE
+
+
 def read_support(contract: InputContract, content_type: str, raw: bytes):
     """An /adapt body, JSON or binary (service/binary.py) → (user id, its support, unchecked)."""
-    if content_type.split(";", 1)[0].strip().lower() == binary.MEDIA_TYPE:
-        return binary.decode_support(raw, contract.dims)
+    if is_binary(content_type):
+        return binary.decode_support(raw, contract.dims, contract.max_support)
     body = parse_json(content_type, raw, AdaptRequest)
     return body.user_id, body.support
 
@@ -83,7 +87,7 @@ def adapt_request(
     keep_versions: int,
     idem_ttl_s: float,
 ) -> Outcome:
-    user_id = ""
+    user_id = binary.user_id_of(raw) if is_binary(content_type) else ""  # audited even if the rest is refused
     try:
         if idem_key is not None and not IDEMPOTENCY_KEY.match(idem_key):
             raise BadInput("Idempotency-Key", "must be 1 to 128 printable ASCII characters without spaces")

@@ -16,25 +16,37 @@
 The same checks as the JSON form follow (row counts, ranges, ids); a body of any other length is
 refused."""
 
-import re
 import struct
 
 import numpy as np
 
 from models.contract import GROUPS, width_of
 from service.errors import BadInput
-from service.http.schemas import USER_ID_PATTERN
+from service.http.schemas import USER_ID_RULE, is_user_id
 
 MEDIA_TYPE = "application/vnd.fastadapt.support"
 MAGIC = b"FAS1"
 HEADER = struct.Struct("<4sIHHHBB")
 EPISODES = 1
-USER_ID = re.compile(USER_ID_PATTERN.encode())
 EPISODE_BOUND = 2**24  # as schemas.EpisodeId
 
 
-def decode_support(raw: bytes, dims: dict[str, int]) -> tuple[str, dict[str, np.ndarray]]:
-    """(user id, {state, robot, human, next_human[, episode]}) of a binary body, unchecked in range."""
+def user_id_of(raw: bytes) -> str:
+    """The id a binary body names, or "" where it names none that is valid (for the audit of a
+    body refused for anything else)."""
+    if len(raw) < HEADER.size or raw[:4] != MAGIC:
+        return ""
+    id_len = raw[HEADER.size - 1]
+    try:
+        user_id = raw[HEADER.size : HEADER.size + id_len].decode("ascii")
+    except UnicodeDecodeError:
+        return ""
+    return user_id if len(user_id) == id_len and is_user_id(user_id) else ""
+
+
+def decode_support(raw: bytes, dims: dict[str, int], max_rows: int) -> tuple[str, dict[str, np.ndarray]]:
+    """(user id, {state, robot, human, next_human[, episode]}) of a binary body, unchecked in range
+    and in its count of rows but for the bound `max_rows` (checked before the body's size)."""
     if len(raw) < HEADER.size:
         raise BadInput("body", f"a binary support starts with a {HEADER.size}-byte header, got {len(raw)} bytes")
     magic, n, ds, dr, dh, flags, id_len = HEADER.unpack_from(raw)
@@ -46,16 +58,18 @@ def decode_support(raw: bytes, dims: dict[str, int]) -> tuple[str, dict[str, np.
         )
     if flags & ~EPISODES:
         raise BadInput("body", f"unknown flags {flags:#x}")
-    user_id = raw[HEADER.size : HEADER.size + id_len]
-    if not (id_len <= 128 and USER_ID.match(user_id)):
-        raise BadInput("user_id", "1 to 128 of A-Z a-z 0-9 _ . @ -, not only dots")
+    user_id = user_id_of(raw)
+    if not user_id:
+        raise BadInput("user_id", USER_ID_RULE)
+    if not 0 < n <= max_rows:
+        raise BadInput("support.state", f"needs 1 to {max_rows} rows, got {n}")
     widths = [width_of(g, dims) for g in GROUPS]
     start = HEADER.size + id_len
     floats = n * sum(widths)
     want = start + 4 * floats + (4 * n if flags & EPISODES else 0)
     if len(raw) != want:
         raise BadInput("body", f"{n} rows with these widths make a body of {want} bytes, got {len(raw)}")
-    rows = np.frombuffer(raw, "<f4", floats, start).reshape(n, -1)
+    rows = np.frombuffer(raw, "<f4", floats, start).reshape(n, sum(widths))
     edges = np.cumsum([0, *widths])
     support = {g: rows[:, edges[i] : edges[i + 1]].astype(np.float32) for i, g in enumerate(GROUPS)}
     if flags & EPISODES:
@@ -63,4 +77,4 @@ def decode_support(raw: bytes, dims: dict[str, int]) -> tuple[str, dict[str, np.
         if not (np.abs(episode) <= EPISODE_BOUND).all():
             raise BadInput("support.episode", f"ids must lie within ±{EPISODE_BOUND}")
         support["episode"] = episode
-    return user_id.decode(), support
+    return user_id, support

@@ -221,13 +221,15 @@ class WithholdQueries(logging.Filter):
     and, with the access log, each request with its query): a client that puts a key in one, as
     a browser's WebSocket cannot send headers, must not get it written to a log."""
 
-    QUERY = re.compile(r"\?[^\s\"']*")
+    # An argument is one field (a path with its query): all after its `?`. In a whole message, all
+    # up to the next space: a request target has none, whatever quotes or apostrophes it holds.
+    IN_ARGUMENT, IN_MESSAGE = re.compile(r"\?.*", re.DOTALL), re.compile(r"\?\S*")
 
     def filter(self, record: logging.LogRecord) -> bool:
         if isinstance(record.args, tuple):
-            record.args = tuple(self.QUERY.sub("?…", a) if isinstance(a, str) else a for a in record.args)
+            record.args = tuple(self.IN_ARGUMENT.sub("?…", a) if isinstance(a, str) else a for a in record.args)
         if isinstance(record.msg, str) and "?" in record.msg:
-            record.msg = self.QUERY.sub("?…", record.msg)
+            record.msg = self.IN_MESSAGE.sub("?…", record.msg)
         return True
 
 

@@ -5,15 +5,28 @@ Widths, row counts and ranges come from the model and the settings: service/inpu
 and writes them into the OpenAPI document.
 """
 
+import re
 from datetime import datetime
 from typing import Annotated, Literal
 
+from fastapi import Path
 from pydantic import BaseModel, ConfigDict, Field
 
 # 1 to 128 of A-Z a-z 0-9 _ . @ -, not only dots: `.` and `..` would be misrouted by any proxy
 # that normalizes /users/{id} paths.
 USER_ID_PATTERN = r"^[A-Za-z0-9_.@-]*[A-Za-z0-9_@-][A-Za-z0-9_.@-]*$"
+# Python's `$` also matches before a final newline: every check in Python matches the whole id.
+_USER_ID = re.compile(USER_ID_PATTERN.strip("^$"))
+USER_ID_RULE = "1 to 128 of A-Z a-z 0-9 _ . @ -, not only dots"
+
+
+def is_user_id(s: str) -> bool:
+    return len(s) <= 128 and _USER_ID.fullmatch(s) is not None
+
+
 UserId = Field(min_length=1, max_length=128, pattern=USER_ID_PATTERN, examples=["alice"])
+# The same rule for the id in a route's path (/users/{user_id}...).
+UserIdPath = Annotated[str, Path(min_length=1, max_length=128, pattern=USER_ID_PATTERN, examples=["alice"])]
 Num = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 # fail_fast: a list of a million wrong items is one error, not a million (they cost ~6 µs each).
 Row = Annotated[list[Num], Field(fail_fast=True)]

@@ -135,12 +135,20 @@ def test_bad_binary_supports_are_refused_and_store_nothing(client, support):
         "unknown flag": good[:14] + bytes([2]) + good[15:],
         "episodes out of range": _binary("b", support, [2**30] * n),
         "too few rows": _binary("b", {k: v[:3] for k, v in support.items()}),
+        "no rows": _binary("b", {k: np.zeros((0, len(v[0]))) for k, v in support.items()}),
+        "more rows than the limit": HEADER.pack(MAGIC, 2**32 - 1, 12, 2, 2, 0, 1) + b"b",
+        "an id with a final newline": _binary("nl\n", support),
+        "an id that is not ASCII": _binary("b\u00e9", support),
         "a NaN": good[:-4] + struct.pack("<f", float("nan")),
     }
     for why, raw in bad.items():
         r = client.post("/adapt", content=raw, headers={"content-type": MEDIA_TYPE})
         assert r.status_code == 422 and r.json()["error"] == "bad_input", why
     assert _stored(client) == (0, 0)
+    # Each refusal is audited under the id the body named, where it named a valid one.
+    events = client.get("/audit", params={"limit": 100}).json()["events"]
+    targets = [e["target"] for e in events if e["action"] == "adapt"]
+    assert targets.count("b") == len(bad) - 5 and targets.count("") == 5
 
 
 def test_recent_rows_are_checked_whatever_the_model(adapted):

@@ -13,6 +13,7 @@ from fastadapt import main
 from service.store.db import make_engine
 
 ROW = {"state": [0.0] * 12, "robot": [0.0, 0.0], "human": [0.0, 0.0]}
+JSON = {"content-type": "application/json"}
 
 
 @pytest.fixture
@@ -201,3 +202,42 @@ def test_trusted_hosts_and_cors_allow_list(make_client, support):
     assert ok.headers["access-control-allow-origin"] == "http://dash.example"
     other = client.get("/healthz", headers={"origin": "http://evil.example"})
     assert "access-control-allow-origin" not in other.headers
+
+
+def test_an_id_with_a_final_newline_is_refused_in_every_path(adapted):
+    """Python's `$` matches before a final newline; every check matches the whole id."""
+    assert adapted.post("/adapt", json={"user_id": "nl\n", "support": {}}).status_code == 422
+    for path in ("/users/p%0A", "/users/p%0A/embeddings", "/users/p%0A/quality", "/users/p%0A/similar"):
+        r = adapted.get(path)
+        assert r.status_code == 422 and r.json()["field"] == "user_id", path
+    assert adapted.get("/users/p").status_code == 200
+
+
+def test_the_readapt_body_is_parsed_strictly(adapted):
+    r = adapted.post("/users/p/readapt", content=b'{"source": "live", "source": "stored"}', headers=JSON)
+    assert r.status_code == 422 and "twice" in r.json()["message"]
+    assert adapted.post("/users/p/readapt", content=b'{"source": "x"}', headers=JSON).status_code == 422
+    assert adapted.post("/users/p/readapt", content=b"{", headers=JSON).status_code == 422
+    assert adapted.post("/users/p/readapt", content=b"source=stored").status_code == 415
+    assert adapted.get("/users/p").json()["current"]["version"] == 1  # none of them made a version
+    assert adapted.post("/users/p/readapt").status_code == 200  # no body: the stored support
+
+
+def test_the_other_slash_form_is_404_never_a_redirect_built_from_host(adapted):
+    r = adapted.get("/users/", headers={"host": "evil.example"}, follow_redirects=False)
+    assert r.status_code == 404 and "location" not in r.headers
+
+
+def test_nothing_after_a_query_mark_reaches_the_log():
+    import logging
+
+    from service.http.observe import WithholdQueries
+
+    key = "fa_secret"
+    for args in (("GET", f"/predict/stream?user_id=x'&key={key}"), ("GET", f'/p?a="b"&key={key}')):
+        record = logging.LogRecord("uvicorn.access", logging.INFO, "", 0, '%s "%s"', args, None)
+        WithholdQueries().filter(record)
+        assert key not in record.getMessage()
+    msg = logging.LogRecord("uvicorn.error", logging.INFO, "", 0, f"open /s?user_id=x'&key={key} now", None, None)
+    WithholdQueries().filter(msg)
+    assert key not in msg.getMessage() and msg.getMessage().endswith(" now")

@@ -121,3 +121,28 @@ def test_a_setting_or_checkpoint_it_cannot_use_stops_the_factory_with_its_line(s
         create_app(load_settings(overrides))
     assert str(e.value).startswith(line) and "\n" not in str(e.value)
     assert e.value.code == f"error: {e.value}"  # what Python prints when nobody catches it
+
+
+def test_the_predict_plane_reads_the_schema_and_never_writes_it(trained, tmp_path):
+    """It starts on a read-only SQLite file at the schema's head, and refuses a store that is not,
+    leaving it as it found it."""
+    import sqlite3
+
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from service.settings import Settings
+    from service.start import StartupError, open_store, prepare
+
+    db = tmp_path / "s.db"
+    open_store(Settings(checkpoint=trained, database_url=f"sqlite:///{db}")).dispose()  # as a control plane does
+    before = db.read_bytes()
+    ro = f"sqlite:///file:{db}?mode=ro&uri=true"
+    with TestClient(create_app(Settings(checkpoint=trained, database_url=ro, plane="predict"))) as c:
+        assert c.get("/readyz").json()["status"] == "ready"
+    assert db.read_bytes() == before
+    empty = tmp_path / "empty.db"
+    with pytest.raises(StartupError, match="never migrates: start a control plane"):
+        prepare(Settings(checkpoint=trained, database_url=f"sqlite:///{empty}", plane="predict", schema_wait_s=0))
+    with sqlite3.connect(empty) as conn:
+        assert conn.execute("SELECT count(*) FROM sqlite_master").fetchone() == (0,)

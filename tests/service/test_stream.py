@@ -12,7 +12,7 @@ import pytest
 from websockets.sync.client import connect
 
 from clients.client import ANSWER_HEADER, Client
-from clients.errors import BadInput, Forbidden, NotAuthorized, StreamClosed, UnknownUser
+from clients.errors import BadInput, Forbidden, NotAuthorized, StreamClosed, TooManyStreams, UnknownUser
 from tests.service.conftest import support_of
 from tests.service.live import live_server
 from tests.service.servers import until
@@ -240,3 +240,28 @@ def test_client_errors_for_every_documented_status(live, operator, small_dataset
     assert e.value.field == "state"
     with pytest.raises(BodyTooLarge):  # over /predict/batch's 8 MiB
         operator.predict_batch("k", np.full((150_000, 12), 0.5), np.zeros((150_000, 2)), np.zeros((150_000, 2)))
+
+
+def test_one_key_holds_at_most_its_cap_of_streams(trained, small_dataset, tmp_path):
+    db = f"sqlite:///{tmp_path / 'cap.db'}"
+    with live_server(checkpoint=trained, database_url=db, streams_per_key=2) as (url, keys):
+        with Client(url, keys["operator"]) as op:
+            s = support_of(small_dataset, 0)
+            op.adapt("c", s["state"], s["robot"], s["human"], s["next_human"])
+            first, second = op.stream("c"), op.stream("c")
+            with pytest.raises(TooManyStreams) as e:
+                op.stream("c")
+            assert e.value.status == 429 and e.value.code == "too_many_streams"
+            with Client(url, keys["robot"]) as robot:  # another key has its own cap
+                robot.stream("c").close()
+            second.close()
+            until(lambda: _opens(op), timeout=5)
+            first.close()
+
+
+def _opens(c) -> bool:
+    try:
+        c.stream("c").close()
+        return True
+    except TooManyStreams:
+        return False

@@ -21,6 +21,7 @@ from service.http.schemas import (
     ReportsOut,
     SimilarOut,
     SummaryOut,
+    UserIdPath,
 )
 from service.store import queries
 
@@ -84,7 +85,7 @@ async def embedding_map(request: Request):
 
 
 @router.get("/users/{user_id}/similar", response_model=SimilarOut, **allowed("dashboard", errors=(404,)))
-async def similar(request: Request, user_id: str, k: int = Query(5, ge=1, le=100)):
+async def similar(request: Request, user_id: UserIdPath, k: int = Query(5, ge=1, le=100)):
     """The k people whose embeddings are closest to this person's (this server's model)."""
     found = nearest(request.app.state.embedding_space.get(), user_id, k)
     if found is None:
@@ -94,7 +95,7 @@ async def similar(request: Request, user_id: str, k: int = Query(5, ge=1, le=100
 
 @router.get("/users/{user_id}/reports", response_model=ReportsOut, **allowed("dashboard", errors=(404,)))
 def reports(
-    user_id: str,
+    user_id: UserIdPath,
     session: SessionDep,
     offset: int = Query(0, ge=0, le=2**31 - 1),
     limit: int = Query(100, ge=1, le=1000),

@@ -7,7 +7,7 @@ from fastapi import APIRouter, Request
 
 from service.http.access import allowed
 from service.http.deps import RuntimeDep
-from service.http.schemas import QualityOut, QualityPage
+from service.http.schemas import QualityOut, QualityPage, UserIdPath
 
 router = APIRouter(tags=["quality"])
 
@@ -17,7 +17,7 @@ def _process(request: Request) -> dict:
 
 
 @router.get("/users/{user_id}/quality", response_model=QualityOut, **allowed("dashboard", errors=(404, 409)))
-async def get_quality(user_id: str, request: Request, runtime: RuntimeDep):
+async def get_quality(user_id: UserIdPath, request: Request, runtime: RuntimeDep):
     """The person's live MSE beside their stored support MSE, and their drift state, as scored by
     this process (each process scores the streams it answers)."""
     runtime.cached(user_id)  # 404 for nobody, 409 for an embedding of another model

@@ -5,7 +5,6 @@ episode's consecutive steps and it keeps their window. The protocol is in the RE
 are its numbers."""
 
 import asyncio
-import re
 import struct
 import time
 from collections import deque
@@ -20,9 +19,9 @@ from models.history import join_windows
 from service.domain.access import roles_for
 from service.errors import BadInput, ServiceError, StaleEmbedding, UnknownUser
 from service.http import observe
-from service.http.errors import ForeignOrigin, InvalidBody, error_response
+from service.http.errors import ForeignOrigin, InvalidBody, TooManyStreams, error_response
 from service.http.inputs import parse_json
-from service.http.schemas import USER_ID_PATTERN, StreamRow
+from service.http.schemas import USER_ID_RULE, StreamRow, is_user_id
 
 router = APIRouter()
 ROLES = roles_for("robot")
@@ -31,7 +30,6 @@ ANSWER_HEADER = struct.Struct("<IIB3x8s")  # seq, embedding version, flags (1: s
 SWITCHED = 1
 CLOSE_DELETED, CLOSE_STALE, CLOSE_NOT_READING = 4404, 4409, 4408
 WATCH_S = 0.1  # how often a stream checks that its person is still served
-_USER_ID = re.compile(USER_ID_PATTERN)
 
 
 @router.websocket("/predict/stream")
@@ -39,16 +37,31 @@ async def predict_stream(ws: WebSocket):
     app = ws.app
     runtime, contract = app.state.runtime, app.state.contract
     user_id = ws.query_params.get("user_id", "")
+    held = app.state.streams_by_key
     try:
-        app.state.keys.check(ws.scope["headers"], ROLES)
+        caller = app.state.keys.check(ws.scope["headers"], ROLES)
         origin = ws.headers.get("origin")
         if origin is not None and origin not in app.state.stream_origins:
             raise ForeignOrigin(origin)  # a browser page of another site, with a key it was given
-        if not (len(user_id) <= 128 and _USER_ID.match(user_id)):
-            raise BadInput("user_id", "a query parameter of 1 to 128 of A-Z a-z 0-9 _ . @ -, not only dots")
+        if not is_user_id(user_id):
+            raise BadInput("user_id", f"a query parameter of {USER_ID_RULE}")
         user = runtime.cached(user_id)
+        limit = app.state.settings.streams_per_key
+        if held.get(caller.name, 0) >= limit:  # each stream has its own rate budget: bound them per key
+            observe.STREAMS_REFUSED.inc()
+            raise TooManyStreams(caller.name, limit)
     except ServiceError as e:  # refused at the handshake, with the HTTP status and body of the API
         return await ws.send_denial_response(error_response(e))
+    held[caller.name] = held.get(caller.name, 0) + 1
+    try:
+        await _serve(ws, app, runtime, contract, user_id, user)
+    finally:
+        held[caller.name] -= 1
+        if not held[caller.name]:
+            del held[caller.name]
+
+
+async def _serve(ws: WebSocket, app, runtime, contract, user_id: str, user) -> None:
     await ws.accept()
     observe.STREAMS_OPEN.inc()
     width = sum(contract.dims[g] for g in INPUTS)

@@ -6,8 +6,9 @@ from service.errors import BadInput, Conflict, UnknownUser
 from service.http import adapt_processes
 from service.http.access import allowed
 from service.http.convert import embedding_out, user_summary
-from service.http.deps import CallerDep, RuntimeDep, SessionDep, SettingsDep, WriteSessionDep
-from service.http.schemas import EmbeddingOut, ReadaptRequest, UserDetail, UserPage, Versions
+from service.http.deps import CallerDep, RuntimeDep, SessionDep, WriteSessionDep
+from service.http.inputs import documented_body, parse_json
+from service.http.schemas import EmbeddingOut, ReadaptRequest, UserDetail, UserIdPath, UserPage, Versions
 from service.store import queries
 
 router = APIRouter(prefix="/users", tags=["users"])
@@ -26,7 +27,7 @@ def list_users(
 
 
 @router.get("/{user_id}", response_model=UserDetail, **allowed("dashboard", errors=(404,)))
-def get_user(user_id: str, session: SessionDep):
+def get_user(user_id: UserIdPath, session: SessionDep):
     """The user's current embedding and its adaptation report (with the key that made it)."""
     user, row = queries.get_user(session, user_id), queries.current_embedding(session, user_id)
     if user is None or row is None:
@@ -35,7 +36,9 @@ def get_user(user_id: str, session: SessionDep):
 
 
 @router.get("/{user_id}/embeddings", response_model=Versions, **allowed("dashboard", errors=(404,)))
-def get_versions(user_id: str, session: SessionDep, offset: int = Offset, limit: int = Query(100, ge=1, le=1000)):
+def get_versions(
+    user_id: UserIdPath, session: SessionDep, offset: int = Offset, limit: int = Query(100, ge=1, le=1000)
+):
     """The versions kept (FASTADAPT_KEEP_VERSIONS), oldest first, a page at a time."""
     if queries.get_user(session, user_id) is None:
         raise UnknownUser(user_id)
@@ -45,19 +48,23 @@ def get_versions(user_id: str, session: SessionDep, offset: int = Offset, limit:
     )
 
 
-@router.post("/{user_id}/readapt", response_model=EmbeddingOut, **allowed("operator", errors=(404, 409)))
-async def readapt_user(
-    user_id: str,
-    request: Request,
-    runtime: RuntimeDep,
-    settings: SettingsDep,
-    caller: CallerDep,
-    body: ReadaptRequest | None = None,
-):
+def _optional_body() -> dict:
+    extra = documented_body(ReadaptRequest)
+    extra["requestBody"]["required"] = False  # no body: source stored
+    return extra
+
+
+@router.post(
+    "/{user_id}/readapt", response_model=EmbeddingOut, **allowed("operator", _optional_body(), (404, 409, 415))
+)
+async def readapt_user(user_id: UserIdPath, request: Request, runtime: RuntimeDep, caller: CallerDep):
     """Re-adapt the person to this server's model, stored as a new version: from the support set of
     their newest version (`source` stored, the default), or from the rows this process's streams
     buffered for them (`live`; they become the new version's support set). 422 names why it
     cannot be done (other widths, too few live rows)."""
+    raw = await request.body()
+    # The strict parser of every body (one key once, no unknown keys), not the framework's.
+    body = parse_json(request.headers.get("content-type", ""), raw, ReadaptRequest) if raw.strip() else None
     state, live, version = request.app.state, None, None
     if body is not None and body.source == "live":
         version, live = runtime.cached(user_id).embedding_version, state.quality.live_support(user_id)
@@ -77,7 +84,7 @@ async def readapt_user(
 
 
 @router.delete("/{user_id}", status_code=204, **allowed("operator", errors=(404,)))
-def delete_user(user_id: str, session: WriteSessionDep, runtime: RuntimeDep, caller: CallerDep):
+def delete_user(user_id: UserIdPath, session: WriteSessionDep, runtime: RuntimeDep, caller: CallerDep):
     """Remove the user, every embedding version and support set."""
     version = queries.delete_user(session, user_id, caller)
     if version is None:
