@@ -195,7 +195,9 @@ def start(app: FastAPI, prepared: Prepared) -> None:
             observe.MODEL.labels(model.version, model.info["method"], role).set(1)
     app.state.quality = _live_quality(app, settings, runtime)
     observe.update_gauges(runtime, app.state.quality)
-    app.state.embedding_space = SpaceCache(runtime, dashboard.map_json(runtime.model.version))
+    app.state.embedding_space = SpaceCache(
+        runtime, dashboard.map_json(runtime.model.version), settings.snapshot_interval_s
+    )
     app.state.offload = adapt_processes.start(
         settings,
         settings.plane != "predict",

@@ -2,6 +2,7 @@
 and the nearest people of a person. Both read the runtime's cache, so they cost no database."""
 
 import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,24 +42,41 @@ class Snapshot:
 
 
 class SpaceCache:
-    """The embedding space, rebuilt only when the served embeddings changed: a dashboard that
-    loops its queries costs one dictionary lookup and one distance pass a call, not a sort, a PCA
-    and an encoding of every person."""
+    """The embedding space, rebuilt beside the serving loop: `get` answers the newest snapshot at
+    once and, when the served embeddings changed since it was made, starts a rebuild in a thread
+    (one at a time, at most once per `interval_s`), so a dashboard that polls while people are
+    registered never makes a robot wait for a sort, a PCA and an encoding of every person. The
+    first snapshot is built at start-up."""
 
-    def __init__(self, runtime, encode):
-        self.runtime, self.encode, self._snap, self._lock = runtime, encode, None, threading.Lock()
+    def __init__(self, runtime, encode, interval_s: float = 2.0):
+        self.runtime, self.encode, self.interval_s = runtime, encode, interval_s
+        self._lock = threading.Lock()
+        self._building = False
+        self._started = time.monotonic()
+        self._snap = self._build()
+
+    def _build(self) -> Snapshot:
+        gen = self.runtime.generation  # read first: a change during the build makes the next one
+        ids, phi = self.runtime.embeddings()
+        m = pca_map(ids, phi, gen)
+        return Snapshot(ids, phi, {u: i for i, u in enumerate(ids)}, m, self.encode(m))
 
     def get(self) -> Snapshot:
         snap = self._snap
-        if snap is not None and snap.map.generation == self.runtime.generation:
-            return snap
-        with self._lock:
-            gen = self.runtime.generation
-            if self._snap is None or self._snap.map.generation != gen:
-                ids, phi = self.runtime.embeddings()
-                m = pca_map(ids, phi, gen)
-                self._snap = Snapshot(ids, phi, {u: i for i, u in enumerate(ids)}, m, self.encode(m))
-            return self._snap
+        if snap.map.generation != self.runtime.generation and time.monotonic() - self._started >= self.interval_s:
+            with self._lock:
+                start, self._building = not self._building, True
+                if start:
+                    self._started = time.monotonic()
+            if start:
+                threading.Thread(target=self._rebuild, name="fastadapt-snapshot", daemon=True).start()
+        return snap
+
+    def _rebuild(self) -> None:
+        try:
+            self._snap = self._build()
+        finally:
+            self._building = False
 
 
 def nearest(snap: Snapshot, user_id: str, k: int) -> list[tuple[str, float]] | None:

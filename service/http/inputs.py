@@ -144,6 +144,7 @@ class InputContract:
                 props["support"]["properties"]["episode"]["anyOf"][0].update(
                     minItems=self.min_support, maxItems=self.max_support
                 )
+                _same_rows(props["support"], [*GROUPS, "episode"], "a 422 names the first that differs")
                 continue
             for g in INPUTS:
                 if kind == "batch":
@@ -151,7 +152,16 @@ class InputContract:
                 else:
                     _row(props[g], self, g)
                 _rows(props["recent"]["anyOf"][0]["properties"][g], self, g, 0, self.max_recent)
+            _same_rows(props["recent"]["anyOf"][0], INPUTS, "a 422 names the first that differs")
+            if kind == "batch":
+                _same_rows(schema, INPUTS, "a 422 names the first that differs")
         return spec
+
+
+def _same_rows(node: dict, names, then: str) -> None:
+    """A rule JSON Schema cannot state: parallel arrays of one length, in the object's description."""
+    rule = f"{', '.join(f'`{n}`' for n in names)} have one entry per row: the same length ({then})."
+    node["description"] = f"{node['description']} {rule}" if node.get("description") else rule
 
 
 def _row(node: dict, c: InputContract, group: str) -> None:

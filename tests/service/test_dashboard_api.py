@@ -1,17 +1,29 @@
 """The dashboard's query routes, after adapts and after a delete."""
 
+import time
+
 from tests.service.conftest import support_of
+from tests.service.servers import until
 
 
 def _adapt(client, small_dataset, user, source):
     assert client.post("/adapt", json={"user_id": user, "support": support_of(small_dataset, source)}).is_success
 
 
-def test_map_similarity_reports_and_summary_follow_adapts_and_deletes(client, small_dataset):
+def _map_of(client, people: int) -> dict:
+    """The map once its snapshot, rebuilt in a thread, holds `people`."""
+    until(lambda: client.get("/dashboard/map").json()["people"] == people, timeout=10)
+    return client.get("/dashboard/map").json()
+
+
+def test_map_similarity_reports_and_summary_follow_adapts_and_deletes(make_client, small_dataset):
+    client = make_client(snapshot_interval_s=0)
     for i in range(5):
         _adapt(client, small_dataset, f"p{i}", i)
     _adapt(client, small_dataset, "p0", 1)  # a second version, adapted on another person's data
-    m = client.get("/dashboard/map").json()
+    m = _map_of(client, 5)
+    # The snapshot that holds p0's second version (it came from p1's data: p1 is its nearest).
+    until(lambda: client.get("/users/p0/similar").json()["similar"][0]["user_id"] == "p1", timeout=10)
     assert m["people"] == 5 and {p["user_id"] for p in m["points"]} == {f"p{i}" for i in range(5)}
     assert 0 < m["explained_variance"][1] <= m["explained_variance"][0] <= 1
     near = client.get("/users/p0/similar", params={"k": 3}).json()["similar"]
@@ -29,7 +41,7 @@ def test_map_similarity_reports_and_summary_follow_adapts_and_deletes(client, sm
     assert 0 < s["median_gain"] < 1
 
     assert client.delete("/users/p1").status_code == 204
-    m = client.get("/dashboard/map").json()
+    m = _map_of(client, 4)
     assert m["people"] == 4 and "p1" not in {p["user_id"] for p in m["points"]}
     near = client.get("/users/p0/similar", params={"k": 10}).json()["similar"]
     assert len(near) == 3 and "p1" not in [n["user_id"] for n in near]
@@ -47,3 +59,15 @@ def test_the_page_is_plain_files_from_this_server(client):
         a = client.get(f"/dashboard/static/{asset}")
         assert a.status_code == 200 and "http://" not in a.text and "https://" not in a.text  # no CDN
     assert "https://" not in r.text and "http://" not in r.text
+
+
+def test_the_previous_snapshot_is_served_until_the_interval_has_passed(make_client, small_dataset):
+    client = make_client(snapshot_interval_s=1.5)
+    _adapt(client, small_dataset, "a", 0)
+    t0 = time.monotonic()
+    seen = client.get("/dashboard/map").json()["people"]  # built at start-up, with nobody
+    if time.monotonic() - t0 < 1.0:
+        assert seen == 0
+    assert client.get("/users/a/similar").status_code == 404  # not in the snapshot yet
+    assert until(lambda: client.get("/dashboard/map").json()["people"] == 1, timeout=10) >= 0
+    assert client.get("/users/a/similar").json()["similar"] == []
