@@ -39,7 +39,7 @@ from research.simulated import simulate_dataset  # noqa: E402
 
 
 def binary_support(user_id: str, s: dict) -> bytes:
-    """The binary /adapt body (README, "Binary support"), with the episode ids if `s` has them."""
+    """The binary /adapt body (docs/OPERATIONS.md, "Binary support"), with the episode ids if `s` has them."""
     rows = np.concatenate([np.asarray(s[k], "<f4") for k in ("state", "robot", "human", "next_human")], 1)
     flags = int("episode" in s)
     head = struct.pack("<4sIHHHBB", b"FAS1", len(rows), 12, 2, 2, flags, len(user_id))

@@ -1,4 +1,4 @@
-"""What serving the window model beside the one-step one costs (README, "Which model answers").
+"""What serving the window model beside the one-step one costs (docs/OPERATIONS.md, "Which model answers").
 
     python bench/bench_window.py [--requests 3000] [--rounds 3]
 

@@ -25,8 +25,8 @@ import numpy as np
 from clients.errors import BadInput, StreamClosed, error_for
 
 RETRY_STATUS = {502, 503, 504}
-ANSWER_HEADER = struct.Struct("<IIB3x8s")  # the binary stream answer's header (README, "Streaming")
-SUPPORT_HEADER = struct.Struct("<4sIHHHBB")  # the binary support's header (README, "Binary support")
+ANSWER_HEADER = struct.Struct("<IIB3x8s")  # the binary stream answer's header (docs/OPERATIONS.md, "Streaming")
+SUPPORT_HEADER = struct.Struct("<4sIHHHBB")  # the binary support's header (docs/OPERATIONS.md, "Binary support")
 SUPPORT_MEDIA = "application/vnd.fastadapt.support"
 
 
@@ -52,7 +52,7 @@ def _rows(a) -> list:
 
 
 def _support(user_id: str, state, robot, human, next_human, episode=None) -> bytes:
-    """The binary /adapt body (README, "Binary support"): a header, float32 rows, int32 episode ids."""
+    """The binary /adapt body (docs/OPERATIONS.md, "Binary support"): a header, float32 rows, int32 episode ids."""
     groups = [np.atleast_2d(np.asarray(a, "<f4")) for a in (state, robot, human, next_human)]
     n = len(groups[0])
     if any(len(g) != n for g in groups) or groups[2].shape[1] != groups[3].shape[1]:
@@ -126,7 +126,7 @@ class _API:
     def adapt(self, user_id, state, robot, human, next_human, idempotency_key: str | None = None, episode=None):
         """Register a person from a support batch; returns the stored embedding. `episode`: an id per
         row (rows in time order), where a history model's windows restart; beside a one-step model
-        it also gets the person the window model's embedding (README, "Which model answers")."""
+        it also gets the person the window model's embedding (docs/OPERATIONS.md, "Which model answers")."""
         headers = {"Idempotency-Key": idempotency_key or uuid.uuid4().hex, "Content-Type": SUPPORT_MEDIA}
         body = _support(user_id, state, robot, human, next_human, episode)
         return Call(

@@ -1,4 +1,4 @@
-"""One exception per documented error of the API (README, "API"), all FastadaptError."""
+"""One exception per documented error of the API (docs/OPERATIONS.md, "API"), all FastadaptError."""
 
 
 class FastadaptError(Exception):

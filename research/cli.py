@@ -30,6 +30,7 @@ SETTING_FLAGS = {
     "lambda_bias": float,
     "target": str,
     "window_dropout": float,
+    "reptile_start": float,
     "inner_steps": int,
     "decay": float,
     "inner_lr": float,

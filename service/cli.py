@@ -30,7 +30,7 @@ def _add_serve(sub) -> None:
     s.add_argument("--database-url")
     s.add_argument("--checkpoint")
     s.add_argument("--log-level", default="info")
-    s.add_argument("--access-log", action="store_true", help="log every request (off by default: see README)")
+    s.add_argument("--access-log", action="store_true", help="log every request (off by default: docs/OPERATIONS.md)")
     s.add_argument("--workers", type=int, default=1, help="server processes on the port (they share the store)")
     s.add_argument(
         "--plane",

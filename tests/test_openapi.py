@@ -54,10 +54,10 @@ def test_asyncapi_json_matches_the_stream_route(tmp_path):
     assert set(committed["x-close-codes"]) >= {"4404", "4409", "4408"}
 
 
-def test_the_readmes_api_table_lists_every_route():
+def test_the_api_table_lists_every_route():
     spec = json.loads((ROOT / "openapi.json").read_text())
     routes = {f"{m.upper()} {p.replace('{user_id}', '{id}')}" for p, ops in spec["paths"].items() for m in ops}
-    readme = (ROOT / "README.md").read_text()
-    table = readme.split("### API", 1)[1].split("\n\n", 2)[1]
+    readme = (ROOT / "docs/OPERATIONS.md").read_text()
+    table = readme.split("## API", 1)[1].split("\n\n", 2)[1]
     listed = set(re.findall(r"`((?:GET|POST|DELETE|PUT|PATCH) /[^`]*)`", table))
-    assert routes <= listed, f"missing from the README's API table: {sorted(routes - listed)}"
+    assert routes <= listed, f"missing from the API table of docs/OPERATIONS.md: {sorted(routes - listed)}"

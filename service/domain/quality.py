@@ -2,7 +2,7 @@
 run (models/quality.py), in memory only. A delete or a new embedding version starts a person over.
 
 Every process scores its own streams: a person streamed to two processes has two books, and the
-quality route says which process answered (README, "Live quality").
+quality route says which process answered (docs/OPERATIONS.md, "Live quality").
 """
 
 import itertools

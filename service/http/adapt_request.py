@@ -53,7 +53,7 @@ def is_binary(content_type: str) -> bool:
 
 
 def read_support(contract: InputContract, content_type: str, raw: bytes):
-    """An /adapt body, JSON or binary (service/binary.py) → (user id, its support, unchecked)."""
+    """An /adapt body, JSON or binary (service/http/binary.py) → (user id, its support, unchecked)."""
     if is_binary(content_type):
         return binary.decode_support(raw, contract.dims, contract.max_support)
     body = parse_json(content_type, raw, AdaptRequest)

@@ -1,7 +1,7 @@
 """Request and response bodies (the API contract). Arrays are raw units, rows of numbers.
 
 Numbers are strict (a string or a boolean is not a number) and finite; unknown keys are refused.
-Widths, row counts and ranges come from the model and the settings: service/inputs.py checks them
+Widths, row counts and ranges come from the model and the settings: service/http/inputs.py checks them
 and writes them into the OpenAPI document.
 """
 

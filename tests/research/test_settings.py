@@ -78,11 +78,11 @@ def test_every_setting_has_a_flag_and_unknown_settings_are_refused():
         config_for("ours", lambda_three=1.0)
 
 
-def test_the_readme_train_command_reproduces_the_shipped_recipe():
-    readme = (ROOT / "README.md").read_text()
+def test_the_documented_train_command_reproduces_the_shipped_recipe():
+    readme = (ROOT / "docs/RESEARCH.md").read_text()
     command = re.search(r"^fastadapt train .*$", readme, re.M).group(0)
     flags = {f[2:].replace("-", "_") for f in re.findall(r"--[a-z-]+", command)}
-    assert not flags & set(SETTING_FLAGS), "the README's command must not override the recipe"
+    assert not flags & set(SETTING_FLAGS), "the documented command must not override the recipe"
     method = re.search(r"--method (\w+)", command).group(1)
     shipped = json.loads((ROOT / "models/checkpoints/default.json").read_text())
     assert shipped["method"] == method

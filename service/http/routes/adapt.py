@@ -13,7 +13,7 @@ router = APIRouter(tags=["adapt"])
 
 
 def adapt_body() -> dict:
-    """The JSON body, and beside it the binary form of the same support (service/binary.py)."""
+    """The JSON body, and beside it the binary form of the same support (service/http/binary.py)."""
     extra = documented_body(AdaptRequest)
     extra["requestBody"]["content"][binary.MEDIA_TYPE] = {
         "schema": {"type": "string", "format": "binary", "description": binary.__doc__.split("\n\n")[0]}

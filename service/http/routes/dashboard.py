@@ -1,5 +1,5 @@
 """What dashboards ask: the embedding map, a person's nearest people and adaptation reports, a
-summary; and the page itself (plain HTML, CSS and JavaScript in service/dashboard/, no build step,
+summary; and the page itself (plain HTML, CSS and JavaScript in service/http/dashboard/, no build step,
 nothing from the internet)."""
 
 from pathlib import Path

@@ -1,6 +1,6 @@
 """/predict/stream: a WebSocket for control loops. One person per connection, one input row per
 message, one answer per message, in order; with a history model the connection's rows are one
-episode's consecutive steps and it keeps their window. The protocol is in the README
+episode's consecutive steps and it keeps their window. The protocol is in docs/OPERATIONS.md
 ("Streaming") and, machine readable, in asyncapi.json (`fastadapt asyncapi`); the constants below
 are its numbers."""
 

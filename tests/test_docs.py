@@ -1,0 +1,53 @@
+"""The docs and the docstrings name only paths that exist, and every relative link of a doc resolves."""
+
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).parent.parent
+TOP = ("models", "service", "research", "bench", "tests", "docs", "airhockey", "clients", "migrations", "scripts")
+PATH = re.compile(r"(?<![\w./-])((?:" + "|".join(TOP) + r")/[\w./*{}-]*[\w*}])")
+LINK = re.compile(r"\]\(([^)#\s]+)(?:#[^)]*)?\)")
+
+
+def _docs() -> list[Path]:
+    return [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
+def _sources() -> list[Path]:
+    return [p for top in TOP if top not in ("docs",) for p in sorted((ROOT / top).rglob("*.py"))]
+
+
+def _exists(path: str) -> bool:
+    """A file or folder, a checkpoint's stem (`NAME` for NAME.json), or `module.name` of a module."""
+    p = ROOT / path
+    module = p.with_suffix(".py") if p.suffix and not p.suffix[1:].isdigit() else None
+    return p.exists() or p.with_suffix(".json").exists() or (module is not None and module.exists())
+
+
+def _missing(text: str) -> set[str]:
+    gone = set()
+    for path in PATH.findall(text):
+        if "{" in path or "NNNN" in path or "NAME" in path:  # a pattern (`NNNN_what.py`), not a path
+            continue
+        if not (any(ROOT.glob(path)) if "*" in path else _exists(path)):
+            gone.add(path)
+    return gone
+
+
+def test_every_path_a_doc_names_exists():
+    gone = {f"{doc.relative_to(ROOT)}: {p}" for doc in _docs() for p in _missing(doc.read_text())}
+    assert not gone, sorted(gone)
+
+
+def test_every_relative_link_of_a_doc_resolves():
+    broken = set()
+    for doc in _docs():
+        for target in LINK.findall(doc.read_text()):
+            if "://" not in target and not (doc.parent / target).exists():
+                broken.add(f"{doc.relative_to(ROOT)}: {target}")
+    assert not broken, sorted(broken)
+
+
+def test_every_path_a_docstring_or_comment_names_exists():
+    gone = {f"{src.relative_to(ROOT)}: {p}" for src in _sources() for p in _missing(src.read_text())}
+    assert not gone, sorted(gone)
