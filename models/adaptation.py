@@ -60,3 +60,20 @@ def embed(net, support, cfg: AdaptConfig, create_graph: bool = False):
     h = p.trunk_from_features(f)
     phi0 = net.initial_embedding(f, support.xh, support.y)
     return h, phi0, adapt_embedding(p, h, support.target, phi0, cfg, create_graph=create_graph)
+
+
+def adapt_bias(p, a, target, cfg: AdaptConfig) -> torch.Tensor:
+    """A person's offset δ (1, hidden) of the bias of integrating layer 2, for a network without φ:
+    `cfg.steps` SGD steps from zero on the support's mean squared error, a (B, hidden) being
+    `p.head_input` of the support (W₂ h + b, computed once). The same steps as fine-tuning that
+    one bias of the network (research/methods/reptile.py, ReptileBias)."""
+    delta = torch.zeros(1, a.shape[-1], dtype=a.dtype)
+    lr = cfg.lr
+    for _ in range(cfg.steps):
+        with torch.enable_grad():
+            d = delta.requires_grad_(True)
+            loss = ((p.out(torch.relu(a + d)) - target) ** 2).mean()
+            (grad,) = torch.autograd.grad(loss, d)
+        delta = (d - lr * grad).detach()
+        lr *= cfg.decay
+    return delta

@@ -1,6 +1,9 @@
 """The Python API the service and researchers use: load a checkpoint, adapt to a user, predict.
 
-Raw units in and out. A zero embedding gives the population prediction.
+Raw units in and out. A person's state is one vector (`embedding_dim` floats): the 32-d embedding
+φ of a model that has one (UE initialization, then SGD on φ), or, for a model without φ, an offset
+δ of the bias of integrating layer 2 (SGD on δ from zero), the vector the folded predictor serves
+per person either way. A zero vector gives the population prediction.
 """
 
 from dataclasses import dataclass
@@ -10,7 +13,7 @@ import numpy as np
 import torch
 
 from models import checkpoint
-from models.adaptation import embed
+from models.adaptation import adapt_bias, embed
 from models.contract import INPUTS
 from models.folded import FoldedPredictor
 from models.history import segment_starts, window_rows
@@ -31,11 +34,10 @@ class Model:
     def __init__(self, stem: str | Path = SHIPPED):
         self.net, self.norm, self.adapt_cfg, self.info = checkpoint.load(stem)
         p = self.net.predictor
-        if not p.embedding_dim:
-            raise checkpoint.CheckpointError(f"{stem}: method {self.info['method']!r} has no user embedding")
         self.version: str = self.info["model_version"]
         self.dims = dict(zip(INPUTS, (p.config.state_dim, p.config.robot_dim, p.config.human_dim), strict=True))
-        self.embedding_dim = p.embedding_dim
+        self.personal = "embedding" if p.embedding_dim else "bias"
+        self.embedding_dim = p.embedding_dim or p.config.hidden  # floats of a person's stored vector
         self.history = p.config.history  # rows of each input block one prediction reads
         self._scale = self.norm.target_to_position_scale()
 
@@ -51,11 +53,19 @@ class Model:
         if self.history > 1:
             starts = None if episode is None else segment_starts(np.asarray(episode))
             b.xs, b.xr, b.xh = window_rows((b.xs, b.xr, b.xh), starts, self.history)
-        head = self.net.predictor.head
+        p = self.net.predictor
+        if self.personal == "bias":
+            with torch.no_grad():
+                a = p.head_input(p.trunk(b.xs, b.xr, b.xh))
+            delta = adapt_bias(p, a, b.target, self.adapt_cfg)
+            with torch.no_grad():
+                before = target_mse(p.out(torch.relu(a)), b.target, self._scale)
+                after = target_mse(p.out(torch.relu(a + delta)), b.target, self._scale)
+            return delta.reshape(-1).numpy(), AdaptReport(before, after, len(b.target))
         with torch.no_grad():  # φ's gradient is written out (models.adaptation): no graph needed
             h, phi0, phi = embed(self.net, b, self.adapt_cfg)
-            before = target_mse(head(h, torch.zeros_like(phi0)), b.target, self._scale)
-            after = target_mse(head(h, phi), b.target, self._scale)
+            before = target_mse(p.head(h, torch.zeros_like(phi0)), b.target, self._scale)
+            after = target_mse(p.head(h, phi), b.target, self._scale)
         return phi.detach().reshape(-1).numpy(), AdaptReport(before, after, len(b.target))
 
     def predict(self, phi, state, robot, human) -> np.ndarray:
@@ -63,8 +73,12 @@ class Model:
         model the rows are consecutive steps of one episode, oldest first: each row's prediction
         reads the rows before it (the first row's window repeats it)."""
         xs, xr, xh = window_rows(self.norm.inputs(state, robot, human), None, self.history)
+        p, v = self.net.predictor, torch.as_tensor(phi, dtype=torch.float32).reshape(1, -1)
         with torch.no_grad():
-            out = self.net.predictor(xs, xr, xh, torch.as_tensor(phi, dtype=torch.float32).reshape(1, -1))
+            if self.personal == "bias":
+                out = p.out(torch.relu(p.head_input(p.trunk(xs, xr, xh)) + v))
+            else:
+                out = p(xs, xr, xh, v)
         return self.norm.to_position(human, out)
 
     def folded(self) -> FoldedPredictor:

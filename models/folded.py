@@ -38,6 +38,7 @@ class FoldedPredictor:
         w2 = sd["integrate2.weight"]
         self._w2h = w2[:, :hidden].T.astype(np.float32).copy()
         self._w2phi, self._b2 = w2[:, hidden:], sd["integrate2.bias"]
+        self._personal_bias = p.embedding_dim == 0  # a person's vector is an offset of b (models/api.py)
         self._residual = n.target == "residual"
         self._human_dim = p.config.human_dim
         self.dims = {"state": p.config.state_dim, "robot": p.config.robot_dim, "human": p.config.human_dim}
@@ -47,7 +48,9 @@ class FoldedPredictor:
         self._bo = (sd["out.bias"] * n.std[key] + n.mean[key]).astype(np.float32)
 
     def bias_for(self, phi: np.ndarray) -> np.ndarray:
-        return (self._w2phi @ np.asarray(phi, np.float64) + self._b2).astype(np.float32)
+        """The bias of integrating layer 2 for a person's vector: W_φ φ + b, or b + δ."""
+        v = np.asarray(phi, np.float64)
+        return (self._b2 + v if self._personal_bias else self._w2phi @ v + self._b2).astype(np.float32)
 
     def predict(self, bias: np.ndarray, state, robot, human) -> np.ndarray:
         """Rows (N, ·) or single rows (·) in raw units → next position, same leading shape. With a

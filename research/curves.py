@@ -18,7 +18,7 @@ import torch
 from models import checkpoint
 from research.data import load_npz
 from research.executors import Cell, run
-from research.methods import WINDOW_ROWS, make, trained_as
+from research.methods import CANDIDATES, WINDOW_ROWS, make, trained_as
 from research.protocol import evaluate_users
 from research.sampling import UserBatches
 from research.training import train
@@ -28,12 +28,13 @@ METHODS = ("supervised_fixed", "supervised_finetuned", "reptile", "cavia", "maml
 # Not in 'all': ask for them with --methods. 'window' is the main rows with the history window.
 WINDOW = tuple(m.name for m in WINDOW_ROWS if m.name.removesuffix("_history") in METHODS)
 EXTRA = ("ours_history", "maml_at_training_rate", *(m.name for m in WINDOW_ROWS if m.name != "ours_history"))
-EXTRA += ("maml_at_training_rate_history",)
+EXTRA += ("maml_at_training_rate_history", *(m.name for m in CANDIDATES))
 RATIO_TOP = 1.6  # the ratio plot's upper limit
 BUDGETS = (1000, 2000, 5000, 10000, 20000, 60000)
 # Slowest first, so two workers finish together (measured meta-updates per second, one thread).
 COST = {"maml": 4, "reptile": 2, "ours_no_bias_reduction": 1.5, "cavia": 1.5}
 COST |= {f"{m}_history": 1.2 * c for m, c in (*COST.items(), ("ours", 1), ("supervised_fixed", 0.5))}
+COST["ours_from_reptile_history"] = 1.8
 
 
 def eval_path(out: Path, method: str, steps: int) -> Path:

@@ -65,6 +65,7 @@ def make(name: str, cfg: MethodConfig | None = None, **overrides) -> Method:
 
 __all__ = [
     "METHODS",
+    "CANDIDATES",
     "REFERENCE_ROWS",
     "TABLE_I",
     "TABLE_I_WINDOW",

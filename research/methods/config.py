@@ -13,9 +13,10 @@ LAMBDA_INIT, LAMBDA_BIAS, DECAY = 1.0, 1.0, 0.9
 # users only (scripts/choose_history.sh; docs/RESULTS.md, "A model that sees intention").
 HISTORY = 10
 WINDOWED = "_history"  # the suffix of a method's windowed variant
-# Not in the paper: reptile_bias's evaluation rate on the bias of integrating layer 2, and the
-# share of ours_from_reptile's meta-updates trained as Reptile (docs/RESULTS.md, "The served model").
-BIAS_LR, REPTILE_START = 0.05, 0.5
+# Not in the paper: reptile_bias's rate on the bias of integrating layer 2 (5 SGD steps), chosen on
+# training users only (research/bias_choice.py, docs/bias_choice.json: 0.8 % gain at 0.01, 18.4 %
+# from 1 on), and the share of ours_from_reptile's meta-updates trained as Reptile.
+BIAS_LR, REPTILE_START = 1.0, 0.5
 
 
 @dataclass(frozen=True)

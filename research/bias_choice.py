@@ -1,0 +1,73 @@
+"""The choice of reptile_bias's adaptation (config.py, BIAS_LR) on training users only: Reptile
+with the window trained on users 0-16 of the default population (2,000 meta-updates, seed 0), each
+rate and step count of SGD on the person's bias evaluated on users 17-19 (support and query from
+different trials, three draws a person), beside fine-tuning every weight as Reptile evaluates.
+
+    python -m research.bias_choice --data data/default.npz --out docs/bias_choice.json
+"""
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from models import checkpoint
+from research.data import load_npz
+from research.methods import make
+from research.protocol import evaluate_users
+from research.sampling import UserBatches
+from research.training import train
+
+TRAIN, VAL = list(range(17)), [17, 18, 19]
+RATES, STEPS = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0), (5, 20)
+
+
+def choose(data: str, work: Path, steps: int = 2000) -> dict:
+    torch.set_num_threads(1)
+    d = load_npz(data)
+    stem = work / "reptile_history"
+    if stem.with_suffix(".json").exists():
+        net, norm, _, _ = checkpoint.load(stem)
+    else:
+        net, norm, _, _ = train(d.of_users(TRAIN), make("reptile_history"), steps, seed=0, progress=False, out=stem)
+    batches = UserBatches(d.of_users(VAL), norm, net.config.history)
+
+    def score(method) -> dict:
+        r = evaluate_users(method, net, norm, batches, VAL, np.random.default_rng(1), repeats=3)
+        return {"adapted_mse": r["adapted_mse"], "population_mse": r["population_mse"]}
+
+    rows = [
+        {"steps": n, "lr": lr, **score(make("reptile_bias_history", inner_lr=lr, inner_steps=n, decay=1.0))}
+        for n in STEPS
+        for lr in RATES
+    ]
+    return {
+        "train_users": "0-16", "val_users": VAL, "meta_updates": steps, "data": data,
+        "bias": rows, "every_weight": score(make("reptile_history")),
+    }  # fmt: skip
+
+
+def markdown(c: dict) -> str:
+    lines = ["| SGD steps | rate | adapted MSE | gain over unadapted |", "|---:|---:|---:|---:|"]
+    for r in c["bias"]:
+        lines.append(
+            f"| {r['steps']} | {r['lr']:g} | {r['adapted_mse']:.3e} | {1 - r['adapted_mse'] / r['population_mse']:.1%} |"
+        )
+    w = c["every_weight"]
+    lines.append(
+        f"| every weight, 5 | 0.01 | {w['adapted_mse']:.3e} | {1 - w['adapted_mse'] / w['population_mse']:.1%} |"
+    )
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--data", default="data/default.npz")
+    ap.add_argument("--work", default="runs/bias_choice")
+    ap.add_argument("--out", default="docs/bias_choice.json")
+    a = ap.parse_args()
+    result = choose(a.data, Path(a.work))
+    Path(a.out).write_text(json.dumps(result, indent=1))
+    print(markdown(result))
