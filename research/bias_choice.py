@@ -51,14 +51,9 @@ def choose(data: str, work: Path, steps: int = 2000) -> dict:
 
 def markdown(c: dict) -> str:
     lines = ["| SGD steps | rate | adapted MSE | gain over unadapted |", "|---:|---:|---:|---:|"]
-    for r in c["bias"]:
-        lines.append(
-            f"| {r['steps']} | {r['lr']:g} | {r['adapted_mse']:.3e} | {1 - r['adapted_mse'] / r['population_mse']:.1%} |"
-        )
-    w = c["every_weight"]
-    lines.append(
-        f"| every weight, 5 | 0.01 | {w['adapted_mse']:.3e} | {1 - w['adapted_mse'] / w['population_mse']:.1%} |"
-    )
+    gain = lambda r: f"{r['adapted_mse']:.3e} | {1 - r['adapted_mse'] / r['population_mse']:.1%} |"  # noqa: E731
+    lines += [f"| {r['steps']} | {r['lr']:g} | {gain(r)}" for r in c["bias"]]
+    lines.append(f"| every weight, 5 | 0.01 | {gain(c['every_weight'])}")
     return "\n".join(lines) + "\n"
 
 
