@@ -16,7 +16,7 @@ class UsageError(SystemExit):
 
 def add_commands(sub) -> None:
     adders = (_add_simulate, _add_import_csv, _add_sim_report, _add_train, _add_assess, _add_evaluate)
-    for add in (*adders, _add_curves, _add_results, _add_drift, _add_demo):
+    for add in (*adders, _add_export, _add_curves, _add_results, _add_drift, _add_demo):
         add(sub)
 
 
@@ -240,6 +240,24 @@ def _assess(a):
     if a.record:
         checkpoint.update_info(a.checkpoint, evaluation=summary(r, a.data, a.repeats, a.seed))
         print(f"recorded in {a.checkpoint}.json")
+
+
+def _add_export(sub) -> None:
+    s = sub.add_parser("export", help="save a checkpoint as a method evaluated from its training (e.g. reptile_bias)")
+    s.add_argument("--checkpoint", required=True)
+    s.add_argument("--method", required=True, help="a method whose checkpoint_of is the checkpoint's method")
+    s.add_argument("--out", required=True)
+    s.set_defaults(run=_export)
+
+
+def _export(a):
+    from research.export import export
+
+    try:
+        version = export(a.checkpoint, a.method, a.out)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    print(f"wrote {a.out} (model version {version})")
 
 
 def _add_evaluate(sub) -> None:
