@@ -187,10 +187,18 @@ class AuditPage(BaseModel):
     limit: int
 
 
+PERSONAL = Field(
+    description="what a person's stored vector is: `embedding`, the model's φ; `bias`, an offset of the bias of "
+    "its integrating layer 2 (a model without φ, such as Reptile's weights)"
+)
+
+
 class WindowModelInfo(BaseModel):
     model_version: str
     method: str
     history: int = Field(description="steps of each input block one prediction reads")
+    personal: Literal["embedding", "bias"] = PERSONAL
+    embedding_dim: int = Field(description="floats in a person's stored vector of this model (`window`)")
     training: dict
 
 
@@ -198,7 +206,8 @@ class ModelInfo(BaseModel):
     model_version: str
     method: str
     dims: dict[str, int]
-    embedding_dim: int
+    embedding_dim: int = Field(description="floats in a person's stored vector (`embedding`)")
+    personal: Literal["embedding", "bias"] = PERSONAL
     history: int = Field(description="steps of each input block one prediction reads (1: the current row only)")
     adaptation: dict
     target: str

@@ -46,6 +46,7 @@ async def model_info(request: Request, runtime: RuntimeDep):
         method=m.info["method"],
         dims=m.dims,
         embedding_dim=m.embedding_dim,
+        personal=m.personal,
         history=m.history,
         adaptation=m.adapt_cfg.to_dict(),
         target=m.norm.target,
@@ -54,7 +55,12 @@ async def model_info(request: Request, runtime: RuntimeDep):
         window_model=None
         if w is None
         else WindowModelInfo(
-            model_version=w.version, method=w.info["method"], history=w.history, training=_training(w)
+            model_version=w.version,
+            method=w.info["method"],
+            history=w.history,
+            personal=w.personal,
+            embedding_dim=w.embedding_dim,
+            training=_training(w),
         ),
     )
 
