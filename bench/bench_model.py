@@ -15,7 +15,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from timing import timed  # noqa: E402
 
-from models.api import SHIPPED, Model  # noqa: E402
+from models.api import Model  # noqa: E402
+from models.files import SHIPPED  # noqa: E402
 from models.normalization import Normalizer  # noqa: E402
 from research.methods import METHODS, make  # noqa: E402
 from research.sampling import UserBatches  # noqa: E402

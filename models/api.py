@@ -15,12 +15,10 @@ import torch
 from models import checkpoint
 from models.adaptation import adapt_bias, embed
 from models.contract import INPUTS
+from models.files import SHIPPED
 from models.folded import FoldedPredictor
 from models.history import segment_starts, window_rows
 from models.metrics import target_mse
-
-SHIPPED = Path(__file__).parent / "checkpoints" / "default"
-SHIPPED_HISTORY = SHIPPED.with_name("history")  # the same population, read through a window (H = 10)
 
 
 @dataclass

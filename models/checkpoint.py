@@ -10,6 +10,7 @@ from safetensors.torch import load_file, save_file
 
 from models.adaptation import AdaptConfig
 from models.contract import ContractError
+from models.files import paths
 from models.networks import FastAdaptNet, NetConfig
 from models.normalization import Normalizer
 
@@ -18,13 +19,6 @@ FORMAT = 1
 
 class CheckpointError(ContractError):
     """A checkpoint that is missing, corrupted, truncated or does not match its description."""
-
-
-def paths(stem: str | Path) -> tuple[Path, Path]:
-    stem = Path(stem)
-    if stem.suffix in (".json", ".safetensors"):
-        stem = stem.with_suffix("")
-    return stem.with_suffix(".safetensors"), stem.with_suffix(".json")
 
 
 def digest(path: Path) -> str:

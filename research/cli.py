@@ -408,7 +408,7 @@ def _add_drift(sub) -> None:
 def _drift(a):
     import torch
 
-    from models.api import SHIPPED
+    from models.files import SHIPPED
     from research.drift import markdown, sweep
 
     torch.set_num_threads(1)

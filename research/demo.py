@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from clients.client import Client
-from models.api import SHIPPED, Model
+from models.api import Model
+from models.files import SHIPPED
 from research.simulated import simulate_dataset
 
 

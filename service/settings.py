@@ -9,8 +9,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError
 
-from models import checkpoint
-from models.api import SHIPPED, SHIPPED_HISTORY
+from models.files import SHIPPED, SHIPPED_HISTORY, paths
 from models.quality import QualitySettings
 
 
@@ -24,7 +23,7 @@ def is_loopback(host: str) -> bool:
 
 
 def _checkpoint_exists(stem: Path) -> Path:
-    for path in checkpoint.paths(stem):
+    for path in paths(stem):
         if not path.exists():
             raise ValueError(f"checkpoint file {path} does not exist")
     return stem

@@ -6,7 +6,6 @@ import torch
 from models.networks import FastAdaptNet, NetConfig
 from models.normalization import Batch
 from research.methods.config import MethodConfig
-from research.sampling import UserBatches
 
 
 class Method:
@@ -22,13 +21,13 @@ class Method:
     def build(self, net_cfg: NetConfig) -> FastAdaptNet:
         return FastAdaptNet(net_cfg, use_embedding=self.uses_embedding, use_init_net=self.uses_init_net)
 
-    def prepare(self, data: UserBatches) -> None:
+    def prepare(self, data) -> None:
         """Hook before training or evaluation on `data` (the oracle reads the true parameters)."""
 
     def begin_step(self, step: int, steps: int) -> None:
         """Hook before meta-update `step` of `steps` (a method whose training has phases)."""
 
-    def sample(self, data: UserBatches, users: np.ndarray, rng: np.random.Generator) -> tuple[Batch, Batch]:
+    def sample(self, data, users: np.ndarray, rng: np.random.Generator) -> tuple[Batch, Batch]:
         chosen = rng.choice(users, min(self.cfg.k_users, len(users)), replace=False)
         return data.random_pairs(chosen, self.cfg.n_support, self.cfg.n_query, rng)
 

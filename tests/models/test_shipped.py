@@ -19,7 +19,7 @@ def test_the_shipped_model_adapts_as_it_always_has():
 
 
 def test_the_shipped_history_model_reads_ten_steps_and_beats_the_one_step_model():
-    from models.api import SHIPPED
+    from models.files import SHIPPED
 
     z = np.load(DATA)
     one_step, history = Model(), Model(SHIPPED.with_name("history"))
