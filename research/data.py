@@ -87,16 +87,18 @@ def load_npz(path: str | Path) -> Dataset:
     path = Path(path)
     if not path.exists():
         raise DataError(f"{path}: no such file")
-    try:
-        z = np.load(path, allow_pickle=False)
-    except Exception as e:  # a truncated or foreign file
-        raise DataError(f"{path}: not a readable .npz ({e})") from e
-    with z:
-        missing = [k for k in ARRAYS if k not in z.files]
-        if missing:
-            raise DataError(f"{path}: missing arrays {missing}")
-        meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
-        return Dataset(**{k: z[k] for k in ARRAYS}, meta=meta)
+    # Our own handle: numpy leaves its file open when a truncated archive fails to open.
+    with open(path, "rb") as f:
+        try:
+            z = np.load(f, allow_pickle=False)
+        except Exception as e:  # a truncated or foreign file
+            raise DataError(f"{path}: not a readable .npz ({e})") from e
+        with z:
+            missing = [k for k in ARRAYS if k not in z.files]
+            if missing:
+                raise DataError(f"{path}: missing arrays {missing}")
+            meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
+            return Dataset(**{k: z[k] for k in ARRAYS}, meta=meta)
 
 
 def import_csv(path: str | Path) -> Dataset:
