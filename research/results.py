@@ -94,6 +94,16 @@ def drift(figures: Path | None) -> str:
     return markdown(_json("drift.json"))
 
 
+def served(figures: Path | None) -> str:
+    from research import served as sv
+
+    return sv.markdown(
+        sv.cross_validation(DOCS / "served" / "cells"),
+        sv.curves(DOCS / "served" / "curves", DOCS / "curves" / "evals", 20000),
+        20000,
+    )
+
+
 GENERATORS = {
     "sim-report": sim_report,
     "table1": table1,
@@ -106,6 +116,7 @@ GENERATORS = {
     "history-choice": history_choice,
     "embeddings": embeddings,
     "drift": drift,
+    "served": served,
 }
 
 
