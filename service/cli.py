@@ -5,6 +5,7 @@ import getpass
 import json
 import os
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 from service.start import StartupError, load_models, load_settings, open_store, preflight
@@ -115,11 +116,17 @@ def _asyncapi(a) -> None:
     print(f"wrote {a.out}")
 
 
+@contextmanager
 def _write_sessions(database_url: str | None):
-    """Write sessions on the store named by the settings, migrated to this code's schema."""
+    """Write sessions on the store named by the settings, migrated to this code's schema; the
+    engine's connections are closed when the command ends."""
     from service.store.db import session_factory
 
-    return session_factory(open_store(load_settings(_given(database_url=database_url)), pool_size=1), write=True)
+    engine = open_store(load_settings(_given(database_url=database_url)), pool_size=1)
+    try:
+        yield session_factory(engine, write=True)
+    finally:
+        engine.dispose()
 
 
 def _add_readapt(sub) -> None:
@@ -140,10 +147,10 @@ def _readapt(a) -> int:
     torch.set_num_threads(a.threads)
     models = load_models(settings)
     model = models.model
-    sessions = _write_sessions(a.database_url)
     also = f" (or lacks window model {models.window.version}'s, registered with episodes)" if models.window else ""
     print(f"re-adapting everyone whose newest embedding is not of model {model.version}{also}", file=sys.stderr)
-    r = readapt_all(sessions, models, Caller(_actor(), "operator"), settings.keep_versions, ProgressBar("readapt"))
+    with _write_sessions(a.database_url) as sessions:
+        r = readapt_all(sessions, models, Caller(_actor(), "operator"), settings.keep_versions, ProgressBar("readapt"))
     print(f"re-adapted {len(r.done)} people to model {model.version}")
     for user, why in sorted(r.failed.items()):
         print(f"could not re-adapt {user}: {why}")
@@ -170,7 +177,7 @@ def _add_keys(sub) -> None:
 def _keys(a) -> None:
     from service.store import queries
 
-    with _write_sessions(a.database_url)() as session:
+    with _write_sessions(a.database_url) as sessions, sessions() as session:
         if a.keys_command == "create":
             try:
                 key = queries.create_key(session, a.name, a.role, _actor())

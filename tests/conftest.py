@@ -63,6 +63,18 @@ def trained_history(small_dataset, tmp_path_factory):
     return stem
 
 
+@pytest.fixture(scope="session")
+def trained_reptile_bias(small_dataset, tmp_path_factory):
+    """Reptile with a 4-step window, served as reptile_bias: a person is an offset of a bias."""
+    from research.methods import make
+    from research.training import train
+
+    stem = tmp_path_factory.mktemp("ckpt_reptile_bias") / "reptile_bias"
+    method = make("reptile_bias_history", hidden=32, history=4)
+    train(small_dataset, method, steps=60, seed=0, out=stem, progress=False)
+    return stem
+
+
 # PostgreSQL: the real server of every machine of this project (127.0.0.1:5432, trust, database
 # `test`). Each test run makes a database of its own and each test a schema in it.
 PG_ADMIN = os.environ.get("FASTADAPT_TEST_PG", "postgresql://postgres@127.0.0.1:5432/test")

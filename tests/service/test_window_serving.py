@@ -16,13 +16,15 @@ from models.api import Model
 from tests.service.live import live_server
 
 
-@pytest.fixture(scope="module")
-def served(trained, trained_history, tmp_path_factory):
+@pytest.fixture(scope="module", params=["trained_history", "trained_reptile_bias"])
+def served(request, trained, tmp_path_factory):
+    """Beside the one-step model, a window model of ours (φ) and one of Reptile's (a person's bias)."""
+    window_stem = request.getfixturevalue(request.param)
     db = f"sqlite:///{tmp_path_factory.mktemp('window_db') / 's.db'}"
-    settings = dict(checkpoint=trained, window_checkpoint=str(trained_history), database_url=db)
+    settings = dict(checkpoint=trained, window_checkpoint=str(window_stem), database_url=db)
     with live_server(adapt_processes=1, **settings) as (url, keys):
         with Client(url, keys["operator"]) as c:
-            yield c, Model(trained), Model(trained_history), settings
+            yield c, Model(trained), Model(window_stem), settings
 
 
 def _rows(d, user):
