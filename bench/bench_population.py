@@ -157,6 +157,23 @@ def recovery(url: str, proc, keys: dict, support: dict, one: dict, processes: in
     return back - killed, float(np.percentile(during, 99)), float(np.percentile(before, 99))
 
 
+def under_load(url: str, key: str, one: dict, requests: int, loads: list) -> tuple[list, float]:
+    """The robot's /predict latencies while each of `loads` (a disturbing client's target and
+    arguments) runs in a process of its own; (latencies, disturbing requests a second)."""
+    stop, count = multiprocessing.Event(), multiprocessing.Value("i", 0)
+    procs = [multiprocessing.Process(target=disturbing, args=(*load, stop, count)) for load in loads]
+    for p in procs:
+        p.start()
+    time.sleep(2)
+    t0, c0 = time.perf_counter(), count.value
+    ms = latencies(url, "/predict", one, requests, key)
+    rate = (count.value - c0) / (time.perf_counter() - t0)
+    stop.set()
+    for p in procs:
+        p.join(60)
+    return ms, rate
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--people", type=int, default=100_000)
@@ -182,26 +199,16 @@ def main() -> None:
             if not people:
                 continue
             keys = json.loads(Path(f"{tmp}/keys{people}.json").read_text())
-            latency["idle"] = latencies(url, "/predict", one, a.requests, keys["robot"])
-            stop, count = multiprocessing.Event(), multiprocessing.Value("i", 0)
+            latency["idle"] = (latencies(url, "/predict", one, a.requests, keys["robot"]), None)
             ids = [f"p{i:06d}" for i in range(0, people, max(1, people // 300))]
-            load = [
-                multiprocessing.Process(
-                    target=disturbing, args=(registering, url, keys["operator"], support, stop, count)
-                ),
-                multiprocessing.Process(target=disturbing, args=(dashboard, url, keys["dashboard"], ids, stop, count)),
-            ]
-            for p in load:
-                p.start()
-            time.sleep(2)
-            t0, c0 = time.perf_counter(), count.value
-            latency["an operator registers people, a dashboard polls map and similar"] = latencies(
-                url, "/predict", one, a.requests, keys["robot"]
-            )
-            rate = (count.value - c0) / (time.perf_counter() - t0)
-            stop.set()
-            for p in load:
-                p.join(60)
+            operator = (registering, url, keys["operator"], support)
+            board = (dashboard, url, keys["dashboard"], ids)
+            for name, loads in (
+                ("an operator registers people", [operator]),
+                ("a dashboard polls map and similar", [board]),
+                ("both", [operator, board]),
+            ):
+                latency[name] = under_load(url, keys["robot"], one, a.requests, loads)
             recoveries["warm spare (default)"] = [recovery(url, proc, keys, support, one, 2) for _ in range(a.kills)]
         finally:
             proc.send_signal(signal.SIGTERM)
@@ -225,11 +232,11 @@ def main() -> None:
     print("| people served | server process RSS MB |\n|---:|---:|")
     for people, mb in memory.items():
         print(f"| {people:,} | {mb:.0f} |")
-    idle_p99 = np.percentile(latency["idle"], 99)
+    idle_p99 = np.percentile(latency["idle"][0], 99)
     print(f"\n| condition, {a.people:,} people | disturbing requests/s | /predict p50 ms | p99 ms | p99 ÷ idle |")
     print("|---|---:|---:|---:|---:|")
-    for name, ms in latency.items():
-        r = f"{rate:,.0f}" if name != "idle" else ""
+    for name, (ms, rate) in latency.items():
+        r = f"{rate:,.0f}" if rate is not None else ""
         p50, p99 = np.percentile(ms, 50), np.percentile(ms, 99)
         print(f"| {name} | {r} | {p50:.3f} | {p99:.3f} | {p99 / idle_p99:.2f} |")
     print("\n| adapt process killed | kill → next /adapt 200, s (each kill) | robot p99 ms meanwhile | "

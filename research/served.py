@@ -1,8 +1,8 @@
 """The choice of the served model (docs/RESULTS.md §12), from committed run outputs: the `cpu`
 cross-validation of the candidates (`fastadapt evaluate --methods served --seeds 3`, its cells in
 docs/served/cells/) and their learning curves on the unseen people, one run a seed
-(docs/served/curves/sN/), each paired person by person with today's served model (ours with the
-window, docs/curves/evals/ours_history_STEPS.json) and with Reptile's weights unadapted."""
+(docs/served/curves/s{seed}/), each paired person by person with today's served model (ours with the
+window, docs/curves/evals/ours_history_{steps}.json) and with Reptile's weights unadapted."""
 
 import json
 from pathlib import Path

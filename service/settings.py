@@ -131,6 +131,9 @@ class Settings(BaseSettings):
         description="the dashboard's snapshots of every person (map, similar) are rebuilt beside the serving loop "
         "at most this often; the previous one is served meanwhile",
     )
+    map_points: int = Field(
+        10_000, ge=2, le=1_000_000, description="points of the dashboard's map at most; beyond, an even sample"
+    )
     stream_max_rate_hz: float = Field(
         2000, gt=0, le=1e6, description="messages a second one stream connection is answered, at most (faster waits)"
     )

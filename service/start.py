@@ -196,7 +196,7 @@ def start(app: FastAPI, prepared: Prepared) -> None:
     app.state.quality = _live_quality(app, settings, runtime)
     observe.update_gauges(runtime, app.state.quality)
     app.state.embedding_space = SpaceCache(
-        runtime, dashboard.map_json(runtime.model.version), settings.snapshot_interval_s
+        runtime, dashboard.map_json(runtime.model.version, settings.map_points), settings.snapshot_interval_s
     )
     app.state.offload = adapt_processes.start(
         settings,

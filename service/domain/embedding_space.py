@@ -17,17 +17,52 @@ class EmbeddingMap:
 
 
 def pca_map(user_ids: list[str], phi: np.ndarray, generation: int) -> EmbeddingMap:
+    """The first two principal components, from the E×E covariance (its cost grows with n only
+    through two matrix products), each signed so that its largest loading is positive."""
     if len(user_ids) < 2:
         return EmbeddingMap(user_ids, np.zeros((len(user_ids), 2)), [0.0, 0.0], generation)
     centred = phi.astype(np.float64) - phi.mean(0)
-    _, s, vt = np.linalg.svd(centred, full_matrices=False)
-    var = s**2
-    total = var.sum()
-    k = min(2, len(s))
+    var, vecs = np.linalg.eigh(centred.T @ centred)
+    var, vecs = np.clip(var[::-1], 0, None), vecs[:, ::-1]
+    k = min(2, len(var))
+    axes = vecs[:, :k] * np.sign(vecs[np.abs(vecs[:, :k]).argmax(0), np.arange(k)])
     xy = np.zeros((len(user_ids), 2))
-    xy[:, :k] = centred @ vt[:k].T
+    xy[:, :k] = centred @ axes
+    total = var.sum()
     explained = [float(v / total) if total > 0 else 0.0 for v in var[:2]] + [0.0] * (2 - k)
     return EmbeddingMap(user_ids, xy, explained, generation)
+
+
+class ServedSpace:
+    """The served embeddings as one growing (n, E) table kept up to date as people come and go,
+    so a snapshot is three copies made in C (no sort, no loop over people holding the
+    interpreter lock against the serving thread). A removal moves the last row into the gap."""
+
+    def __init__(self, dim: int):
+        self.ids: list[str] = []
+        self.row: dict[str, int] = {}
+        self._phi = np.zeros((64, dim), np.float32)
+
+    def put(self, user_id: str, phi: np.ndarray) -> None:
+        i = self.row.get(user_id)
+        if i is None:
+            i = self.row[user_id] = len(self.ids)
+            self.ids.append(user_id)
+            if i == len(self._phi):
+                self._phi = np.concatenate([self._phi, np.zeros_like(self._phi)])
+        self._phi[i] = phi
+
+    def remove(self, user_id: str) -> None:
+        i = self.row.pop(user_id, None)
+        if i is None:
+            return
+        last = self.ids.pop()
+        if last != user_id:
+            self.ids[i], self.row[last] = last, i
+            self._phi[i] = self._phi[len(self.ids)]
+
+    def copy(self) -> tuple[list[str], np.ndarray, dict[str, int]]:
+        return list(self.ids), self._phi[: len(self.ids)].copy(), dict(self.row)
 
 
 @dataclass(frozen=True)
@@ -35,7 +70,8 @@ class Snapshot:
     """The served embeddings at one generation of the cache, with what the dashboard asks of them."""
 
     user_ids: list[str]
-    phi: np.ndarray  # (n, E)
+    phi: np.ndarray  # (n, E) float32
+    sq: np.ndarray  # (n,) squared norms of phi, for distances by one matrix product
     index: dict[str, int]
     map: EmbeddingMap
     map_json: bytes  # GET /dashboard/map's answer, encoded once
@@ -57,9 +93,9 @@ class SpaceCache:
 
     def _build(self) -> Snapshot:
         gen = self.runtime.generation  # read first: a change during the build makes the next one
-        ids, phi = self.runtime.embeddings()
+        ids, phi, index = self.runtime.embeddings()
         m = pca_map(ids, phi, gen)
-        return Snapshot(ids, phi, {u: i for i, u in enumerate(ids)}, m, self.encode(m))
+        return Snapshot(ids, phi, np.einsum("ij,ij->i", phi, phi), index, m, self.encode(m))
 
     def get(self) -> Snapshot:
         snap = self._snap
@@ -81,11 +117,22 @@ class SpaceCache:
 
 def nearest(snap: Snapshot, user_id: str, k: int) -> list[tuple[str, float]] | None:
     """The k people closest to `user_id` (Euclidean distance in embedding space), closest first;
-    None for a person not served."""
+    None for a person not served. Candidates come from one matrix product and a partition (linear
+    in n, and numpy lets go of the interpreter lock for both); their distances are then computed
+    exactly, so rounding in the product cannot reorder close people."""
     i = snap.index.get(user_id)
     if i is None:
         return None
-    d = np.linalg.norm(snap.phi - snap.phi[i], axis=1)
-    d[i] = np.inf
-    order = np.argsort(d, kind="stable")[: min(k, len(d) - 1)]
-    return [(snap.user_ids[j], float(d[j])) for j in order]
+    n, k = len(snap.user_ids), min(k, len(snap.user_ids) - 1)
+    if k <= 0:
+        return []
+    d2 = snap.sq - 2 * (snap.phi @ snap.phi[i])
+    d2[i] = np.inf
+    m = min(n - 1, k + CANDIDATE_MARGIN)
+    cand = np.argpartition(d2, m - 1)[:m] if m < n - 1 else np.flatnonzero(np.isfinite(d2))
+    d = np.linalg.norm(snap.phi[cand].astype(np.float64) - snap.phi[i], axis=1)
+    order = np.lexsort((cand, d))[:k]  # ties: the earlier id first
+    return [(snap.user_ids[cand[j]], float(d[j])) for j in order]
+
+
+CANDIDATE_MARGIN = 32  # extra candidates taken from the product before the exact distances

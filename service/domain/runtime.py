@@ -14,6 +14,7 @@ from threadpoolctl import threadpool_limits
 from models.api import Model
 from models.folded import FoldedPredictor
 from models.history import join_windows
+from service.domain.embedding_space import ServedSpace
 from service.errors import StaleEmbedding, UnknownUser
 from service.store.orm import Embedding
 
@@ -76,6 +77,7 @@ class Runtime:
         self.window_folded = self.window.folded() if self.window is not None else None
         self.history = max(self.model.history, self.window.history if self.window is not None else 1)
         self._users: dict[str, CachedUser] = {}
+        self._space = ServedSpace(self.model.embedding_dim)  # the served embeddings, for the dashboard
         # The last version of each deleted user: an embedding at or below it is never served again,
         # whichever order a delete and an adapt of the same person reach the cache in.
         self._deleted: dict[str, int] = {}
@@ -104,6 +106,10 @@ class Runtime:
                 self._users[row.user_id] = CachedUser(
                     bias, row.version, row.model_version, made, phi, row.support_mse_after, window
                 )
+                if phi is not None:
+                    self._space.put(row.user_id, phi)
+                else:
+                    self._space.remove(row.user_id)
                 self.generation += 1
 
     def _window_of(self, row, made: float) -> CachedUser | None:
@@ -121,6 +127,7 @@ class Runtime:
             old = self._users.get(user_id)
             if old is not None and old.embedding_version <= up_to_version:
                 del self._users[user_id]
+                self._space.remove(user_id)
                 self.generation += 1
         for hook in self.on_forget:
             hook(user_id)
@@ -139,11 +146,10 @@ class Runtime:
             raise StaleEmbedding(user_id, user.model_version, self.model.version)
         return user
 
-    def embeddings(self) -> tuple[list[str], np.ndarray]:
-        """The served people (sorted) and their embeddings (n, E)."""
-        served = sorted((u, c.phi) for u, c in list(self._users.items()) if c.phi is not None)
-        ids = [u for u, _ in served]
-        return ids, (np.stack([p for _, p in served]) if served else np.zeros((0, self.model.embedding_dim)))
+    def embeddings(self) -> tuple[list[str], np.ndarray, dict[str, int]]:
+        """The served people, their embeddings (n, E) in the same order, and each one's row."""
+        with self._lock:
+            return self._space.copy()
 
     def version_of(self, user_id: str) -> int:
         """The cached version of a person (served or not; 0 if none), for the feed to skip what it has."""

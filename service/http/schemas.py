@@ -285,10 +285,11 @@ class MapPoint(BaseModel):
 
 
 class EmbeddingMapOut(BaseModel):
-    """Every served person's embedding projected on its first two principal components."""
+    """The served people's embeddings projected on their first two principal components: every
+    person, or an even sample of FASTADAPT_MAP_POINTS of them where more are served."""
 
     model_version: str
-    people: int
+    people: int = Field(description="people served (the points may be a sample of them)")
     explained_variance: list[float] = Field(description="of each of the two components, as a fraction")
     points: list[MapPoint]
 

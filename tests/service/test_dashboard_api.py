@@ -71,3 +71,11 @@ def test_the_previous_snapshot_is_served_until_the_interval_has_passed(make_clie
     assert client.get("/users/a/similar").status_code == 404  # not in the snapshot yet
     assert until(lambda: client.get("/dashboard/map").json()["people"] == 1, timeout=10) >= 0
     assert client.get("/users/a/similar").json()["similar"] == []
+
+
+def test_a_map_of_more_people_than_its_points_is_an_even_sample(make_client, small_dataset):
+    client = make_client(snapshot_interval_s=0, map_points=3)
+    for i in range(7):
+        _adapt(client, small_dataset, f"p{i}", i % 5)
+    m = _map_of(client, 7)
+    assert [p["user_id"] for p in m["points"]] == ["p0", "p3", "p6"]

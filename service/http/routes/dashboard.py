@@ -8,6 +8,7 @@ import numpy as np
 import orjson
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import FileResponse, Response
+from starlette.concurrency import run_in_threadpool
 
 from service.domain.embedding_space import nearest
 from service.errors import UnknownUser
@@ -26,6 +27,7 @@ from service.http.schemas import (
 from service.store import queries
 
 PAGE = Path(__file__).parent.parent / "dashboard"
+NEAREST_ON_LOOP = 5_000  # people; above it a search (~10 µs per 1,000 people) leaves the loop
 router = APIRouter(tags=["dashboard"])
 # The page and its files load nothing from elsewhere, run no inline script and may not be framed
 # (no clickjacking of an operator's session), and browsers must not guess their types.
@@ -64,19 +66,26 @@ async def page():
     return FileResponse(PAGE / "index.html", media_type="text/html", headers=PAGE_HEADERS)
 
 
-def map_json(model_version: str):
-    """The encoder of GET /dashboard/map's answer, which the space cache runs once per change."""
+def map_json(model_version: str, max_points: int):
+    """The encoder of GET /dashboard/map's answer, which the space cache runs once per change: at
+    most `max_points` points, evenly spaced over the served table when there are more people (a
+    scatter of more is unreadable, and each point costs the encoding interpreter time)."""
 
     def encode(m) -> bytes:
-        points = [{"user_id": u, "x": float(x), "y": float(y)} for u, (x, y) in zip(m.user_ids, m.xy, strict=True)]
-        body = {"model_version": model_version, "people": len(points), "explained_variance": m.explained_variance}
+        n = len(m.user_ids)
+        keep = np.linspace(0, n - 1, max_points).round().astype(int) if n > max_points else np.arange(n)
+        xy = m.xy[keep].tolist()
+        points = [{"user_id": m.user_ids[i], "x": x, "y": y} for i, (x, y) in zip(keep.tolist(), xy, strict=True)]
+        body = {"model_version": model_version, "people": n, "explained_variance": m.explained_variance}
         return orjson.dumps({**body, "points": points})
 
     return encode
 
 
-# The two below answer from the space cache in microseconds, so they run on the event loop: in the
-# thread pool their Python work would hold the interpreter lock against the loop's thread.
+# The two below answer from the space cache, on the event loop for a small population: in the
+# thread pool their Python work would hold the interpreter lock against the loop's thread. For a
+# large one the nearest people are found in the thread pool, where numpy's product and partition
+# let go of the lock.
 @router.get("/dashboard/map", response_model=EmbeddingMapOut, **allowed("dashboard"))
 async def embedding_map(request: Request):
     """Every served person on the first two principal components of the served embeddings;
@@ -87,7 +96,11 @@ async def embedding_map(request: Request):
 @router.get("/users/{user_id}/similar", response_model=SimilarOut, **allowed("dashboard", errors=(404,)))
 async def similar(request: Request, user_id: UserIdPath, k: int = Query(5, ge=1, le=100)):
     """The k people whose embeddings are closest to this person's (this server's model)."""
-    found = nearest(request.app.state.embedding_space.get(), user_id, k)
+    snap = request.app.state.embedding_space.get()
+    if len(snap.user_ids) > NEAREST_ON_LOOP:
+        found = await run_in_threadpool(nearest, snap, user_id, k)
+    else:
+        found = nearest(snap, user_id, k)
     if found is None:
         raise UnknownUser(user_id)
     return SimilarOut(user_id=user_id, similar=[Neighbour(user_id=u, distance=d) for u, d in found])
