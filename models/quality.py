@@ -8,7 +8,6 @@ An episode's rows are consecutive steps: the row of step t+1 holds `human` at t+
 the prediction of step t was about. Rows of different episodes are never paired.
 """
 
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,6 +21,9 @@ class QualitySettings:
     drift_hold_s: float = 3.0  # ... for this long (and out of it: at or below, as long)
     buffer_rows: int = 2000  # the most recent rows kept per person, for re-adapting from them
     batch_rows: int = 256  # at most this many rows wait; the stream's watcher scores them every 0.1 s
+    retention_s: float = 600.0  # a person's book and rows are dropped once their streams were idle this long
+    process_rows: int = 1_000_000  # rows all buffers of a process hold at most (the idlest person's go first)
+    implausible_factor: float = 100.0  # a row whose φ = 0 error is above this × the support MSE is never kept
 
 
 class Window:
@@ -63,7 +65,7 @@ class PersonQuality:
         self.drift_since: float | None = None  # when the current state began
         self.onset: float | None = None  # in drift: when the live MSE crossed the threshold
         self._crossed: float | None = None  # when the ratio last crossed the threshold
-        self.created = now
+        self.created = self.last = now  # made, and last scored
 
     def add(self, now: float, adapted_sq: np.ndarray, population_sq: np.ndarray) -> str | None:
         """Scores of rows (squared normalized errors, mean over position dims); returns "entered"
@@ -72,6 +74,7 @@ class PersonQuality:
             return None
         self.window.add(now, float(adapted_sq.sum()), float(population_sq.sum()), len(adapted_sq))
         self.scored += len(adapted_sq)
+        self.last = now
         self.since = now if self.since is None else self.since
         return self._update(now)
 
@@ -104,32 +107,51 @@ class PersonQuality:
 
 
 class RowBuffer:
-    """The most recent scored rows of one person (at most `rows`, whole batches): inputs, the
-    position that followed, and the episode (connection) each came from, oldest first."""
+    """The most recent scored rows of one person, at most `rows`, in one ring allocated with the
+    first rows: inputs, the position that followed, when, the episode (connection) and the source
+    (the number of the key that sent them) of each; oldest first when read."""
 
     def __init__(self, rows: int):
-        self.max_rows, self.n = rows, 0
-        self.batches: deque = deque()  # (time, raw rows, following positions, episode)
+        self.max_rows, self.n, self.end = rows, 0, 0  # rows held; where the next one goes
+        self.x = self.y = None
+        self.t = np.zeros(rows)
+        self.episode = np.zeros(rows, np.int64)
+        self.source = np.zeros(rows, np.int32)
 
-    def extend(self, now: float, raw: np.ndarray, following: np.ndarray, episode: int) -> None:
-        self.batches.append((now, raw, following, episode))
-        self.n += len(raw)
-        while self.batches and self.n - len(self.batches[0][1]) >= self.max_rows:
-            self.n -= len(self.batches.popleft()[1])
+    def extend(self, now: float, raw: np.ndarray, following: np.ndarray, episode: int, source: int = 0) -> None:
+        if self.x is None:
+            self.x = np.zeros((self.max_rows, raw.shape[1]), np.float32)
+            self.y = np.zeros((self.max_rows, following.shape[1]), np.float32)
+        raw, following = raw[-self.max_rows :], following[-self.max_rows :]
+        at = (self.end + np.arange(len(raw))) % self.max_rows
+        self.x[at], self.y[at], self.t[at], self.episode[at], self.source[at] = raw, following, now, episode, source
+        self.end = (self.end + len(raw)) % self.max_rows
+        self.n = min(self.max_rows, self.n + len(raw))
+
+    def _order(self) -> np.ndarray:
+        return (self.end - self.n + np.arange(self.n)) % self.max_rows
 
     def arrays(self, since: float = -np.inf) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(inputs (N, ds + dr + dh), next positions (N, dh), episode ids (N,)) of the last
-        `rows` rows scored at or after `since`."""
-        kept = [b for b in self.batches if b[0] >= since]
-        if not kept:
-            return np.zeros((0, 0), np.float32), np.zeros((0, 0), np.float32), np.zeros(0, np.int64)
-        x = np.concatenate([b[1] for b in kept])[-self.max_rows :]
-        y = np.concatenate([b[2] for b in kept])[-self.max_rows :]
-        e = np.concatenate([np.full(len(b[1]), b[3], np.int64) for b in kept])[-self.max_rows :]
+        """(inputs (N, ds + dr + dh), next positions (N, dh), episode ids (N,)) of the rows
+        scored at or after `since`."""
+        x, y, e, _ = self.rows(since)
         return x, y, e
 
+    def rows(self, since: float = -np.inf) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """`arrays` and each row's source."""
+        if self.x is None:
+            return np.zeros((0, 0), np.float32), np.zeros((0, 0), np.float32), np.zeros(0, np.int64), np.zeros(0)
+        at = self._order()
+        at = at[self.t[at] >= since]
+        return self.x[at], self.y[at], self.episode[at], self.source[at]
+
+    @property
+    def nbytes(self) -> int:
+        held = 0 if self.x is None else self.x.nbytes + self.y.nbytes
+        return held + self.t.nbytes + self.episode.nbytes + self.source.nbytes
+
     def __len__(self) -> int:
-        return min(self.n, self.max_rows)
+        return self.n
 
 
 class EpisodeScorer:

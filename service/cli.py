@@ -168,10 +168,17 @@ def _add_keys(sub) -> None:
     k = ks.add_parser("create", help="make a key and print it once")
     k.add_argument("--role", required=True, choices=list(ROLES))
     k.add_argument("--name", required=True)
-    ks.add_parser("list", help="names, roles and dates (never the keys)")
+    k.add_argument("--supplies", default="", help=SUPPLIES_HELP)
+    ks.add_parser("list", help="names, roles, whom they supply and dates (never the keys)")
+    k = ks.add_parser("supplies", help="replace whose live rows a key may supply as a stored support")
+    k.add_argument("name")
+    k.add_argument("patterns", help=SUPPLIES_HELP + " ('' for nobody)")
     k = ks.add_parser("revoke", help="revoke a key by name (every server stops accepting it)")
     k.add_argument("name")
     s.set_defaults(run=_keys)
+
+
+SUPPLIES_HELP = "comma-separated ids and prefix* cells whose streamed rows may become their stored support"
 
 
 def _keys(a) -> None:
@@ -180,16 +187,25 @@ def _keys(a) -> None:
     with _write_sessions(a.database_url) as sessions, sessions() as session:
         if a.keys_command == "create":
             try:
-                key = queries.create_key(session, a.name, a.role, _actor())
+                key = queries.create_key(session, a.name, a.role, _actor(), a.supplies)
             except ValueError as e:
                 raise StartupError(str(e)) from None
             print(key)
             print(f"made key {a.name!r} (role {a.role}); it is shown once: store it now", file=sys.stderr)
         elif a.keys_command == "list":
-            print("| name | role | created | revoked |\n|---|---|---|---|")
+            print("| name | role | supplies | created | revoked |\n|---|---|---|---|---|")
             for k in queries.list_keys(session):
                 revoked = k.revoked_at.isoformat(timespec="seconds") if k.revoked_at else ""
-                print(f"| {k.name} | {k.role} | {k.created_at.isoformat(timespec='seconds')} | {revoked} |")
+                made = k.created_at.isoformat(timespec="seconds")
+                print(f"| {k.name} | {k.role} | {k.supplies if k.role != 'operator' else '*'} | {made} | {revoked} |")
+        elif a.keys_command == "supplies":
+            try:
+                changed = queries.set_supplies(session, a.name, a.patterns, _actor())
+            except ValueError as e:
+                raise StartupError(str(e)) from None
+            if not changed:
+                raise StartupError(f"no active key named {a.name!r}")
+            print(f"key {a.name!r} supplies {a.patterns or 'nobody'}")
         elif not queries.revoke_key(session, a.name, _actor()):
             raise StartupError(f"no active key named {a.name!r}")
         else:

@@ -168,6 +168,21 @@ class Settings(BaseSettings):
     live_buffer_rows: int = Field(
         2000, ge=0, le=100_000, description="the most recent stream rows kept per person for readapt from live rows"
     )
+    live_retention_s: float = Field(
+        600,
+        gt=0,
+        le=86_400 * 30,
+        description="a person's live book and rows go once their streams idled this long",
+    )
+    live_process_rows: int = Field(
+        1_000_000,
+        ge=0,
+        le=100_000_000,
+        description="rows all live buffers of a process hold (the idlest go first)",
+    )
+    live_implausible_factor: float = Field(
+        100.0, gt=1, description="a streamed row whose φ = 0 error is this × the support MSE or more is never buffered"
+    )
     auto_readapt: bool = Field(False, description="re-adapt a person from their live rows when they enter drift")
     auto_readapt_interval_s: float = Field(
         300, gt=0, description="automatic re-adaptations of one person at most once per this many seconds"
@@ -217,6 +232,9 @@ class Settings(BaseSettings):
             drift_factor=self.drift_factor,
             drift_hold_s=self.drift_hold_s,
             buffer_rows=self.live_buffer_rows,
+            retention_s=self.live_retention_s,
+            process_rows=self.live_process_rows,
+            implausible_factor=self.live_implausible_factor,
         )
 
     def resolved_metrics_role(self) -> str | None:

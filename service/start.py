@@ -25,7 +25,7 @@ from service.domain.access import KeyRing
 from service.domain.embedding_space import SpaceCache
 from service.domain.feed import ChangeFeed, pruner
 from service.domain.offload import SUPERVISOR, die_with
-from service.domain.quality import LiveQuality, record_drift
+from service.domain.quality import LiveQuality, allowed_live_support, record_drift
 from service.domain.readapt import CannotReadapt
 from service.domain.runtime import Models, Runtime
 from service.errors import ServiceError
@@ -34,7 +34,7 @@ from service.http.routes import dashboard
 from service.settings import Settings
 from service.store import queries
 from service.store.db import make_engine, session_factory
-from service.store.keys import ROLES, Caller
+from service.store.keys import AUTOMATIC, ROLES, Caller
 from service.store.migrate import head_revision, upgrade_to_head
 
 log = logging.getLogger("fastadapt")
@@ -42,7 +42,7 @@ log = logging.getLogger("fastadapt")
 # adapt pool's pickling) keeps the event loop's thread waiting until the switch interval ends:
 # 5 ms by default, five ticks of a 1 kHz control loop.
 SWITCH_INTERVAL_S = 0.0005
-AUTO_READAPT = Caller("live-quality", "operator")  # who the audit trail says made an automatic re-adaptation
+AUTO_READAPT = Caller(AUTOMATIC, "operator")  # who the audit trail says made an automatic re-adaptation
 
 
 class StartupError(SystemExit):
@@ -243,7 +243,9 @@ def _feed(app: FastAPI, settings: Settings, runtime: Runtime) -> ChangeFeed:
         settings.sync_interval_s,
         listen.render_as_string(hide_password=False) if listen is not None else None,
         # The predict plane writes nothing, not even housekeeping: the control plane prunes.
-        on_sync=gauges if settings.plane == "predict" else lambda: (gauges(), prune()),
+        on_sync=(lambda: (gauges(), app.state.quality.expire()))
+        if settings.plane == "predict"
+        else lambda: (gauges(), app.state.quality.expire(), prune()),
         on_error=observe.STORE_ERRORS.labels("change_feed").inc,
     )
     feed.load()
@@ -286,9 +288,11 @@ async def _auto_readapt(app: FastAPI, user_id: str) -> None:
     runtime = app.state.runtime
     try:
         version = runtime.cached(user_id).embedding_version
-        support = app.state.quality.live_support(user_id)
+        support, detail = await allowed_live_support(
+            app.state.quality, app.state.keys, app.state.write_sessions, user_id
+        )
         row, _ = await app.state.offload.run(
-            adapt_processes.readapt, user_id, (AUTO_READAPT.name, AUTO_READAPT.role), support, version
+            adapt_processes.readapt, user_id, (AUTO_READAPT.name, AUTO_READAPT.role), support, version, detail
         )
     except (ServiceError, CannotReadapt, SQLAlchemyError) as e:
         log.warning("could not re-adapt %s from live rows: %s", user_id, e)

@@ -30,9 +30,19 @@ class KeyRing:
     def __init__(self, enabled: bool = True):
         self.enabled = enabled
         self._snapshot: tuple[dict[str, Caller], dict[bytes, Caller]] = ({}, {})
+        self._by_name: dict[str, Caller] = {}
 
     def replace(self, by_hash: dict[str, Caller]) -> None:
         self._snapshot = (by_hash, {})
+        self._by_name = {c.name: c for c in by_hash.values()}
+
+    def may_supply(self, key_name: str, user_id: str) -> bool:
+        """Whether the active key of this name may supply `user_id`'s stored support now (its
+        grant as the store has it; a revoked key supplies nobody). Everyone, with auth off."""
+        if not self.enabled:
+            return True
+        caller = self._by_name.get(key_name)
+        return caller is not None and caller.may_supply(user_id)
 
     def caller(self, headers) -> Caller:
         """The caller named by an `Authorization: Bearer <key>` header among the raw ASGI headers."""

@@ -1,21 +1,26 @@
 """Each person's prediction error, live, in this process: the streams it answers are scored as they
 run (models/quality.py), in memory only. A delete or a new embedding version starts a person over.
+Rows become a stored support only from keys allowed to supply that person (service/store/keys.py).
 
 Every process scores its own streams: a person streamed to two processes has two books, and the
 quality route says which process answered (docs/OPERATIONS.md, "Live quality").
 """
 
+import asyncio
 import itertools
 import logging
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 from sqlalchemy.exc import SQLAlchemyError
 
 from models.contract import INPUTS
 from models.quality import EpisodeScorer, PersonQuality, QualitySettings, RowBuffer, Scoring
+from service.domain.readapt import CannotReadapt
 from service.domain.runtime import CachedUser, Runtime
 from service.errors import ServiceError
 from service.store import queries
@@ -24,6 +29,13 @@ log = logging.getLogger("fastadapt.quality")
 
 
 class LiveQuality:
+    """Every person's book (live scores, drift state) and the ring of their latest rows, each row
+    with the key and connection that sent it. Bounded: a person idle for `retention_s` is dropped
+    (oldest first, in time order, so the cost is per person dropped), and all rings of a process
+    hold at most `process_rows` rows (the idlest person's ring goes first). A delete or a new
+    version starts a person over; a tombstone keeps a stream that raced a delete from bringing
+    the old version's rows back."""
+
     def __init__(
         self,
         runtime: Runtime,
@@ -41,19 +53,30 @@ class LiveQuality:
         self.scorings = {runtime.model.version: Scoring.of(runtime.model, runtime.folded)}
         if runtime.window is not None:
             self.scorings[runtime.window.version] = Scoring.of(runtime.window, runtime.window_folded)
-        self.people: dict[str, PersonQuality] = {}
-        self.buffers: dict[str, RowBuffer] = {}
+        self.people: OrderedDict[str, PersonQuality] = OrderedDict()  # least recently scored first
+        self.buffers: OrderedDict[str, RowBuffer] = OrderedDict()  # the same order
+        self.implausible: dict[str, dict[int, int]] = {}  # person → source → rows refused as implausible
+        self.drifting: set[str] = set()
+        self._tombstones: OrderedDict[str, tuple[int, float]] = OrderedDict()  # person → (version, when)
+        self._sources: dict[str, int] = {}  # key name → its number in the rings
+        self._names: list[str] = []
         self._episodes = itertools.count(1)
-        self._lock = threading.Lock()  # the loop scores; the feed's thread forgets deleted people
+        self._lock = threading.Lock()  # the loop scores; the feed's thread forgets and expires
 
-    def connection(self, user_id: str, user: CachedUser) -> "StreamScoring":
-        """A new stream connection: its own episode, never paired with another's rows."""
+    def connection(self, user_id: str, user: CachedUser, key_name: str = "anonymous") -> "StreamScoring":
+        """A new stream connection: its own episode, never paired with another's rows; its rows
+        carry the key's name."""
         if not self.enabled:
             return NoScoring()
         scorer = self.scorings[self.runtime.model.version].scorer(self.s.batch_rows)  # the rows' layout: both models'
-        return StreamScoring(self, user_id, user.embedding_version, next(self._episodes), scorer)
+        with self._lock:
+            source = self._sources.get(key_name)
+            if source is None:
+                source = self._sources[key_name] = len(self._names)
+                self._names.append(key_name)
+        return StreamScoring(self, user_id, user.embedding_version, next(self._episodes), scorer, source)
 
-    def score(self, user_id: str, user: CachedUser, episode: int, scorer: EpisodeScorer) -> None:
+    def score(self, user_id: str, user: CachedUser, episode: int, scorer: EpisodeScorer, source: int = 0) -> None:
         """Score the rows whose follower has arrived."""
         scored = self.scorings[user.model_version].score(scorer)
         if scored is None:
@@ -61,28 +84,79 @@ class LiveQuality:
         raw, following, adapted, population = scored
         now = self.clock()
         with self._lock:
+            ended = self._tombstones.get(user_id)
+            if ended is not None and user.embedding_version <= ended[0]:
+                return  # scored for a version deleted meanwhile
             person = self.people.get(user_id)
             if person is None or person.version != user.embedding_version:
                 person = self.people[user_id] = PersonQuality(user.embedding_version, user.support_mse, self.s, now)
-            buffer = self.buffers.get(user_id)
-            if buffer is None:
-                buffer = self.buffers[user_id] = RowBuffer(self.s.buffer_rows)
-            buffer.extend(now, raw, following, episode)
+                self.buffers.pop(user_id, None)  # a new version starts the rows over too
+                self.implausible.pop(user_id, None)
+            self.people.move_to_end(user_id)
+            self._keep(user_id, now, raw, following, population, user.support_mse, episode, source)
             event = person.add(now, adapted, population)
+            (self.drifting.add if person.in_drift else self.drifting.discard)(user_id)
             live, _, rows = person.live(now)
+            self._expire(now)
         ratio = live / user.support_mse if rows >= self.s.min_rows and user.support_mse > 0 else None
         self.on_scored(len(adapted), ratio)
         if event is not None:
             self.on_drift(user_id, event, self.report(user_id))
 
+    def _keep(self, user_id, now, raw, following, population, support_mse, episode, source) -> None:
+        """Buffer the rows the served model finds plausible: a row whose population (φ = 0) error
+        is `implausible_factor` times the person's support MSE or more is counted, not kept."""
+        if self.s.buffer_rows <= 0:
+            return
+        if support_mse > 0:
+            ok = population < self.s.implausible_factor * support_mse
+            if not ok.all():
+                refused = self.implausible.setdefault(user_id, {})
+                refused[source] = refused.get(source, 0) + int((~ok).sum())
+                raw, following = raw[ok], following[ok]
+        if not len(raw):
+            return
+        buffer = self.buffers.get(user_id)
+        if buffer is None:
+            while self.buffers and (len(self.buffers) + 1) * self.s.buffer_rows > self.s.process_rows:
+                self.buffers.popitem(last=False)  # the idlest person's ring
+            buffer = self.buffers[user_id] = RowBuffer(self.s.buffer_rows)
+        self.buffers.move_to_end(user_id)
+        buffer.extend(now, raw, following, episode, source)
+
+    def expire(self) -> None:
+        """Drop whoever has been idle past the retention (the feed's thread calls it every sync,
+        so an idle process gives its memory back)."""
+        with self._lock:
+            self._expire(self.clock())
+
+    def _expire(self, now: float) -> None:
+        old = now - self.s.retention_s
+        while self.people and self._last(next(iter(self.people))) < old:
+            user_id, _ = self.people.popitem(last=False)
+            self.buffers.pop(user_id, None)
+            self.implausible.pop(user_id, None)
+            self.drifting.discard(user_id)
+        while self._tombstones and next(iter(self._tombstones.values()))[1] < old:
+            self._tombstones.popitem(last=False)
+
+    def _last(self, user_id: str) -> float:
+        return self.people[user_id].last
+
     def streamed(self, user_id: str) -> CachedUser:
         """The embedding a stream answers a person with (the window model's, where they have one)."""
         return self.runtime.answering(self.runtime.cached(user_id), fed=True)[0]
 
-    def forget(self, user_id: str) -> None:
+    def forget(self, user_id: str, up_to_version: int = 2**62) -> None:
+        """A delete: the book and rows go, and rows of a version up to `up_to_version` still in
+        flight are never kept."""
         with self._lock:
             self.people.pop(user_id, None)
             self.buffers.pop(user_id, None)
+            self.implausible.pop(user_id, None)
+            self.drifting.discard(user_id)
+            self._tombstones[user_id] = (up_to_version, self.clock())
+            self._tombstones.move_to_end(user_id)
 
     def report(self, user_id: str) -> dict:
         """What GET /users/{id}/quality answers (the person must be served: the caller checks)."""
@@ -90,9 +164,11 @@ class LiveQuality:
         with self._lock:
             person, buffer = self.people.get(user_id), self.buffers.get(user_id)
             if person is not None and person.version != user.embedding_version:
-                person = None  # scored under an older version: nothing yet for this one
+                person, buffer = None, None  # scored under an older version: nothing yet for this one
             live, population, rows = person.live(now) if person else (None, None, 0)
             state = person.state(now) if person else "no_data"
+            by_source = self._count(buffer.rows()[3]) if buffer else {}
+            implausible = {self._names[k]: n for k, n in self.implausible.get(user_id, {}).items()} if person else {}
             return {
                 "user_id": user_id,
                 "embedding_version": user.embedding_version,
@@ -111,43 +187,87 @@ class LiveQuality:
                 },
                 "window_s": self.s.window_s,
                 "buffered_rows": len(buffer) if buffer else 0,
+                "buffered_by": by_source,
+                "refused_implausible": implausible,
             }
 
-    def everyone(self) -> list[dict]:
-        """Every person this process has scored and still serves, in drift first."""
+    def _count(self, sources: np.ndarray) -> dict[str, int]:
+        keys, counts = np.unique(sources, return_counts=True)
+        return {self._names[k]: int(n) for k, n in zip(keys, counts, strict=True)}
+
+    def page(self, offset: int, limit: int) -> tuple[list[dict], int]:
+        """A page of everyone this process has scored and still serves: those in drift first (by
+        id), then the most recently scored first; and how many there are. It costs what its page
+        and offset hold, not what the process holds."""
+        with self._lock:
+            drifting = sorted(self.drifting)
+            total = len(self.people)
+            rest = itertools.islice(
+                (u for u in reversed(self.people) if u not in self.drifting),
+                max(0, offset - len(drifting)),
+                max(0, offset + limit - len(drifting)),
+            )
+            ids = drifting[offset : offset + limit] + list(rest)
         out = []
-        for user_id in list(self.people):
+        for user_id in ids[:limit]:
             try:
                 out.append(self.report(user_id))
             except ServiceError:  # deleted or moved to another model meanwhile
                 continue
-        return sorted(out, key=lambda r: (r["drift"]["state"] != "drift", r["user_id"]))
+        return out, total
 
     def in_drift(self) -> int:
-        return sum(p.in_drift for p in list(self.people.values()))
+        return len(self.drifting)
 
-    def live_support(self, user_id: str) -> dict[str, np.ndarray]:
-        """The buffered rows as a support set: the data contract's arrays and an episode id per
-        row (one per stream connection, so a history model's windows restart there). A person in
-        drift gives only the rows since it began (what they are like now)."""
+    def live_support(self, user_id: str, may_supply: Callable[[str], bool]) -> "LiveSupport":
+        """The buffered rows of keys that `may_supply` this person as a support set: the data
+        contract's arrays and an episode per row, renumbered from 0 (one per stream connection,
+        so a window model's windows restart there). A person in drift gives only the rows since
+        it began (what they are like now). With the rows each key gave and each key refused."""
         with self._lock:
             buffer, person = self.buffers.get(user_id), self.people.get(user_id)
             since = person.onset if person is not None and person.in_drift and person.onset is not None else -np.inf
-            x, following, episode = buffer.arrays(since) if buffer else (None, None, None)
-        if x is None or not len(x):
-            return {}
+            x, following, episode, source = buffer.rows(since) if buffer else (None, None, None, np.zeros(0))
+            names = list(self._names)
+            implausible = {names[k]: n for k, n in self.implausible.get(user_id, {}).items()}
+        allowed = {k: may_supply(names[k]) for k in np.unique(source).tolist()}
+        ok = np.array([allowed[k] for k in source.tolist()], bool) if len(source) else np.zeros(0, bool)
+        used = self._count_in(names, source[ok])
+        refused = {name: {"rows": n, "why": "not_allowed"} for name, n in self._count_in(names, source[~ok]).items()}
+        for name, n in implausible.items():
+            refused.setdefault(name, {"rows": 0, "why": "implausible"})["implausible_rows"] = n
+        if not ok.any():
+            return LiveSupport({}, used, refused)
+        x, following, episode = x[ok], following[ok], np.unique(episode[ok], return_inverse=True)[1]
         d = self.runtime.model.dims
         cut = np.cumsum([d[g] for g in INPUTS])[:-1]
         state, robot, human = np.split(x, cut, axis=1)
-        return {"state": state, "robot": robot, "human": human, "next_human": following, "episode": episode}
+        arrays = {"state": state, "robot": robot, "human": human, "next_human": following, "episode": episode}
+        return LiveSupport(arrays, used, refused)
+
+    @staticmethod
+    def _count_in(names: list[str], sources: np.ndarray) -> dict[str, int]:
+        keys, counts = np.unique(sources, return_counts=True)
+        return {names[k]: int(n) for k, n in zip(keys.tolist(), counts.tolist(), strict=True)}
+
+
+@dataclass(frozen=True)
+class LiveSupport:
+    """A support set from live rows, with the rows each key supplied to it (`used`) and the rows of
+    keys refused, by key, with why (`not_allowed`; `implausible_rows` counts those never kept)."""
+
+    arrays: dict[str, np.ndarray]
+    used: dict[str, int]
+    refused: dict[str, dict]
 
 
 class StreamScoring:
     """One connection's part: each answered row is held until the next one arrives; every
     `batch_rows` rows (and when the connection's watcher asks, and at its end) they are scored."""
 
-    def __init__(self, book: LiveQuality, user_id: str, version: int, episode: int, scorer: EpisodeScorer):
+    def __init__(self, book: LiveQuality, user_id: str, version: int, episode: int, scorer: EpisodeScorer, source=0):
         self.book, self.user_id, self.version, self.episode, self.scorer = book, user_id, version, episode, scorer
+        self.source = source
 
     def add(self, raw: np.ndarray, a: np.ndarray, prediction: np.ndarray, user: CachedUser) -> None:
         """`a`: the answer's W_h h (models/folded.py `predict_keeping`)."""
@@ -155,7 +275,7 @@ class StreamScoring:
             self.scorer.restart()
             self.version = user.embedding_version
         if self.scorer.add(raw, a, prediction):
-            self.book.score(self.user_id, user, self.episode, self.scorer)
+            self.book.score(self.user_id, user, self.episode, self.scorer, self.source)
 
     def flush(self) -> None:
         try:
@@ -163,7 +283,7 @@ class StreamScoring:
         except ServiceError:  # deleted or moved to another model: nothing to score for
             return
         if user.embedding_version == self.version:
-            self.book.score(self.user_id, user, self.episode, self.scorer)
+            self.book.score(self.user_id, user, self.episode, self.scorer, self.source)
 
 
 class NoScoring:
@@ -174,6 +294,32 @@ class NoScoring:
 
     def flush(self) -> None:
         pass
+
+
+async def allowed_live_support(quality: LiveQuality, keys, sessions, user_id: str) -> tuple[dict, dict]:
+    """A person's live rows from the keys allowed to supply them (`keys`: the process's KeyRing),
+    as (support arrays, the audit detail naming the keys and rows behind it). Each refused key is
+    audited under its own name; CannotReadapt when every buffered row was refused."""
+    found = quality.live_support(user_id, lambda key_name: keys.may_supply(key_name, user_id))
+    if found.refused:
+        await asyncio.get_running_loop().run_in_executor(None, record_refusals, sessions, user_id, found.refused)
+    if not found.arrays and found.refused:
+        names = ", ".join(sorted(found.refused))
+        raise CannotReadapt(
+            f"no live rows of {user_id!r} may become their support: those buffered came from keys not allowed to "
+            f"supply them, or were implausible ({names}); an operator allows a key with `fastadapt keys supplies`"
+        )
+    return found.arrays, {"live_rows": found.used}
+
+
+def record_refusals(sessions, user_id: str, refused: dict[str, dict]) -> None:
+    """One audit event per key whose live rows a support set refused, under that key's name."""
+    try:
+        with sessions() as s, s.begin():
+            for key_name, why in refused.items():
+                queries.audit(s, key_name, "live_support", user_id, "refused", why)
+    except SQLAlchemyError as e:
+        log.warning("audit: could not record the live rows refused for %s (%s)", user_id, type(e).__name__)
 
 
 def record_drift(sessions, user_id: str, event: str, report: dict) -> None:

@@ -65,6 +65,7 @@ def readapt_live(
     caller: Caller,
     keep_versions: int,
     answer=None,
+    detail: dict | None = None,
 ):
     """Re-adapt one person from their live rows (service/domain/quality.py `live_support`), stored
     as the new version's support set. Returns (row, answer(row)); row is None when the person is no
@@ -85,6 +86,7 @@ def readapt_live(
             answer or (lambda _row: {}),
             action="readapt_live",
             only_if_version=version,
+            detail=detail,
         )
 
 
@@ -98,6 +100,7 @@ def readapt_person(
     live: dict | None = None,
     version: int | None = None,
     min_rows: int = 1,
+    detail: dict | None = None,
 ) -> tuple[NewVersion | None, dict]:
     """POST /users/{id}/readapt's work, from the stored support (`live` None) or from live rows
     (the person at `version`): (what the cache must learn, or None; the answer). Picklable both
@@ -105,7 +108,9 @@ def readapt_person(
     if live is None:
         row, body = readapt_one(sessions, models, user_id, caller, keep_versions, answer)
     else:
-        row, body = readapt_live(sessions, models, user_id, version, live, min_rows, caller, keep_versions, answer)
+        row, body = readapt_live(
+            sessions, models, user_id, version, live, min_rows, caller, keep_versions, answer, detail
+        )
     return (None if row is None else NewVersion.of(row)), body
 
 

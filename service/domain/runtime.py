@@ -83,7 +83,7 @@ class Runtime:
         self._deleted: dict[str, int] = {}
         self._lock = threading.Lock()
         self.generation = 0  # counts changes of the served embeddings (the dashboard's map cache)
-        self.on_forget: list = []  # called with a user id after it is forgotten (live quality's buffers)
+        self.on_forget: list = []  # called with (user id, version) after it is forgotten (live quality's books)
 
     # The cache -----------------------------------------------------------------------------
     def remember(self, row: Embedding | NewVersion) -> None:
@@ -130,7 +130,7 @@ class Runtime:
                 self._space.remove(user_id)
                 self.generation += 1
         for hook in self.on_forget:
-            hook(user_id)
+            hook(user_id, up_to_version)
 
     def keep_only(self, user_ids: set[str]) -> None:
         """Forget everyone not in `user_ids` (a reload of the whole store)."""

@@ -64,7 +64,7 @@ def adapt(raw: bytes, content_type: str, idem_key: str | None, caller: tuple[str
     )
 
 
-def readapt(user_id: str, caller: tuple[str, str], live: dict | None, version: int | None):
+def readapt(user_id: str, caller: tuple[str, str], live: dict | None, version: int | None, detail: dict | None = None):
     from service.domain.readapt import readapt_person
     from service.http.convert import embedding_json
     from service.store.keys import Caller
@@ -80,6 +80,7 @@ def readapt(user_id: str, caller: tuple[str, str], live: dict | None, version: i
         live,
         version,
         s.min_support,
+        detail,
     )
 
 

@@ -251,13 +251,22 @@ class QualityOut(BaseModel):
     drift: DriftOut
     window_s: float
     buffered_rows: int = Field(description="recent rows kept for POST /users/{id}/readapt with source live")
+    buffered_by: dict[str, int] = Field(description="those rows by the name of the key that streamed them")
+    refused_implausible: dict[str, int] = Field(
+        description="rows never kept, by key: their φ = 0 error was FASTADAPT_LIVE_IMPLAUSIBLE_FACTOR × the support "
+        "MSE or more"
+    )
     process: dict = Field(description="the process that answered (pid, plane): each process scores its own streams")
 
 
 class QualityPage(BaseModel):
-    """Everyone this process has scored and still serves, those in drift first."""
+    """A page of the people this process has scored and still serves: those in drift first, then the
+    most recently scored."""
 
     people: list[QualityOut]
+    total: int = Field(description="people this process holds a book for (served or not yet forgotten)")
+    offset: int
+    limit: int
     process: dict
 
 

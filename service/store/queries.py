@@ -18,7 +18,7 @@ from sqlalchemy.orm import Session, undefer
 
 from models.contract import GROUPS, INPUTS, width_of
 from service.errors import IdempotencyConflict
-from service.store.keys import Caller, key_hash, new_key
+from service.store.keys import AUTOMATIC, Caller, key_hash, new_key, supply_patterns
 from service.store.orm import ApiKey, AuditEvent, Change, Embedding, IdempotentAnswer, User, utcnow
 
 log = logging.getLogger("fastadapt.store")
@@ -108,12 +108,16 @@ def add_embedding(
     idem: Idempotency | None = None,
     action: str = "adapt",
     only_if_version: int | None = None,
+    detail: dict | None = None,
 ) -> tuple[Embedding | None, dict]:
     """Store the next version of a user's embedding with its support set, in one transaction, and
     keep at most `keep_versions` of theirs. `answer(row)` gives the response body, which an
     Idempotency-Key stores with it. Returns (row, body); row is None when a retry got the stored
     answer of an earlier request, or when `only_if_version` is given and the user is no longer at
-    that version (re-adapted or deleted meanwhile: a re-adaptation must not bring anyone back)."""
+    that version (re-adapted or deleted meanwhile: a re-adaptation must not bring anyone back).
+    The newest version not made automatically (keys.AUTOMATIC) is kept whatever `keep_versions`
+    says, so automatic re-adaptations never push out what an operator made. `detail` goes into
+    the audit event."""
     for attempt in range(3):
         try:
             with session.begin():
@@ -151,8 +155,16 @@ def add_embedding(
                 )
                 session.add(row)
                 session.flush()
+                made = select(func.max(Embedding.version)).where(
+                    Embedding.user_id == user_id, Embedding.created_by != AUTOMATIC
+                )
+                keep = session.scalar(made) or 0
                 session.execute(
-                    delete(Embedding).where(Embedding.user_id == user_id, Embedding.version <= version - keep_versions)
+                    delete(Embedding).where(
+                        Embedding.user_id == user_id,
+                        Embedding.version <= version - keep_versions,
+                        Embedding.version != keep,
+                    )
                 )
                 body = answer(row)
                 if idem is not None:
@@ -161,7 +173,7 @@ def add_embedding(
                             actor=caller.name, key=idem.key, request_sha256=idem.request_sha256, response=body
                         )
                     )
-                audit(session, caller.name, action, user_id, "ok", {"version": version})
+                audit(session, caller.name, action, user_id, "ok", {"version": version, **(detail or {})})
                 _change(session, "embedding", user_id, version)
             return row, body
         except IntegrityError:
@@ -352,20 +364,21 @@ def audit_page(session: Session, offset: int, limit: int) -> tuple[list[AuditEve
 # Keys ------------------------------------------------------------------------------------------
 def active_keys(session: Session) -> dict[str, Caller]:
     rows = session.scalars(select(ApiKey).where(ApiKey.revoked_at.is_(None)))
-    return {k.key_hash: Caller(k.name, k.role) for k in rows}
+    return {k.key_hash: Caller(k.name, k.role, supply_patterns(k.supplies)) for k in rows}
 
 
-def create_key(session: Session, name: str, role: str, actor: str) -> str:
+def create_key(session: Session, name: str, role: str, actor: str, supplies: str = "") -> str:
     """A new key; the secret is returned once and only its hash is stored."""
     if not KEY_NAME.match(name):
         raise ValueError(f"a key name is 1 to 64 of A-Z a-z 0-9 _ . @ -, not {name!r}")
+    supplies = ",".join(supply_patterns(supplies))
     key = new_key()
     with session.begin():
         _serialize(session)
         if session.scalar(select(ApiKey).where(ApiKey.name == name)) is not None:
             raise ValueError(f"a key named {name!r} exists already (revoked keys keep their names)")
-        session.add(ApiKey(name=name, role=role, key_hash=key_hash(key)))
-        audit(session, actor, "key_create", name, "ok", {"role": role})
+        session.add(ApiKey(name=name, role=role, key_hash=key_hash(key), supplies=supplies))
+        audit(session, actor, "key_create", name, "ok", {"role": role, "supplies": supplies})
         _change(session, "key", name)
     return key
 
@@ -390,6 +403,20 @@ def create_first_keys(session: Session, roles, actor: str) -> dict[str, str] | N
 
 def list_keys(session: Session) -> list[ApiKey]:
     return list(session.scalars(select(ApiKey).order_by(ApiKey.created_at, ApiKey.id)))
+
+
+def set_supplies(session: Session, name: str, supplies: str, actor: str) -> bool:
+    """Replace whose live rows an active key may supply as a stored support ("" for nobody)."""
+    supplies = ",".join(supply_patterns(supplies))
+    with session.begin():
+        _serialize(session)
+        key = session.scalar(select(ApiKey).where(ApiKey.name == name, ApiKey.revoked_at.is_(None)))
+        if key is None:
+            return False
+        key.supplies = supplies
+        audit(session, actor, "key_supplies", name, "ok", {"supplies": supplies})
+        _change(session, "key", name)
+    return True
 
 
 def revoke_key(session: Session, name: str, actor: str) -> bool:

@@ -59,3 +59,15 @@ def test_the_row_buffer_keeps_the_newest_rows_and_those_since_a_time():
     assert len(b) == 5 and list(x[:, 0]) == [1, 2, 2, 3, 3] and list(e) == [1, 2, 2, 3, 3]
     x, _, e = b.arrays(since=2.5)
     assert list(e) == [3, 3]
+
+
+def test_the_row_buffer_is_one_ring_that_keeps_each_rows_source():
+    b = RowBuffer(rows=4)
+    b.extend(0.0, np.arange(12, dtype=np.float32).reshape(6, 2), np.zeros((6, 1), np.float32), episode=1, source=7)
+    b.extend(1.0, np.full((1, 2), 99, np.float32), np.ones((1, 1), np.float32), episode=2, source=3)
+    x, y, e, src = b.rows()
+    assert len(b) == 4 and x[:, 0].tolist() == [6, 8, 10, 99] and e.tolist() == [1, 1, 1, 2]
+    assert src.tolist() == [7, 7, 7, 3] and y[:, 0].tolist() == [0, 0, 0, 1]
+    ring = b.x
+    b.extend(2.0, np.zeros((3, 2), np.float32), np.zeros((3, 1), np.float32), episode=3, source=3)
+    assert b.x is ring  # written in place, never reallocated

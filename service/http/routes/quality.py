@@ -3,7 +3,8 @@ person. Served on both planes: the predict plane answers the streams, so it hold
 
 import os
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, Query, Request
+from starlette.concurrency import run_in_threadpool
 
 from service.http.access import allowed
 from service.http.deps import RuntimeDep
@@ -25,7 +26,17 @@ async def get_quality(user_id: UserIdPath, request: Request, runtime: RuntimeDep
 
 
 @router.get("/dashboard/quality", response_model=QualityPage, **allowed("dashboard"))
-async def dashboard_quality(request: Request):
-    """Everyone this process has scored and still serves, those in drift first."""
+async def dashboard_quality(
+    request: Request, offset: int = Query(0, ge=0, le=2**31 - 1), limit: int = Query(50, ge=1, le=500)
+):
+    """A page of the people this process has scored and still serves: those in drift first, then
+    the most recently scored. Built in the thread pool: its cost is the page's, not the population's."""
     process = _process(request)
-    return {"people": [{**r, "process": process} for r in request.app.state.quality.everyone()], "process": process}
+    people, total = await run_in_threadpool(request.app.state.quality.page, offset, limit)
+    return {
+        "people": [{**r, "process": process} for r in people],
+        "total": total,
+        "offset": offset,
+        "limit": limit,
+        "process": process,
+    }

@@ -54,14 +54,14 @@ async def predict_stream(ws: WebSocket):
         return await ws.send_denial_response(error_response(e))
     held[caller.name] = held.get(caller.name, 0) + 1
     try:
-        await _serve(ws, app, runtime, contract, user_id, user)
+        await _serve(ws, app, runtime, contract, user_id, user, caller.name)
     finally:
         held[caller.name] -= 1
         if not held[caller.name]:
             del held[caller.name]
 
 
-async def _serve(ws: WebSocket, app, runtime, contract, user_id: str, user) -> None:
+async def _serve(ws: WebSocket, app, runtime, contract, user_id: str, user, key_name: str) -> None:
     await ws.accept()
     observe.STREAMS_OPEN.inc()
     width = sum(contract.dims[g] for g in INPUTS)
@@ -70,7 +70,7 @@ async def _serve(ws: WebSocket, app, runtime, contract, user_id: str, user) -> N
     state = {"sending_since": None}
     send_timeout = app.state.settings.stream_send_timeout_s
     main = asyncio.current_task()
-    scoring = app.state.quality.connection(user_id, user)  # live quality (service/domain/quality.py)
+    scoring = app.state.quality.connection(user_id, user, key_name)  # live quality (service/domain/quality.py)
     watcher = asyncio.create_task(_watch(ws, runtime, user_id, state, send_timeout, main, scoring))
     history = runtime.history  # the longest window either model reads
     past: deque[np.ndarray] = deque(maxlen=history)  # this connection's last rows; stacked only for a window

@@ -1,6 +1,7 @@
 from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import JSONResponse
 
+from service.domain.quality import allowed_live_support
 from service.domain.readapt import CannotReadapt
 from service.errors import BadInput, Conflict, UnknownUser
 from service.http import adapt_processes
@@ -61,16 +62,18 @@ async def readapt_user(user_id: UserIdPath, request: Request, runtime: RuntimeDe
     """Re-adapt the person to this server's model, stored as a new version: from the support set of
     their newest version (`source` stored, the default), or from the rows this process's streams
     buffered for them (`live`; they become the new version's support set). 422 names why it
-    cannot be done (other widths, too few live rows)."""
+    cannot be done (other widths, too few live rows, rows only of keys not allowed to supply the
+    person: service/store/keys.py `may_supply`)."""
     raw = await request.body()
     # The strict parser of every body (one key once, no unknown keys), not the framework's.
     body = parse_json(request.headers.get("content-type", ""), raw, ReadaptRequest) if raw.strip() else None
-    state, live, version = request.app.state, None, None
-    if body is not None and body.source == "live":
-        version, live = runtime.cached(user_id).embedding_version, state.quality.live_support(user_id)
+    state, live, version, detail = request.app.state, None, None, None
     try:
+        if body is not None and body.source == "live":  # rows only of keys allowed to supply the person
+            version = runtime.cached(user_id).embedding_version
+            live, detail = await allowed_live_support(state.quality, state.keys, state.write_sessions, user_id)
         row, answer = await state.offload.run(
-            adapt_processes.readapt, user_id, (caller.name, caller.role), live, version
+            adapt_processes.readapt, user_id, (caller.name, caller.role), live, version, detail
         )
     except CannotReadapt as e:
         raise BadInput("support", f"cannot re-adapt {user_id!r}: {e}") from None
