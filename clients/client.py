@@ -120,8 +120,9 @@ class _API:
     def _get(self, path, params=None) -> Call:
         return Call("GET", path, {"params": params, "timeout": self._timeout(self.t.read)}, True)
 
-    def _write(self, method, path) -> Call:
-        return Call(method, path, {"timeout": self._timeout(self.t.adapt)}, False)
+    def _write(self, method, path, body=None) -> Call:
+        kw = {"timeout": self._timeout(self.t.adapt)} | ({"json": body} if body is not None else {})
+        return Call(method, path, kw, False)
 
     def adapt(self, user_id, state, robot, human, next_human, idempotency_key: str | None = None, episode=None):
         """Register a person from a support batch; returns the stored embedding. `episode`: an id per
@@ -156,8 +157,18 @@ class _API:
     def delete(self, user_id):
         return self._write("DELETE", _user(user_id))
 
-    def readapt(self, user_id):
-        return self._write("POST", _user(user_id, "/readapt"))
+    def readapt(self, user_id, source="stored"):
+        """A new version of the person: from their stored support (`stored`), or from the rows this
+        server's streams buffered for them (`live`), of keys allowed to supply them."""
+        return self._write("POST", _user(user_id, "/readapt"), None if source == "stored" else {"source": source})
+
+    def quality(self, user_id):
+        """The person's live error on this server's streams, beside their support MSE, and drift."""
+        return self._get(_user(user_id, "/quality"))
+
+    def qualities(self, offset=0, limit=50):
+        """A page of everyone this server has scored: those in drift first."""
+        return self._get("/dashboard/quality", {"offset": offset, "limit": limit})
 
     def model(self):
         return self._get("/model")
@@ -166,7 +177,20 @@ class _API:
         return self._get("/audit", {"offset": offset, "limit": limit})
 
 
-CALLS = ("adapt", "predict", "predict_batch", "users", "user", "versions", "delete", "readapt", "model", "audit")
+CALLS = (
+    "adapt",
+    "predict",
+    "predict_batch",
+    "users",
+    "user",
+    "versions",
+    "delete",
+    "readapt",
+    "quality",
+    "qualities",
+    "model",
+    "audit",
+)
 
 
 def _made_from_api(cls):

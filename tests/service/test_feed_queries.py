@@ -35,3 +35,35 @@ def test_serving_of_matches_serving_rows(store_url):
     with engine.connect() as conn:
         lean = {(r.user_id, r.version, r.model_version) for r in queries.serving_of(conn, "A", users)}
     assert lean == full == {("ours-only", 2, "A"), ("ours-then-other", 1, "A"), ("other-only", 2, "B")}
+    engine.dispose()
+
+
+def test_automatic_versions_never_push_out_the_newest_an_operator_made(store_url):
+    from sqlalchemy import select
+
+    from service.store.keys import AUTOMATIC
+    from service.store.orm import Embedding
+
+    engine = make_engine(store_url)
+    upgrade_to_head(engine)
+    sessions = session_factory(engine, write=True)
+
+    def add(who):
+        with sessions() as s:
+            queries.add_embedding(
+                s, "p", queries.NewEmbedding(np.zeros(32), "A", 1, 0.5, SUPPORT), who, 2, lambda _: {}
+            )
+
+    def kept():
+        with sessions() as s:
+            return sorted(s.scalars(select(Embedding.version).where(Embedding.user_id == "p")))
+
+    operator, auto = Caller("op", "operator"), Caller(AUTOMATIC, "operator")
+    add(operator)
+    for _ in range(3):
+        add(auto)
+    assert kept() == [1, 3, 4]  # two newest, and the operator's
+    add(operator)
+    add(auto)
+    assert kept() == [5, 6]
+    engine.dispose()

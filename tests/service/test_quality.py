@@ -176,3 +176,74 @@ def test_auto_readapt_makes_a_new_version_from_the_live_rows_on_drift(tmp_path, 
         current = c.user("auto")["current"]
         assert current["created_by"] == "live-quality" and current["n_support"] >= 50
         assert any(e["action"] == "readapt_live" and e["target"] == "auto" for e in c.audit()["events"])
+
+
+def _audit_of(c, action):
+    return [e for e in c.audit(limit=500)["events"] if e["action"] == action]
+
+
+@pytest.mark.full
+def test_a_robot_key_not_allowed_to_supply_cannot_rewrite_a_persons_support(tmp_path, small_dataset):
+    """The attack: a robot key streams another person's recording, then wild rows, under a victim's
+    id with auto re-adaptation on. No version is made, the operator's live readapt stores none of
+    those rows, and the refusal is audited under the robot key's name."""
+    db = f"sqlite:///{tmp_path / 'attack.db'}"
+    fast = {"quality_window_s": 1, "quality_min_rows": 50, "drift_hold_s": 0.3, "drift_factor": 3.0}
+    with (
+        live_server(database_url=db, stream_max_rate_hz=1e6, auto_readapt=True, **fast) as (url, keys),
+        Client(url, keys["operator"]) as c,
+        Client(url, keys["robot"]) as robot,
+    ):
+        s = support_of(small_dataset, 5, n=1000)
+        c.adapt("victim", s["state"], s["robot"], s["human"], s["next_human"])
+        other = _episode(small_dataset, 2, 5)
+        order = np.random.default_rng(0).permutation(len(other[0]))[:200]
+        wild = [a[order] for a in other]  # in range, but each row anywhere on the table
+        with robot.stream("victim") as stream:
+            for rows in (other, wild):
+                for i in range(len(rows[0])):
+                    stream.predict(rows[0][i], rows[1][i], rows[2][i])
+                    time.sleep(0.001)
+        # Drift began during the recording: the automatic re-adaptation was refused.
+        until(lambda: any(e["actor"] == "robot" and e["target"] == "victim" for e in _audit_of(c, "live_support")))
+        q = _quality(url, keys, "victim")
+        assert set(q["buffered_by"]) == {"robot"} and q["refused_implausible"]["robot"] > 0
+        r = httpx.post(
+            f"{url}/users/victim/readapt",
+            json={"source": "live"},
+            headers={"Authorization": f"Bearer {keys['operator']}"},
+        )
+        assert r.status_code == 422 and "not allowed" in r.json()["message"]
+        refusals = [e for e in _audit_of(c, "live_support") if e["target"] == "victim"]
+        assert len(refusals) >= 2 and {e["actor"] for e in refusals} == {"robot"}
+        assert all(e["outcome"] == "refused" and e["detail"]["why"] == "not_allowed" for e in refusals)
+        assert refusals[0]["detail"]["rows"] > 0 and refusals[0]["detail"]["implausible_rows"] > 0
+        time.sleep(0.5)
+        user = c.user("victim")
+        assert user["current_version"] == 1 and user["current"]["created_by"] == "operator"
+        assert not _audit_of(c, "readapt_live")
+
+
+def test_rows_of_a_key_allowed_to_supply_become_the_support_and_the_audit_names_it(tmp_path, trained, small_dataset):
+    from fastadapt import main
+
+    db = f"sqlite:///{tmp_path / 'allowed.db'}"
+    with (
+        live_server(checkpoint=trained, database_url=db, stream_max_rate_hz=1e6, sync_interval_s=0.1) as (url, keys),
+        Client(url, keys["operator"]) as c,
+        Client(url, keys["robot"]) as robot,
+    ):
+        s = support_of(small_dataset, 5)
+        c.adapt("cell1-ann", s["state"], s["robot"], s["human"], s["next_human"])
+        assert main(["keys", "--database-url", db, "supplies", "robot", "cell1-*"]) == 0
+        until(lambda: any(e["action"] == "key_supplies" for e in c.audit()["events"]))
+        time.sleep(0.5)  # the key ring reloads on the feed's next sync
+        state, robot_rows, human = _episode(small_dataset, 5, 3, 120)
+        with robot.stream("cell1-ann") as stream:
+            for i in range(len(state)):
+                stream.predict(state[i], robot_rows[i], human[i])
+        until(lambda: _quality(url, keys, "cell1-ann")["buffered_by"] == {"robot": 119})
+        new = c.readapt("cell1-ann", source="live")
+        assert new["version"] == 2 and new["n_support"] == 119
+        made = _audit_of(c, "readapt_live")[0]
+        assert made["actor"] == "operator" and made["detail"] == {"version": 2, "live_rows": {"robot": 119}}
