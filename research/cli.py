@@ -217,6 +217,7 @@ def _add_assess(sub) -> None:
         action="store_true",
         help="a history model as a client that sends no recent rows gets it: each query window is its row repeated",
     )
+    s.add_argument("--out", type=Path, help="also write the adapted MSE, mean and per person, to this JSON file")
     s.set_defaults(run=_assess)
 
 
@@ -234,9 +235,17 @@ def _assess(a):
         for u in r["per_user"]:
             print(f"| {u['user']} | {u['adapted_mse']:.3e} |")
         print(f"adapted MSE without recent rows, mean over {len(r['per_user'])} users: {r['adapted_mse']:.3e}")
+    else:
+        r = assess(a.checkpoint, a.data, repeats=a.repeats, seed=a.seed)
+        print(markdown(r))
+    if a.out:
+        per_user = {str(u["user"]): u["adapted_mse"] for u in r["per_user"]}
+        doc = {"checkpoint": a.checkpoint, "data": a.data, "repeats": a.repeats, "seed": a.seed}
+        doc |= {"without_recent": a.without_recent, "adapted_mse": r["adapted_mse"], "per_user": per_user}
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        a.out.write_text(json.dumps(doc, indent=1) + "\n")
+    if a.without_recent:
         return
-    r = assess(a.checkpoint, a.data, repeats=a.repeats, seed=a.seed)
-    print(markdown(r))
     if a.record:
         checkpoint.update_info(a.checkpoint, evaluation=summary(r, a.data, a.repeats, a.seed))
         print(f"recorded in {a.checkpoint}.json")
