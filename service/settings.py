@@ -183,6 +183,12 @@ class Settings(BaseSettings):
     live_implausible_factor: float = Field(
         100.0, gt=1, description="a streamed row whose φ = 0 error is this × the support MSE or more is never buffered"
     )
+    quality_publish_s: float = Field(
+        2.0, ge=0, le=3600, description="each process publishes its live-quality summary this often (0: never)"
+    )
+    quality_publish_people: int = Field(
+        500, ge=1, le=100_000, description="reports in a published summary at most (in drift first, then the newest)"
+    )
     auto_readapt: bool = Field(False, description="re-adapt a person from their live rows when they enter drift")
     auto_readapt_interval_s: float = Field(
         300, gt=0, description="automatic re-adaptations of one person at most once per this many seconds"

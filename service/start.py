@@ -24,6 +24,7 @@ from models.contract import ContractError
 from service.domain.access import KeyRing
 from service.domain.embedding_space import SpaceCache
 from service.domain.feed import ChangeFeed, pruner
+from service.domain.live_books import Books
 from service.domain.offload import SUPERVISOR, die_with
 from service.domain.quality import LiveQuality, allowed_live_support, record_drift
 from service.domain.readapt import CannotReadapt
@@ -187,13 +188,21 @@ def start(app: FastAPI, prepared: Prepared) -> None:
     app.state.write_sessions = session_factory(engine, write=True)
     app.state.keys = KeyRing(enabled=settings.auth)
     app.state.streams_by_key = {}  # key name → streams open
-    if settings.auth and settings.plane != "predict":  # the predict plane writes nothing
+    if settings.auth and settings.plane != "predict":  # the predict plane writes only its live summary
         _first_keys(app, settings)
+    app.state.quality = _live_quality(app, settings, runtime)
+    app.state.books = Books(
+        app.state.quality,
+        app.state.read_sessions,
+        app.state.write_sessions,
+        settings.plane,
+        settings.quality_publish_s,
+        settings.quality_publish_people,
+    )
     app.state.feed = _feed(app, settings, runtime)
     for role, model in (("model", runtime.model), ("window", runtime.window)):
         if model is not None:
             observe.MODEL.labels(model.version, model.info["method"], role).set(1)
-    app.state.quality = _live_quality(app, settings, runtime)
     observe.update_gauges(runtime, app.state.quality)
     app.state.embedding_space = SpaceCache(
         runtime, dashboard.map_json(runtime.model.version, settings.map_points), settings.snapshot_interval_s
@@ -234,6 +243,11 @@ def _feed(app: FastAPI, settings: Settings, runtime: Runtime) -> ChangeFeed:
     engine = app.state.engine
     listen = engine.url.set(drivername="postgresql") if engine.dialect.name == "postgresql" else None
     gauges = _every(5.0, lambda: observe.update_gauges(runtime, app.state.quality))
+
+    def live() -> None:  # the live books expire and publish here, off the serving thread
+        app.state.quality.expire()
+        app.state.books.publish()
+
     prune = _every(settings.prune_interval_s, pruner(app.state.write_sessions, settings))
     feed = ChangeFeed(
         engine,
@@ -242,10 +256,8 @@ def _feed(app: FastAPI, settings: Settings, runtime: Runtime) -> ChangeFeed:
         app.state.keys,
         settings.sync_interval_s,
         listen.render_as_string(hide_password=False) if listen is not None else None,
-        # The predict plane writes nothing, not even housekeeping: the control plane prunes.
-        on_sync=(lambda: (gauges(), app.state.quality.expire()))
-        if settings.plane == "predict"
-        else lambda: (gauges(), app.state.quality.expire(), prune()),
+        # The predict plane writes no housekeeping (only its live summary): the control plane prunes.
+        on_sync=(lambda: (gauges(), live())) if settings.plane == "predict" else lambda: (gauges(), live(), prune()),
         on_error=observe.STORE_ERRORS.labels("change_feed").inc,
     )
     feed.load()
@@ -254,7 +266,7 @@ def _feed(app: FastAPI, settings: Settings, runtime: Runtime) -> ChangeFeed:
 
 
 def _live_quality(app: FastAPI, settings: Settings, runtime: Runtime) -> LiveQuality:
-    """Live quality with its metrics, audit events (not on the predict plane, which writes nothing)
+    """Live quality with its metrics, audit events (not on the predict plane, which writes none)
     and, if asked, re-adaptation on drift (at most once per person per interval)."""
     loop = asyncio.get_running_loop()
     last_auto: dict[str, float] = {}

@@ -179,6 +179,7 @@ class LiveQuality:
                 "rows_in_window": rows,
                 "rows_scored": person.scored if person else 0,
                 "scored_for_s": None if person is None or person.since is None else now - person.since,
+                "idle_s": None if person is None else now - person.last,
                 "drift": {
                     "state": state,
                     "for_s": None if person is None or person.drift_since is None else now - person.drift_since,

@@ -252,6 +252,8 @@ class QualityOut(BaseModel):
     window_s: float
     buffered_rows: int = Field(description="recent rows kept for POST /users/{id}/readapt with source live")
     buffered_by: dict[str, int] = Field(description="those rows by the name of the key that streamed them")
+    idle_s: float | None = Field(None, description="seconds since that process last scored the person's rows")
+    books: int | None = Field(None, description="processes holding a book of the person (GET /users/{id}/quality)")
     refused_implausible: dict[str, int] = Field(
         description="rows never kept, by key: their φ = 0 error was FASTADAPT_LIVE_IMPLAUSIBLE_FACTOR × the support "
         "MSE or more"
@@ -264,7 +266,7 @@ class QualityPage(BaseModel):
     most recently scored."""
 
     people: list[QualityOut]
-    total: int = Field(description="people this process holds a book for (served or not yet forgotten)")
+    total: int = Field(description="people with a book in this process or in a fresh summary of another")
     offset: int
     limit: int
     process: dict

@@ -125,6 +125,18 @@ class IdempotentAnswer(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
+class LiveBook(Base):
+    """A process's live-quality summary (its people's reports, bounded), replaced every few seconds
+    so that every plane's quality routes show what any process's streams scored."""
+
+    __tablename__ = "live_books"
+
+    process: Mapped[str] = mapped_column(String(128), primary_key=True)  # host:pid:start
+    plane: Mapped[str] = mapped_column(String(16))
+    published_at: Mapped[datetime] = mapped_column(default=utcnow)
+    people: Mapped[list] = mapped_column(JSON)
+
+
 class Change(Base):
     """The change feed: one row per write that a process's cache must follow, in commit order."""
 

@@ -19,7 +19,7 @@ from sqlalchemy.orm import Session, undefer
 from models.contract import GROUPS, INPUTS, width_of
 from service.errors import IdempotencyConflict
 from service.store.keys import AUTOMATIC, Caller, key_hash, new_key, supply_patterns
-from service.store.orm import ApiKey, AuditEvent, Change, Embedding, IdempotentAnswer, User, utcnow
+from service.store.orm import ApiKey, AuditEvent, Change, Embedding, IdempotentAnswer, LiveBook, User, utcnow
 
 log = logging.getLogger("fastadapt.store")
 _WRITE_LOCK = 7_241_001
@@ -452,7 +452,22 @@ def prune(session: Session, change_retention_s: float, idempotency_ttl_s: float,
         )
         if audit_days is not None:
             session.execute(delete(AuditEvent).where(AuditEvent.at < now - timedelta(days=audit_days)))
+        session.execute(delete(LiveBook).where(LiveBook.published_at < now - timedelta(seconds=change_retention_s)))
     return deleted
+
+
+def publish_book(session: Session, process: str, plane: str, people: list[dict]) -> None:
+    """Replace this process's live-quality summary (no change-feed entry: readers poll it)."""
+    with session.begin():
+        session.execute(delete(LiveBook).where(LiveBook.process == process))
+        session.add(LiveBook(process=process, plane=plane, published_at=utcnow(), people=people))
+
+
+def published_books(session: Session, within_s: float) -> list[LiveBook]:
+    """The summaries published in the last `within_s` seconds (a process that stopped publishing
+    drops out after that)."""
+    fresh = LiveBook.published_at >= utcnow() - timedelta(seconds=within_s)
+    return list(session.scalars(select(LiveBook).where(fresh)))
 
 
 def last_change(session: Session) -> int:

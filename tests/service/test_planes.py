@@ -14,6 +14,7 @@ from tests.service.servers import server_processes, until
 pytestmark = pytest.mark.full  # real server processes: not in make test-fast
 
 BOUND_S = 2.0  # generous against the 0.1 s interval used here: CI machines stall
+PUBLISH_S = 0.5
 ROW = {"state": [0.0] * 12, "robot": [0.0, 0.0], "human": [0.0, 0.0]}
 
 
@@ -22,7 +23,7 @@ def planes(store_url, trained, tmp_path):
     keys_file = tmp_path / "keys.json"
     # The predict plane with a worker process (it parses large batches); the control plane adapts in
     # its threads here, which saves the test a process start.
-    common = {"sync_interval_s": 0.1}
+    common = {"sync_interval_s": 0.1, "quality_publish_s": PUBLISH_S, "stream_max_rate_hz": 1e6}
     with server_processes(1, store_url, trained, keys_file, plane="control", adapt_processes=0, **common) as (
         control,
         keys,
@@ -76,3 +77,30 @@ def test_the_control_plane_registers_the_predict_plane_serves_and_each_refuses_t
         assert c.get("/metrics").status_code == 200
     assert "/adapt" not in predict.get("/openapi.json").json()["paths"]
     assert "/predict" not in control.get("/openapi.json").json()["paths"]
+
+
+def test_a_stream_on_the_predict_plane_shows_on_the_control_planes_quality_routes(planes, support, small_dataset):
+    from clients.client import Client
+
+    control, predict, keys = planes
+    assert control.post("/adapt", json={"user_id": "seen", "support": support}).status_code == 200
+    row = {"user_id": "seen", **{k: support[k][0] for k in ("state", "robot", "human")}}
+    assert until(lambda: predict.post("/predict", json=row).status_code == 200) < BOUND_S
+    rows = np.flatnonzero((small_dataset.user == 5) & (small_dataset.episode == 3))[:120]
+    with Client(str(predict.base_url), keys["robot"]) as robot, robot.stream("seen") as stream:
+        for i in rows:
+            stream.predict(small_dataset.state[i], small_dataset.robot[i], small_dataset.human[i])
+    dash = {"Authorization": f"Bearer {keys['dashboard']}"}
+
+    def scored_there() -> bool:
+        q = control.get("/users/seen/quality", headers=dash).json()
+        return q["rows_scored"] == len(rows) - 1 and q["process"]["plane"] == "predict"
+
+    # The documented bound: the publish interval, the feed's sync, the connection's last batch.
+    assert until(scored_there, timeout=10) < PUBLISH_S + 0.1 + BOUND_S
+    q = control.get("/users/seen/quality", headers=dash).json()
+    assert q["books"] == 1 and q["buffered_by"] == {"robot": len(rows) - 1}
+    page = control.get("/dashboard/quality", headers=dash).json()
+    assert page["total"] == 1 and [r["user_id"] for r in page["people"]] == ["seen"]
+    assert page["people"][0]["process"]["plane"] == "predict"
+    assert predict.get("/users/seen/quality", headers=dash).json()["process"]["plane"] == "predict"
