@@ -1,7 +1,7 @@
 """Live prediction quality: each answered prediction scored against the position that the next row
 of the same episode reports, in the paper's metric (normalized position MSE, models/metrics.py),
-beside the population prediction (φ = 0) on the same rows; a rolling window per person, a drift
-state, and a bounded buffer of the most recent rows. Pure numpy, with the time passed in, so the
+beside the population prediction (φ = 0) on the same rows; a rolling window per person, two
+sequential change tests, and a bounded buffer of the most recent rows. Pure numpy, with the time passed in, so the
 service and the experiments run the same code.
 
 An episode's rows are consecutive steps: the row of step t+1 holds `human` at t+1, which is what
@@ -17,8 +17,11 @@ import numpy as np
 class QualitySettings:
     window_s: float = 10.0  # the rolling window of live MSE
     min_rows: int = 200  # fewer scored rows in the window: no verdict yet
-    drift_factor: float = 1.5  # in drift: the window's median MSE above this × the support MSE ...
-    drift_hold_s: float = 3.0  # ... for this long (and out of it: at or below, as long)
+    # Chosen on a population of its own (docs/RESULTS.md §10), not on the one reported.
+    slice_s: float = 0.5  # the change tests read the live rows in slices this long ...
+    learn_s: float = 10.0  # ... and learn a person's in-control level from their first seconds
+    cusum_k: float = 1.0  # the CUSUM's allowance, in the learned SD of a slice ...
+    cusum_h: float = 10.0  # ... and the sum at which it signals
     buffer_rows: int = 2000  # the most recent rows kept per person, for re-adapting from them
     batch_rows: int = 256  # at most this many rows wait; the stream's watcher scores them every 0.1 s
     retention_s: float = 600.0  # a person's book and rows are dropped once their streams were idle this long
@@ -53,30 +56,105 @@ class Window:
         return float(np.median(self.sums[live, 0] / self.sums[live, 2])) if live.any() else 0.0
 
 
+class ChangeTest:
+    """A one-sided CUSUM (Page, 1954) of a statistic of the live rows, read in slices of `slice_s`:
+    the slices of the person's first `learn_s` of live time give its in-control mean and SD, each
+    later slice adds (value − mean) / SD − k to a sum kept at or above 0, and the test signals when
+    the sum reaches h (and is held there). Where the sum last left 0 estimates when the change began;
+    the signal ends when the sum is back at 0. The statistic is a slice's sums (adapted squared error, population
+    squared error, rows) → a number; see `log_mse` and `log_ratio`."""
+
+    MIN_SD = 0.05  # a learned SD below this (a too-quiet start) is taken as this
+
+    def __init__(self, statistic, settings: QualitySettings):
+        self.statistic, self.s = statistic, settings
+        self.learning: list[float] = []
+        self.mean = self.sd = None
+        self.sum, self.alarm = 0.0, False
+        self.left_zero: float | None = None  # the end of the last slice at which the sum was 0
+        self._start: float | None = None  # the current slice's
+        self._first: float | None = None
+        self._acc = np.zeros(3)
+
+    def add(self, now: float, adapted: float, population: float, rows: int) -> str | None:
+        """A batch's sums; "entered" or "left" when the signal changes."""
+        if self._start is None:
+            self._start = self._first = now
+        self._acc += (adapted, population, rows)
+        if now - self._start < self.s.slice_s or self._acc[2] < 2:
+            return None
+        value, self._acc, self._start = self.statistic(*self._acc), np.zeros(3), now
+        if self.mean is None:
+            self.learning.append(value)
+            if now - self._first >= self.s.learn_s and len(self.learning) >= 3:
+                self.mean = float(np.mean(self.learning))
+                self.sd = max(float(np.std(self.learning, ddof=1)), self.MIN_SD)
+                self.left_zero = now
+            return None
+        # Held at most at h: evidence past the signal would only delay its end.
+        self.sum = min(self.s.cusum_h, max(0.0, self.sum + (value - self.mean) / self.sd - self.s.cusum_k))
+        if self.sum == 0.0:
+            self.left_zero = now
+        if not self.alarm and self.sum >= self.s.cusum_h:
+            self.alarm = True
+            return "entered"
+        if self.alarm and self.sum == 0.0:
+            self.alarm = False
+            return "left"
+        return None
+
+
+def log_mse(adapted: float, population: float, rows: float) -> float:
+    """The error rose: log of the slice's MSE (the task's own variance included)."""
+    return float(np.log(adapted / rows + 1e-30))
+
+
+def log_ratio(adapted: float, population: float, rows: float) -> float:
+    """Re-adapting would help: log of the slice's MSE ÷ the population model's (φ = 0) on the same
+    rows, a likelihood ratio against the population model. The task's variance (the puck near or
+    far) is shared by both predictions and cancels; what is left is how much better than everyone
+    the person's embedding still predicts them."""
+    return float(np.log((adapted + 1e-30) / (population + 1e-30)))
+
+
 class PersonQuality:
-    """One person's live scores under one embedding version, and their drift state."""
+    """One person's live scores under one embedding version, and their drift state: in drift while
+    the change test of `log_ratio` signals (re-adapting would help); `rose` is the change test of
+    `log_mse` (the error rose, whatever the cause)."""
 
     def __init__(self, version: int, support_mse: float, settings: QualitySettings, now: float):
         self.version, self.support_mse, self.s = version, support_mse, settings
         self.window = Window(settings.window_s)
         self.scored = 0  # rows scored under this version
         self.since: float | None = None  # when the first of them was scored
-        self.in_drift = False
+        self.helps, self.rose = ChangeTest(log_ratio, settings), ChangeTest(log_mse, settings)
         self.drift_since: float | None = None  # when the current state began
-        self.onset: float | None = None  # in drift: when the live MSE crossed the threshold
-        self._crossed: float | None = None  # when the ratio last crossed the threshold
         self.created = self.last = now  # made, and last scored
+
+    @property
+    def in_drift(self) -> bool:
+        return self.helps.alarm
+
+    @property
+    def onset(self) -> float | None:
+        """In drift: when the change most likely began (where the test's sum last left 0)."""
+        return self.helps.left_zero if self.in_drift else None
 
     def add(self, now: float, adapted_sq: np.ndarray, population_sq: np.ndarray) -> str | None:
         """Scores of rows (squared normalized errors, mean over position dims); returns "entered"
         or "left" when the drift state changes."""
         if not len(adapted_sq):
             return None
-        self.window.add(now, float(adapted_sq.sum()), float(population_sq.sum()), len(adapted_sq))
+        sums = (float(adapted_sq.sum()), float(population_sq.sum()), len(adapted_sq))
+        self.window.add(now, *sums)
         self.scored += len(adapted_sq)
         self.last = now
         self.since = now if self.since is None else self.since
-        return self._update(now)
+        self.rose.add(now, *sums)
+        event = self.helps.add(now, *sums)
+        if event is not None:
+            self.drift_since = now
+        return event
 
     def live(self, now: float) -> tuple[float | None, float | None, int]:
         """(live MSE, live φ = 0 MSE, rows) over the window."""
@@ -88,22 +166,7 @@ class PersonQuality:
     def state(self, now: float) -> str:
         if self.in_drift:
             return "drift"
-        return "ok" if self.live(now)[2] >= self.s.min_rows else "warming_up"
-
-    def _update(self, now: float) -> str | None:
-        if self.live(now)[2] < self.s.min_rows:
-            return None
-        above = self.window.median(now) > self.s.drift_factor * self.support_mse
-        if above == self.in_drift:  # agrees with the state: no crossing pending
-            self._crossed = None
-            return None
-        if self._crossed is None:
-            self._crossed = now
-        if now - self._crossed < self.s.drift_hold_s:
-            return None
-        self.in_drift, self.drift_since = above, now
-        self.onset, self._crossed = (self._crossed if above else None), None
-        return "entered" if above else "left"
+        return "ok" if self.helps.mean is not None and self.live(now)[2] >= self.s.min_rows else "warming_up"
 
 
 class RowBuffer:
@@ -144,6 +207,11 @@ class RowBuffer:
         at = self._order()
         at = at[self.t[at] >= since]
         return self.x[at], self.y[at], self.episode[at], self.source[at]
+
+    def times(self, since: float = -np.inf) -> np.ndarray:
+        """When each row of `rows(since)` was scored."""
+        t = self.t[self._order()]
+        return t[t >= since]
 
     @property
     def nbytes(self) -> int:

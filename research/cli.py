@@ -407,7 +407,7 @@ def _results(a):
 
 def _add_drift(sub) -> None:
     s = sub.add_parser("drift", help="what live quality sees of simulated people who tire or switch (RESULTS §10)")
-    s.add_argument("--checkpoint", default=None, help="checkpoint stem (default: the shipped model)")
+    s.add_argument("--checkpoint", default=None, help="checkpoint stem (default: the window model streams get)")
     s.add_argument("--users", type=int, default=20)
     s.add_argument("--seed", type=int, default=21)
     s.add_argument("--out", required=True, help="a JSON file of every person's numbers")
@@ -417,11 +417,11 @@ def _add_drift(sub) -> None:
 def _drift(a):
     import torch
 
-    from models.files import SHIPPED
-    from research.drift import markdown, sweep
+    from models.files import SHIPPED_HISTORY
+    from research.drift import markdown, run
 
     torch.set_num_threads(1)
-    doc = sweep(a.checkpoint or SHIPPED, a.users, a.seed)
+    doc = run(a.checkpoint or SHIPPED_HISTORY, a.users, a.seed)
     Path(a.out).write_text(json.dumps(doc, indent=1) + "\n")
     print(markdown(doc))
 

@@ -2,12 +2,16 @@
 
 Simulated people (airhockey `Drift`) are registered from trials before the change, then their
 trials are streamed at the simulator's 100 Hz, one connection per trial, through the scoring code
-the service runs (models/quality.py) with the service's default settings. Per person: when drift
-is flagged after the change, the live MSE before it, after it with the stale embedding, and after
-re-adapting from the live rows (those since the drift began, as `readapt` with source live takes
-them), against an embedding adapted offline on 1,000 post-change samples. The same people without
-the change measure false alarms, and how far their live MSE moves by itself between windows
-(`window_spread`), which bounds what any drift test can see within a given time.
+the service runs (models/quality.py), on the model streams are answered by (by default the window
+model: each row's prediction reads the rows of its trial before it, as a stream's do). Every
+batch's sums are kept, so each drift test, and each of its settings, reads the same scores:
+the service's two change tests (`helps`, re-adapting would help: the CUSUM of the log ratio to
+φ = 0; `rose`, the error rose: the CUSUM of the log MSE) and the rule they replaced (`old`: the
+median of a 10 s window's one-second slices above 1.5× the support MSE for 3 s). Per person: when
+each test flagged after the change, how often each signalled on the same person streamed without
+the change, the MSE with the stale embedding and with one adapted offline on 1,000 post-change
+samples, and the MSE after re-adapting from the live rows at the flag (as `readapt` with source
+live takes them). Supports are rows in time order with their trial as the episode.
 """
 
 import numpy as np
@@ -15,37 +19,58 @@ import numpy as np
 from airhockey import Drift, simulate_population
 from models.api import Model
 from models.contract import INPUTS
-from models.quality import PersonQuality, QualitySettings, RowBuffer, Scoring
+from models.history import join_windows
+from models.quality import PersonQuality, QualitySettings, RowBuffer, Scoring, Window
 
 DT = 0.01  # the simulator's step: rows arrive at 100 Hz
 WATCH_S = 0.1  # the stream's watcher scores what is held this often
+GROUPS = ("state", "robot", "human", "next_human")
 
 
 def _rows(pop, user: int, trials) -> np.ndarray:
     return np.flatnonzero((pop.user == user) & np.isin(pop.episode, list(trials)))
 
 
+def _support(pop, user: int, trials, n: int, rng) -> np.ndarray:
+    """About `n` rows in time order: a random stretch of equal length from each trial."""
+    each, out = n // len(trials), []
+    for k in trials:
+        idx = _rows(pop, user, [k])
+        start = rng.integers(0, max(1, len(idx) - each))
+        out.append(idx[start : start + each])
+    return np.concatenate(out)
+
+
+def _adapt(model: Model, pop, idx):
+    return model.adapt(*(getattr(pop, g)[idx] for g in GROUPS), episode=pop.episode[idx])
+
+
 def _mse(model: Model, phi, pop, idx) -> float:
-    pred = model.predict(phi, pop.state[idx], pop.robot[idx], pop.human[idx])
-    return float((((pred - pop.next_human[idx]) / model.norm.std["human"]) ** 2).mean())
+    """The paper's metric over rows `idx`, each trial predicted as the one episode it is."""
+    sq, n = 0.0, 0
+    for k in np.unique(pop.episode[idx]):
+        rows = idx[pop.episode[idx] == k]
+        pred = model.predict(phi, pop.state[rows], pop.robot[rows], pop.human[rows])
+        sq += float((((pred - pop.next_human[rows]) / model.norm.std["human"]) ** 2).sum())
+        n += rows.size * pred.shape[1]
+    return sq / n
 
 
 class Stream:
-    """One person's live scoring, fed trial after trial as the service's streams feed it."""
+    """One person's live scoring, fed trial after trial as the service's streams feed it: every
+    batch's (time, adapted squared error, population squared error, rows) is kept."""
 
-    def __init__(self, model: Model, phi, support_mse: float, settings: QualitySettings):
+    def __init__(self, model: Model, phi, settings: QualitySettings):
         self.model, self.s = model, settings
         self.folded = model.folded()
         self.bias = self.folded.bias_for(phi)
         self.scoring = Scoring.of(model, self.folded)
-        self.person = PersonQuality(1, support_mse, settings, 0.0)
-        self.buffer = RowBuffer(settings.buffer_rows)
-        self.t, self.episodes, self.events = 0.0, 0, []
-        self.scores: list[tuple[float, float, int]] = []  # (time, squared errors' sum, rows) a batch
+        self.buffer = RowBuffer(100_000)  # every row: the tests decide afterwards which were live
+        self.t, self.episodes, self.batches = 0.0, 0, []
 
     def trial(self, pop, idx) -> None:
         x = np.concatenate([pop.state[idx], pop.robot[idx], pop.human[idx]], 1).astype(np.float32)
-        answers, a = self.folded.predict_keeping(self.bias, x)
+        answers, a = self.folded.predict_keeping(self.bias, join_windows(x, self.model.dims, self.model.history))
         scorer, self.episodes = self.scoring.scorer(self.s.batch_rows), self.episodes + 1
         every = round(WATCH_S / DT)
         for i in range(len(x)):
@@ -55,199 +80,192 @@ class Stream:
                 if scored is not None:
                     raw, following, adapted, population = scored
                     self.buffer.extend(self.t, raw, following, self.episodes)
-                    event = self.person.add(self.t, adapted, population)
-                    self.scores.append((self.t, float(adapted.sum()), len(adapted)))
-                    if event:
-                        self.events.append((self.t, event))
+                    sums = (round(self.t, 2), float(f"{adapted.sum():.4g}"), float(f"{population.sum():.4g}"))
+                    self.batches.append((*sums, len(adapted)))
 
-    def live_support(self) -> dict:
-        p = self.person
-        x, following, episode = self.buffer.arrays(p.onset if p.in_drift and p.onset is not None else -np.inf)
+    def support(self, since: float, until: float) -> dict:
+        """The last `buffer_rows` rows scored in [since, until], as `readapt` from live rows takes them."""
+        x, following, episode = self.buffer.arrays(since)
+        keep = np.flatnonzero(self.buffer.times(since) <= until)[-self.s.buffer_rows :]
         d = self.model.dims
-        state, robot, human = np.split(x, np.cumsum([d[g] for g in INPUTS])[:-1], axis=1)
-        return {"state": state, "robot": robot, "human": human, "next_human": following, "episode": episode}
+        state, robot, human = np.split(x[keep], np.cumsum([d[g] for g in INPUTS])[:-1], axis=1)
+        return {"state": state, "robot": robot, "human": human, "next_human": following[keep], "episode": episode[keep]}
 
 
-def window_spread(scores, seconds: float) -> float:
-    """The SD of log MSE over consecutive whole windows of `seconds` of a stream's scores: how
-    much a person's live error moves by itself, window to window, which a drift test must outrun."""
-    t, sq, rows = np.asarray(scores, np.float64).T
-    k = np.floor((t - 1e-9) / seconds).astype(int)
-    sq, rows = np.bincount(k, sq), np.bincount(k, rows)
-    whole = rows >= 0.9 * seconds / DT
-    return float(np.std(np.log(sq[whole] / rows[whole])))
+class OldRule:
+    """The drift test the service had: the median of a 10 s window's one-second slices' MSE above
+    `factor` × the support MSE for `hold_s` (and out of drift after as long below)."""
+
+    def __init__(self, support_mse: float, factor: float = 1.5, hold_s: float = 3.0, min_rows: int = 200):
+        self.support_mse, self.factor, self.hold_s, self.min_rows = support_mse, factor, hold_s, min_rows
+        self.window, self.alarm, self._crossed = Window(10.0), False, None
+        self.left_zero = None
+
+    def add(self, now, adapted, population, rows) -> str | None:
+        self.window.add(now, adapted, population, rows)
+        if self.window.totals(now)[2] < self.min_rows:
+            return None
+        above = self.window.median(now) > self.factor * self.support_mse
+        if above == self.alarm:
+            self._crossed = None
+            return None
+        self._crossed = now if self._crossed is None else self._crossed
+        if now - self._crossed < self.hold_s:
+            return None
+        self.alarm, self.left_zero, self._crossed = above, self._crossed, None
+        return "entered" if above else "left"
 
 
-def live_rise(scores, change: float) -> float:
-    """MSE of the streamed rows after the change ÷ before it."""
-    t, sq, rows = np.asarray(scores, np.float64).T
-    after = t > change
-    return float((sq[after].sum() / rows[after].sum()) / (sq[~after].sum() / rows[~after].sum()))
+def _tests(settings: QualitySettings, support_mse: float) -> dict:
+    p = PersonQuality(1, support_mse, settings, 0.0)
+    return {"helps": p.helps, "rose": p.rose, "old": OldRule(support_mse)}
 
 
-SPREAD_S = (5.0, 10.0)  # the windows whose spread `fastadapt drift` reports
+def replay(batches, settings: QualitySettings, support_mse: float) -> dict:
+    """Each test over a stream's batches: [(time entered, estimated onset)]."""
+    tests, out = _tests(settings, support_mse), {}
+    for name, test in tests.items():
+        out[name] = []
+        for b in batches:
+            if test.add(*b) == "entered":
+                out[name].append((b[0], test.left_zero))
+    return out
 
 
 def one_person(model, drifting, steady, user: int, after: int, trials: int, settings, rng) -> dict:
-    support = rng.choice(_rows(drifting, user, range(after - 2)), 1000, replace=False)
-    phi, report = model.adapt(*(getattr(drifting, k)[support] for k in ("state", "robot", "human", "next_human")))
+    support = _support(drifting, user, range(after - 2), 1000, rng)
+    phi, report = _adapt(model, drifting, support)
     evaluation = _rows(drifting, user, range(after + 3, trials))
     out = {"user": user, "support_mse": report.support_mse_after}
-    # Without the change: the same person's trials, for false alarms.
-    calm = Stream(model, phi, report.support_mse_after, settings)
+    calm = Stream(model, phi, settings)  # the same person without the change: false alarms
     for k in range(after - 2, trials):
         calm.trial(steady, _rows(steady, user, [k]))
-    out["false_alarm"] = any(e == "entered" for _, e in calm.events)
-    out["steady_spread"] = {f"{w:g}": window_spread(calm.scores, w) for w in SPREAD_S}
-    # With it: the two trials before the change, then the trials after it.
-    live = Stream(model, phi, report.support_mse_after, settings)
-    for k in (after - 2, after - 1):
+    out["steady_s"], out["steady_batches"] = calm.t, calm.batches
+    live = Stream(model, phi, settings)  # with it: two trials before the change, three after
+    for k in range(after - 2, after + 3):
         live.trial(drifting, _rows(drifting, user, [k]))
-    change = live.t
-    out["live_before"] = live.person.live(change)[0]
-    readapted = {}
-    for k in range(after, after + 3):
-        live.trial(drifting, _rows(drifting, user, [k]))
-        entered = [t for t, e in live.events if e == "entered" and t > change]
-        if entered and "at_flag" not in readapted:
-            readapted["at_flag"] = live.live_support()
-    entered = [t for t, e in live.events if e == "entered" and t > change]
-    out["live_rise"] = live_rise(live.scores, change)
-    out["flagged_after_s"] = entered[0] - change if entered else None
-    readapted["after_3_trials"] = live.live_support() if entered else {}
+        if k == after - 1:
+            out["change_s"] = live.t
+    out["batches"] = live.batches
     out["stale"] = _mse(model, phi, drifting, evaluation)
     out["before_on_old_trials"] = _mse(model, phi, steady, evaluation)
-    offline_rows = rng.choice(_rows(drifting, user, range(after, after + 3)), 1000, replace=False)
-    offline, _ = model.adapt(*(getattr(drifting, k)[offline_rows] for k in ("state", "robot", "human", "next_human")))
+    offline, _ = _adapt(model, drifting, _support(drifting, user, range(after, after + 3), 1000, rng))
     out["offline"] = _mse(model, offline, drifting, evaluation)
-    for name, s in readapted.items():
-        if len(s.get("state", ())) >= 10:
-            live_phi, _ = model.adapt(s["state"], s["robot"], s["human"], s["next_human"], episode=s["episode"])
+    flags = replay(live.batches, settings, report.support_mse_after)["helps"]
+    flag = next(((t, onset) for t, onset in flags if t > out["change_s"]), None)
+    spans = {"at_flag": (flag[1], flag[0]), "after_3_trials": (flag[1], live.t)} if flag else {}
+    for name, (since, until) in spans.items():
+        s = live.support(since, until)
+        if len(s["state"]) >= 10:
+            live_phi, _ = model.adapt(*(s[g] for g in GROUPS), episode=s["episode"])
             out[f"live_{name}"], out[f"live_{name}_rows"] = _mse(model, live_phi, drifting, evaluation), len(s["state"])
     return out
 
 
-def experiment(
-    checkpoint, kind: str, users: int = 20, seed: int = 21, trials: int = 12, after: int = 7, **settings
-) -> dict:
-    """Every person of a population drifts (`kind`) from trial `after`; see the module's note.
-    `settings`: QualitySettings fields other than the service's defaults."""
-    model, settings = Model(checkpoint), QualitySettings(**settings)
+def experiment(checkpoint, kind: str, users: int = 20, seed: int = 21, trials: int = 12, after: int = 7) -> dict:
+    """Every person of a population drifts (`kind`) from trial `after`; see the module's note."""
+    model, settings = Model(checkpoint), QualitySettings()
     drifting = simulate_population(users, seed, (trials, trials), drift=Drift(tuple(range(users)), after, kind))
     steady = simulate_population(users, seed, (trials, trials))
     rng = np.random.default_rng(seed)
     people = [one_person(model, drifting, steady, u, after, trials, settings, rng) for u in range(users)]
-    return {
-        "kind": kind,
-        "seed": seed,
-        "users": users,
-        "trials": trials,
-        "after": after,
-        "settings": vars(settings),
-        "model_version": model.version,
-        "people": people,
-    }
-
-
-SWEEP = ((1.5, 3.0), (1.5, 5.0), (1.75, 3.0), (2.0, 3.0), (3.0, 3.0))  # (drift factor, hold s)
-
-
-def sweep(checkpoint, users: int = 20, seed: int = 21) -> dict:
-    """Both kinds of change under the service's default settings and under each of SWEEP."""
-    runs = []
-    for factor, hold in SWEEP:
-        results = [experiment(checkpoint, k, users, seed, drift_factor=factor, drift_hold_s=hold) for k in KINDS]
-        runs.append({"drift_factor": factor, "drift_hold_s": hold, "results": results})
-    default = QualitySettings()
-    return {"default": [default.drift_factor, default.drift_hold_s], "runs": runs}
+    doc = {"kind": kind, "seed": seed, "users": users, "trials": trials, "after": after}
+    return doc | {"settings": vars(settings), "model_version": model.version, "people": people}
 
 
 KINDS = ("fatigue", "switch")
+GRID = ((0.25, 10.0), (0.5, 6.0), (0.5, 10.0), (0.5, 15.0), (1.0, 6.0), (1.0, 10.0))  # (k, h) the sweep reads
 
 
-def _rose(r: dict) -> list[dict]:
-    return [q for q in r["people"] if q["stale"] >= 1.5 * q["before_on_old_trials"]]
+def run(checkpoint, users: int = 20, seed: int = 21) -> dict:
+    return {"results": [experiment(checkpoint, k, users, seed) for k in KINDS]}
 
 
-def _flagged(people: list[dict]) -> list[dict]:
-    return [q for q in people if q["flagged_after_s"] is not None]
+def fixable(q: dict) -> bool:
+    """Re-adapting would fix the person's error by half or more (the stale MSE ≥ 2× the offline one)."""
+    return q["stale"] >= 2 * q["offline"]
+
+
+def outcomes(doc: dict, settings: QualitySettings) -> dict:
+    """Per test: detection delays of the fixable people (None: not within the three trials), and the
+    false alarms and minutes of the steady streams."""
+    out = {name: {"delays": [], "alarms": 0, "minutes": 0.0, "rose_delays": []} for name in ("helps", "rose", "old")}
+    for r in doc["results"]:
+        for q in r["people"]:
+            live = replay(q["batches"], settings, q["support_mse"])
+            calm = replay(q["steady_batches"], settings, q["support_mse"])
+            for name in out:
+                after = [t - q["change_s"] for t, _ in live[name] if t > q["change_s"]]
+                if fixable(q):
+                    out[name]["delays"].append(after[0] if after else None)
+                if q["stale"] >= 1.5 * q["before_on_old_trials"]:
+                    out[name]["rose_delays"].append(after[0] if after else None)
+                out[name]["alarms"] += len(calm[name])
+                out[name]["minutes"] += q["steady_s"] / 60
+    return out
+
+
+def _rate(delays, within: float) -> str:
+    hit = sum(d is not None and d <= within for d in delays)
+    return f"{hit} of {len(delays)} ({100 * hit / max(1, len(delays)):.0f} %)"
+
+
+def _quantiles(delays) -> str:
+    d = [x for x in delays if x is not None]
+    return " / ".join(f"{np.percentile(d, p):.1f}" for p in (25, 50, 90)) if d else "–"
+
+
+NAMES = {
+    "helps": "re-adapting would help: CUSUM of log(MSE ÷ φ = 0 MSE) (the drift state)",
+    "rose": "the error rose: CUSUM of log MSE",
+    "old": "the old rule: 10 s median > 1.5 × support MSE for 3 s",
+}
 
 
 def markdown(doc: dict) -> str:
-    default = next(run for run in doc["runs"] if [run["drift_factor"], run["drift_hold_s"]] == doc["default"])
+    s = QualitySettings()
+    base = outcomes(doc, s)
+    fix = sum(fixable(q) for r in doc["results"] for q in r["people"])
+    total = sum(len(r["people"]) for r in doc["results"])
     lines = [
-        "| change | people | MSE rose ≥ 50 % | of them flagged | within 10 s | flagged after, median s "
-        "| false alarms without the change |",
-        "|---|---:|---:|---:|---:|---:|---:|",
-    ]
-    detail = [
-        "| change | MSE before (live) | after, stale embedding | re-adapted from live rows at the flag (rows) "
-        "| 3 trials after the change (rows) | adapted offline, 1,000 post-change samples |",
+        f"{fix} of {total} people are fixable (re-adapting offline halves their stale MSE or more). "
+        f"Defaults: slices of {s.slice_s:g} s, the in-control level learned over the first {s.learn_s:g} s, "
+        f"k = {s.cusum_k:g}, h = {s.cusum_h:g}.",
+        "",
+        "| test | fixable people flagged within 10 s | detection delay s, 25 / 50 / 90 % "
+        "| people whose MSE rose ≥ 50 %: within 10 s | false alarms | per 10 min of steady streaming |",
         "|---|---:|---:|---:|---:|---:|",
     ]
-    for r in default["results"]:
-        rose, p = _rose(r), r["people"]
-        flagged = _flagged(rose)
-        fast = [q for q in flagged if q["flagged_after_s"] <= 10]
-        when = np.median([q["flagged_after_s"] for q in flagged]) if flagged else float("nan")
-        alarms = sum(q["false_alarm"] for q in p)
-        counts = f"{len(p)} | {len(rose)} | {len(flagged)} | {len(fast)}"
-        lines.append(f"| {r['kind']} | {counts} | {when:.1f} | {alarms} of {len(p)} |")
+    for name, o in base.items():
+        per10 = 10 * o["alarms"] / o["minutes"]
+        lines.append(
+            f"| {NAMES[name]} | {_rate(o['delays'], 10)} | {_quantiles(o['delays'])} | "
+            f"{_rate(o['rose_delays'], 10)} | {o['alarms']} in {o['minutes']:.0f} min | {per10:.2f} |"
+        )
+    lines += ["", "The CUSUM's settings (both kinds of change; the drift state's test):", ""]
+    lines += ["| k | h | fixable flagged within 10 s | false alarms per 10 min |", "|---:|---:|---:|---:|"]
+    for k, h in GRID:
+        o = outcomes(doc, QualitySettings(cusum_k=k, cusum_h=h))["helps"]
+        lines.append(f"| {k:g} | {h:g} | {_rate(o['delays'], 10)} | {10 * o['alarms'] / o['minutes']:.2f} |")
+    detail = ["", "Re-adapting from the live rows (median over the people flagged; MSE on the trials after):", ""]
+    detail += [
+        "| change | stale embedding | at the flag (rows) | 3 trials after the change (rows) "
+        "| offline, 1,000 post-change |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for r in doc["results"]:
+        got = [q for q in r["people"] if "live_at_flag" in q]
 
-        def col(key, flagged=flagged):
-            v = [q[key] for q in flagged if key in q]
+        def med(key, got=got):
+            v = [q[key] for q in got if key in q]
             return f"{np.median(v):.3g}" if v else "–"
 
-        def rows(key, flagged=flagged):
-            v = [q[key] for q in flagged if key in q]
+        def rows(key, got=got):
+            v = [q[key] for q in got if key in q]
             return f" ({int(np.median(v))})" if v else ""
 
         detail.append(
-            f"| {r['kind']} | {col('live_before')} | {col('stale')} | {col('live_at_flag')}{rows('live_at_flag_rows')} "
-            f"| {col('live_after_3_trials')}{rows('live_after_3_trials_rows')} | {col('offline')} |"
+            f"| {r['kind']} | {med('stale')} | {med('live_at_flag')}{rows('live_at_flag_rows')} | "
+            f"{med('live_after_3_trials')}{rows('live_after_3_trials_rows')} | {med('offline')} |"
         )
-    ratios = {
-        key: [q[key] / q["offline"] for r in default["results"] for q in _flagged(r["people"]) if key in q]
-        for key in ("live_at_flag", "live_after_3_trials")
-    }
-    tail = "\n".join(
-        f"- {label} ÷ adapted offline, per flagged person: median {np.median(v):.2f} ({min(v):.2f}–{max(v):.2f})"
-        for label, v in (
-            ("re-adapted at the flag", ratios["live_at_flag"]),
-            ("re-adapted 3 trials after the change", ratios["live_after_3_trials"]),
-        )
-        if v
-    )
-    grid = ["| drift factor | hold s | MSE rose ≥ 50 %: flagged within 10 s | false alarms |", "|---:|---:|---:|---:|"]
-    for run in doc["runs"]:
-        rose = [q for r in run["results"] for q in _rose(r)]
-        fast = [q for q in _flagged(rose) if q["flagged_after_s"] <= 10]
-        alarms = sum(q["false_alarm"] for r in run["results"] for q in r["people"])
-        people = sum(len(r["people"]) for r in run["results"])
-        grid.append(
-            f"| {run['drift_factor']} | {run['drift_hold_s']} | {len(fast)} of {len(rose)} | {alarms} of {people} |"
-        )
-    spread = [
-        "| change | steady stream, SD of log MSE between 5 s windows | between 10 s windows "
-        "| MSE rose ≥ 50 %: streamed MSE after the change ÷ before, median (min) | of them ≥ 1.5× |",
-        "|---|---:|---:|---:|---:|",
-    ]
-    for r in default["results"]:
-        sd = {w: [q["steady_spread"][f"{w:g}"] for q in r["people"]] for w in SPREAD_S}
-        rise = [q["live_rise"] for q in _rose(r)]
-        cells = [f"{np.median(v):.2f} ({min(v):.2f}–{max(v):.2f})" for v in sd.values()]
-        high = f"{sum(x >= 1.5 for x in rise)} of {len(rise)}"
-        spread.append(f"| {r['kind']} | {' | '.join(cells)} | {np.median(rise):.2f} ({min(rise):.2f}) | {high} |")
-    return (
-        "\n".join(lines)
-        + "\n\nMedians over the people flagged (normalized MSE on the trials after those three):\n\n"
-        + "\n".join(detail)
-        + "\n\n"
-        + tail
-        + "\n\nThe factor and hold against detection and false alarms (both kinds of change together):\n\n"
-        + "\n".join(grid)
-        + "\n\nWhat any drift test has to work with: how far a steady person's live MSE moves by itself "
-        + f"(a rise by half is {np.log(1.5):.2f} in log), and how much it rose on the rows streamed:\n\n"
-        + "\n".join(spread)
-        + "\n"
-    )
+    return "\n".join(lines + detail) + "\n"

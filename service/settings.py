@@ -158,13 +158,14 @@ class Settings(BaseSettings):
         10.0, gt=0, le=3600, description="live quality: the rolling window of each person's scored stream rows"
     )
     quality_min_rows: int = Field(200, ge=1, description="live quality: fewer rows in the window give no verdict")
-    drift_factor: float = Field(
-        1.5,
-        gt=1,
-        description="a person is in drift when the median of their live MSE's one-tenth slices of the window "
-        "stays above this × their support MSE ...",
+    drift_slice_s: float = Field(
+        0.5, gt=0, le=60, description="the drift tests read each person's scored rows in slices this long ..."
     )
-    drift_hold_s: float = Field(3.0, ge=0, le=3600, description="... for this long (and leaves it after as long below)")
+    drift_learn_s: float = Field(
+        10.0, gt=0, le=3600, description="... learn the person's in-control level over their first seconds ..."
+    )
+    drift_k: float = Field(1.0, ge=0, le=10, description="... and add (slice − level) / SD − this to a CUSUM ...")
+    drift_h: float = Field(10.0, gt=0, le=1000, description="... which signals at this sum (docs/OPERATIONS.md)")
     live_buffer_rows: int = Field(
         2000, ge=0, le=100_000, description="the most recent stream rows kept per person for readapt from live rows"
     )
@@ -235,8 +236,10 @@ class Settings(BaseSettings):
         return QualitySettings(
             window_s=self.quality_window_s,
             min_rows=self.quality_min_rows,
-            drift_factor=self.drift_factor,
-            drift_hold_s=self.drift_hold_s,
+            slice_s=self.drift_slice_s,
+            learn_s=self.drift_learn_s,
+            cusum_k=self.drift_k,
+            cusum_h=self.drift_h,
             buffer_rows=self.live_buffer_rows,
             retention_s=self.live_retention_s,
             process_rows=self.live_process_rows,

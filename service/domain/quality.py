@@ -183,14 +183,23 @@ class LiveQuality:
                 "drift": {
                     "state": state,
                     "for_s": None if person is None or person.drift_since is None else now - person.drift_since,
-                    "factor": self.s.drift_factor,
-                    "hold_s": self.s.drift_hold_s,
+                    "readapt_helps": self._signal(person.helps if person else None),
+                    "error_rose": self._signal(person.rose if person else None),
                 },
                 "window_s": self.s.window_s,
                 "buffered_rows": len(buffer) if buffer else 0,
                 "buffered_by": by_source,
                 "refused_implausible": implausible,
             }
+
+    def _signal(self, test) -> dict:
+        learned = test is not None and test.mean is not None
+        return {
+            "signal": bool(test and test.alarm),
+            "cusum": test.sum if learned else None,
+            "level": test.mean if learned else None,
+            "h": self.s.cusum_h,
+        }
 
     def _count(self, sources: np.ndarray) -> dict[str, int]:
         keys, counts = np.unique(sources, return_counts=True)
@@ -298,18 +307,22 @@ class NoScoring:
 
 
 async def allowed_live_support(quality: LiveQuality, keys, sessions, user_id: str) -> tuple[dict, dict]:
-    """A person's live rows from the keys allowed to supply them (`keys`: the process's KeyRing),
-    as (support arrays, the audit detail naming the keys and rows behind it). Each refused key is
-    audited under its own name; CannotReadapt when every buffered row was refused."""
+    """A person's live rows as (support arrays, the audit detail naming the keys and rows behind
+    it), only where every row the support would take came from keys allowed to supply them (`keys`:
+    the process's KeyRing): rows of another key in the span mean the live data, and perhaps the
+    drift that asked for it, are not the person's. Each refused key is audited under its own name;
+    CannotReadapt says why nothing was made."""
     found = quality.live_support(user_id, lambda key_name: keys.may_supply(key_name, user_id))
     if found.refused:
         await asyncio.get_running_loop().run_in_executor(None, record_refusals, sessions, user_id, found.refused)
-    if not found.arrays and found.refused:
-        names = ", ".join(sorted(found.refused))
+    foreign = sorted(k for k, why in found.refused.items() if why["rows"])
+    if foreign:  # the rows this support would come from are mixed with, or caused by, another key's
         raise CannotReadapt(
-            f"no live rows of {user_id!r} may become their support: those buffered came from keys not allowed to "
-            f"supply them, or were implausible ({names}); an operator allows a key with `fastadapt keys supplies`"
+            f"live rows of {user_id!r} came from keys not allowed to supply them ({', '.join(foreign)}): none become "
+            "their support; an operator allows a key with `fastadapt keys supplies`"
         )
+    if not found.arrays and found.refused:
+        raise CannotReadapt(f"every live row of {user_id!r} was implausible for the served model: none were kept")
     return found.arrays, {"live_rows": found.used}
 
 

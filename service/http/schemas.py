@@ -222,14 +222,23 @@ class ModelInfo(BaseModel):
     )
 
 
+class SignalOut(BaseModel):
+    signal: bool = Field(description="the change test signals (its CUSUM reached h and has not come back to 0)")
+    cusum: float | None = Field(description="the CUSUM now, in learned SDs; None while the level is learned")
+    level: float | None = Field(description="the in-control level learned from the person's first live seconds (log)")
+    h: float
+
+
 class DriftOut(BaseModel):
     state: Literal["no_data", "warming_up", "ok", "drift"] = Field(
-        description="no_data: no stream row scored yet; warming_up: fewer than FASTADAPT_QUALITY_MIN_ROWS in the "
-        "window; drift: live MSE above factor × support MSE for hold_s"
+        description="no_data: no stream row scored yet; warming_up: the in-control level is still being learned, or "
+        "fewer than FASTADAPT_QUALITY_MIN_ROWS in the window; drift: readapt_helps signals"
     )
     for_s: float | None = Field(description="seconds in the current state (ok or drift)")
-    factor: float
-    hold_s: float
+    readapt_helps: SignalOut = Field(
+        description="re-adapting would help: the CUSUM of log(live MSE ÷ the φ = 0 MSE of the same rows)"
+    )
+    error_rose: SignalOut = Field(description="the error rose, whatever the cause: the CUSUM of log live MSE")
 
 
 class QualityOut(BaseModel):

@@ -1,6 +1,7 @@
 """The live-quality arithmetic (models/quality.py) with the time passed in."""
 
 import numpy as np
+import pytest
 
 from models.quality import EpisodeScorer, PersonQuality, QualitySettings, RowBuffer, Window
 
@@ -14,28 +15,34 @@ def test_the_window_forgets_rows_older_than_its_span():
     assert list(w.totals(16.0)) == [0.0, 0.0, 0.0]
 
 
-def test_drift_is_entered_after_the_hold_and_left_after_it_again():
-    s = QualitySettings(window_s=1.0, min_rows=10, drift_factor=2.0, drift_hold_s=0.5)
-    p = PersonQuality(version=1, support_mse=1.0, settings=s, now=0.0)
-    low, high = np.full(20, 1.5), np.full(20, 9.0)
-    assert p.add(0.0, low, low) is None and p.state(0.0) == "ok"
+def _noisy(rng, ratio: float, rows: int = 20):
+    """A batch whose adapted errors are `ratio` × the population model's, with noise."""
+    population = rng.lognormal(0.0, 0.3, rows)
+    return population * ratio * rng.lognormal(0.0, 0.1, rows), population
+
+
+def test_the_ratio_test_learns_the_persons_level_then_signals_a_rise_and_its_onset():
+    s = QualitySettings(slice_s=0.5, learn_s=5.0, cusum_k=0.5, cusum_h=5.0, min_rows=10)
+    p, rng = PersonQuality(1, support_mse=123.0, settings=s, now=0.0), np.random.default_rng(0)
     events = []
-    for t in np.arange(1.0, 4.0, 0.1):  # above the factor from t = 1
-        events.append((round(t, 1), p.add(t, high, low)))
+    for t in np.arange(0.1, 30.0, 0.1):  # 0.6 × the population model's error; from t = 20 on, 1.2 ×
+        events.append((round(t, 1), p.add(t, *_noisy(rng, 0.6 if t < 20 else 1.2))))
+    assert p.helps.mean == pytest.approx(np.log(0.6), abs=0.05)  # learned live, not from the support MSE
     entered = [t for t, e in events if e == "entered"]
-    assert entered and 1.5 <= entered[0] <= 1.7 and p.onset == 1.0 and p.state(4.0) == "drift"
-    left = [t for t in np.arange(5.0, 8.0, 0.1) if p.add(t, low, low) == "left"]
-    assert left and 5.5 <= left[0] <= 5.7 and p.state(8.0) == "ok"
+    assert entered == [entered[0]] and 20 < entered[0] <= 22 and p.state(30.0) == "drift"
+    assert 19.4 <= p.onset <= 20.6
+    left = [t for t in np.arange(30.0, 60.0, 0.1) if p.add(t, *_noisy(rng, 0.6)) == "left"]
+    assert left and p.state(60.0) == "ok"
 
 
-def test_a_short_excursion_does_not_enter_drift():
-    s = QualitySettings(window_s=0.2, min_rows=5, drift_factor=2.0, drift_hold_s=1.0)
-    p = PersonQuality(1, 1.0, s, 0.0)
-    for t in np.arange(0.0, 0.6, 0.05):
-        assert p.add(t, np.full(10, 9.0), np.full(10, 9.0)) is None
-    for t in np.arange(0.6, 3.0, 0.05):
-        assert p.add(t, np.full(10, 1.0), np.full(10, 1.0)) is None
-    assert p.state(3.0) == "ok"
+def test_a_task_that_gets_harder_for_everyone_raises_the_error_not_the_ratio():
+    s = QualitySettings(slice_s=0.5, learn_s=5.0, cusum_k=0.5, cusum_h=5.0, min_rows=10)
+    p, rng = PersonQuality(1, 1.0, s, 0.0), np.random.default_rng(1)
+    for t in np.arange(0.1, 40.0, 0.1):
+        a, pop = _noisy(rng, 0.6)
+        scale = 1.0 if t < 20 else 4.0  # both predictions 4× worse: the puck got faster
+        assert p.add(t, a * scale, pop * scale) is None
+    assert p.rose.alarm and not p.helps.alarm and p.state(40.0) == "ok"
 
 
 def test_each_row_is_paired_with_the_next_one_of_its_episode():

@@ -7,6 +7,7 @@ import shutil
 import time
 from pathlib import Path
 
+import httpx
 import pytest
 from playwright.sync_api import expect
 
@@ -40,12 +41,16 @@ def test_the_dashboard_lists_searches_opens_and_maps_people(browser, trained, sm
     shots.mkdir(parents=True, exist_ok=True)
     people = [f"cell{i}-person" for i in range(6)]
     db = f"sqlite:///{tmp_path / 'dash.db'}"
-    with live_server(checkpoint=trained, database_url=db) as (url, keys), Client(url, keys["operator"]) as c:
+    settings = {"checkpoint": trained, "database_url": db, "snapshot_interval_s": 0}
+    with live_server(**settings) as (url, keys), Client(url, keys["operator"]) as c:
         for i, user in enumerate(people):
             s = support_of(small_dataset, i)
             c.adapt(user, s["state"], s["robot"], s["human"], s["next_human"])
         s = support_of(small_dataset, 1, offset=300)
         c.adapt(people[0], s["state"], s["robot"], s["human"], s["next_human"])  # a second version
+        # The dashboard's snapshot is rebuilt beside the serving loop: wait until it holds everyone.
+        board = {"Authorization": f"Bearer {keys['dashboard']}"}
+        until(lambda: httpx.get(f"{url}/dashboard/map", headers=board).json()["people"] == len(people))
 
         # The page runs under its own Content-Security-Policy, so the waits below use locators and
         # polls of `evaluate` (Playwright's wait_for_function would need the page to allow eval).
@@ -108,7 +113,14 @@ def test_people_in_drift_come_first_on_the_dashboard(browser, small_dataset, tmp
     shots = Path(os.environ.get("FASTADAPT_ARTIFACTS", tmp_path))
     shots.mkdir(parents=True, exist_ok=True)
     db = f"sqlite:///{tmp_path / 'drift.db'}"
-    fast = {"quality_window_s": 1, "quality_min_rows": 50, "drift_hold_s": 0.3, "drift_factor": 3.0}
+    fast = {
+        "quality_window_s": 1,
+        "quality_min_rows": 50,
+        "drift_slice_s": 0.05,
+        "drift_learn_s": 0.3,
+        "drift_k": 1.0,
+        "drift_h": 5.0,
+    }
     with (
         live_server(database_url=db, stream_max_rate_hz=1e6, **fast) as (url, keys),
         Client(url, keys["operator"]) as c,
@@ -116,12 +128,13 @@ def test_people_in_drift_come_first_on_the_dashboard(browser, small_dataset, tmp
         for user, body in (("cell1-anna", 5), ("cell2-ben", 2)):
             s = support_of(small_dataset, body, n=1000)
             c.adapt(user, s["state"], s["robot"], s["human"], s["next_human"])
-        for user, body in (("cell2-ben", 2), ("cell1-anna", 2)):  # anna's id, ben's body
-            r = (small_dataset.user == body) & (small_dataset.episode == 5)
+        # Each person's own rows first (their level is learned on them), then anna's id streams ben's body.
+        for user, body, episode in (("cell2-ben", 2, 5), ("cell1-anna", 5, 5), ("cell1-anna", 2, 4)):
+            r = (small_dataset.user == body) & (small_dataset.episode == episode)
             with c.stream(user) as stream:
                 for x, y, z in zip(small_dataset.state[r], small_dataset.robot[r], small_dataset.human[r], strict=True):
                     stream.predict(x, y, z)
-                    time.sleep(0.001)  # about a robot's 1 kHz: the drift's hold passes while rows come
+                    time.sleep(0.001)  # about a robot's 1 kHz
         until(lambda: c.user("cell1-anna") and _state(url, keys, "cell1-anna") == "drift")
         page = browser.new_page(viewport={"width": 1280, "height": 800})
         page.goto(url + "/dashboard")

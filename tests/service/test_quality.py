@@ -28,10 +28,29 @@ def _offline(pred, human, std):
 def server(trained, tmp_path_factory):
     """One server for the module's tests (each has its own people)."""
     db = f"sqlite:///{tmp_path_factory.mktemp('quality') / 'q.db'}"
-    settings = {"quality_window_s": 60, "quality_min_rows": 50, "drift_hold_s": 0.3, "stream_max_rate_hz": 1e6}
+    settings = {"quality_window_s": 60, "quality_min_rows": 50, "stream_max_rate_hz": 1e6}
     with live_server(checkpoint=trained, database_url=db, **settings) as (url, keys):
         with Client(url, keys["operator"]) as c:
             yield url, keys, c
+
+
+# Slices of 0.05 s and a 0.3 s learning time: the rows come faster than a robot's.
+FAST = {
+    "quality_window_s": 1,
+    "quality_min_rows": 50,
+    "drift_slice_s": 0.05,
+    "drift_learn_s": 0.3,
+    "drift_k": 1.0,
+    "drift_h": 5.0,
+}
+
+
+def _paced(client, user, rows, pause=0.002):
+    """A stream of `rows` (state, robot, human) a little slower than the server takes them."""
+    with client.stream(user) as stream:
+        for i in range(len(rows[0])):
+            stream.predict(rows[0][i], rows[1][i], rows[2][i])
+            time.sleep(pause)
 
 
 def _quality(url, keys, user):
@@ -56,7 +75,9 @@ def test_live_mse_is_the_offline_mse_of_the_same_rows(server, small_dataset, tra
     assert q["live_mse"] == pytest.approx(_offline(answers, human, std), rel=1e-4)
     assert q["live_mse_population"] == pytest.approx(_offline(population, human, std), rel=1e-3)
     assert q["support_mse"] == pytest.approx(c.user("p")["current"]["support_mse_after"])
-    assert q["drift"]["state"] == "ok" and q["process"]["plane"] == "all"
+    # A fraction of a second of live time: the person's in-control level is still being learned.
+    assert q["drift"]["state"] == "warming_up" and q["drift"]["readapt_helps"]["level"] is None
+    assert q["process"]["plane"] == "all"
     assert q["buffered_rows"] == len(state) - 1
 
 
@@ -78,7 +99,7 @@ def test_another_persons_rows_enter_drift_and_live_rows_readapt_to_them(tmp_path
     """On the shipped model, which tells these people apart (the small test model hardly does)."""
     # A one-second window (the rows come faster than a robot's): it holds one person's rows.
     db = f"sqlite:///{tmp_path / 'q.db'}"
-    fast = {"quality_window_s": 1, "quality_min_rows": 50, "drift_hold_s": 0.3, "drift_factor": 3.0}
+    fast = FAST
     with (
         live_server(database_url=db, stream_max_rate_hz=1e6, **fast) as (url, keys),
         Client(url, keys["operator"]) as c,
@@ -90,11 +111,13 @@ def _drift_and_readapt(url, keys, c, small_dataset, other_user=2):
     s = support_of(small_dataset, 5, n=1000)
     c.adapt("d", s["state"], s["robot"], s["human"], s["next_human"])
     own, other = _episode(small_dataset, 5, 5, 400), _episode(small_dataset, other_user, 5)
-    with c.stream("d") as stream:
+    with c.stream("d") as stream:  # paced, so the person's level is learned on their own rows
         for i in range(len(own[0])):
             stream.predict(own[0][i], own[1][i], own[2][i])
+            time.sleep(0.002)
     time.sleep(0.2)
-    assert _quality(url, keys, "d")["drift"]["state"] == "ok"
+    q = _quality(url, keys, "d")
+    assert q["drift"]["state"] == "ok" and q["drift"]["readapt_helps"]["level"] is not None, q
     time.sleep(1.0)  # the window empties
     t0, entered = time.monotonic(), None
     with c.stream("d") as stream:  # the same id, another body
@@ -104,8 +127,12 @@ def _drift_and_readapt(url, keys, c, small_dataset, other_user=2):
                 entered = time.monotonic() - t0
     q = _quality(url, keys, "d")
     assert q["drift"]["state"] == "drift" and entered is not None, q
-    # The documented bound: the window fills with the new rows, then the hold (and a batch's wait).
-    assert entered < q["window_s"] + q["drift"]["hold_s"] + 0.5, entered
+    # Slices of 0.05 s here: the CUSUM reaches h within a few of them of the other person's rows.
+    assert entered < 2.0, entered
+    assert (
+        q["drift"]["readapt_helps"]["signal"]
+        and q["drift"]["readapt_helps"]["cusum"] == q["drift"]["readapt_helps"]["h"]
+    )
     trail = c.audit()["events"]
     assert any(e["action"] == "drift" and e["target"] == "d" and e["outcome"] == "entered" for e in trail)
     metrics = httpx.get(url + "/metrics").text
@@ -160,18 +187,15 @@ def test_quality_answers_404_for_nobody(server):
 @pytest.mark.full
 def test_auto_readapt_makes_a_new_version_from_the_live_rows_on_drift(tmp_path, small_dataset):
     db = f"sqlite:///{tmp_path / 'auto.db'}"
-    fast = {"quality_window_s": 1, "quality_min_rows": 50, "drift_hold_s": 0.3, "drift_factor": 3.0}
+    fast = FAST
     with (
         live_server(database_url=db, stream_max_rate_hz=1e6, auto_readapt=True, **fast) as (url, keys),
         Client(url, keys["operator"]) as c,
     ):
         s = support_of(small_dataset, 5, n=1000)
         c.adapt("auto", s["state"], s["robot"], s["human"], s["next_human"])
-        other = _episode(small_dataset, 2, 5)
-        with c.stream("auto") as stream:
-            for i in range(len(other[0])):
-                stream.predict(other[0][i], other[1][i], other[2][i])
-                time.sleep(0.001)
+        _paced(c, "auto", _episode(small_dataset, 5, 5, 400))  # their own rows: the level is learned
+        _paced(c, "auto", _episode(small_dataset, 2, 5), pause=0.001)
         until(lambda: c.user("auto")["current_version"] == 2)
         current = c.user("auto")["current"]
         assert current["created_by"] == "live-quality" and current["n_support"] >= 50
@@ -188,7 +212,7 @@ def test_a_robot_key_not_allowed_to_supply_cannot_rewrite_a_persons_support(tmp_
     id with auto re-adaptation on. No version is made, the operator's live readapt stores none of
     those rows, and the refusal is audited under the robot key's name."""
     db = f"sqlite:///{tmp_path / 'attack.db'}"
-    fast = {"quality_window_s": 1, "quality_min_rows": 50, "drift_hold_s": 0.3, "drift_factor": 3.0}
+    fast = FAST
     with (
         live_server(database_url=db, stream_max_rate_hz=1e6, auto_readapt=True, **fast) as (url, keys),
         Client(url, keys["operator"]) as c,
@@ -196,6 +220,7 @@ def test_a_robot_key_not_allowed_to_supply_cannot_rewrite_a_persons_support(tmp_
     ):
         s = support_of(small_dataset, 5, n=1000)
         c.adapt("victim", s["state"], s["robot"], s["human"], s["next_human"])
+        _paced(c, "victim", _episode(small_dataset, 5, 5, 400))  # the victim's own rows, by the operator
         other = _episode(small_dataset, 2, 5)
         order = np.random.default_rng(0).permutation(len(other[0]))[:200]
         wild = [a[order] for a in other]  # in range, but each row anywhere on the table
@@ -207,7 +232,7 @@ def test_a_robot_key_not_allowed_to_supply_cannot_rewrite_a_persons_support(tmp_
         # Drift began during the recording: the automatic re-adaptation was refused.
         until(lambda: any(e["actor"] == "robot" and e["target"] == "victim" for e in _audit_of(c, "live_support")))
         q = _quality(url, keys, "victim")
-        assert set(q["buffered_by"]) == {"robot"} and q["refused_implausible"]["robot"] > 0
+        assert q["buffered_by"]["robot"] > 0 and q["refused_implausible"]["robot"] > 0
         r = httpx.post(
             f"{url}/users/victim/readapt",
             json={"source": "live"},
