@@ -2,8 +2,9 @@
 
     python bench/bench_window.py [--requests 3000] [--rounds 3]
 
-Two servers (uvicorn, one worker, SQLite file, /adapt in its worker process): the default, with
-the shipped history model beside the one-step model, and one with FASTADAPT_WINDOW_CHECKPOINT=none.
+Three servers (uvicorn, one worker, SQLite file, /adapt in its worker process): the default, with
+the shipped window model beside the one-step model, one with the window model served before it
+(ours with the window), and one with FASTADAPT_WINDOW_CHECKPOINT=none.
 One client on a raw keep-alive socket (bench/bench_service.py), the servers in turn for `rounds`
 rounds, so a slow spell of the machine hits both; prints the p50 and p99 of each request over
 all rounds. A registration with episode ids adapts under both models; /predict with `recent` is
@@ -23,6 +24,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_service import binary_support, latencies, start  # noqa: E402
 
+from models.files import SHIPPED_HISTORY  # noqa: E402
 from research.simulated import simulate_dataset  # noqa: E402
 
 GROUPS = ("state", "robot", "human", "next_human")
@@ -46,11 +48,16 @@ def main() -> None:
 
     tmp = tempfile.mkdtemp()
     servers = {}
-    for name, window in (("both models (default)", "auto"), ("one-step model alone", "none")):
-        db = f"{tmp}/{window}.db"
+    configurations = {
+        "the default (window model: models/checkpoints/window)": "auto",
+        "the window model before (models/checkpoints/history)": str(SHIPPED_HISTORY),
+        "one-step model alone": "none",
+    }
+    for i, (name, window) in enumerate(configurations.items()):
+        db = f"{tmp}/s{i}.db"
         proc, url = start("sync_variant:app", {"FASTADAPT_DATABASE_URL": f"sqlite:///{db}",
                                                 "FASTADAPT_WINDOW_CHECKPOINT": window})  # fmt: skip
-        key = json.loads(Path(f"{tmp}/{window}.keys.json").read_text())["operator"]
+        key = json.loads(Path(f"{tmp}/s{i}.keys.json").read_text())["operator"]
         servers[name] = (proc, url, key)
     cases = {
         "/adapt, 1,000 samples, binary, no episode ids": ("/adapt", binary_support("plain", plain), a.adapts),

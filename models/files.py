@@ -4,7 +4,8 @@ settings and tools can name checkpoints without loading the model's libraries.""
 from pathlib import Path
 
 SHIPPED = Path(__file__).parent / "checkpoints" / "default"
-SHIPPED_HISTORY = SHIPPED.with_name("history")  # the same population, read through a window (H = 10)
+SHIPPED_WINDOW = SHIPPED.with_name("window")  # the window model served beside it: Reptile's, a person a bias
+SHIPPED_HISTORY = SHIPPED.with_name("history")  # ours with the window, served before it (kept for one release)
 
 
 def paths(stem: str | Path) -> tuple[Path, Path]:

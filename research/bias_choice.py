@@ -4,6 +4,11 @@ rate and step count of SGD on the person's bias evaluated on users 17-19 (suppor
 different trials, three draws a person), beside fine-tuning every weight as Reptile evaluates.
 
     python -m research.bias_choice --data data/default.npz --out docs/bias_choice.json
+
+With `--work` holding a `reptile_history` checkpoint of users 0-16 already (e.g. the 20,000-update
+one of `fastadapt curves`), that one is read instead of training one:
+
+    python -m research.bias_choice --work runs/bias_choice_20k --out docs/bias_choice_20k.json
 """
 
 import argparse
@@ -21,7 +26,7 @@ from research.sampling import UserBatches
 from research.training import train
 
 TRAIN, VAL = list(range(17)), [17, 18, 19]
-RATES, STEPS = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0), (5, 20)
+RATES, STEPS = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0), (5, 20, 50)
 
 
 def choose(data: str, work: Path, steps: int = 2000) -> dict:

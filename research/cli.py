@@ -417,11 +417,11 @@ def _add_drift(sub) -> None:
 def _drift(a):
     import torch
 
-    from models.files import SHIPPED_HISTORY
+    from models.files import SHIPPED_WINDOW
     from research.drift import markdown, run
 
     torch.set_num_threads(1)
-    doc = run(a.checkpoint or SHIPPED_HISTORY, a.users, a.seed)
+    doc = run(a.checkpoint or SHIPPED_WINDOW, a.users, a.seed)
     Path(a.out).write_text(json.dumps(doc, indent=1) + "\n")
     print(markdown(doc))
 

@@ -94,6 +94,12 @@ def drift(figures: Path | None) -> str:
     return markdown(_json("drift.json"))
 
 
+def drift_one_step(figures: Path | None) -> str:
+    from research.drift import markdown
+
+    return markdown(_json("drift_one_step.json"))
+
+
 def served(figures: Path | None) -> str:
     from research import served as sv
 
@@ -116,6 +122,7 @@ GENERATORS = {
     "history-choice": history_choice,
     "embeddings": embeddings,
     "drift": drift,
+    "drift-one-step": drift_one_step,
     "served": served,
 }
 

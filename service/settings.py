@@ -9,7 +9,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError
 
-from models.files import SHIPPED, SHIPPED_HISTORY, paths
+from models.files import SHIPPED, SHIPPED_WINDOW, paths
 from models.quality import QualitySettings
 
 
@@ -36,7 +36,7 @@ class Settings(BaseSettings):
     window_checkpoint: str = Field(
         "auto",
         description="a second model that reads a history window, answering the clients that feed it one for the "
-        "people registered with episodes: a checkpoint stem, none, or auto (the shipped history model beside a "
+        "people registered with episodes: a checkpoint stem, none, or auto (the shipped window model beside a "
         "one-step checkpoint, none beside one that reads a window itself)",
     )
     database_url: str = Field("sqlite:///fastadapt.db", description="any SQLAlchemy URL")
@@ -229,7 +229,7 @@ class Settings(BaseSettings):
         if self.window_checkpoint == "none":
             return None
         if self.window_checkpoint == "auto":
-            return SHIPPED_HISTORY if primary_history == 1 else None
+            return SHIPPED_WINDOW if primary_history == 1 else None
         return Path(self.window_checkpoint)
 
     def quality(self) -> QualitySettings:

@@ -167,9 +167,9 @@ def test_in_process_recent_is_answered_by_the_window_model(make_client, small_da
 
 
 def test_by_default_the_shipped_history_model_stands_beside_a_one_step_checkpoint(make_client, trained_history):
-    from models.files import SHIPPED_HISTORY
+    from models.files import SHIPPED_WINDOW
 
-    assert make_client().get("/model").json()["window_model"]["model_version"] == Model(SHIPPED_HISTORY).version
+    assert make_client().get("/model").json()["window_model"]["model_version"] == Model(SHIPPED_WINDOW).version
     assert make_client(window_checkpoint="none").get("/model").json()["window_model"] is None
     assert make_client(checkpoint=trained_history).get("/model").json()["window_model"] is None  # it reads one
 
