@@ -422,7 +422,7 @@ def _drift(a):
 
     torch.set_num_threads(1)
     doc = run(a.checkpoint or SHIPPED_WINDOW, a.users, a.seed)
-    Path(a.out).write_text(json.dumps(doc, indent=1) + "\n")
+    Path(a.out).write_text(json.dumps(doc, separators=(",", ":")) + "\n")  # every batch's sums: kept compact
     print(markdown(doc))
 
 
