@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from research.simulated import simulate_dataset
+from tests.postgres import pg_schema_url
 
 
 @pytest.fixture(scope="session")
@@ -99,16 +100,6 @@ def pg_database():
     yield f"postgresql+psycopg://{admin.get('user', 'postgres')}@{admin['host']}:{admin.get('port', 5432)}/{name}"
     with psycopg.connect(PG_ADMIN, autocommit=True) as conn:
         conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
-
-
-def pg_schema_url(database_url: str) -> str:
-    """A new, empty schema of the test database; the URL makes it the only one on the search path."""
-    import psycopg
-
-    schema = f"t_{uuid.uuid4().hex[:12]}"
-    with psycopg.connect(database_url.replace("+psycopg", ""), autocommit=True) as conn:
-        conn.execute(f"CREATE SCHEMA {schema}")
-    return f"{database_url}?options=-csearch_path%3D{schema}"
 
 
 def pytest_collection_modifyitems(items):

@@ -7,7 +7,7 @@ import inspect
 import pytest
 
 from clients.client import CALLS, AsyncClient, Client
-from tests.service.conftest import support_of
+from tests.service.data import support_of
 from tests.service.live import live_server
 
 

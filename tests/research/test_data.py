@@ -16,7 +16,7 @@ def test_npz_round_trip_keeps_arrays_and_meta(small_dataset, tmp_path):
     assert back.dims == {"state": 12, "robot": 2, "human": 2}
 
 
-def test_loading_refuses_non_finite_values_and_says_where(small_dataset, tmp_path):
+def test_loading_refuses_non_finite_values_and_says_where(small_dataset):
     bad = small_dataset.robot.copy()
     bad[17, 1] = np.nan
     with pytest.raises(DataError, match="robot: 1 non-finite values, first in row 17"):

@@ -43,7 +43,7 @@ def evaluated(small_dataset, tmp_path_factory):
 
 
 @pytest.mark.full
-def test_every_method_runs_under_the_protocol(evaluated, small_dataset):
+def test_every_method_runs_under_the_protocol(evaluated):
     result = json.loads((evaluated / "run" / "results.json").read_text())
     rows = result["rows"]
     assert list(rows) == list(TABLE_I)

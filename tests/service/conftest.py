@@ -1,11 +1,11 @@
 import json
 
-import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
 from service.app import create_app
 from service.settings import Settings
+from tests.service.data import support_of
 
 
 @pytest.fixture
@@ -43,11 +43,6 @@ def make_client(trained, tmp_path, store_url):
 @pytest.fixture
 def client(make_client):
     return make_client()
-
-
-def support_of(d, user, n=300, offset=0):
-    rows = np.flatnonzero(d.user == user)[offset : offset + n]
-    return {k: getattr(d, k)[rows].tolist() for k in ("state", "robot", "human", "next_human")}
 
 
 @pytest.fixture

@@ -5,7 +5,7 @@ import threading
 import numpy as np
 
 from models.api import Model
-from tests.service.conftest import support_of
+from tests.service.data import support_of
 
 
 def _one(d, row):
@@ -96,7 +96,7 @@ def test_users_are_listed_in_pages_and_can_be_deleted(client, support, small_dat
     assert client.get("/users").json()["total"] == 2
 
 
-def test_model_and_health(client, trained):
+def test_model_and_health(client):
     m = client.get("/model").json()
     assert m["method"] == "ours" and m["embedding_dim"] == 32
     assert m["dims"] == {"state": 12, "robot": 2, "human": 2} and m["adaptation"]["steps"] == 5

@@ -7,7 +7,7 @@ def _adapt(client, support, user="a", **headers):
     return client.post("/adapt", json={"user_id": user, "support": support}, headers=headers)
 
 
-def test_every_write_is_in_the_trail_with_its_key_and_outcome(make_client, support, tmp_path):
+def test_every_write_is_in_the_trail_with_its_key_and_outcome(make_client, support):
     client = make_client()
     robot = {"Authorization": f"Bearer {client.keys['robot']}"}
     assert _adapt(client, support).status_code == 200
@@ -52,7 +52,7 @@ def test_a_retry_with_the_same_idempotency_key_gets_the_same_answer_and_no_new_v
 
 
 def test_a_person_registered_again_after_a_delete_gets_new_version_numbers(client, support, small_dataset):
-    from tests.service.conftest import support_of
+    from tests.service.data import support_of
 
     _adapt(client, support, user="v")
     _adapt(client, support, user="v")

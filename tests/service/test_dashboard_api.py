@@ -2,7 +2,7 @@
 
 import time
 
-from tests.service.conftest import support_of
+from tests.service.data import support_of
 from tests.service.servers import until
 
 

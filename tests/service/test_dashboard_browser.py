@@ -12,7 +12,7 @@ import pytest
 from playwright.sync_api import expect
 
 from clients.client import Client
-from tests.service.conftest import support_of
+from tests.service.data import support_of
 from tests.service.live import live_server
 from tests.service.servers import until
 

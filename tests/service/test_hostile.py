@@ -63,12 +63,11 @@ def test_supports_at_the_edge_of_the_range_store_only_finite_numbers(client, sup
     bounds = client.get("/model").json()["input_bounds"]
     s = {g: [[bounds[g]] * len(row) for row in rows] for g, rows in support.items()}
     r = client.post("/adapt", json={"user_id": "edge", "support": s})
-    if r.status_code == 200:
-        stored = client.get("/users/edge").json()["current"]
-        assert all(np.isfinite(stored["embedding"]))
-        assert np.isfinite(stored["support_mse_before"]) and np.isfinite(stored["support_mse_after"])
-    else:
-        assert r.status_code == 422 and _total(client) == 0
+    # Every value at the model's bound is inside the range: it is stored, and only finite numbers.
+    assert r.status_code == 200, r.text
+    stored = client.get("/users/edge").json()["current"]
+    assert all(np.isfinite(stored["embedding"]))
+    assert np.isfinite(stored["support_mse_before"]) and np.isfinite(stored["support_mse_after"])
 
 
 def test_a_huge_offset_is_422_not_500(client):
@@ -194,7 +193,7 @@ def test_history_is_kept_to_the_retention_and_paginated(make_client, support):
     assert [e["version"] for e in page["embeddings"]] == [4] and page["total"] == 3
 
 
-def test_trusted_hosts_and_cors_allow_list(make_client, support):
+def test_trusted_hosts_and_cors_allow_list(make_client):
     client = make_client(trusted_hosts=["testserver"], cors_origins=["http://dash.example"])
     assert client.get("/healthz").status_code == 200
     assert client.get("/healthz", headers={"host": "evil.example"}).status_code == 400

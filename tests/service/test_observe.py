@@ -125,7 +125,7 @@ def test_without_metrics_answers_still_carry_a_request_id(make_client):
 
 @pytest.mark.full
 def test_sigterm_in_the_middle_of_adapts_loses_nothing_acknowledged(store_url, trained, tmp_path, small_dataset):
-    from tests.service.conftest import support_of
+    from tests.service.data import support_of
 
     servers = server_processes(1, store_url, trained, tmp_path / "keys.json", shutdown_timeout_s=10)
     with servers as (urls, keys, procs):

@@ -20,7 +20,7 @@ def served(trained, tmp_path_factory, small_dataset):
 
     from service.app import create_app
     from service.settings import Settings
-    from tests.service.conftest import support_of
+    from tests.service.data import support_of
 
     tmp = tmp_path_factory.mktemp("property")
     settings_ = Settings(checkpoint=trained, database_url=f"sqlite:///{tmp / 'p.db'}", adapt_processes=0)

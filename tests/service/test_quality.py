@@ -9,7 +9,7 @@ import pytest
 
 from clients.client import Client
 from models.api import Model
-from tests.service.conftest import support_of
+from tests.service.data import support_of
 from tests.service.live import live_server
 from tests.service.servers import until
 

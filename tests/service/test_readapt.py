@@ -8,7 +8,7 @@ from models.api import Model
 from service.store import queries
 from service.store.db import make_engine, session_factory
 from service.store.keys import Caller
-from tests.service.conftest import support_of
+from tests.service.data import support_of
 
 PEOPLE = (0, 1, 2)
 

@@ -12,7 +12,7 @@ import httpx
 import numpy as np
 import pytest
 
-from tests.service.conftest import support_of
+from tests.service.data import support_of
 from tests.service.servers import alive, server_processes, spawned_children, until
 
 pytestmark = pytest.mark.full

@@ -5,7 +5,7 @@ import threading
 import httpx
 import pytest
 
-from tests.conftest import pg_schema_url
+from tests.postgres import pg_schema_url
 from tests.service.servers import server_processes, until
 
 pytestmark = pytest.mark.full  # real server processes: not in make test-fast

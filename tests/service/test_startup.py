@@ -80,7 +80,7 @@ def _corrupted(trained: Path, tmp_path: Path) -> Path:
 
 
 @pytest.mark.full
-def test_every_way_to_start_fails_with_the_same_one_line(tmp_path):
+def test_every_way_to_start_fails_with_the_same_one_line():
     """`fastadapt serve`, `uvicorn --factory` and the app factory itself (as the processes of
     `serve --workers N` call it) share one start-up path: the same one line."""
     env = {**os.environ, "FASTADAPT_DATABASE_URL": "postgresql+psycopg://nobody@127.0.0.1:1/none"}

@@ -13,7 +13,7 @@ from websockets.sync.client import connect
 
 from clients.client import ANSWER_HEADER, Client
 from clients.errors import BadInput, Forbidden, NotAuthorized, StreamClosed, TooManyStreams, UnknownUser
-from tests.service.conftest import support_of
+from tests.service.data import support_of
 from tests.service.live import live_server
 from tests.service.servers import until
 
@@ -108,7 +108,7 @@ def test_every_bad_frame_is_answered_and_the_stream_lives_on(live, operator, sma
 
 
 @pytest.mark.full
-def test_the_handshake_refuses_with_the_apis_errors(live, operator, small_dataset, trained_again, tmp_path):
+def test_the_handshake_refuses_with_the_apis_errors(live, operator):
     url, keys = live
     with pytest.raises(NotAuthorized):
         Client(url, "fa_wrong").stream("x")
@@ -214,7 +214,7 @@ def test_a_flooding_connection_is_paced_and_the_others_are_answered_meanwhile(li
     assert other_done < received[0]
 
 
-def test_client_errors_for_every_documented_status(live, operator, small_dataset, trained):
+def test_client_errors_for_every_documented_status(live, operator, small_dataset):
     url, keys = live
     s = support_of(small_dataset, 5)
     with pytest.raises(NotAuthorized):
