@@ -3,7 +3,10 @@ binary stream connection each sending an episode's consecutive rows one at a tim
 rounds; the round trip from a raw-socket client and the CPU time of each server's event-loop thread
 per message (from /proc).
 
-    python bench/bench_quality.py --messages 20000 --rounds 6
+    python bench/bench_quality.py --messages 20000 --rounds 6 [--people 100000]
+
+Then, in-process: the scoring code's cost a message, and the memory of `--people` people each
+streamed once, while their books are live and after the retention.
 """
 
 import argparse
@@ -53,10 +56,73 @@ def in_process(d, n: int) -> float:
     return (time.perf_counter() - t) / n * 1e6
 
 
+def _rss_mb() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def population_memory(d, people: int, rows: int = 20) -> tuple[list[tuple[str, float]], float]:
+    """This process's RSS with `people` served, after each is streamed `rows` rows once through a
+    real LiveQuality (their books and rings), and after they idled past the retention; and the ms
+    of one page of 50 of the dashboard's quality list while they are all live."""
+    import ctypes
+    import gc
+    from datetime import datetime
+
+    from models.api import Model
+    from models.quality import QualitySettings
+    from service.domain.quality import LiveQuality
+    from service.domain.runtime import Models, NewVersion, Runtime
+
+    class Clock:
+        now = 0.0
+
+        def __call__(self):
+            return self.now
+
+    model, clock = Model(), Clock()
+    runtime = Runtime(Models(model), 1, 1)
+    phi, report = model.adapt(d.state[:1000], d.robot[:1000], d.human[:1000], d.next_human[:1000])
+    made = datetime.now(UTC)
+    for i in range(people):
+        runtime.remember(NewVersion(f"p{i:06d}", 1, model.version, list(phi), made, report.support_mse_after))
+    x = np.concatenate([d.state, d.robot, d.human], 1).astype(np.float32)[: rows + 1]
+    book = LiveQuality(runtime, QualitySettings(), clock=clock)
+    release = ctypes.CDLL("libc.so.6").malloc_trim  # freed heap pages back to the system, now
+    gc.collect()
+    release(0)
+    out = [(f"{people:,} people served, none streamed", _rss_mb())]
+    for i in range(people):
+        user = runtime.cached(f"p{i:06d}")
+        answers, a = runtime.folded.predict_keeping(user.bias, x)
+        scoring = book.connection(f"p{i:06d}", user, "robot")
+        for j in range(len(x)):
+            scoring.add(x[j], a[j], answers[j], user)
+        scoring.flush()
+        clock.now += 0.001
+    out.append((f"each streamed {rows} rows once (books and rings live)", _rss_mb()))
+    import time
+
+    t = time.perf_counter()
+    for _ in range(20):
+        book.page(0, 50)
+    page_ms = (time.perf_counter() - t) / 20 * 1e3
+    clock.now += QualitySettings().retention_s + 1
+    book.expire()
+    gc.collect()
+    release(0)
+    out.append(("after the retention (books and rings dropped)", _rss_mb()))
+    assert not book.people and not book.buffers
+    return out, page_ms
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--messages", type=int, default=20000, help="messages a server a round")
     ap.add_argument("--rounds", type=int, default=6)
+    ap.add_argument("--people", type=int, default=100_000, help="people streamed once for the memory table")
     a = ap.parse_args()
 
     d = simulate_dataset(n_users=1, seed=123, trials=(8, 8))
@@ -105,6 +171,11 @@ def main() -> None:
             f"| {np.median(c):.1f} ({c.min():.1f}–{c.max():.1f}) |"
         )
     print(f"\nthe scoring code alone, in-process: {in_process(d, 100_000):.2f} µs a message")
+    print("\n| one process, in-process live quality | RSS MB |\n|---|---:|")
+    memory, page_ms = population_memory(d, a.people)
+    for what, mb in memory:
+        print(f"| {what} | {mb:.0f} |")
+    print(f"\na page of 50 of /dashboard/quality over {a.people:,} people scored, in-process: {page_ms:.2f} ms")
     diff = np.array(cpu["live quality on"]) - np.array(cpu["live quality off"])
     q1, q3 = np.percentile(diff, [25, 75])
     print(

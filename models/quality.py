@@ -25,13 +25,15 @@ class QualitySettings:
     buffer_rows: int = 2000  # the most recent rows kept per person, for re-adapting from them
     batch_rows: int = 256  # at most this many rows wait; the stream's watcher scores them every 0.1 s
     retention_s: float = 600.0  # a person's book and rows are dropped once their streams were idle this long
-    process_rows: int = 1_000_000  # rows all buffers of a process hold at most (the idlest person's go first)
+    process_rows: int = 500_000  # rows all buffers of a process hold at most (the idlest person's go first)
     implausible_factor: float = 100.0  # a row whose φ = 0 error is above this × the support MSE is never kept
 
 
 class Window:
     """Sums of squared errors in `buckets` slices of the last `seconds` (so the window spans 90 to
     100 % of it): adding and reading cost the same however many rows arrive."""
+
+    __slots__ = ("n", "width", "start", "sums")  # one per person held: no instance dict
 
     def __init__(self, seconds: float, buckets: int = 10):
         self.n, self.width = buckets, seconds / buckets
@@ -65,6 +67,7 @@ class ChangeTest:
     squared error, rows) → a number; see `log_mse` and `log_ratio`."""
 
     MIN_SD = 0.05  # a learned SD below this (a too-quiet start) is taken as this
+    __slots__ = ("statistic", "s", "learning", "mean", "sd", "sum", "alarm", "left_zero", "_start", "_first", "_acc")
 
     def __init__(self, statistic, settings: QualitySettings):
         self.statistic, self.s = statistic, settings
@@ -74,16 +77,19 @@ class ChangeTest:
         self.left_zero: float | None = None  # the end of the last slice at which the sum was 0
         self._start: float | None = None  # the current slice's
         self._first: float | None = None
-        self._acc = np.zeros(3)
+        self._acc = [0.0, 0.0, 0]
 
     def add(self, now: float, adapted: float, population: float, rows: int) -> str | None:
         """A batch's sums; "entered" or "left" when the signal changes."""
         if self._start is None:
             self._start = self._first = now
-        self._acc += (adapted, population, rows)
-        if now - self._start < self.s.slice_s or self._acc[2] < 2:
+        acc = self._acc
+        acc[0] += adapted
+        acc[1] += population
+        acc[2] += rows
+        if now - self._start < self.s.slice_s or acc[2] < 2:
             return None
-        value, self._acc, self._start = self.statistic(*self._acc), np.zeros(3), now
+        value, self._acc, self._start = self.statistic(*acc), [0.0, 0.0, 0], now
         if self.mean is None:
             self.learning.append(value)
             if now - self._first >= self.s.learn_s and len(self.learning) >= 3:
@@ -121,6 +127,11 @@ class PersonQuality:
     """One person's live scores under one embedding version, and their drift state: in drift while
     the change test of `log_ratio` signals (re-adapting would help); `rose` is the change test of
     `log_mse` (the error rose, whatever the cause)."""
+
+    __slots__ = (
+        *("version", "support_mse", "s", "window", "scored", "since"),
+        *("helps", "rose", "drift_since", "created", "last"),
+    )
 
     def __init__(self, version: int, support_mse: float, settings: QualitySettings, now: float):
         self.version, self.support_mse, self.s = version, support_mse, settings

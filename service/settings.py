@@ -176,7 +176,7 @@ class Settings(BaseSettings):
         description="a person's live book and rows go once their streams idled this long",
     )
     live_process_rows: int = Field(
-        1_000_000,
+        500_000,
         ge=0,
         le=100_000_000,
         description="rows all live buffers of a process hold (the idlest go first)",
