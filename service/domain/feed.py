@@ -10,7 +10,7 @@ and within milliseconds on PostgreSQL (docs/BENCHMARKS.md measures both).
 import logging
 import threading
 
-from sqlalchemy import Engine, text
+from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.domain.access import KeyRing
@@ -20,7 +20,6 @@ from service.store.queries import CHANNEL
 
 log = logging.getLogger("fastadapt.feed")
 _MANY = 500  # above this many users changed at once, reload every current embedding
-_CHANGES = text("SELECT seq, kind, subject, version FROM changes WHERE seq > :seq ORDER BY seq LIMIT 10000")
 
 
 def pruner(sessions: sessionmaker[Session], settings):
@@ -129,7 +128,7 @@ class ChangeFeed:
         return rows
 
     def _changes_after(self, seq: int) -> list[tuple[str, str, int | None]]:
-        rows = self._read(lambda conn: conn.execute(_CHANGES, {"seq": seq}).all())
+        rows = self._read(queries.changes_after, seq)
         if rows:
             self._last = rows[-1][0]
         return [(kind, subject, version) for _, kind, subject, version in rows]

@@ -470,6 +470,15 @@ def published_books(session: Session, within_s: float) -> list[LiveBook]:
     return list(session.scalars(select(LiveBook).where(fresh)))
 
 
+_CHANGES_AFTER = text("SELECT seq, kind, subject, version FROM changes WHERE seq > :seq ORDER BY seq LIMIT 10000")
+
+
+def changes_after(conn: Connection, seq: int) -> list:
+    """The change feed's poll: (seq, kind, subject, version) after `seq`, oldest first, at most
+    10,000 (one small query on a connection the feed keeps open)."""
+    return conn.execute(_CHANGES_AFTER, {"seq": seq}).all()
+
+
 def last_change(session: Session) -> int:
     return int(session.scalar(select(func.max(Change.seq))) or 0)
 
