@@ -161,7 +161,7 @@ def main() -> None:
         for proc, _ in servers.values():
             proc.terminate()
     print(f"machine: {platform.machine()}, 2 cores, Python {platform.python_version()}")
-    print(f"command: python bench/bench_quality.py --messages {a.messages} --rounds {a.rounds}\n")
+    print(f"command: python bench/bench_quality.py --messages {a.messages} --rounds {a.rounds} --people {a.people}\n")
     print("| server | p50 ms | p99 ms | event-loop CPU µs a message, median (min–max) |")
     print("|---|---:|---:|---:|")
     for name in servers:
