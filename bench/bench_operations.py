@@ -51,7 +51,7 @@ def readapt_seconds(url: str, model: Model, support: dict, people: int) -> tuple
     old = queries.NewEmbedding(np.zeros(32), "an-older-model", 1.0, 1.0, support)
     for i in range(people):
         with sessions() as s:
-            queries.add_embedding(s, f"p{i:05d}", old, Caller("bench", "operator"), 100, lambda r: {})
+            queries.add_embedding(s, f"p{i:05d}", old, Caller("bench", "operator"), 100)
     t = time.perf_counter()
     report = readapt_all(sessions, Models(model), Caller("bench", "operator"), 100)
     seconds = time.perf_counter() - t

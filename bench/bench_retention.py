@@ -40,7 +40,7 @@ def writer(url: str, first: int, n: int, retention: float, done) -> None:
     for i in range(first, first + n):
         new = queries.NewEmbedding(rng.normal(size=32), "bench", 1.0, 0.5, support)
         with sessions() as s:
-            queries.add_embedding(s, f"u{i % 5000}", new, caller, 3, lambda row: {})
+            queries.add_embedding(s, f"u{i % 5000}", new, caller, 3)
         if time.monotonic() - last > 1:
             with sessions() as s:
                 queries.prune(s, retention, 86400, None)

@@ -27,7 +27,7 @@ from service.domain.feed import ChangeFeed, pruner
 from service.domain.live_books import Books
 from service.domain.offload import SUPERVISOR, die_with
 from service.domain.quality import LiveQuality, allowed_live_support, record_drift
-from service.domain.readapt import CannotReadapt
+from service.domain.readapt import CannotReadapt, Live
 from service.domain.runtime import Models, Runtime
 from service.errors import ServiceError
 from service.http import adapt_processes, observe
@@ -303,8 +303,9 @@ async def _auto_readapt(app: FastAPI, user_id: str) -> None:
         support, detail = await allowed_live_support(
             app.state.quality, app.state.keys, app.state.write_sessions, user_id
         )
+        live = Live(support, version, app.state.settings.min_support, detail)
         row, _ = await app.state.offload.run(
-            adapt_processes.readapt, user_id, (AUTO_READAPT.name, AUTO_READAPT.role), support, version, detail
+            adapt_processes.readapt, user_id, (AUTO_READAPT.name, AUTO_READAPT.role), live
         )
     except (ServiceError, CannotReadapt, SQLAlchemyError) as e:
         log.warning("could not re-adapt %s from live rows: %s", user_id, e)

@@ -1,18 +1,16 @@
-"""Registration: a person's checked support set → their embedding, stored as their next version
-with its audit record and change-feed entry in one transaction; and re-adaptation's building block."""
+"""Adaptation as the use cases need it: a checked support set → the embedding of each served model,
+ready to store (service/domain/people.py registers it, service/domain/readapt.py re-adapts)."""
 
 import logging
 import time
 
 import numpy as np
-from sqlalchemy.orm import Session, sessionmaker
 
 from models.api import Model
 from models.contract import GROUPS
-from service.domain.runtime import Models, NewVersion
+from service.domain.runtime import Models
 from service.errors import BadInput
 from service.store import queries
-from service.store.keys import Caller
 
 log = logging.getLogger("fastadapt")
 
@@ -57,25 +55,3 @@ def adapted(models: Models, support: dict[str, np.ndarray]) -> tuple[queries.New
     if new is None:
         raise BadInput("support", "adaptation gave non-finite numbers for this batch: it is not usable data")
     return new, seconds
-
-
-def store_version(
-    sessions: sessionmaker[Session],
-    user_id: str,
-    new: queries.NewEmbedding,
-    caller: Caller,
-    keep_versions: int,
-    answer,
-    idem: queries.Idempotency | None = None,
-) -> tuple[NewVersion | None, dict]:
-    """Store the next version; (what the cache must learn, or None for a replayed answer; the answer)."""
-    with sessions() as s:
-        row, body = queries.add_embedding(s, user_id, new, caller, keep_versions, answer, idem)
-    if row is None:
-        return None, body
-    return NewVersion.of(row), body
-
-
-def record_refusal(sessions: sessionmaker[Session], caller: Caller, user_id: str, code: str) -> None:
-    with sessions() as s:
-        queries.record_refusal(s, caller, "adapt", user_id, code)

@@ -10,7 +10,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from models.contract import INPUTS
 from service.domain.adapting import new_embedding
-from service.domain.runtime import Models, NewVersion
+from service.domain.runtime import Models
 from service.store import queries
 from service.store.keys import Caller
 from service.store.orm import Embedding
@@ -38,80 +38,52 @@ def readapt_row(models: Models, row: Embedding) -> queries.NewEmbedding:
     return new
 
 
-def readapt_one(
-    sessions: sessionmaker[Session], models: Models, user_id: str, caller: Caller, keep_versions: int, answer=None
-):
-    """Re-adapt one person from the support of their newest version. Returns (row, answer(row));
-    row is None when the person changed meanwhile or does not exist; raises CannotReadapt."""
-    answer = answer or (lambda _row: {})
-    with sessions() as s:
-        row = queries.embedding_with_support(s, user_id)
-    if row is None:
-        return None, {}
-    new = readapt_row(models, row)
-    with sessions() as s:
-        return queries.add_embedding(
-            s, user_id, new, caller, keep_versions, answer, action="readapt", only_if_version=row.version
-        )
+@dataclass(frozen=True)
+class Live:
+    """Re-adapt from live rows (service/domain/quality.py `allowed_live_support`) of a person at
+    `version`; the rows become the new version's support set. `detail` goes to its audit event."""
+
+    support: dict
+    version: int
+    min_rows: int = 1
+    detail: dict | None = None
 
 
-def readapt_live(
-    sessions: sessionmaker[Session],
-    models: Models,
-    user_id: str,
-    version: int,
-    support: dict,
-    min_rows: int,
-    caller: Caller,
-    keep_versions: int,
-    answer=None,
-    detail: dict | None = None,
-):
-    """Re-adapt one person from their live rows (service/domain/quality.py `live_support`), stored
-    as the new version's support set. Returns (row, answer(row)); row is None when the person is no
-    longer at `version`; raises CannotReadapt with too few rows."""
-    n = len(support.get("state", ()))
-    if n < min_rows:
-        raise CannotReadapt(f"{n} live rows in this process, {min_rows} needed: stream the person's rows first")
-    new = new_embedding(models, support)
-    if new is None:
-        raise CannotReadapt("adaptation gave non-finite numbers for the live rows")
-    with sessions() as s:
-        return queries.add_embedding(
-            s,
-            user_id,
-            new,
-            caller,
-            keep_versions,
-            answer or (lambda _row: {}),
-            action="readapt_live",
-            only_if_version=version,
-            detail=detail,
-        )
+STORED = None  # re-adapt from the support set of the person's newest version
 
 
-def readapt_person(
+def readapt(
     sessions: sessionmaker[Session],
     models: Models,
     user_id: str,
     caller: Caller,
     keep_versions: int,
-    answer,
-    live: dict | None = None,
-    version: int | None = None,
-    min_rows: int = 1,
-    detail: dict | None = None,
-) -> tuple[NewVersion | None, dict]:
-    """POST /users/{id}/readapt's work, from the stored support (`live` None) or from live rows
-    (the person at `version`): (what the cache must learn, or None; the answer). Picklable both
-    ways, so an adapt process can do it."""
-    if live is None:
-        row, body = readapt_one(sessions, models, user_id, caller, keep_versions, answer)
+    source: Live | None = STORED,
+) -> Embedding | None:
+    """The one re-adaptation: a new version of the person under `models`, from their stored support
+    (`STORED`) or from live rows (`Live`). None when the person does not exist or changed meanwhile
+    (a re-adaptation never brings anyone back); CannotReadapt says why it cannot be done."""
+    if source is STORED:
+        with sessions() as s:
+            row = queries.embedding_with_support(s, user_id)
+        if row is None:
+            return None
+        new, version, action, detail = readapt_row(models, row), row.version, "readapt", None
     else:
-        row, body = readapt_live(
-            sessions, models, user_id, version, live, min_rows, caller, keep_versions, answer, detail
+        n = len(source.support.get("state", ()))
+        if n < source.min_rows:
+            raise CannotReadapt(
+                f"{n} live rows in this process, {source.min_rows} needed: stream the person's rows first"
+            )
+        new = new_embedding(models, source.support)
+        if new is None:
+            raise CannotReadapt("adaptation gave non-finite numbers for the live rows")
+        version, action, detail = source.version, "readapt_live", source.detail
+    with sessions() as s:
+        row, _ = queries.add_embedding(
+            s, user_id, new, caller, keep_versions, action=action, only_if_version=version, detail=detail
         )
-    return (None if row is None else NewVersion.of(row)), body
+    return row
 
 
 def readapt_all(sessions, models: Models, caller: Caller, keep_versions: int, progress=None) -> ReadaptReport:
@@ -124,7 +96,7 @@ def readapt_all(sessions, models: Models, caller: Caller, keep_versions: int, pr
     report = ReadaptReport()
     for i, (user_id, _) in enumerate(todo):
         try:
-            row, _ = readapt_one(sessions, models, user_id, caller, keep_versions)
+            row = readapt(sessions, models, user_id, caller, keep_versions)
             (report.done if row is not None else report.changed).append(user_id)
         except CannotReadapt as e:
             report.failed[user_id] = str(e)

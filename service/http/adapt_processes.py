@@ -9,14 +9,27 @@ settings; with no processes, `use_in_this_process` fills it with the server's ow
 same tasks run in its threads."""
 
 import os
+from dataclasses import dataclass
 
 from service.domain.offload import Offload, die_with
 
-_context: dict = {}
+
+@dataclass
+class Context:
+    """What the tasks work with: the settings, the models (None where the processes only parse),
+    the input contract and write sessions on the store."""
+
+    settings: object = None
+    models: object = None
+    contract: object = None
+    sessions: object = None
+
+
+_context = Context()
 
 
 def use_in_this_process(settings, models, contract, sessions) -> None:
-    _context.update(contract=contract, models=models, sessions=sessions, settings=settings)
+    _context.settings, _context.models, _context.contract, _context.sessions = settings, models, contract, sessions
 
 
 def initialize(settings_fields: dict, adapts: bool, parent: int) -> None:
@@ -50,45 +63,28 @@ def adapt(raw: bytes, content_type: str, idem_key: str | None, caller: tuple[str
     from service.http.adapt_request import adapt_request
     from service.store.keys import Caller
 
-    c, s = _context, _context["settings"]
-    return adapt_request(
-        raw,
-        content_type,
-        idem_key,
-        c["models"],
-        c["contract"],
-        c["sessions"],
-        Caller(*caller),
-        s.keep_versions,
-        s.idempotency_ttl_s,
-    )
+    return adapt_request(raw, content_type, idem_key, Caller(*caller), _context)
 
 
-def readapt(user_id: str, caller: tuple[str, str], live: dict | None, version: int | None, detail: dict | None = None):
-    from service.domain.readapt import readapt_person
+def readapt(user_id: str, caller: tuple[str, str], live=None):
+    """POST /users/{id}/readapt's work (from the stored support, or `live`: a readapt.Live): the
+    new version for the serving process's cache and its JSON answer, or (None, None) when the
+    person is gone or changed meanwhile."""
+    from service.domain.readapt import readapt as readapt_person
+    from service.domain.runtime import NewVersion
     from service.http.convert import embedding_json
     from service.store.keys import Caller
 
-    c, s = _context, _context["settings"]
-    return readapt_person(
-        c["sessions"],
-        c["models"],
-        user_id,
-        Caller(*caller),
-        s.keep_versions,
-        embedding_json,
-        live,
-        version,
-        s.min_support,
-        detail,
-    )
+    c = _context
+    row = readapt_person(c.sessions, c.models, user_id, Caller(*caller), c.settings.keep_versions, live)
+    return (None, None) if row is None else (NewVersion.of(row), embedding_json(row))
 
 
 def batch(raw: bytes, content_type: str):
     """A /predict/batch body → (user id, rows, recent rows); its errors are raised as they are."""
     from service.http.inputs import batch_body
 
-    return batch_body(_context["contract"], content_type, raw)
+    return batch_body(_context.contract, content_type, raw)
 
 
 def start(settings, adapts: bool, models, contract, sessions, on_restart, on_busy) -> Offload:

@@ -1,9 +1,10 @@
 """One /adapt request from its bytes to its answer: strict parsing and the checks here, then the
-domain's adaptation and write (service/domain/adapting.py), or the refusal (audited too).
+domain's one use case (service/domain/people.py `register`), then the answer encoded; or the
+refusal, audited too.
 
-It runs in a worker process by default (`service.http.workers`): parsing 1,000 rows and the adaptation
-hold the interpreter lock for tens of milliseconds, which would stall every /predict and stream
-message of the server meanwhile. With FASTADAPT_ADAPT_PROCESSES=0 it runs in the server's threads.
+It runs in an adapt process by default (service/http/adapt_processes.py): parsing 1,000 rows and the
+adaptation hold the interpreter lock for tens of milliseconds, which would stall every /predict and
+stream message of the server meanwhile. With FASTADAPT_ADAPT_PROCESSES=0 it runs in the server's threads.
 """
 
 import hashlib
@@ -12,12 +13,11 @@ import re
 from dataclasses import dataclass
 
 import numpy as np
-from sqlalchemy.orm import Session, sessionmaker
 
 from models.contract import GROUPS
-from service.domain.adapting import adapted, record_refusal, store_version
-from service.domain.runtime import Models, NewVersion
-from service.errors import BadInput, ServiceError
+from service.domain.people import refuse_registration, register
+from service.domain.runtime import NewVersion
+from service.errors import BadInput, IdempotencyConflict, ServiceError
 from service.http import binary
 from service.http.convert import embedding_json
 from service.http.errors import HEADERS, error_body, status_of
@@ -76,27 +76,21 @@ def checked_support(contract: InputContract, support) -> dict[str, np.ndarray]:
     return arrays
 
 
-def adapt_request(
-    raw: bytes,
-    content_type: str,
-    idem_key: str | None,
-    models: Models,
-    contract: InputContract,
-    sessions: sessionmaker[Session],
-    caller: Caller,
-    keep_versions: int,
-    idem_ttl_s: float,
-) -> Outcome:
+def adapt_request(raw: bytes, content_type: str, idem_key: str | None, caller: Caller, c) -> Outcome:
+    """`c`: the adapt processes' Context (settings, models, contract, sessions)."""
     user_id = binary.user_id_of(raw) if is_binary(content_type) else ""  # audited even if the rest is refused
+    idem = None
     try:
         if idem_key is not None and not IDEMPOTENCY_KEY.match(idem_key):
             raise BadInput("Idempotency-Key", "must be 1 to 128 printable ASCII characters without spaces")
-        user_id, support = read_support(contract, content_type, raw)
-        support = checked_support(contract, support)
-        new, seconds = adapted(models, support)
+        user_id, support = read_support(c.contract, content_type, raw)
+        support = checked_support(c.contract, support)
+        if idem_key:
+            idem = queries.Idempotency(idem_key, hashlib.sha256(raw).hexdigest(), c.settings.idempotency_ttl_s)
+        row, new, seconds = register(c.sessions, c.models, user_id, support, caller, c.settings.keep_versions, idem)
     except ServiceError as e:
-        record_refusal(sessions, caller, user_id, e.code)
+        if not isinstance(e, IdempotencyConflict):  # a conflict is no refused write: nothing was tried
+            refuse_registration(c.sessions, caller, user_id, e.code)
         return Outcome(status_of(e), as_json(error_body(e)), HEADERS.get(type(e)), user_id)
-    idem = queries.Idempotency(idem_key, hashlib.sha256(raw).hexdigest(), idem_ttl_s) if idem_key else None
-    stored, answer = store_version(sessions, user_id, new, caller, keep_versions, embedding_json, idem)
-    return Outcome(200, as_json(answer), None, user_id, stored, seconds, len(support["state"]))
+    stored = NewVersion.of(row) if new else None
+    return Outcome(200, as_json(embedding_json(row)), None, user_id, stored, seconds, len(support["state"]))

@@ -114,7 +114,7 @@ class AuditEvent(Base):
 
 
 class IdempotentAnswer(Base):
-    """The answer an /adapt with an Idempotency-Key gave, so a retry gets it again."""
+    """The (user id, version) an /adapt with an Idempotency-Key made, so a retry gets that answer again."""
 
     __tablename__ = "idempotent_answers"
 

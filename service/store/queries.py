@@ -69,9 +69,9 @@ def record_refusal(session: Session, caller: Caller, action: str, target: str, o
         log.warning("audit: could not record a refused %s (%s)", action, type(e).__name__)
 
 
-def stored_answer(session: Session, caller: Caller, idem: Idempotency) -> dict | None:
-    """The answer an earlier request with this Idempotency-Key got, if any, while it is younger
-    than its time to live and the version it made still exists; otherwise the key is new again
+def stored_answer(session: Session, caller: Caller, idem: Idempotency) -> tuple[str, int] | None:
+    """The (user id, version) an earlier request with this Idempotency-Key made, if any, while it
+    is younger than its time to live and that version still exists; otherwise the key is new again
     (a retry after a delete must not be told of a version that GET and /predict no longer know)."""
     found = session.get(IdempotentAnswer, (caller.name, idem.key))
     if found is None:
@@ -82,7 +82,7 @@ def stored_answer(session: Session, caller: Caller, idem: Idempotency) -> dict |
         return None
     if found.request_sha256 != idem.request_sha256:
         raise IdempotencyConflict(idem.key)
-    return found.response
+    return found.response["user_id"], found.response["version"]
 
 
 def _version_exists(session: Session, answer: dict) -> bool:
@@ -104,17 +104,17 @@ def add_embedding(
     new: NewEmbedding,
     caller: Caller,
     keep_versions: int,
-    answer,
     idem: Idempotency | None = None,
     action: str = "adapt",
     only_if_version: int | None = None,
     detail: dict | None = None,
-) -> tuple[Embedding | None, dict]:
+) -> tuple[Embedding | None, tuple[str, int] | None]:
     """Store the next version of a user's embedding with its support set, in one transaction, and
-    keep at most `keep_versions` of theirs. `answer(row)` gives the response body, which an
-    Idempotency-Key stores with it. Returns (row, body); row is None when a retry got the stored
-    answer of an earlier request, or when `only_if_version` is given and the user is no longer at
-    that version (re-adapted or deleted meanwhile: a re-adaptation must not bring anyone back).
+    keep at most `keep_versions` of theirs; an Idempotency-Key records the (user id, version) it
+    made. Returns (row, None); or (None, (user id, version)) for a retry of an earlier request, whose
+    version the caller renders after the commit (`embedding_version`); or (None, None) when
+    `only_if_version` is given and the user is no longer at that version (re-adapted or deleted
+    meanwhile: a re-adaptation must not bring anyone back).
     The newest version not made automatically (keys.AUTOMATIC) is kept whatever `keep_versions`
     says, so automatic re-adaptations never push out what an operator made. `detail` goes into
     the audit event."""
@@ -131,7 +131,7 @@ def add_embedding(
                 if only_if_version is not None and (
                     user is None or user.deleted_at is not None or user.current_version != only_if_version
                 ):
-                    return None, {}
+                    return None, None
                 if user is None:
                     user = User(id=user_id, current_version=0, created_at=now)
                     session.add(user)
@@ -166,22 +166,32 @@ def add_embedding(
                         Embedding.version != keep,
                     )
                 )
-                body = answer(row)
                 if idem is not None:
+                    made = {"user_id": user_id, "version": version}
                     session.add(
                         IdempotentAnswer(
-                            actor=caller.name, key=idem.key, request_sha256=idem.request_sha256, response=body
+                            actor=caller.name, key=idem.key, request_sha256=idem.request_sha256, response=made
                         )
                     )
                 audit(session, caller.name, action, user_id, "ok", {"version": version, **(detail or {})})
                 _change(session, "embedding", user_id, version)
-            return row, body
+            return row, None
         except IntegrityError:
             # Another writer created this user, version or idempotent answer first (servers without
             # row locks on absent rows); the transaction rolled back whole, so try again on the new state.
             if attempt == 2:
                 raise
     raise AssertionError("unreachable")
+
+
+def embedding_version(session: Session, user_id: str, version: int) -> Embedding | None:
+    """One stored version of a served person (what an idempotent retry renders)."""
+    q = (
+        select(Embedding)
+        .join(User)
+        .where(Embedding.user_id == user_id, Embedding.version == version, User.deleted_at.is_(None))
+    )
+    return session.scalars(q).one_or_none()
 
 
 def newest_of_others(session: Session, model_version: str, window_version: str | None = None) -> list[tuple[str, int]]:

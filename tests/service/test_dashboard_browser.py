@@ -13,7 +13,7 @@ from playwright.sync_api import expect
 
 from clients.client import Client
 from tests.service.data import support_of
-from tests.service.live import live_server
+from tests.service.live import FAST_DRIFT, live_server
 from tests.service.servers import until
 
 pytestmark = pytest.mark.full  # headless Chromium: not in make test-fast
@@ -113,14 +113,7 @@ def test_people_in_drift_come_first_on_the_dashboard(browser, small_dataset, tmp
     shots = Path(os.environ.get("FASTADAPT_ARTIFACTS", tmp_path))
     shots.mkdir(parents=True, exist_ok=True)
     db = f"sqlite:///{tmp_path / 'drift.db'}"
-    fast = {
-        "quality_window_s": 1,
-        "quality_min_rows": 50,
-        "drift_slice_s": 0.05,
-        "drift_learn_s": 0.3,
-        "drift_k": 1.0,
-        "drift_h": 5.0,
-    }
+    fast = FAST_DRIFT
     with (
         live_server(database_url=db, stream_max_rate_hz=1e6, **fast) as (url, keys),
         Client(url, keys["operator"]) as c,
@@ -145,7 +138,7 @@ def test_people_in_drift_come_first_on_the_dashboard(browser, small_dataset, tmp
         expect(first).to_have_class("drift")
         assert first.locator("td").first.inner_text() == "cell1-anna"
         assert page.locator("#live-rows tr").count() == 2
-        expect(page.locator("#live-info")).to_contain_text("1 in drift")
+        expect(page.locator("#live-info")).to_contain_text("2 people streamed, 1 of them in drift")
         page.screenshot(path=str(shots / "dashboard_drift.png"), full_page=True)
         page.click("#live-rows tr >> text=cell1-anna")
         expect(page.locator("#person-live")).to_contain_text("drift")

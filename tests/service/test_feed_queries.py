@@ -18,7 +18,7 @@ def test_serving_of_matches_serving_rows(store_url):
     def add(user, model):
         new = queries.NewEmbedding(np.random.rand(32), model, 1, 0.5, SUPPORT)
         with sessions() as s:
-            queries.add_embedding(s, user, new, caller, 10, lambda row: {})
+            queries.add_embedding(s, user, new, caller, 10)
 
     add("ours-only", "A")
     add("ours-only", "A")
@@ -50,9 +50,7 @@ def test_automatic_versions_never_push_out_the_newest_an_operator_made(store_url
 
     def add(who):
         with sessions() as s:
-            queries.add_embedding(
-                s, "p", queries.NewEmbedding(np.zeros(32), "A", 1, 0.5, SUPPORT), who, 2, lambda _: {}
-            )
+            queries.add_embedding(s, "p", queries.NewEmbedding(np.zeros(32), "A", 1, 0.5, SUPPORT), who, 2)
 
     def kept():
         with sessions() as s:

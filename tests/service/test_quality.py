@@ -10,7 +10,7 @@ import pytest
 from clients.client import Client
 from models.api import Model
 from tests.service.data import support_of
-from tests.service.live import live_server
+from tests.service.live import FAST_DRIFT, live_server
 from tests.service.servers import until
 
 
@@ -32,17 +32,6 @@ def server(trained, tmp_path_factory):
     with live_server(checkpoint=trained, database_url=db, **settings) as (url, keys):
         with Client(url, keys["operator"]) as c:
             yield url, keys, c
-
-
-# Slices of 0.05 s and a 0.3 s learning time: the rows come faster than a robot's.
-FAST = {
-    "quality_window_s": 1,
-    "quality_min_rows": 50,
-    "drift_slice_s": 0.05,
-    "drift_learn_s": 0.3,
-    "drift_k": 1.0,
-    "drift_h": 5.0,
-}
 
 
 def _paced(client, user, rows, pause=0.002):
@@ -99,7 +88,7 @@ def test_another_persons_rows_enter_drift_and_live_rows_readapt_to_them(tmp_path
     """On the shipped model, which tells these people apart (the small test model hardly does)."""
     # A one-second window (the rows come faster than a robot's): it holds one person's rows.
     db = f"sqlite:///{tmp_path / 'q.db'}"
-    fast = FAST
+    fast = FAST_DRIFT
     with (
         live_server(database_url=db, stream_max_rate_hz=1e6, **fast) as (url, keys),
         Client(url, keys["operator"]) as c,
@@ -187,7 +176,7 @@ def test_quality_answers_404_for_nobody(server):
 @pytest.mark.full
 def test_auto_readapt_makes_a_new_version_from_the_live_rows_on_drift(tmp_path, small_dataset):
     db = f"sqlite:///{tmp_path / 'auto.db'}"
-    fast = FAST
+    fast = FAST_DRIFT
     with (
         live_server(database_url=db, stream_max_rate_hz=1e6, auto_readapt=True, **fast) as (url, keys),
         Client(url, keys["operator"]) as c,
@@ -212,7 +201,7 @@ def test_a_robot_key_not_allowed_to_supply_cannot_rewrite_a_persons_support(tmp_
     id with auto re-adaptation on. No version is made, the operator's live readapt stores none of
     those rows, and the refusal is audited under the robot key's name."""
     db = f"sqlite:///{tmp_path / 'attack.db'}"
-    fast = FAST
+    fast = FAST_DRIFT
     with (
         live_server(database_url=db, stream_max_rate_hz=1e6, auto_readapt=True, **fast) as (url, keys),
         Client(url, keys["operator"]) as c,

@@ -92,9 +92,10 @@ async function loadPeople() {
 
 function exp(x) { return x === null || x === undefined ? "–" : x.toExponential(3); }
 
-// Live quality is each process's own: this page shows what the process it talks to scored.
+// Live quality: what this process scored and what the others published (the first page: those in
+// drift first, then the most recently scored).
 async function loadQuality() {
-  const page = await api("/dashboard/quality");
+  const page = await api("/dashboard/quality?limit=100");
   const rows = $("live-rows");
   rows.replaceChildren();
   for (const q of page.people) {
@@ -106,9 +107,10 @@ async function loadQuality() {
     rows.append(tr);
   }
   const drifting = page.people.filter((q) => q.drift.state === "drift").length;
+  const shown = page.total > page.people.length ? `, the first ${page.people.length} shown` : "";
   $("live-info").textContent = page.people.length
-    ? `${page.people.length} people streamed to this process (pid ${page.process.pid}), ${drifting} in drift`
-    : "nobody streamed to this process yet";
+    ? `${page.total} people streamed${shown}, ${drifting} of them in drift`
+    : "nobody streamed yet";
 }
 
 async function openPerson(userId) {

@@ -1,13 +1,14 @@
 from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import JSONResponse
 
+from service.domain.people import delete
 from service.domain.quality import allowed_live_support
-from service.domain.readapt import CannotReadapt
+from service.domain.readapt import CannotReadapt, Live
 from service.errors import BadInput, Conflict, UnknownUser
 from service.http import adapt_processes
 from service.http.access import allowed
 from service.http.convert import embedding_out, user_summary
-from service.http.deps import CallerDep, RuntimeDep, SessionDep, WriteSessionDep
+from service.http.deps import CallerDep, RuntimeDep, SessionDep
 from service.http.inputs import documented_body, parse_json
 from service.http.schemas import EmbeddingOut, ReadaptRequest, UserDetail, UserIdPath, UserPage, Versions
 from service.store import queries
@@ -67,14 +68,13 @@ async def readapt_user(user_id: UserIdPath, request: Request, runtime: RuntimeDe
     raw = await request.body()
     # The strict parser of every body (one key once, no unknown keys), not the framework's.
     body = parse_json(request.headers.get("content-type", ""), raw, ReadaptRequest) if raw.strip() else None
-    state, live, version, detail = request.app.state, None, None, None
+    state, live = request.app.state, None
     try:
         if body is not None and body.source == "live":  # rows only of keys allowed to supply the person
             version = runtime.cached(user_id).embedding_version
-            live, detail = await allowed_live_support(state.quality, state.keys, state.write_sessions, user_id)
-        row, answer = await state.offload.run(
-            adapt_processes.readapt, user_id, (caller.name, caller.role), live, version, detail
-        )
+            support, detail = await allowed_live_support(state.quality, state.keys, state.write_sessions, user_id)
+            live = Live(support, version, state.settings.min_support, detail)
+        row, answer = await state.offload.run(adapt_processes.readapt, user_id, (caller.name, caller.role), live)
     except CannotReadapt as e:
         raise BadInput("support", f"cannot re-adapt {user_id!r}: {e}") from None
     if row is None:
@@ -87,10 +87,8 @@ async def readapt_user(user_id: UserIdPath, request: Request, runtime: RuntimeDe
 
 
 @router.delete("/{user_id}", status_code=204, **allowed("operator", errors=(404,)))
-def delete_user(user_id: UserIdPath, session: WriteSessionDep, runtime: RuntimeDep, caller: CallerDep):
+def delete_user(user_id: UserIdPath, request: Request, runtime: RuntimeDep, caller: CallerDep):
     """Remove the user, every embedding version and support set."""
-    version = queries.delete_user(session, user_id, caller)
-    if version is None:
+    if not delete(request.app.state.write_sessions, runtime, user_id, caller):
         raise UnknownUser(user_id)
-    runtime.forget(user_id, version)
     return Response(status_code=204)
