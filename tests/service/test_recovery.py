@@ -112,7 +112,8 @@ def test_a_killed_batch_parser_of_the_predict_plane_is_replaced(trained, small_d
 
 def test_a_killed_server_process_of_several_is_replaced(trained, small_dataset, tmp_path):
     db = f"sqlite:///{tmp_path / 'w.db'}"
-    with server_processes(1, db, trained, tmp_path / "keys.json", workers=2, adapt_processes=0) as (urls, keys, procs):
+    settings = {"workers": 2, "adapt_processes": 0, "sync_interval_s": 0.1}
+    with server_processes(1, db, trained, tmp_path / "keys.json", **settings) as (urls, keys, procs):
         url, op = urls[0], {"Authorization": f"Bearer {keys['operator']}"}
         body = {"user_id": "u", "support": support_of(small_dataset, 0)}
         assert httpx.post(url + "/adapt", json=body, headers=op, timeout=30).status_code == 200
@@ -124,6 +125,8 @@ def test_a_killed_server_process_of_several_is_replaced(trained, small_dataset, 
         def call():
             return httpx.post(url + "/predict", json=row, headers=robot, timeout=10)
 
+        # Both processes serve the person (the one that did not register them learns it from the feed).
+        until(lambda: all(call().status_code == 200 for _ in range(20)), timeout=10)
         # A connection the killed process held fails as a connection error; the robot's client retries.
         statuses = [s for s in _kill_under_load_tolerant(call, before[:1]) if isinstance(s, int)]
         assert set(statuses) <= {200, 503}
