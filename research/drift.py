@@ -178,7 +178,15 @@ GRID = ((0.25, 10.0), (0.5, 6.0), (0.5, 10.0), (0.5, 15.0), (1.0, 6.0), (1.0, 10
 
 
 def run(checkpoint, users: int = 20, seed: int = 21) -> dict:
-    return {"results": [experiment(checkpoint, k, users, seed) for k in KINDS]}
+    doc = {"results": [experiment(checkpoint, k, users, seed) for k in KINDS]}
+    return summarized(doc)
+
+
+def summarized(doc: dict) -> dict:
+    """The doc with each test's outcomes under the defaults and the CUSUM grid, replayed once from
+    its batches (what `markdown` prints; replaying takes seconds, printing should not)."""
+    grid = {f"{k:g},{h:g}": outcomes(doc, QualitySettings(cusum_k=k, cusum_h=h))["helps"] for k, h in GRID}
+    return {**doc, "summary": {"default": outcomes(doc, QualitySettings()), "grid": grid}}
 
 
 def fixable(q: dict) -> bool:
@@ -224,7 +232,7 @@ NAMES = {
 
 def markdown(doc: dict) -> str:
     s = QualitySettings()
-    base = outcomes(doc, s)
+    base = doc["summary"]["default"]
     fix = sum(fixable(q) for r in doc["results"] for q in r["people"])
     total = sum(len(r["people"]) for r in doc["results"])
     lines = [
@@ -245,7 +253,7 @@ def markdown(doc: dict) -> str:
     lines += ["", "The CUSUM's settings (both kinds of change; the drift state's test):", ""]
     lines += ["| k | h | fixable flagged within 10 s | false alarms per 10 min |", "|---:|---:|---:|---:|"]
     for k, h in GRID:
-        o = outcomes(doc, QualitySettings(cusum_k=k, cusum_h=h))["helps"]
+        o = doc["summary"]["grid"][f"{k:g},{h:g}"]
         lines.append(f"| {k:g} | {h:g} | {_rate(o['delays'], 10)} | {10 * o['alarms'] / o['minutes']:.2f} |")
     detail = ["", "Re-adapting from the live rows (median over the people flagged; MSE on the trials after):", ""]
     detail += [

@@ -1,5 +1,6 @@
 import json
 
+import pytest
 from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
@@ -30,6 +31,7 @@ def _upgrade_to(engine, revision: str) -> None:
         command.upgrade(cfg, revision)
 
 
+@pytest.mark.full  # a live server or a store upgrade: seconds, in the full suite
 def test_a_database_of_the_first_revision_keeps_its_rows_through_the_upgrade(make_client, support, store_url):
     import numpy as np
 

@@ -238,6 +238,7 @@ def test_a_robot_key_not_allowed_to_supply_cannot_rewrite_a_persons_support(tmp_
         assert not _audit_of(c, "readapt_live")
 
 
+@pytest.mark.full  # a live server or a store upgrade: seconds, in the full suite
 def test_rows_of_a_key_allowed_to_supply_become_the_support_and_the_audit_names_it(tmp_path, trained, small_dataset):
     from fastadapt import main
 

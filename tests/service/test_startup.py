@@ -123,6 +123,7 @@ def test_a_setting_or_checkpoint_it_cannot_use_stops_the_factory_with_its_line(s
     assert e.value.code == f"error: {e.value}"  # what Python prints when nobody catches it
 
 
+@pytest.mark.full  # a live server or a store upgrade: seconds, in the full suite
 def test_the_predict_plane_reads_the_schema_and_never_writes_it(trained, tmp_path):
     """It starts on a read-only SQLite file at the schema's head, and refuses a store that is not,
     leaving it as it found it."""

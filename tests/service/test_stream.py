@@ -242,6 +242,7 @@ def test_client_errors_for_every_documented_status(live, operator, small_dataset
         operator.predict_batch("k", np.full((150_000, 12), 0.5), np.zeros((150_000, 2)), np.zeros((150_000, 2)))
 
 
+@pytest.mark.full  # a live server or a store upgrade: seconds, in the full suite
 def test_one_key_holds_at_most_its_cap_of_streams(trained, small_dataset, tmp_path):
     db = f"sqlite:///{tmp_path / 'cap.db'}"
     with live_server(checkpoint=trained, database_url=db, streams_per_key=2) as (url, keys):
