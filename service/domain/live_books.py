@@ -78,11 +78,14 @@ class Books:
 
     def page(self, offset: int, limit: int, where: dict) -> tuple[list[dict], int]:
         """A page of everyone any process scored: in drift first, then the most recently scored; a
-        person in several books is shown from the most recent one."""
-        mine, total = self.quality.page(0, offset + limit)
+        person in several books is shown from the most recent one. Alone, this process's book pages
+        itself; beside others, each process gives its first `people` reports (this one as it would
+        publish them), so a page never costs more than the summaries do."""
         others = self._others()
         if not others:
-            return [{**r, "process": where} for r in mine[offset:]], total
+            mine, total = self.quality.page(offset, limit)
+            return [{**r, "process": where} for r in mine], total
+        mine, total = self.quality.page(0, self.people)
         best: dict[str, dict] = {}
         for r in [{**r, "process": where} for r in mine] + others:
             held = best.get(r["user_id"])
