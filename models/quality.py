@@ -95,6 +95,7 @@ class ChangeTest:
             if now - self._first >= self.s.learn_s and len(self.learning) >= 3:
                 self.mean = float(np.mean(self.learning))
                 self.sd = max(float(np.std(self.learning, ddof=1)), self.MIN_SD)
+                self.learning = []  # learned: the slices are not needed again
                 self.left_zero = now
             return None
         # Held at most at h: evidence past the signal would only delay its end.

@@ -132,16 +132,13 @@ class LiveQuality:
 
     def _expire(self, now: float) -> None:
         old = now - self.s.retention_s
-        while self.people and self._last(next(iter(self.people))) < old:
+        while self.people and next(iter(self.people.values())).last < old:
             user_id, _ = self.people.popitem(last=False)
             self.buffers.pop(user_id, None)
             self.implausible.pop(user_id, None)
             self.drifting.discard(user_id)
         while self._tombstones and next(iter(self._tombstones.values()))[1] < old:
             self._tombstones.popitem(last=False)
-
-    def _last(self, user_id: str) -> float:
-        return self.people[user_id].last
 
     def streamed(self, user_id: str) -> CachedUser:
         """The embedding a stream answers a person with (the window model's, where they have one)."""
@@ -167,7 +164,7 @@ class LiveQuality:
                 person, buffer = None, None  # scored under an older version: nothing yet for this one
             live, population, rows = person.live(now) if person else (None, None, 0)
             state = person.state(now) if person else "no_data"
-            by_source = self._count(buffer.rows()[3]) if buffer else {}
+            by_source = self._count_in(self._names, buffer.rows()[3]) if buffer else {}
             implausible = {self._names[k]: n for k, n in self.implausible.get(user_id, {}).items()} if person else {}
             return {
                 "user_id": user_id,
@@ -200,10 +197,6 @@ class LiveQuality:
             "level": test.mean if learned else None,
             "h": self.s.cusum_h,
         }
-
-    def _count(self, sources: np.ndarray) -> dict[str, int]:
-        keys, counts = np.unique(sources, return_counts=True)
-        return {self._names[k]: int(n) for k, n in zip(keys, counts, strict=True)}
 
     def page(self, offset: int, limit: int) -> tuple[list[dict], int]:
         """A page of everyone this process has scored and still serves: those in drift first (by
