@@ -16,7 +16,7 @@ class UsageError(SystemExit):
 
 def add_commands(sub) -> None:
     adders = (_add_simulate, _add_import_csv, _add_sim_report, _add_train, _add_assess, _add_evaluate)
-    for add in (*adders, _add_export, _add_curves, _add_results, _add_drift, _add_demo):
+    for add in (*adders, _add_export, _add_curves, _add_results, _add_drift, _add_horizon, _add_demo):
         add(sub)
 
 
@@ -61,6 +61,13 @@ def _add_simulate(sub) -> None:
     )
     s.add_argument("--sensor-noise", type=float, help="with --sensors device: position noise SD in encoder counts")
     s.add_argument("--sensor-latency", type=int, default=0, help="with --sensors device: rows the handle lags (0 or 1)")
+    s.add_argument(
+        "--plans",
+        choices=["none", "segments", "pairs"],
+        default="none",
+        help="planned segments in every trial, or counterfactual pairs (trials then counts pairs); docs/SIMULATOR.md",
+    )
+    s.add_argument("--horizon", type=int, default=50, help="with --plans: steps of a planned segment")
     s.set_defaults(run=_simulate)
 
 
@@ -81,12 +88,20 @@ def _simulate(a):
             raise UsageError(str(e)) from None
     elif a.sensor_noise is not None or a.sensor_latency:
         raise UsageError("--sensor-noise and --sensor-latency need --sensors device")
+    plans = None
+    if a.plans != "none":
+        from airhockey import Plans
+
+        if a.horizon < 1:
+            raise UsageError("--horizon must be at least 1")
+        plans = Plans(horizon=a.horizon, pairs=a.plans == "pairs")
     d = simulate_dataset(
         a.users,
         seed=a.seed,
         trials=(a.trials_min, a.trials_max),
         progress=lambda it: tqdm(it, desc="simulate", unit="step"),
         sensors=sensors,
+        plans=plans,
     )
     save_npz(d, a.out)
     trials = len(set(zip(d.user, d.episode, strict=True)))
@@ -424,6 +439,31 @@ def _drift(a):
     doc = run(a.checkpoint or SHIPPED_WINDOW, a.users, a.seed)
     Path(a.out).write_text(json.dumps(doc, separators=(",", ":")) + "\n")  # every batch's sums: kept compact
     print(markdown(doc))
+
+
+def _add_horizon(sub) -> None:
+    s = sub.add_parser("horizon", help="train and evaluate the forecasters over a horizon (RESULTS §13), resumable")
+    s.add_argument("--data", required=True, help="training people, simulated with --plans segments")
+    s.add_argument("--test", required=True, help="unseen people, --plans segments")
+    s.add_argument("--pairs", required=True, help="the same unseen people, --plans pairs")
+    s.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    s.add_argument("--steps", type=int, default=3000, help="rollout-tuning updates a model")
+    s.add_argument("--direct-steps", type=int, default=5000)
+    s.add_argument("--runs", required=True, help="folder of the trained models")
+    s.add_argument("--cells", required=True, help="folder of the per-seed cells (committed)")
+    s.set_defaults(run=_horizon)
+
+
+def _horizon(a):
+    import torch
+
+    from research.horizon.study import run
+
+    torch.set_num_threads(1)
+    for p in (a.data, a.test, a.pairs):
+        if not Path(p).exists():
+            raise UsageError(f"{p}: no such file")
+    run(a.data, a.test, a.pairs, a.seeds, a.runs, a.cells, a.steps, a.direct_steps, log=lambda m: print(m, flush=True))
 
 
 def _add_demo(sub) -> None:

@@ -9,6 +9,10 @@ import numpy as np
 from models.contract import GROUPS, INPUTS, TARGET, ContractError
 
 ARRAYS = (*GROUPS, "user", "episode")
+# What the robot planned, where a dataset records it (simulated ones do, airhockey/simulate.py):
+# the guidance reference (N, dh), its gains (N, 3: stiffness, damping, force limit) and the step
+# of a planned segment (N,), -1 outside one. Forecasts over a horizon need them (research/horizon/).
+PLAN_ARRAYS = ("reference", "guide_gains", "plan_step")
 
 
 class DataError(ContractError):
@@ -24,6 +28,9 @@ class Dataset:
     user: np.ndarray
     episode: np.ndarray
     meta: dict = field(default_factory=dict)
+    reference: np.ndarray | None = None
+    guide_gains: np.ndarray | None = None
+    plan_step: np.ndarray | None = None
 
     def __post_init__(self):
         validate(self)
@@ -39,8 +46,13 @@ class Dataset:
     def users(self) -> np.ndarray:
         return np.unique(self.user)
 
+    @property
+    def has_plans(self) -> bool:
+        return self.plan_step is not None
+
     def subset(self, mask: np.ndarray) -> "Dataset":
-        return Dataset(**{k: getattr(self, k)[mask] for k in ARRAYS}, meta=self.meta)
+        plans = {k: getattr(self, k)[mask] for k in PLAN_ARRAYS if getattr(self, k) is not None}
+        return Dataset(**{k: getattr(self, k)[mask] for k in ARRAYS}, meta=self.meta, **plans)
 
     def of_users(self, users) -> "Dataset":
         return self.subset(np.isin(self.user, np.asarray(list(users))))
@@ -74,12 +86,23 @@ def validate(d: Dataset) -> None:
         raise DataError("dataset has no rows")
     if d.human.shape[1] != d.next_human.shape[1]:
         raise DataError(f"human has {d.human.shape[1]} columns but next_human has {d.next_human.shape[1]}")
+    present = [k for k in PLAN_ARRAYS if getattr(d, k) is not None]
+    if present and len(present) != len(PLAN_ARRAYS):
+        raise DataError(f"plan arrays come together: {list(PLAN_ARRAYS)}, got only {present}")
+    for k, cols in zip(PLAN_ARRAYS, (d.human.shape[1], 3, None), strict=True):
+        a = getattr(d, k)
+        if a is None:
+            continue
+        if len(a) != n or (cols is not None and a.shape[1:] != (cols,)) or (cols is None and a.ndim != 1):
+            raise DataError(f"{k}: shape {a.shape} does not fit {n} rows")
+        if not np.all(np.isfinite(a)):
+            raise DataError(f"{k}: non-finite values")
 
 
 def save_npz(d: Dataset, path: str | Path) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    arrays = {k: getattr(d, k) for k in ARRAYS}
+    arrays = {k: getattr(d, k) for k in (*ARRAYS, *PLAN_ARRAYS) if getattr(d, k) is not None}
     np.savez(path, **arrays, meta=np.array(json.dumps(d.meta)))
 
 
@@ -98,7 +121,8 @@ def load_npz(path: str | Path) -> Dataset:
             if missing:
                 raise DataError(f"{path}: missing arrays {missing}")
             meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
-            return Dataset(**{k: z[k] for k in ARRAYS}, meta=meta)
+            plans = {k: z[k] for k in PLAN_ARRAYS if k in z.files}
+            return Dataset(**{k: z[k] for k in ARRAYS}, meta=meta, **plans)
 
 
 def import_csv(path: str | Path) -> Dataset:

@@ -2,15 +2,27 @@
 
 import numpy as np
 
-from airhockey import Sensors, simulate_population
+from airhockey import Plans, Sensors, simulate_population
 from airhockey import table as T
 from research.data import Dataset
 
+# How the state follows the hand over a forecast (models/horizon.py, Kinematics): the paddle is the
+# handle mapped onto the table; the opponent and the puck glide at their current velocity.
+KINEMATICS = {
+    "dt": T.DT,
+    "hand_position": [0, 1],
+    "hand_velocity": [2, 3],
+    "scale": T.HANDLE_SCALE,
+    "origin": list(T.HANDLE_ORIGIN),
+    "gliding": [[[4, 5], [6, 7]], [[8, 9], [10, 11]]],
+}
 STATE_NAMES = [f"{obj}_{q}_{ax}" for obj in ("paddle", "opponent", "puck") for q in ("pos", "vel") for ax in "xy"]
 
 
-def simulate_dataset(n_users=20, seed=0, trials=(80, 88), progress=None, sensors: Sensors | None = None) -> Dataset:
-    pop = simulate_population(n_users=n_users, seed=seed, trials=trials, progress=progress, sensors=sensors)
+def simulate_dataset(
+    n_users=20, seed=0, trials=(80, 88), progress=None, sensors: Sensors | None = None, plans: Plans | None = None
+) -> Dataset:
+    pop = simulate_population(n_users=n_users, seed=seed, trials=trials, progress=progress, sensors=sensors, plans=plans)
     noise = [pop.noise_floor_mse[pop.user == u].mean(0).tolist() for u in range(n_users)]
     meta = {
         "source": "airhockey simulator",
@@ -27,6 +39,8 @@ def simulate_dataset(n_users=20, seed=0, trials=(80, 88), progress=None, sensors
         "true_user_params": pop.users.to_records(),
         "noise_floor_mse": noise,
         **({"sensors": sensors.to_dict()} if sensors else {}),
+        **({"plans": plans.to_dict()} if plans else {}),
+        "kinematics": KINEMATICS,
     }
     return Dataset(
         state=pop.state,
@@ -36,6 +50,9 @@ def simulate_dataset(n_users=20, seed=0, trials=(80, 88), progress=None, sensors
         user=pop.user.astype(np.int64),
         episode=pop.episode.astype(np.int64),
         meta=meta,
+        reference=pop.reference,
+        guide_gains=pop.guide_gains,
+        plan_step=pop.plan_step.astype(np.int64),
     )
 
 
