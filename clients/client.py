@@ -22,7 +22,7 @@ from urllib.parse import quote
 import httpx
 import numpy as np
 
-from clients.errors import BadInput, StreamClosed, error_for
+from clients.errors import StreamClosed, error_for
 
 RETRY_STATUS = {502, 503, 504}
 ANSWER_HEADER = struct.Struct("<IIB3x8s")  # the binary stream answer's header (docs/OPERATIONS.md, "Streaming")
@@ -45,6 +45,45 @@ class Prediction:
     model_version: str
     switched: bool = False  # streams: the person was re-registered and this answer uses the new one
     seq: int | None = None  # streams: the message's number on the connection
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The guidance the robot plans: `reference` (T rows of the human width), the reference at this
+    step and each of the next T - 1, and the spring-damper's gains (docs/OPERATIONS.md,
+    "Forecasts over a horizon")."""
+
+    reference: list
+    stiffness: float
+    damping: float
+    force_limit: float
+
+    def body(self) -> dict:
+        gains = {
+            "stiffness": float(self.stiffness),
+            "damping": float(self.damping),
+            "force_limit": float(self.force_limit),
+        }
+        return {"reference": _rows(self.reference), "gains": gains}
+
+
+@dataclass(frozen=True)
+class Forecast:
+    positions: list  # T rows [x, y] for one plan, K lists of T rows for several
+    velocities: list
+    embedding_version: int
+    model_version: str  # the model that forecast
+
+
+def _plans_body(plan, plans) -> dict:
+    if (plan is None) == (plans is None):
+        raise ValueError("give a plan or plans (a list of Plan), one of the two")
+    return {"plan": plan.body()} if plan is not None else {"plans": [p.body() for p in plans]}
+
+
+def _forecast(body: dict) -> Forecast:
+    version = body.get("forecast_model_version", body["model_version"])
+    return Forecast(body["positions"], body["velocities"], body["embedding_version"], version)
 
 
 def _rows(a) -> list:
@@ -144,6 +183,12 @@ class _API:
         body = _predict_body(user_id, state, robot, human, recent)
         kw = {"json": body, "timeout": self._timeout(self.t.predict)}
         return Call("POST", "/predict/batch", kw, True, _prediction)
+
+    def predict_horizon(self, user_id, state, robot, human, plan: Plan | None = None, plans=None, recent=None):
+        """The hand over the next T steps under `plan`, or under each of `plans`, as a Forecast."""
+        body = _predict_body(user_id, state, robot, human, recent) | _plans_body(plan, plans)
+        kw = {"json": body, "timeout": self._timeout(self.t.predict)}
+        return Call("POST", "/predict/horizon", kw, True, _forecast)
 
     def users(self, offset=0, limit=50):
         return self._get("/users", {"offset": offset, "limit": limit})
@@ -267,22 +312,24 @@ class _StreamCodec:
     def __init__(self, binary: bool):
         self.binary = binary
 
-    def encode(self, state, robot, human):
-        if self.binary:
+    def encode(self, state, robot, human, plans: dict | None = None):
+        """A row as a binary frame or a text one; a forecast's row (`plans`) always as text."""
+        if self.binary and plans is None:
             return np.concatenate([np.asarray(v, "<f4").ravel() for v in (state, robot, human)]).tobytes()
-        return json.dumps({"state": _rows(state), "robot": _rows(robot), "human": _rows(human)})
+        return json.dumps({"state": _rows(state), "robot": _rows(robot), "human": _rows(human), **(plans or {})})
 
-    def decode(self, message) -> Prediction:
+    def decode_with_forecast(self, message) -> tuple[Prediction, Forecast | None]:
         if isinstance(message, bytes):
             seq, version, flags, model = ANSWER_HEADER.unpack_from(message)
             nxt = np.frombuffer(message, "<f4", offset=ANSWER_HEADER.size).tolist()
-            return Prediction(nxt, version, model.hex(), bool(flags & 1), seq)
+            return Prediction(nxt, version, model.hex(), bool(flags & 1), seq), None
         body = json.loads(message)
         if "error" in body:
-            raise BadInput(422, body)
-        return Prediction(
+            raise error_for(501 if body["error"] == "no_forecasts" else 422, body)
+        p = Prediction(
             body["next_human"], body["embedding_version"], body["model_version"], body["switched"], body["seq"]
         )
+        return p, _forecast(body) if "positions" in body else None
 
 
 class Stream:
@@ -304,11 +351,19 @@ class Stream:
             raise _refusal(e) from None
 
     def predict(self, state, robot, human) -> Prediction:
+        return self._exchange(self.codec.encode(state, robot, human))[0]
+
+    def forecast(self, state, robot, human, plan: Plan | None = None, plans=None) -> tuple[Prediction, Forecast]:
+        """Send a row with a plan (or plans): its next position and the forecast under the plan,
+        the rows sent before on this stream being the forecast's recent ones."""
+        return self._exchange(self.codec.encode(state, robot, human, _plans_body(plan, plans)))
+
+    def _exchange(self, message) -> tuple[Prediction, Forecast | None]:
         from websockets.exceptions import ConnectionClosed
 
         try:
-            self.ws.send(self.codec.encode(state, robot, human))
-            return self.codec.decode(self.ws.recv())
+            self.ws.send(message)
+            return self.codec.decode_with_forecast(self.ws.recv())
         except ConnectionClosed as e:
             raise StreamClosed(e.rcvd.code if e.rcvd else 1006, e.rcvd.reason if e.rcvd else "") from None
 
@@ -378,11 +433,18 @@ class AsyncStream:
             raise _refusal(e) from None
 
     async def predict(self, state, robot, human) -> Prediction:
+        return (await self._exchange(self.codec.encode(state, robot, human)))[0]
+
+    async def forecast(self, state, robot, human, plan: Plan | None = None, plans=None) -> tuple[Prediction, Forecast]:
+        """Stream.forecast, awaited."""
+        return await self._exchange(self.codec.encode(state, robot, human, _plans_body(plan, plans)))
+
+    async def _exchange(self, message) -> tuple[Prediction, Forecast | None]:
         from websockets.exceptions import ConnectionClosed
 
         try:
-            await self.ws.send(self.codec.encode(state, robot, human))
-            return self.codec.decode(await self.ws.recv())
+            await self.ws.send(message)
+            return self.codec.decode_with_forecast(await self.ws.recv())
         except ConnectionClosed as e:
             raise StreamClosed(e.rcvd.code if e.rcvd else 1006, e.rcvd.reason if e.rcvd else "") from None
 

@@ -97,6 +97,10 @@ class ServerError(FastadaptError):
     """Any other 5xx."""
 
 
+class NoForecasts(FastadaptError):
+    """501: this server cannot forecast over a horizon (no model it serves has kinematics)."""
+
+
 class StreamClosed(Exception):
     """The server closed a stream: `code` and `reason` (4404 deleted, 4409 other model, 4408 not reading)."""
 
@@ -124,6 +128,7 @@ _BY_CODE = {
     "busy": Unavailable,
     "too_many_streams": TooManyStreams,
     "internal": ServerError,
+    "no_forecasts": NoForecasts,
 }
 
 

@@ -5,6 +5,7 @@ from pathlib import Path
 
 SHIPPED = Path(__file__).parent / "checkpoints" / "default"
 SHIPPED_WINDOW = SHIPPED.with_name("window")  # the window model served beside it: Reptile's, a person a bias
+SHIPPED_HORIZON = SHIPPED.with_name("horizon")  # the window model tuned to forecast under a plan (models/horizon.py)
 SHIPPED_HISTORY = SHIPPED.with_name("history")  # ours with the window, served before it (kept for one release)
 
 

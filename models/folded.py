@@ -34,6 +34,13 @@ class FoldedPredictor:
             (sd["integrate1.weight"].T, sd["integrate1.bias"]),
         ]
         self._layers = [(w.astype(np.float32), b.astype(np.float32)) for w, b in self._layers]
+        # The first layer again for a window read row by row, oldest first ([row t-H+1, …, row t],
+        # each row [state, robot, human]): a forecast keeps its window as consecutive rows, where a
+        # window is a view and needs no gather (models/horizon.py).
+        dims = [p.config.state_dim, p.config.robot_dim, p.config.human_dim]
+        starts = np.cumsum([0, *dims[:-1]])
+        block = [h * s + lag * d + c for lag in range(h) for s, d in zip(starts, dims, strict=True) for c in range(d)]
+        self._w1_rows = self._layers[0][0][np.array(block)]
         hidden = p.config.hidden
         w2 = sd["integrate2.weight"]
         self._w2h = w2[:, :hidden].T.astype(np.float32).copy()
@@ -74,6 +81,14 @@ class FoldedPredictor:
             z = np.maximum(z @ w + b, 0.0)
         a = z @ self._w2h
         return self.head(a, bias, x[..., -self._human_dim :]), a
+
+    def predict_rows(self, bias: np.ndarray, window: np.ndarray) -> np.ndarray:
+        """The next position from windows (B, H·Σd) of consecutive rows, oldest first."""
+        (_, b1), *rest = self._layers
+        z = np.maximum(window @ self._w1_rows + b1, 0.0)
+        for w, b in rest:
+            z = np.maximum(z @ w + b, 0.0)
+        return self.head(z @ self._w2h, bias, window[..., -self._human_dim :])
 
     def head(self, a: np.ndarray, bias: np.ndarray, human: np.ndarray) -> np.ndarray:
         """The prediction from predict_keeping's W_h h, a bias, and the current human position."""

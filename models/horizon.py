@@ -44,7 +44,9 @@ class Kinematics:
                 tuple((tuple(p), tuple(v)) for p, v in d.get("gliding", [])),
             )
         except (KeyError, TypeError, ValueError) as e:
-            raise ContractError(f"kinematics: {e!r} (fields dt, hand_position, hand_velocity, scale, origin, gliding)") from e
+            raise ContractError(
+                f"kinematics: {e!r} (fields dt, hand_position, hand_velocity, scale, origin, gliding)"
+            ) from e
 
     def to_dict(self) -> dict:
         return {
@@ -73,30 +75,24 @@ def guidance_force(reference, hand, velocity, gains, xp=np):
     """The spring-damper force toward `reference`, saturated: gains (B, 3) are stiffness,
     damping and force limit (the simulator's rule, airhockey/simulate.py)."""
     f = gains[:, 0:1] * (reference - hand) - gains[:, 1:2] * velocity
-    norm = xp.sqrt((f * f).sum(-1)[..., None])
-    return f * xp.clip(gains[:, 2:3] / xp.clip(norm, 1e-12, None), None, 1.0)
+    scale = gains[:, 2:3] / (xp.sqrt((f * f).sum(-1)[..., None]) + 1e-12)
+    return f * xp.where(scale < 1.0, scale, 1.0)
 
 
-def rollout(step, kin: Kinematics, mats, state, robot, human, reference, gains, past=None, history=1, hold_force=False, xp=np):
+def rollout(step, kin: Kinematics, mats, state, robot, human, reference, gains, hold_force=False, xp=np):
     """Positions and velocities (B, T, dh) of the hand at t+1 … t+T.
 
-    `step(window)` maps raw rows (B, H, ds+dr+dh), oldest first, to the next hand position
-    (B, dh). state, robot, human (B, ·): the row at t; reference (B, T, dh): the planned reference
-    at t … t+T−1; gains (B, 3); past (B, H−1, ·): the rows before t, or None to repeat the row at t
-    (as the service does for a client that sends none). `mats`: `kin.matrices(...)` as arrays of
-    `xp`. `hold_force`: a model blind to the plan, which holds the force measured at t.
+    `step(row)` takes the next raw row (B, ds+dr+dh), keeps whatever window of rows its model
+    reads, and returns the next hand position (B, dh). state, robot, human (B, ·): the row at t;
+    reference (B, T, dh): the planned reference at t … t+T−1; gains (B, 3). `mats`:
+    `kin.matrices(...)` as arrays of `xp`. `hold_force`: a model blind to the plan, which holds
+    the force measured at t.
     """
     m, p, v, c = mats
-    row = xp.concatenate([state, robot, human], -1)[:, None]
-    if history > 1:
-        before = xp.concatenate([row] * (history - 1), 1) if past is None else past
-        window = xp.concatenate([before, row], 1)
-    else:
-        window = row
-    positions, velocities, h = [], [], human
-    force = robot
+    row = xp.concatenate([state, robot, human], -1)
+    positions, velocities, h, force = [], [], human, robot
     for k in range(reference.shape[1]):
-        nxt = step(window)
+        nxt = step(row)
         vel = (nxt - h) / kin.dt
         positions.append(nxt)
         velocities.append(vel)
@@ -105,51 +101,59 @@ def rollout(step, kin: Kinematics, mats, state, robot, human, reference, gains, 
         state = state @ m + nxt @ p + vel @ v + c
         if not hold_force:
             force = guidance_force(reference[:, k + 1], nxt, vel, gains, xp)
-        row = xp.concatenate([state, force, nxt], -1)[:, None]
-        window = xp.concatenate([window[:, 1:], row], 1) if history > 1 else row
+        row = xp.concatenate([state, force, nxt], -1)
         h = nxt
     return xp.stack(positions, 1), xp.stack(velocities, 1)
 
 
-def folded_step(folded, bias: np.ndarray, dims: dict[str, int]):
-    """The serving path's step: a FoldedPredictor under one person's bias, windows joined block
-    by block as it reads them."""
-    cuts = np.cumsum([dims["state"], dims["robot"]])
+def window_of(past, row, history: int):
+    """The rows a window starts from: `past` (B, n, Σd) before the row at t, oldest first, cut
+    or padded (its oldest row repeated, or the row at t where it is empty) to history − 1."""
+    b, width = row.shape
+    if past is None or past.shape[1] == 0:
+        past = row[:, None]
+    past = past[:, -(history - 1) :] if history > 1 else past[:, :0]
+    pad = history - 1 - past.shape[1]
+    return np.concatenate([np.repeat(past[:, :1], pad, 1), past], 1) if pad > 0 else past
 
-    def step(window: np.ndarray) -> np.ndarray:
-        b = len(window)
-        joined = np.concatenate([w.reshape(b, -1) for w in np.split(window, cuts, -1)], -1)
-        return folded.predict_joined(bias, joined.astype(np.float32, copy=False))
+
+def folded_step(folded, bias: np.ndarray, past: np.ndarray | None, steps: int):
+    """The serving path's step: a FoldedPredictor under one person's bias (or one bias per
+    problem, (B, hidden)), its window the consecutive rows of one preallocated buffer, so each
+    step's window is a view (FoldedPredictor.predict_rows)."""
+    h = folded.history
+    buf, k = None, 0
+
+    def step(row: np.ndarray) -> np.ndarray:
+        nonlocal buf, k
+        if buf is None:
+            before = window_of(past, row, h)
+            buf = np.empty((len(row), h - 1 + steps, row.shape[1]), np.float32)
+            buf[:, : h - 1] = before
+        buf[:, h - 1 + k] = row
+        window = buf[:, k : k + h].reshape(len(row), -1)
+        k += 1
+        return folded.predict_rows(bias, window)
 
     return step
 
 
-def forecast(folded, bias, kin: Kinematics, state, robot, human, reference, gains, recent=None):
-    """The serving call: one person, K plans from one present. state, robot, human (·): the row
-    at t; recent (n, ·) joined rows before it, oldest first (n may be short of H−1: the oldest
-    is repeated); reference (K, T, dh); gains (K, 3). Returns positions and velocities (K, T, dh)."""
+def forecast(folded, bias, kin: Kinematics, mats, row: np.ndarray, reference, gains, recent=None):
+    """The serving call: one person, K plans from one present. row (Σd,): the joined row at t;
+    recent (n, Σd): the joined rows before it, oldest first, or None; reference (K, T, dh);
+    gains (K, 3). Returns positions and velocities (K, T, dh)."""
     dims = folded.dims
-    k = len(reference)
-    f32 = np.float32
-    row = np.concatenate([np.asarray(x, f32).reshape(-1) for x in (state, robot, human)])
-    history = folded.history
-    past = None
-    if history > 1:
-        rows = np.concatenate([np.asarray(recent, f32).reshape(-1, len(row)), row[None]]) if recent is not None and len(recent) else row[None]
-        rows = rows[-history:]
-        rows = np.concatenate([np.repeat(rows[:1], history - len(rows), 0), rows]) if len(rows) < history else rows
-        past = np.broadcast_to(rows[:-1], (k, history - 1, len(row)))
-    mats = kin.matrices(dims["state"], dims["human"])
-    tile = lambda x: np.broadcast_to(np.asarray(x, f32).reshape(1, -1), (k, np.size(x)))  # noqa: E731
+    k, t = reference.shape[:2]
+    rows = np.broadcast_to(row, (k, len(row)))
+    past = None if recent is None else np.broadcast_to(recent, (k, *recent.shape))
+    ds, dr = dims["state"], dims["robot"]
     return rollout(
-        folded_step(folded, bias, dims),
+        folded_step(folded, bias, past, t),
         kin,
         mats,
-        tile(state),
-        tile(robot),
-        tile(human),
-        np.asarray(reference, f32),
-        np.asarray(gains, f32),
-        past=past,
-        history=history,
+        rows[:, :ds],
+        rows[:, ds : ds + dr],
+        rows[:, ds + dr :],
+        reference,
+        gains,
     )

@@ -110,6 +110,18 @@ def served(figures: Path | None) -> str:
     )
 
 
+def horizon(figures: Path | None) -> str:
+    from research.horizon.report import markdown
+
+    return markdown(DOCS / "horizon" / "cells" / "exact")
+
+
+def horizon_device(figures: Path | None) -> str:
+    from research.horizon.report import markdown
+
+    return markdown(DOCS / "horizon" / "cells" / "device")
+
+
 GENERATORS = {
     "sim-report": sim_report,
     "table1": table1,
@@ -124,6 +136,8 @@ GENERATORS = {
     "drift": drift,
     "drift-one-step": drift_one_step,
     "served": served,
+    "horizon": horizon,
+    "horizon-device": horizon_device,
 }
 
 

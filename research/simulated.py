@@ -22,7 +22,9 @@ STATE_NAMES = [f"{obj}_{q}_{ax}" for obj in ("paddle", "opponent", "puck") for q
 def simulate_dataset(
     n_users=20, seed=0, trials=(80, 88), progress=None, sensors: Sensors | None = None, plans: Plans | None = None
 ) -> Dataset:
-    pop = simulate_population(n_users=n_users, seed=seed, trials=trials, progress=progress, sensors=sensors, plans=plans)
+    pop = simulate_population(
+        n_users=n_users, seed=seed, trials=trials, progress=progress, sensors=sensors, plans=plans
+    )
     noise = [pop.noise_floor_mse[pop.user == u].mean(0).tolist() for u in range(n_users)]
     meta = {
         "source": "airhockey simulator",

@@ -135,8 +135,9 @@ def without_windows(b: Batch, history: int, p: float, rng: np.random.Generator) 
 
 
 def describe(d, method, train_users, val_users, steps, seed, seconds, history, data_name) -> dict:
-    """The checkpoint's `training` record."""
+    """The checkpoint's `training` record (and the data's kinematics, which forecasts read)."""
     return {
+        **({"kinematics": d.meta["kinematics"]} if "kinematics" in d.meta else {}),
         "training": {
             "data": data_name,
             "train_users": [int(u) for u in train_users],
@@ -149,7 +150,7 @@ def describe(d, method, train_users, val_users, steps, seed, seconds, history, d
             "code_revision": code_revision(),
             "torch": torch.__version__,
             "validation_log": list(history),
-        }
+        },
     }
 
 

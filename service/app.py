@@ -19,7 +19,12 @@ from service.http.routes import dashboard
 from service.settings import Settings
 from service.store.migrate import head_revision
 
-BODIES = {"/adapt": "adapt", "/predict": "row", "/predict/batch": "batch"}  # what the OpenAPI document states
+BODIES = {
+    "/adapt": "adapt",
+    "/predict": "row",
+    "/predict/batch": "batch",
+    "/predict/horizon": "horizon",
+}  # what the OpenAPI document states
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -65,7 +70,11 @@ def build_app(settings: Settings, lifespan=None) -> FastAPI:
         app.router.routes.extend(r.routes)
     planes.refuse(app, refuses, settings.plane, settings.plane_elsewhere_url)
     app.router.routes.sort(key=lambda r: not getattr(r, "path", "").startswith("/predict"))
-    limits = {"/adapt": settings.max_body_bytes, "/predict/batch": settings.max_batch_body_bytes}
+    limits = {
+        "/adapt": settings.max_body_bytes,
+        "/predict/batch": settings.max_batch_body_bytes,
+        "/predict/horizon": settings.max_horizon_body_bytes,
+    }
     app.add_middleware(BodyLimit, limits=limits, default=settings.max_predict_body_bytes)
     if settings.cors_origins:
         app.add_middleware(

@@ -46,6 +46,16 @@ class StaleEmbedding(ServiceError):
         )
 
 
+class NoForecasts(ServiceError):
+    code = "no_forecasts"
+
+    def __init__(self):
+        super().__init__(
+            "this server's models do not say how their state follows the hand (a checkpoint's `kinematics`): "
+            "it cannot forecast over a horizon"
+        )
+
+
 class Conflict(ServiceError):
     code = "conflict"
 

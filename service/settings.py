@@ -9,7 +9,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError
 
-from models.files import SHIPPED, SHIPPED_WINDOW, paths
+from models.files import SHIPPED, SHIPPED_HORIZON, SHIPPED_WINDOW, paths
 from models.quality import QualitySettings
 
 
@@ -39,6 +39,17 @@ class Settings(BaseSettings):
         "people registered with episodes: a checkpoint stem, none, or auto (the shipped window model beside a "
         "one-step checkpoint, none beside one that reads a window itself)",
     )
+    horizon_checkpoint: str = Field(
+        "auto",
+        description="a model tuned to forecast over a horizon (docs/RESULTS.md §13), answering POST /predict/horizon "
+        "for the people whose answering model is the one it was tuned from (it reads their vectors): a checkpoint "
+        "stem, none (every forecast rolls the answering model out), or auto (the shipped one where its base is served)",
+    )
+    max_horizon: int = Field(
+        100, ge=1, le=1000, description="most steps T of a plan on /predict/horizon and the stream"
+    )
+    max_plans: int = Field(32, ge=1, le=1024, description="most plans K of one /predict/horizon or stream message")
+    max_horizon_body_bytes: int = Field(1024 * 1024, ge=1024, description="/predict/horizon bodies over this get 413")
     database_url: str = Field("sqlite:///fastadapt.db", description="any SQLAlchemy URL")
     plane: Literal["all", "predict", "control"] = Field(
         "all",
@@ -216,6 +227,13 @@ class Settings(BaseSettings):
             _checkpoint_exists(Path(v))
         return v
 
+    @field_validator("horizon_checkpoint")
+    @classmethod
+    def _horizon_checkpoint_exists(cls, v: str) -> str:
+        if v not in ("auto", "none"):
+            _checkpoint_exists(Path(v))
+        return v
+
     @model_validator(mode="after")
     def _consistent(self):
         if self.min_support > self.max_support:
@@ -231,6 +249,14 @@ class Settings(BaseSettings):
         if self.window_checkpoint == "auto":
             return SHIPPED_WINDOW if primary_history == 1 else None
         return Path(self.window_checkpoint)
+
+    def resolved_horizon_checkpoint(self) -> Path | None:
+        """The horizon model's stem, or None (auto: the shipped one; start.py serves it only beside its base)."""
+        if self.horizon_checkpoint == "none":
+            return None
+        if self.horizon_checkpoint == "auto":
+            return SHIPPED_HORIZON if all(p.exists() for p in paths(SHIPPED_HORIZON)) else None
+        return Path(self.horizon_checkpoint)
 
     def quality(self) -> QualitySettings:
         return QualitySettings(

@@ -80,19 +80,43 @@ def load_models(settings: Settings) -> Models:
     a window, take the same rows and stand beside a model that reads none."""
     model = _load(settings.checkpoint, "FASTADAPT_CHECKPOINT")
     stem = settings.resolved_window_checkpoint(model.history)
+    window = None
+    if stem is not None:
+        window = _load(stem, "FASTADAPT_WINDOW_CHECKPOINT")
+        why = None
+        if model.history > 1:
+            why = f"the checkpoint reads a window itself (history {model.history}): set none"
+        elif window.history == 1:
+            why = f"{stem} reads no window (history 1)"
+        elif window.dims != model.dims:
+            why = f"{stem} takes rows of widths {window.dims}, the checkpoint {model.dims}"
+        if why:
+            raise StartupError(f"FASTADAPT_WINDOW_CHECKPOINT: {why}")
+    return Models(model, window, _horizon_model(settings, model, window))
+
+
+def _horizon_model(settings: Settings, model: Model, window: Model | None) -> Model | None:
+    """The horizon model (FASTADAPT_HORIZON_CHECKPOINT), served only beside the model it was tuned
+    from: it reads that model's vectors. `auto` leaves it out where its base is not served."""
+    stem = settings.resolved_horizon_checkpoint()
     if stem is None:
-        return Models(model)
-    window = _load(stem, "FASTADAPT_WINDOW_CHECKPOINT")
+        return None
+    horizon = _load(stem, "FASTADAPT_HORIZON_CHECKPOINT")
+    base = horizon.info.get("horizon", {}).get("base_model_version")
+    served = {m.version: m for m in (model, window) if m is not None}
     why = None
-    if model.history > 1:
-        why = f"the checkpoint reads a window itself (history {model.history}): set none"
-    elif window.history == 1:
-        why = f"{stem} reads no window (history 1)"
-    elif window.dims != model.dims:
-        why = f"{stem} takes rows of widths {window.dims}, the checkpoint {model.dims}"
+    if base is None or "kinematics" not in horizon.info:
+        why = f"{stem} is not a horizon model (no horizon.base_model_version and kinematics in its JSON)"
+    elif base not in served:
+        why = f"{stem} reads the vectors of model {base}, which this server does not serve ({', '.join(served)})"
+    elif served[base].history != horizon.history or served[base].personal != horizon.personal:
+        why = f"{stem} reads another window or person's vector than its base model {base}"
+    if why and settings.horizon_checkpoint == "auto":
+        log.info("no horizon model: %s", why)
+        return None
     if why:
-        raise StartupError(f"FASTADAPT_WINDOW_CHECKPOINT: {why}")
-    return Models(model, window)
+        raise StartupError(f"FASTADAPT_HORIZON_CHECKPOINT: {why}")
+    return horizon
 
 
 def _load(stem, variable: str) -> Model:

@@ -15,6 +15,22 @@ def small_dataset():
 
 
 @pytest.fixture(scope="session")
+def planned_dataset():
+    """The same 6 people with planned segments of 20 steps in every trial."""
+    from airhockey import Plans
+
+    return simulate_dataset(n_users=6, seed=11, trials=(6, 6), plans=Plans(horizon=20, gap=(20, 60)))
+
+
+@pytest.fixture(scope="session")
+def paired_dataset():
+    """The same 6 people, 4 counterfactual pairs each (episodes 2j and 2j + 1 are twins)."""
+    from airhockey import Plans
+
+    return simulate_dataset(n_users=6, seed=11, trials=(4, 4), plans=Plans(horizon=20, pairs=True))
+
+
+@pytest.fixture(scope="session")
 def rng():
     return np.random.default_rng(0)
 

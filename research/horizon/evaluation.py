@@ -12,7 +12,7 @@ import numpy as np
 from models.api import Model
 from models.horizon import Kinematics, folded_step, rollout
 from research.data import Dataset
-from research.horizon.problems import ProblemSource, Problems, start_rows, support_split
+from research.horizon.problems import Problems, ProblemSource, start_rows, support_split
 from research.horizon.training import Direct
 
 STEPS = (5, 10, 20, 50)
@@ -28,28 +28,19 @@ class Rolled:
         self.model = Model(stem)
         self.adapter = Model(vectors_from) if vectors_from else self.model
         self.folded, self.kin, self.hold_force = self.model.folded(), kin, hold_force
-        self.history = self.model.history
         c = self.model.dims
         self.mats = kin.matrices(c["state"], c["human"])
 
     def person(self, d: Dataset, rows: np.ndarray):
-        phi, _ = self.adapter.adapt(d.state[rows], d.robot[rows], d.human[rows], d.next_human[rows], episode=d.episode[rows])
+        phi, _ = self.adapter.adapt(
+            d.state[rows], d.robot[rows], d.human[rows], d.next_human[rows], episode=d.episode[rows]
+        )
         return self.folded.bias_for(phi)
 
     def forecast(self, pr: Problems, bias) -> np.ndarray:
-        past = pr.past[:, -(self.history - 1) :] if self.history > 1 else None
+        step = folded_step(self.folded, bias, pr.past, pr.reference.shape[1])
         pos, _ = rollout(
-            folded_step(self.folded, bias, self.model.dims),
-            self.kin,
-            self.mats,
-            pr.state,
-            pr.robot,
-            pr.human,
-            pr.reference,
-            pr.gains,
-            past=past,
-            history=self.history,
-            hold_force=self.hold_force,
+            step, self.kin, self.mats, pr.state, pr.robot, pr.human, pr.reference, pr.gains, self.hold_force
         )
         return pos
 

@@ -23,36 +23,40 @@ from torch import nn
 
 from models import checkpoint
 from models.api import Model
+from models.contract import INPUTS
 from models.horizon import Kinematics, rollout
 from research.data import Dataset
-from research.horizon.problems import ProblemSource, start_rows, support_split
+from research.horizon.problems import ProblemSource, segment_length, start_rows, support_split
 from research.training import code_revision
 
-CURRICULUM = (5, 10, 20, 50)  # horizons, each for an equal share of the updates
+CURRICULUM = (5, 10, 20, 50)  # horizons (at most the segments' length), each for an equal share of the updates
 
 
-def torch_step(p, norm, vector: torch.Tensor, personal: str):
-    """The rollout's step for a prediction network `p` in training: raw window rows (B, H, Σd) →
-    the next hand (B, dh); `vector` (B, E) is each problem's person (φ, or the bias offset δ)."""
-    mean = torch.as_tensor(np.concatenate([norm.mean[k] for k in ("state", "robot", "human")]), dtype=torch.float32)
-    std = torch.as_tensor(np.concatenate([norm.std[k] for k in ("state", "robot", "human")]), dtype=torch.float32)
+def torch_step(p, norm, vector: torch.Tensor, personal: str, past: torch.Tensor):
+    """The rollout's step for a prediction network `p` in training: the next raw row (B, Σd) →
+    the next hand (B, dh), its window the rows before (from `past`, (B, H−1, Σd)), concatenated
+    rather than written in place so that autograd can see through it. `vector` (B, E) is each
+    problem's person (φ, or the bias offset δ)."""
+    mean = torch.as_tensor(np.concatenate([norm.mean[k] for k in INPUTS]), dtype=torch.float32)
+    std = torch.as_tensor(np.concatenate([norm.std[k] for k in INPUTS]), dtype=torch.float32)
     key = "step" if norm.target == "residual" else "human"
     out_mean = torch.as_tensor(norm.mean[key], dtype=torch.float32)
     out_std = torch.as_tensor(norm.std[key], dtype=torch.float32)
     c = p.config
     cuts = (c.state_dim, c.state_dim + c.robot_dim)
+    window = past[:, -(c.history - 1) :] if c.history > 1 else past[:, :0]
 
-    def step(w: torch.Tensor) -> torch.Tensor:
+    def step(row: torch.Tensor) -> torch.Tensor:
+        nonlocal window
+        w = torch.cat([window, row[:, None]], 1)
+        window = w[:, 1:]
         x = (w - mean) / std
         b = len(x)
         xs, xr, xh = x[..., : cuts[0]], x[..., cuts[0] : cuts[1]], x[..., cuts[1] :]
         a = p.head_input(p.trunk(xs.reshape(b, -1), xr.reshape(b, -1), xh.reshape(b, -1)))
-        if personal == "bias":
-            out = p.out(torch.relu(a + vector))
-        else:
-            out = p.head_from_input(a, vector)
+        out = p.out(torch.relu(a + vector)) if personal == "bias" else p.head_from_input(a, vector[:, None])[:, 0]
         y = out * out_std + out_mean
-        return w[:, -1, cuts[1] :] + y if norm.target == "residual" else y
+        return row[:, cuts[1] :] + y if norm.target == "residual" else y
 
     return step
 
@@ -97,19 +101,23 @@ def rollout_tune(
     users = d.users
     vectors = person_vectors(base, d, users, rng)
     source = ProblemSource(d, p.config.history)
-    starts = {h: {int(u): start_rows(d, h, np.flatnonzero(d.user == u)) for u in users} for h in CURRICULUM}
+    curriculum = tuple(sorted({min(h, segment_length(d)) for h in CURRICULUM}))
+    starts = {h: {int(u): start_rows(d, h, np.flatnonzero(d.user == u)) for u in users} for h in curriculum}
     opt = torch.optim.Adam(p.parameters(), lr=lr)
     t0, record = time.perf_counter(), []
     for step in range(1, steps + 1):
-        horizon = CURRICULUM[min((step - 1) * len(CURRICULUM) // steps, len(CURRICULUM) - 1)]
+        horizon = curriculum[(step - 1) * len(curriculum) // steps]
         chosen = rng.choice(users, min(k_users, len(users)), replace=False)
         rows = np.concatenate([rng.choice(starts[horizon][int(u)], per_user) for u in chosen])
         picked = [vectors[int(u)][rng.integers(len(vectors[int(u)]))] for u in chosen]
         vec = torch.as_tensor(np.repeat(np.stack(picked), per_user, 0))
         pr = source.at(rows, horizon)
-        t = {k: torch.as_tensor(getattr(pr, k)) for k in ("state", "robot", "human", "past", "reference", "gains", "truth")}
+        t = {
+            k: torch.as_tensor(getattr(pr, k))
+            for k in ("state", "robot", "human", "past", "reference", "gains", "truth")
+        }
         pos, _ = rollout(
-            torch_step(p, norm, vec, base.personal),
+            torch_step(p, norm, vec, base.personal, t["past"]),
             kin,
             mats,
             t["state"],
@@ -117,8 +125,6 @@ def rollout_tune(
             t["human"],
             t["reference"],
             t["gains"],
-            past=t["past"],
-            history=p.config.history,
             hold_force=hold_force,
             xp=torch,
         )
@@ -138,7 +144,7 @@ def rollout_tune(
         "horizon": {
             "base_model_version": doc["model_version"],
             "hold_force": hold_force,
-            "curriculum": list(CURRICULUM),
+            "curriculum": list(curriculum),
             "steps": steps,
             "seed": seed,
             "k_users": k_users,
@@ -190,9 +196,15 @@ class Direct:
     def save(self, stem):
         stem = Path(stem)
         stem.parent.mkdir(parents=True, exist_ok=True)
-        save_file({k: v.contiguous() for k, v in self.model.state_dict().items()}, str(stem.with_suffix(".safetensors")))
+        save_file(
+            {k: v.contiguous() for k, v in self.model.state_dict().items()}, str(stem.with_suffix(".safetensors"))
+        )
         m = self.model
-        doc = {"row_dim": m.net[0].in_features - m.horizon * m.human_dim - 3, "human_dim": m.human_dim, "horizon": m.horizon}
+        doc = {
+            "row_dim": m.net[0].in_features - m.horizon * m.human_dim - 3,
+            "human_dim": m.human_dim,
+            "horizon": m.horizon,
+        }
         doc["width"] = m.net[0].out_features
         doc["stats"] = {k: v.tolist() for k, v in self.stats.items()}
         stem.with_suffix(".json").write_text(json.dumps(doc, indent=2))

@@ -14,8 +14,9 @@ from threadpoolctl import threadpool_limits
 from models.api import Model
 from models.folded import FoldedPredictor
 from models.history import join_windows
+from models.horizon import Kinematics, forecast
 from service.domain.embedding_space import ServedSpace
-from service.errors import StaleEmbedding, UnknownUser
+from service.errors import NoForecasts, StaleEmbedding, UnknownUser
 from service.store.orm import Embedding
 
 
@@ -27,6 +28,9 @@ class Models:
 
     model: Model
     window: Model | None = None
+    # A model tuned to forecast over a horizon (models/horizon.py), reading the vectors of the
+    # served model it was tuned from (its `horizon.base_model_version`).
+    horizon: Model | None = None
 
 
 class NewVersion(NamedTuple):
@@ -76,6 +80,16 @@ class Runtime:
         self.folded = self.model.folded()
         self.window_folded = self.window.folded() if self.window is not None else None
         self.history = max(self.model.history, self.window.history if self.window is not None else 1)
+        self.horizon = models.horizon
+        self.horizon_folded = self.horizon.folded() if self.horizon is not None else None
+        self.horizon_base = self.horizon.info["horizon"]["base_model_version"] if self.horizon is not None else None
+        kin = next(
+            (m.info["kinematics"] for m in (self.horizon, self.model, self.window) if m and "kinematics" in m.info),
+            None,
+        )
+        self.kinematics = Kinematics.from_dict(kin) if kin is not None else None
+        d = self.model.dims
+        self._kin_mats = self.kinematics.matrices(d["state"], d["human"]) if self.kinematics is not None else None
         self._users: dict[str, CachedUser] = {}
         self._space = ServedSpace(self.model.embedding_dim)  # the served embeddings, for the dashboard
         # The last version of each deleted user: an embedding at or below it is never served again,
@@ -171,6 +185,19 @@ class Runtime:
         if fed and user.window is not None:
             return user.window, self.window_folded, self.window.history
         return user, self.folded, self.model.history
+
+    def forecast(self, user: CachedUser, fed: bool, x: np.ndarray, recent: np.ndarray | None, reference, gains):
+        """Positions and velocities (K, T, dh) of a person's hand under K plans (models/horizon.py),
+        and the version of the model that forecast: the horizon model where the person's answering
+        model is its base (it reads their vector), else the answering model rolled out."""
+        if self.kinematics is None:
+            raise NoForecasts()
+        user, folded, _ = self.answering(user, fed)
+        bias, version = user.bias, user.model_version
+        if self.horizon is not None and user.model_version == self.horizon_base:
+            folded, bias, version = self.horizon_folded, self.horizon_folded.bias_for(user.phi), self.horizon.version
+        pos, vel = forecast(folded, bias, self.kinematics, self._kin_mats, x, reference, gains, recent)
+        return pos, vel, user, version
 
     def predict_steps(
         self, user_id: str, rows: np.ndarray, recent: np.ndarray | None = None

@@ -18,11 +18,43 @@ def asyncapi(contract: InputContract) -> dict:
         for g in INPUTS
     }
     dh = dims["human"]
+    gain = {"type": "number", "minimum": 0, "maximum": 1e6}
+    plan = {
+        "type": "object",
+        "additionalProperties": False,
+        "required": ["reference", "gains"],
+        "properties": {
+            "reference": {
+                "type": "array",
+                "minItems": 1,
+                "maxItems": contract.max_horizon,
+                "items": {**row["human"]},
+                "description": "the reference at this step and each of the next T - 1 (POST /predict/horizon)",
+            },
+            "gains": {
+                "type": "object",
+                "additionalProperties": False,
+                "required": ["stiffness", "damping", "force_limit"],
+                "properties": {"stiffness": gain, "damping": gain, "force_limit": gain},
+            },
+        },
+    }
+    trajectory = {"type": "array", "description": "T rows for `plan`, K lists of T rows for `plans`"}
     messages = {
         "rowJson": {
             "contentType": "application/json",
-            "summary": "one input row, as a text frame",
-            "payload": {"type": "object", "additionalProperties": False, "required": list(INPUTS), "properties": row},
+            "summary": "one input row, as a text frame; with `plan` or `plans` also a forecast over the plan's "
+            "steps, the rows sent before it on this connection being its `recent`",
+            "payload": {
+                "type": "object",
+                "additionalProperties": False,
+                "required": list(INPUTS),
+                "properties": {
+                    **row,
+                    "plan": plan,
+                    "plans": {"type": "array", "minItems": 1, "maxItems": contract.max_plans, "items": plan},
+                },
+            },
         },
         "rowBinary": {
             "contentType": "application/octet-stream",
@@ -42,6 +74,9 @@ def asyncapi(contract: InputContract) -> dict:
                     "embedding_version": {"type": "integer"},
                     "model_version": {"type": "string"},
                     "switched": {"type": "boolean", "description": "true on the first answer after a re-registration"},
+                    "positions": {**trajectory, "description": "a forecast message's hand at t+1 … t+T"},
+                    "velocities": {**trajectory, "description": "its velocity over each step"},
+                    "forecast_model_version": {"type": "string", "description": "the model that forecast"},
                 },
             },
         },
@@ -54,13 +89,14 @@ def asyncapi(contract: InputContract) -> dict:
         },
         "error": {
             "contentType": "application/json",
-            "summary": "a bad frame's answer (text, whichever the frame was); the stream stays open",
+            "summary": "a bad frame's answer (text, whichever the frame was), or a forecast this server cannot "
+            "make (no_forecasts); the stream stays open",
             "payload": {
                 "type": "object",
-                "required": ["seq", "error", "field", "message"],
+                "required": ["seq", "error", "message"],
                 "properties": {
                     "seq": {"type": "integer"},
-                    "error": {"const": "bad_input"},
+                    "error": {"enum": ["bad_input", "no_forecasts"]},
                     "field": {"type": "string"},
                     "message": {"type": "string"},
                 },
@@ -90,8 +126,10 @@ def asyncapi(contract: InputContract) -> dict:
             "the stream of a person registered with episodes) a connection's rows are consecutive steps of one "
             "episode: each answer reads the last H rows sent on it (at first fewer: the window repeats the first "
             "row), so a new episode takes a new connection; each answer names the model that gave it. "
-            f"Text messages over {stream.MAX_MESSAGE_BYTES} bytes "
-            "are answered with an error. Close codes: " + "; ".join(f"{k}: {v}" for k, v in closes.items()) + ".",
+            f"Text messages over {stream.max_message_bytes(contract)} bytes "
+            "are answered with an error. A text message with `plan` or `plans` (at most FASTADAPT_MAX_PLANS plans of "
+            "FASTADAPT_MAX_HORIZON steps) is also answered with the forecast of POST /predict/horizon; binary frames "
+            "carry rows only. Close codes: " + "; ".join(f"{k}: {v}" for k, v in closes.items()) + ".",
         },
         "channels": {
             "stream": {

@@ -10,6 +10,7 @@ from service.errors import (
     Conflict,
     Forbidden,
     IdempotencyConflict,
+    NoForecasts,
     ServiceError,
     StaleEmbedding,
     StoreUnavailable,
@@ -92,6 +93,7 @@ STATUS: dict[type[ServiceError], int] = {
     UnsupportedMediaType: 415,
     WrongPlane: 421,
     Internal: 500,
+    NoForecasts: 501,
     StoreUnavailable: 503,
     Restarting: 503,
     Busy: 503,
@@ -112,6 +114,7 @@ DESCRIPTIONS = {
     413: "body over the size limit",
     415: "the body is not application/json",
     422: "bad input; `field` names it",
+    501: "this server cannot forecast: no model it serves says how its state follows the hand (no_forecasts)",
     429: "this key holds as many open streams as it may (FASTADAPT_STREAMS_PER_KEY)",
     503: "nothing was stored: the database cannot be reached (store_unavailable), or the adapt processes are "
     "restarting (restarting) or full (busy), with Retry-After",

@@ -43,6 +43,8 @@ class InputContract:
     max_batch: int
     max_recent: int
     joined_bound: np.ndarray  # the bound of each column of /predict's joined row
+    max_horizon: int = 100
+    max_plans: int = 32
 
     def __post_init__(self):  # the same bounds as Python floats, for /predict's row check
         object.__setattr__(self, "_joined_bounds", tuple(self.joined_bound.tolist()))
@@ -61,6 +63,8 @@ class InputContract:
             settings.max_batch,
             settings.max_recent,
             joined,
+            settings.max_horizon,
+            settings.max_plans,
         )
 
     @classmethod
@@ -122,6 +126,36 @@ class InputContract:
             raise BadInput("state", f"needs 1 to {self.max_batch} rows, got {n}")
         return self.joined("", body, n), self.recent(body.recent)
 
+    @property
+    def horizon_tokens(self) -> int:
+        """The strings and braces a horizon body may hold: a plan adds 9 (its keys and objects)."""
+        return MAX_TOKENS + 12 * self.max_plans
+
+    def plans(self, body, field: str = "") -> tuple[np.ndarray, np.ndarray, bool] | None:
+        """A horizon request's plan or plans: references (K, T, dh) float32, gains (K, 3) and whether
+        one plan was sent (answered unbatched); None where the body has neither."""
+        if body.plan is not None and body.plans is not None:
+            raise BadInput(f"{field}plans", "send `plan` or `plans`, not both")
+        if body.plan is None and body.plans is None:
+            return None
+        plans = [body.plan] if body.plan is not None else body.plans
+        name = f"{field}plan" if body.plan is not None else f"{field}plans"
+        if not 1 <= len(plans) <= self.max_plans:
+            raise BadInput(name, f"needs 1 to {self.max_plans} plans, got {len(plans)}")
+        t = len(plans[0].reference)
+        if not 1 <= t <= self.max_horizon:
+            raise BadInput(f"{name}.reference", f"needs 1 to {self.max_horizon} steps, got {t}")
+        refs = []
+        for i, p in enumerate(plans):
+            where = f"{name}.reference" if body.plan is not None else f"{name}[{i}].reference"
+            if len(p.reference) != t:
+                raise BadInput(
+                    where, f"every plan has the same T steps: the first has {t}, this one {len(p.reference)}"
+                )
+            refs.append(self.rows(where, p.reference, "human", t))
+        gains = np.array([[p.gains.stiffness, p.gains.damping, p.gains.force_limit] for p in plans], np.float32)
+        return np.stack(refs), gains, body.plan is not None
+
     def check_support_rows(self, n: int) -> None:
         if not self.min_support <= n <= self.max_support:
             raise BadInput("support.state", f"needs {self.min_support} to {self.max_support} rows, got {n}")
@@ -146,6 +180,12 @@ class InputContract:
                 )
                 _same_rows(props["support"], [*GROUPS, "episode"], "a 422 names the first that differs")
                 continue
+            if kind == "horizon":
+                _rows(props["plan"]["anyOf"][0]["properties"]["reference"], self, "human", 1, self.max_horizon)
+                plans = props["plans"]["anyOf"][0]
+                plans.update(minItems=1, maxItems=self.max_plans)
+                _rows(plans["items"]["properties"]["reference"], self, "human", 1, self.max_horizon)
+                plans["description"] = f"{plans.get('description', '')} (all of one T)".strip()
             for g in INPUTS:
                 if kind == "batch":
                     _rows(props[g], self, g, 1, self.max_batch)
@@ -175,17 +215,17 @@ def _rows(node: dict, c: InputContract, group: str, lo: int, hi: int) -> None:
     _row(node["items"], c, group)
 
 
-def parse_json(content_type: str, raw: bytes, model: type[M]) -> M:
+def parse_json(content_type: str, raw: bytes, model: type[M], max_tokens: int = MAX_TOKENS) -> M:
     """Validate a JSON body with pydantic straight from the bytes: the same rules and the same
     422s as a FastAPI body parameter, and no key twice in an object. Time linear in the size,
-    whatever the body: past MAX_TOKENS strings it is refused before parsing, pydantic's parser
+    whatever the body: past `max_tokens` strings it is refused before parsing, pydantic's parser
     has a nesting limit and its lists stop at their first bad item."""
     media = content_type
     if media.split(";", 1)[0].strip().lower() != "application/json":
         raise UnsupportedMediaType(media)
     quotes = raw.count(b'"')
-    if quotes > 2 * MAX_TOKENS:
-        raise BadInput("body", f"over {MAX_TOKENS} strings: this API's bodies are arrays of numbers")
+    if quotes > 2 * max_tokens:
+        raise BadInput("body", f"over {max_tokens} strings: this API's bodies are arrays of numbers")
     try:
         body = model.model_validate_json(raw)
     except ValidationError as e:
@@ -194,7 +234,7 @@ def parse_json(content_type: str, raw: bytes, model: type[M]) -> M:
     # A valid body with no escape and as many strings as its keys and string values holds each
     # key once (counting quotes runs in C); otherwise the scan finds what is written twice.
     if b"\\" in raw or quotes != 2 * _strings(body):
-        scan_keys(raw)
+        scan_keys(raw, max_tokens)
     return body
 
 
@@ -204,18 +244,21 @@ def _strings(body: BaseModel) -> int:
     n = 0
     for name in body.model_fields_set:
         value = getattr(body, name)
-        n += 1 + (_strings(value) if isinstance(value, BaseModel) else isinstance(value, str))
+        if isinstance(value, list) and value and isinstance(value[0], BaseModel):  # a list of plans
+            n += 1 + sum(_strings(v) for v in value)
+        else:
+            n += 1 + (_strings(value) if isinstance(value, BaseModel) else isinstance(value, str))
     return n
 
 
-def scan_keys(raw: bytes) -> None:
+def scan_keys(raw: bytes, max_tokens: int = MAX_TOKENS) -> None:
     """Refuse two equal keys in one object (JSON parsers keep the last), compared as decoded, so
     `user\\u005fid` is `user_id`; per object, so `recent.state` and `state` differ. Refuse bodies
-    past MAX_TOKENS strings and braces or MAX_DEPTH nested objects. Stops at the first string that
+    past `max_tokens` strings and braces or MAX_DEPTH nested objects. Stops at the first string that
     does not end (the JSON parser then names the error)."""
     objects: list[set[str]] = []
     pos, end = 0, len(raw)
-    for _ in range(MAX_TOKENS):
+    for _ in range(max_tokens):
         m = TOKEN.match(raw, pos)
         if m is None:
             return
@@ -233,7 +276,7 @@ def scan_keys(raw: bytes) -> None:
                 raise BadInput(key, "appears twice in an object of the body: send each key once")
             objects[-1].add(key)
     if TOKEN.match(raw, pos) is not None and pos < end:
-        raise BadInput("body", f"over {MAX_TOKENS} strings and objects: this API's bodies are arrays of numbers")
+        raise BadInput("body", f"over {max_tokens} strings and objects: this API's bodies are arrays of numbers")
 
 
 def _decoded(key: bytes) -> str:

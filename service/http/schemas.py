@@ -109,12 +109,61 @@ class PredictRequest(Body):
     recent: Recent | None = RECENT
 
 
+Gain = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0, le=1e6)]
+
+
+class Gains(Body):
+    """The robot's spring-damper toward the reference (in the units of the data: N/m, N s/m and N
+    for the air-hockey handle): force = clip(stiffness·(reference − hand) − damping·velocity)."""
+
+    stiffness: Gain
+    damping: Gain
+    force_limit: Gain = Field(description="the force's norm is saturated here (0: no force)")
+
+
+class Plan(Body):
+    """The guidance the robot plans from now on: where it will pull the hand at each step."""
+
+    reference: Rows = Field(
+        description="T rows of the human width: the reference at this step and each of the next T - 1; the force "
+        "at step k >= 1 of the forecast is recomputed from it and the forecast hand (step 0 reads `robot`)"
+    )
+    gains: Gains
+
+
+class PredictHorizonRequest(Body):
+    """Where the hand will be over the next T steps under a plan, or under each of K plans."""
+
+    user_id: str = UserId
+    state: Row
+    robot: Row
+    human: Row
+    recent: Recent | None = RECENT
+    plan: Plan | None = Field(None, description="one plan; answered as T rows (send this or `plans`)")
+    plans: Annotated[list[Plan], Field(fail_fast=True)] | None = Field(
+        None, description="K plans of one length T from the same present; answered as K lists of T rows"
+    )
+
+
+class PredictHorizonResponse(BaseModel):
+    positions: list[list[float]] | list[list[list[float]]] = Field(
+        description="the hand at t+1 … t+T: T rows for `plan`, K lists of T rows for `plans`"
+    )
+    velocities: list[list[float]] | list[list[list[float]]] = Field(
+        description="its velocity over each step ((position − previous position) / dt), shaped like positions"
+    )
+    embedding_version: int
+    model_version: str = Field(description="the model that forecast: the horizon model, or the one rolled out")
+
+
 class StreamRow(Body):
-    """One text message of /predict/stream."""
+    """One text message of /predict/stream (with `plan` or `plans`, also a forecast)."""
 
     state: Row
     robot: Row
     human: Row
+    plan: Plan | None = None
+    plans: Annotated[list[Plan], Field(fail_fast=True)] | None = None
 
 
 class PredictResponse(BaseModel):
@@ -220,6 +269,20 @@ class ModelInfo(BaseModel):
         "answers a stream, and a /predict or /predict/batch that sends `recent`, for a person whose version holds "
         "its embedding (registered with `support.episode`); null where none is served"
     )
+    horizon: "HorizonInfo | None" = Field(
+        description="POST /predict/horizon on this server; null where no model here says how its state follows the hand"
+    )
+
+
+class HorizonInfo(BaseModel):
+    max_horizon: int = Field(description="most steps T of a plan (FASTADAPT_MAX_HORIZON)")
+    max_plans: int = Field(description="most plans K of one request (FASTADAPT_MAX_PLANS)")
+    dt: float = Field(description="seconds a step")
+    model: WindowModelInfo | None = Field(
+        description="the model tuned to forecast (FASTADAPT_HORIZON_CHECKPOINT), answering the people whose answering "
+        "model is `base_model_version`; null where every forecast rolls the answering model out"
+    )
+    base_model_version: str | None
 
 
 class SignalOut(BaseModel):

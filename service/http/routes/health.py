@@ -5,7 +5,7 @@ from sqlalchemy.exc import SQLAlchemyError
 
 from service.http.access import allowed, open_to_all
 from service.http.deps import RuntimeDep, SessionDep
-from service.http.schemas import ModelInfo, WindowModelInfo
+from service.http.schemas import HorizonInfo, ModelInfo, WindowModelInfo
 from service.store import queries
 
 router = APIRouter(tags=["health"])
@@ -52,18 +52,33 @@ async def model_info(request: Request, runtime: RuntimeDep):
         target=m.norm.target,
         input_bounds=request.app.state.contract.bounds,
         training=_training(m),
-        window_model=None
-        if w is None
-        else WindowModelInfo(
-            model_version=w.version,
-            method=w.info["method"],
-            history=w.history,
-            personal=w.personal,
-            embedding_dim=w.embedding_dim,
-            training=_training(w),
+        window_model=_info(w),
+        horizon=None
+        if runtime.kinematics is None
+        else HorizonInfo(
+            max_horizon=request.app.state.contract.max_horizon,
+            max_plans=request.app.state.contract.max_plans,
+            dt=runtime.kinematics.dt,
+            model=_info(runtime.horizon),
+            base_model_version=runtime.horizon_base,
         ),
     )
 
 
+def _info(m) -> WindowModelInfo | None:
+    if m is None:
+        return None
+    return WindowModelInfo(
+        model_version=m.version,
+        method=m.info["method"],
+        history=m.history,
+        personal=m.personal,
+        embedding_dim=m.embedding_dim,
+        training=_training(m),
+    )
+
+
 def _training(m) -> dict:
-    return {k: v for k, v in m.info.get("training", {}).items() if k != "validation_log"}
+    """How it was trained (a horizon model: how it was tuned from its base), without the logs."""
+    record = m.info.get("training") or m.info.get("horizon", {})
+    return {k: v for k, v in record.items() if k not in ("validation_log", "log")}

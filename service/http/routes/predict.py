@@ -3,12 +3,20 @@ from fastapi import APIRouter, Request, Response
 from starlette.concurrency import run_in_threadpool
 
 from service.domain.runtime import Runtime
+from service.errors import BadInput
 from service.http import adapt_processes
 from service.http.access import allowed
-from service.http.inputs import batch_body, documented_body, parse_body
+from service.http.inputs import batch_body, documented_body, parse_body, parse_json
 from service.http.observe import note_user
 from service.http.raw import RawRoute
-from service.http.schemas import PredictBatchRequest, PredictBatchResponse, PredictRequest, PredictResponse
+from service.http.schemas import (
+    PredictBatchRequest,
+    PredictBatchResponse,
+    PredictHorizonRequest,
+    PredictHorizonResponse,
+    PredictRequest,
+    PredictResponse,
+)
 
 # The hot path; each choice is measured in docs/BENCHMARKS.md. The handlers are async: a few
 # microseconds of numpy and no I/O, so they run on the event loop rather than paying a thread-pool
@@ -55,6 +63,38 @@ async def predict_batch(request: Request) -> Response:
     else:
         nxt, user = await run_in_threadpool(runtime.predict_steps, user_id, rows, recent)
     return answer(nxt, user)
+
+
+@router.post(
+    "/predict/horizon",
+    response_model=PredictHorizonResponse,
+    **allowed("robot", documented_body(PredictHorizonRequest), (*ERRORS, 501)),
+)
+async def predict_horizon(request: Request) -> Response:
+    """Where the person's hand will be over the next T steps under the robot's plan (or under each
+    of K plans): the one-step model rolled out, the guidance force recomputed at every step from
+    the plan and the forecast hand (docs/OPERATIONS.md, "Forecasts over a horizon")."""
+    contract, runtime = request.app.state.contract, request.app.state.runtime
+    raw = await request.body()
+    body = parse_json(request.headers.get("content-type", ""), raw, PredictHorizonRequest, contract.horizon_tokens)
+    note_user(request, body.user_id)
+    x = contract.row(body.state, body.robot, body.human)
+    recent = contract.recent(body.recent)
+    plans = contract.plans(body)
+    if plans is None:
+        raise BadInput("plan", "send a plan (or `plans`, a list of them)")
+    reference, gains, single = plans
+    pos, vel, user, version = runtime.forecast(
+        runtime.cached(body.user_id), recent is not None, x, recent, reference, gains
+    )
+    return horizon_answer(pos, vel, user, version, single)
+
+
+def horizon_answer(pos, vel, user, version: str, single: bool) -> Response:
+    if single:
+        pos, vel = pos[0], vel[0]
+    body = {"positions": pos, "velocities": vel, "embedding_version": user.embedding_version, "model_version": version}
+    return Response(orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY), media_type="application/json")
 
 
 def answer(nxt, user) -> Response:

@@ -17,7 +17,7 @@ from starlette.websockets import WebSocketDisconnect, WebSocketState
 from models.contract import INPUTS
 from models.history import join_windows
 from service.domain.access import roles_for
-from service.errors import BadInput, ServiceError, StaleEmbedding, UnknownUser
+from service.errors import BadInput, NoForecasts, ServiceError, StaleEmbedding, UnknownUser
 from service.http import observe
 from service.http.errors import ForeignOrigin, InvalidBody, TooManyStreams, error_response
 from service.http.inputs import parse_json
@@ -85,8 +85,8 @@ async def _serve(ws: WebSocket, app, runtime, contract, user_id: str, user, key_
             seq += 1
             binary = message.get("bytes") is not None
             try:
-                x = _row_of(message, binary, width, contract)
-                user = runtime.cached(user_id)
+                x, plans = _row_of(message, binary, width, contract)
+                person = user = runtime.cached(user_id)
             except (UnknownUser, StaleEmbedding) as e:
                 code = CLOSE_DELETED if isinstance(e, UnknownUser) else CLOSE_STALE
                 return await ws.close(code, e.message[:120])
@@ -97,6 +97,14 @@ async def _serve(ws: WebSocket, app, runtime, contract, user_id: str, user, key_
                 continue
             raw = x
             past.append(x)  # this connection's last steps: one episode, from the first message on
+            forecast = None
+            if plans is not None:  # a forecast message: the rows before this one are its `recent`
+                try:
+                    before = np.stack(list(past)[:-1]) if len(past) > 1 else None
+                    forecast = runtime.forecast(person, True, raw, before, plans[0], plans[1])
+                except NoForecasts as e:
+                    await _send(ws, state, text=orjson.dumps({"seq": seq, "error": e.code, "message": e.message}))
+                    continue
             # The connection feeds a window: the window model answers a person who has its embedding.
             user, folded, h = runtime.answering(user, fed=True)
             if h > 1:
@@ -116,6 +124,11 @@ async def _serve(ws: WebSocket, app, runtime, contract, user_id: str, user, key_
                     "model_version": user.model_version,
                     "switched": switched,
                 }
+                if forecast is not None:
+                    pos, vel, _, version = forecast
+                    one = plans[2]
+                    answer.update(positions=pos[0] if one else pos, velocities=vel[0] if one else vel)
+                    answer["forecast_model_version"] = version
                 await _send(ws, state, text=orjson.dumps(answer, option=orjson.OPT_SERIALIZE_NUMPY))
             scoring.add(raw, a, nxt, user)  # after the answer is out: its bookkeeping never delays it
     except WebSocketDisconnect:
@@ -162,7 +175,8 @@ class Pacer:
             await asyncio.sleep(max((1 - self.tokens) / self.rate, 0.001))
 
 
-def _row_of(message: dict, binary: bool, width: int, contract) -> np.ndarray:
+def _row_of(message: dict, binary: bool, width: int, contract):
+    """The message's checked row, and its plans (contract.plans) where a text message asks a forecast."""
     if binary:
         data = message["bytes"]
         if len(data) != 4 * width:
@@ -174,15 +188,22 @@ def _row_of(message: dict, binary: bool, width: int, contract) -> np.ndarray:
         x = np.frombuffer(data, "<f4").astype(np.float32)
         if not (np.abs(x) <= contract.joined_bound).all():  # NaN and inf fail this too
             raise BadInput("frame", "holds NaN, infinity or a value outside the model's range (GET /model)")
-        return x
+        return x, None
     text = message.get("text") or ""
-    if len(text) > MAX_MESSAGE_BYTES:
-        raise BadInput("frame", f"over {MAX_MESSAGE_BYTES} bytes")
+    limit = max_message_bytes(contract)
+    if len(text) > limit:
+        raise BadInput("frame", f"over {limit} bytes")
     try:  # the API's own strict parsing: no duplicate keys, no coercion
-        row = parse_json("application/json", text.encode(), StreamRow)
+        row = parse_json("application/json", text.encode(), StreamRow, contract.horizon_tokens)
     except InvalidBody as e:
         raise BadInput(e.detail["field"], e.message.split(": ", 1)[-1]) from None
-    return contract.row(row.state, row.robot, row.human)
+    return contract.row(row.state, row.robot, row.human), contract.plans(row)
+
+
+def max_message_bytes(contract) -> int:
+    """A text message's limit: a row's, and room for the most plans of the most steps (a number
+    written in under 32 bytes)."""
+    return MAX_MESSAGE_BYTES + 32 * contract.max_plans * contract.max_horizon * contract.dims["human"]
 
 
 async def _send(ws: WebSocket, state: dict, text: bytes | None = None, data: bytes | None = None) -> None:

@@ -1,0 +1,78 @@
+"""The horizon table of docs/RESULTS.md §13 from the committed cells (docs/horizon/cells/KIND/s*.json):
+per seed, the mean over people of each metric; then the mean ± SD over seeds. Ratios are paired
+per person (each person's error over constant velocity's on the same problems)."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from research.horizon.study import ROWS
+
+COLUMNS = ("ade5_mm", "ade20_mm", "ade50_mm", "fde5_mm", "fde10_mm", "fde20_mm", "fde50_mm", "fde20")
+REFERENCE, AWARE, BLIND = "constant_velocity", "served_horizon", "plan_blind"
+
+
+def load(cells_dir: Path) -> list[dict]:
+    return [json.loads(p.read_text()) for p in sorted(Path(cells_dir).glob("s*.json"))]
+
+
+def _mean(cells: dict, key: str) -> float:
+    return float(np.mean([c[key] for c in cells.values()]))
+
+
+def _ratio(cells: dict, ref: dict, key: str) -> float:
+    return float(np.mean([cells[u][key] / ref[u][key] for u in cells]))
+
+
+def summary(runs: list[dict]) -> dict:
+    """{method: {metric: (mean, sd) over seeds}} and the per-seed goal numbers."""
+    out = {}
+    for m in ROWS:
+        per_seed = {k: [_mean(r["cells"][m], k) for r in runs] for k in (*COLUMNS, "contrast20_mm", "contrast50_mm")}
+        per_seed["fde20_to_cv"] = [_ratio(r["cells"][m], r["cells"][REFERENCE], "fde20_mm") for r in runs]
+        out[m] = {k: (float(np.mean(v)), float(np.std(v, ddof=1)) if len(v) > 1 else 0.0) for k, v in per_seed.items()}
+    goals = {
+        "seeds": [r["seed"] for r in runs],
+        "fde20_to_cv": [_ratio(r["cells"][AWARE], r["cells"][REFERENCE], "fde20_mm") for r in runs],
+        "contrast50_aware": [_mean(r["cells"][AWARE], "contrast50_mm") for r in runs],
+        "contrast50_blind": [_mean(r["cells"][BLIND], "contrast50_mm") for r in runs],
+        "outcome_gap50": [_mean(r["cells"][AWARE], "outcome_gap50_mm") for r in runs],
+        "people": len(runs[0]["cells"][AWARE]),
+        "problems": sum(c["problems"] for c in runs[0]["cells"][AWARE].values()),
+        "pairs": sum(c["pairs"] for c in runs[0]["cells"][AWARE].values()),
+    }
+    return {"rows": out, "goals": goals}
+
+
+def _cell(v: tuple[float, float], digits: int = 2) -> str:
+    return f"{v[0]:.{digits}f} ± {v[1]:.{digits}f}"
+
+
+def markdown(cells_dir: Path) -> str:
+    s = summary(load(cells_dir))
+    g = s["goals"]
+    head = (
+        "| forecaster | ADE 5 | ADE 20 | ADE 50 | FDE 5 | FDE 10 | FDE 20 | FDE 50 | FDE 20 (norm.) "
+        "| FDE 20 / const. velocity | contrast 20 | contrast 50 |\n"
+    )
+    lines = [head, "|" + "---|" * 12 + "\n"]
+    for m, what in ROWS.items():
+        r = s["rows"][m]
+        cells = [_cell(r[k]) for k in COLUMNS[:-1]] + [_cell(r["fde20"], 3), _cell(r["fde20_to_cv"], 3)]
+        cells += [_cell(r["contrast20_mm"]), _cell(r["contrast50_mm"])]
+        lines.append(f"| `{m}`: {what} | " + " | ".join(cells) + " |\n")
+    seeds = ", ".join(str(x) for x in g["seeds"])
+    ratio = " / ".join(f"{x:.3f}" for x in g["fde20_to_cv"])
+    aware = " / ".join(f"{x:.2f}" for x in g["contrast50_aware"])
+    blind = " / ".join(f"{x:.2f}" for x in g["contrast50_blind"])
+    gap = " / ".join(f"{x:.2f}" for x in g["outcome_gap50"])
+    lines.append(
+        f"\nMillimetres unless marked (norm.: the paper's units, the hand's distance over the training people's "
+        f"SD of its position). Mean ± SD over seeds {seeds}, each seed the mean over {g['people']} people "
+        f"({g['problems']} segments, {g['pairs']} pairs a seed). Per seed, `{AWARE}`'s FDE at 20 steps over "
+        f"constant velocity's, paired per person: {ratio}; its contrast error at 50 steps {aware} mm against "
+        f"{blind} mm for `{BLIND}`; the two plans' outcomes lie {gap} mm apart at 50 steps (the contrast error of "
+        "any forecaster that ignores the plan).\n"
+    )
+    return "".join(lines)
