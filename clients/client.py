@@ -226,6 +226,7 @@ CALLS = (
     "adapt",
     "predict",
     "predict_batch",
+    "predict_horizon",
     "users",
     "user",
     "versions",

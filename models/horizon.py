@@ -59,16 +59,16 @@ class Kinematics:
         }
 
     def matrices(self, state_dim: int, human_dim: int) -> tuple[np.ndarray, ...]:
-        """(M, P, V, c) with next state = state M + h P + ḣ V + c (float32)."""
+        """(M, H, c) with next state = state M + [h, ḣ] H + c (float32)."""
         m = np.eye(state_dim)
-        p, v, c = np.zeros((human_dim, state_dim)), np.zeros((human_dim, state_dim)), np.zeros(state_dim)
+        hand, c = np.zeros((2 * human_dim, state_dim)), np.zeros(state_dim)
         for i, (cp, cv) in enumerate(zip(self.hand_position, self.hand_velocity, strict=True)):
             m[cp, cp] = m[cv, cv] = 0.0
-            p[i, cp], v[i, cv], c[cp] = self.scale, self.scale, self.origin[i]
+            hand[i, cp], hand[human_dim + i, cv], c[cp] = self.scale, self.scale, self.origin[i]
         for pos, vel in self.gliding:
             for cp, cv in zip(pos, vel, strict=True):
                 m[cv, cp] += self.dt  # position += velocity · dt
-        return tuple(a.astype(np.float32) for a in (m, p, v, c))
+        return tuple(a.astype(np.float32) for a in (m, hand, c))
 
 
 def guidance_force(reference, hand, velocity, gains, xp=np):
@@ -88,7 +88,7 @@ def rollout(step, kin: Kinematics, mats, state, robot, human, reference, gains, 
     `kin.matrices(...)` as arrays of `xp`. `hold_force`: a model blind to the plan, which holds
     the force measured at t.
     """
-    m, p, v, c = mats
+    m, hand, c = mats
     row = xp.concatenate([state, robot, human], -1)
     positions, velocities, h, force = [], [], human, robot
     for k in range(reference.shape[1]):
@@ -98,7 +98,7 @@ def rollout(step, kin: Kinematics, mats, state, robot, human, reference, gains, 
         velocities.append(vel)
         if k + 1 == reference.shape[1]:
             break
-        state = state @ m + nxt @ p + vel @ v + c
+        state = state @ m + xp.concatenate([nxt, vel], -1) @ hand + c
         if not hold_force:
             force = guidance_force(reference[:, k + 1], nxt, vel, gains, xp)
         row = xp.concatenate([state, force, nxt], -1)

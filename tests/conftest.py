@@ -92,6 +92,16 @@ def trained_reptile_bias(small_dataset, tmp_path_factory):
     return stem
 
 
+@pytest.fixture(scope="session")
+def trained_horizon(trained_reptile_bias, planned_dataset, tmp_path_factory):
+    """trained_reptile_bias tuned for a few updates on rollouts: a horizon model beside its base."""
+    from research.horizon.training import rollout_tune
+
+    stem = tmp_path_factory.mktemp("ckpt_horizon") / "horizon"
+    rollout_tune(trained_reptile_bias, planned_dataset, 10, 0, stem, per_user=4, log=lambda m: None)
+    return stem
+
+
 # PostgreSQL: the real server of every machine of this project (127.0.0.1:5432, trust, database
 # `test`). Each test run makes a database of its own and each test a schema in it.
 PG_ADMIN = os.environ.get("FASTADAPT_TEST_PG", "postgresql://postgres@127.0.0.1:5432/test")

@@ -28,8 +28,10 @@ def test_the_readmes_requests_answer_as_it_says(tmp_path, small_dataset):
     assert run.returncode == 0, run.stderr
     answers = [json.loads(line) for line in run.stdout.replace("}{", "}\n{").splitlines() if line.strip()]
     assert not [a for a in answers if "error" in a], answers
-    adapted, predicted = answers[0], answers[1]
+    adapted, predicted, forecast = answers[0], answers[1], answers[2]
     assert adapted["user_id"] == "alice" and adapted["version"] == 1 and len(adapted["embedding"]) == 32
     assert len(predicted["next_human"]) == 2 and predicted["embedding_version"] == 1
-    assert answers[2]["total"] == 1 and answers[3]["user_id"] == "alice"
+    assert len(forecast["positions"]) == len(forecast["velocities"]) == 3
+    assert forecast["positions"][0] == pytest.approx(predicted["next_human"], abs=1e-6)  # step 0 is /predict's
+    assert answers[3]["total"] == 1 and answers[4]["user_id"] == "alice"
     assert "embedding_dim" in answers[-2] and answers[-1]["events"][0]["action"] == "delete"

@@ -1,6 +1,7 @@
-"""The horizon table of docs/RESULTS.md §13 from the committed cells (docs/horizon/cells/KIND/s*.json):
-per seed, the mean over people of each metric; then the mean ± SD over seeds. Ratios are paired
-per person (each person's error over constant velocity's on the same problems)."""
+"""The horizon tables of docs/RESULTS.md §13 from the committed cells (one JSON a seed in
+docs/horizon/cells/exact/ and docs/horizon/cells/device/): per seed, the mean over people of each
+metric; then the mean ± SD over seeds. Ratios are paired per person (each person's error over
+constant velocity's on the same problems)."""
 
 import json
 from pathlib import Path

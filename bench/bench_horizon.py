@@ -1,0 +1,74 @@
+"""What a forecast over a horizon costs (docs/OPERATIONS.md, "Forecasts over a horizon").
+
+    python bench/bench_horizon.py [--requests 1000] [--rounds 3]
+
+One server as shipped (uvicorn, one worker, SQLite file; bench/sync_variant.py, the app plus a route it does not call): the one-step model, the window model and
+the horizon model beside it. A person registered with episodes; one client on a raw keep-alive
+socket (bench/bench_service.py) sends, in turn for `rounds` rounds, /predict with 9 `recent`
+rows and /predict/horizon with the same rows and K = 1 or K = 16 plans of T = 50 steps. Prints
+the p50 and p99 of each request over all rounds and the server's CPU time a request.
+"""
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_service import binary_support, cpu_seconds, latencies, start  # noqa: E402
+
+from airhockey import Plans  # noqa: E402
+from research.simulated import simulate_dataset  # noqa: E402
+
+GROUPS = ("state", "robot", "human", "next_human")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--requests", type=int, default=1000)
+    ap.add_argument("--rounds", type=int, default=3)
+    a = ap.parse_args()
+
+    d = simulate_dataset(n_users=1, seed=123, trials=(8, 8), plans=Plans())
+    eps = np.unique(d.episode)
+    rows = np.concatenate([np.flatnonzero(d.episode == e)[:500] for e in eps[:2]])
+    support = {**{k: getattr(d, k)[rows] for k in GROUPS}, "episode": d.episode[rows]}
+    t = np.flatnonzero((d.episode == eps[2]) & (d.plan_step == 0))[0]
+    now = {"user_id": "eps", **{k: getattr(d, k)[t].tolist() for k in ("state", "robot", "human")}}
+    now["recent"] = {k: getattr(d, k)[t - 9 : t].tolist() for k in ("state", "robot", "human")}
+    gains = dict(zip(("stiffness", "damping", "force_limit"), d.guide_gains[t].tolist(), strict=True))
+    plan = {"reference": d.reference[t : t + 50].tolist(), "gains": gains}
+    shifted = [{**plan, "reference": (d.reference[t : t + 50] + 0.001 * i).tolist()} for i in range(16)]
+
+    tmp = tempfile.mkdtemp()
+    proc, url = start("sync_variant:app", {"FASTADAPT_DATABASE_URL": f"sqlite:///{tmp}/s.db"})
+    key = json.loads(Path(f"{tmp}/s.keys.json").read_text())["operator"]
+    cases = {
+        "/predict with 9 `recent` rows": ("/predict", now),
+        "/predict/horizon, K = 1 plan of T = 50": ("/predict/horizon", {**now, "plan": plan}),
+        "/predict/horizon, K = 16 plans of T = 50": ("/predict/horizon", {**now, "plans": shifted}),
+    }
+    lat = {c: [] for c in cases}
+    cpu = {c: [] for c in cases}
+    try:
+        latencies(url, "/adapt", binary_support("eps", support), 3, key)
+        for _ in range(a.rounds):
+            for c, (path, body) in cases.items():
+                before = cpu_seconds(proc.pid)
+                lat[c].append(latencies(url, path, body, a.requests, key))
+                cpu[c].append((cpu_seconds(proc.pid) - before) / (a.requests + min(200, a.requests)) * 1e3)
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    print("| request, one client | p50 ms | p99 ms | server CPU ms a request |")
+    print("|---|---:|---:|---:|")
+    for c in cases:
+        x = np.concatenate(lat[c])
+        print(f"| {c} | {np.median(x):.3f} | {np.percentile(x, 99):.3f} | {np.median(cpu[c]):.3f} |")
+
+
+if __name__ == "__main__":
+    main()
