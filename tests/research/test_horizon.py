@@ -67,7 +67,9 @@ def test_a_plan_blind_forecaster_has_the_outcome_gap_as_its_contrast(paired_data
 
 
 def test_rollout_tuning_keeps_the_base_models_vectors(planned_dataset, trained_reptile_bias, tmp_path):
-    version = rollout_tune(trained_reptile_bias, planned_dataset, 8, 0, tmp_path / "tuned", per_user=4, log=lambda m: None)
+    version = rollout_tune(
+        trained_reptile_bias, planned_dataset, 8, 0, tmp_path / "tuned", per_user=4, log=lambda m: None
+    )
     base, tuned = checkpoint.describe(trained_reptile_bias), checkpoint.describe(tmp_path / "tuned")
     assert tuned["model_version"] == version != base["model_version"]
     assert tuned["horizon"]["base_model_version"] == base["model_version"]
