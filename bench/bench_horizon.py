@@ -3,10 +3,11 @@
     python bench/bench_horizon.py [--requests 1000] [--rounds 3]
 
 One server as shipped (uvicorn, one worker, SQLite file; bench/sync_variant.py, the app plus a
-route this script does not call): the one-step model, the window model and the horizon model. A person registered with episodes; one client on a raw keep-alive
-socket (bench/bench_service.py) sends, in turn for `rounds` rounds, /predict with 9 `recent`
-rows and /predict/horizon with the same rows and K = 1 or K = 16 plans of T = 50 steps. Prints
-the p50 and p99 of each request over all rounds and the server's CPU time a request.
+route this script does not call): the one-step model, the window model and the horizon model.
+A person registered with episodes; one client on a raw keep-alive socket (bench/bench_service.py)
+sends, in turn for `rounds` rounds, /predict with 9 `recent` rows and /predict/horizon with the
+same rows and K = 1 or K = 16 plans of T = 50 steps. Prints the p50 and p99 of each request over
+all rounds and the server's CPU time a request.
 """
 
 import argparse
