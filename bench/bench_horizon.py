@@ -7,21 +7,27 @@ route this script does not call): the one-step model, the window model and the h
 A person registered with episodes; one client on a raw keep-alive socket (bench/bench_service.py)
 sends, in turn for `rounds` rounds, /predict with 9 `recent` rows and /predict/horizon with the
 same rows and K = 1 or K = 16 plans of T = 50 steps. Prints the p50 and p99 of each request over
-all rounds and the server's CPU time a request.
+all rounds and the server's CPU time a request; then, in this process, what `forecast` alone costs
+(models/horizon.py, one BLAS thread as the server runs it) up to the default limits.
 """
 
 import argparse
 import json
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_service import binary_support, cpu_seconds, latencies, start  # noqa: E402
 
 from airhockey import Plans  # noqa: E402
+from models.api import Model  # noqa: E402
+from models.files import SHIPPED_HORIZON  # noqa: E402
+from models.horizon import Kinematics, forecast  # noqa: E402
 from research.simulated import simulate_dataset  # noqa: E402
 
 GROUPS = ("state", "robot", "human", "next_human")
@@ -69,6 +75,24 @@ def main() -> None:
     for c in cases:
         x = np.concatenate(lat[c])
         print(f"| {c} | {np.median(x):.3f} | {np.percentile(x, 99):.3f} | {np.median(cpu[c]):.3f} |")
+    in_process(np.concatenate([d.state[t], d.robot[t], d.human[t]]).astype(np.float32), d.guide_gains[t])
+
+
+def in_process(row: np.ndarray, gains: np.ndarray, repeats: int = 50) -> None:
+    threadpool_limits(1, user_api="blas")
+    m = Model(SHIPPED_HORIZON)
+    folded, kin = m.folded(), Kinematics.from_dict(m.info["kinematics"])
+    bias, mats = folded.bias_for(m.zero_embedding()), kin.matrices(m.dims["state"], m.dims["human"])
+    print("\n| forecast in process, K plans of T steps | ms, median of 50 |\n|---|---:|")
+    for k, steps in ((1, 50), (16, 50), (32, 100)):
+        reference = np.repeat(row[None, None, -2:], steps, 1).repeat(k, 0)
+        g = np.repeat(gains[None].astype(np.float32), k, 0)
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            forecast(folded, bias, kin, mats, row, reference, g)
+            times.append(time.perf_counter() - t0)
+        print(f"| K = {k}, T = {steps} | {np.median(times) * 1e3:.2f} |")
 
 
 if __name__ == "__main__":

@@ -74,6 +74,6 @@ def markdown(cells_dir: Path) -> str:
         f"({g['problems']} segments, {g['pairs']} pairs a seed). Per seed, `{AWARE}`'s FDE at 20 steps over "
         f"constant velocity's, paired per person: {ratio}; its contrast error at 50 steps {aware} mm against "
         f"{blind} mm for `{BLIND}`; the two plans' outcomes lie {gap} mm apart at 50 steps (the contrast error of "
-        "any forecaster that ignores the plan).\n"
+        "a forecaster that gives both twins one forecast).\n"
     )
     return "".join(lines)
