@@ -10,6 +10,7 @@ from service.http.inputs import parse_body
 from service.http.raw import RawRoute
 from service.http.routes.predict import answer
 from service.http.schemas import PredictRequest
+from service.http.services import services
 
 app = create_app()
 router = APIRouter(route_class=RawRoute)
@@ -18,8 +19,9 @@ router = APIRouter(route_class=RawRoute)
 @router.post("/predict_sync", **allowed("robot"))
 async def predict_sync(request: Request):
     body = await parse_body(request, PredictRequest)
-    x = request.app.state.contract.row(body.state, body.robot, body.human)
-    nxt, user = await run_in_threadpool(request.app.state.runtime.predict_row, body.user_id, x)
+    svc = services(request)
+    x = svc.contract.row(body.state, body.robot, body.human)
+    nxt, user = await run_in_threadpool(svc.runtime.predict_row, body.user_id, x)
     return answer(nxt, user)
 
 

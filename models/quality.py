@@ -220,6 +220,12 @@ class RowBuffer:
         at = at[self.t[at] >= since]
         return self.x[at], self.y[at], self.episode[at], self.source[at]
 
+    def source_counts(self) -> dict[int, int]:
+        """Rows held per source, without gathering the rows themselves (a report's count)."""
+        held = self.source[: self.n] if self.n < self.max_rows and self.end == self.n else self.source[self._order()]
+        counts = np.bincount(held) if len(held) else np.zeros(0, np.int64)
+        return {k: int(n) for k, n in enumerate(counts.tolist()) if n}
+
     def times(self, since: float = -np.inf) -> np.ndarray:
         """When each row of `rows(since)` was scored."""
         t = self.t[self._order()]

@@ -33,9 +33,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        start.start(app, prepared)
+        services = start.start(app, prepared)
         yield
-        start.stop(app)
+        start.stop(services)
 
     return build_app(prepared.settings, lifespan)
 

@@ -3,11 +3,9 @@ service.app:create_app`, the processes of `serve --workers N`, the tests): `prep
 everything that can be wrong before anything serves, and fails with one line; `start` and `stop`
 are the app's lifespan."""
 
-import asyncio
 import gc
 import json
 import logging
-import math
 import os
 import sys
 import time
@@ -21,21 +19,22 @@ from sqlalchemy.exc import SQLAlchemyError
 
 from models.api import Model
 from models.contract import ContractError
+from service import metrics
 from service.domain.access import KeyRing
+from service.domain.drift_policy import DriftPolicy
 from service.domain.embedding_space import SpaceCache
 from service.domain.feed import ChangeFeed, pruner
 from service.domain.live_books import Books
 from service.domain.offload import SUPERVISOR, die_with
-from service.domain.quality import LiveQuality, allowed_live_support, record_drift
-from service.domain.readapt import CannotReadapt, Live
+from service.domain.quality import LiveQuality
 from service.domain.runtime import Models, Runtime
-from service.errors import ServiceError
-from service.http import adapt_processes, observe
+from service.http import adapt_processes
 from service.http.routes import dashboard
+from service.http.services import Services
 from service.settings import Settings
 from service.store import queries
 from service.store.db import make_engine, session_factory
-from service.store.keys import AUTOMATIC, ROLES, Caller
+from service.store.keys import ROLES
 from service.store.migrate import head_revision, upgrade_to_head
 
 log = logging.getLogger("fastadapt")
@@ -43,7 +42,6 @@ log = logging.getLogger("fastadapt")
 # adapt pool's pickling) keeps the event loop's thread waiting until the switch interval ends:
 # 5 ms by default, five ticks of a 1 kHz control loop.
 SWITCH_INTERVAL_S = 0.0005
-AUTO_READAPT = Caller(AUTOMATIC, "operator")  # who the audit trail says made an automatic re-adaptation
 
 
 class StartupError(SystemExit):
@@ -201,61 +199,81 @@ def preflight(settings: Settings) -> None:
     open_store(settings, pool_size=1).dispose()
 
 
-def start(app: FastAPI, prepared: Prepared) -> None:
-    """The lifespan's start: the cache, the keys, the change feed, the worker processes."""
+def start(app: FastAPI, prepared: Prepared) -> Services:
+    """The lifespan's start: the cache, the keys, live quality, the change feed, the worker
+    processes; returns the services (also held by the app, where routes reach them)."""
     settings, engine = prepared.settings, prepared.engine
     if os.environ.get(SUPERVISOR) == str(os.getppid()):  # a process of `serve --workers N`
         die_with(os.getppid())
     runtime = Runtime(prepared.models, settings.torch_threads, settings.blas_threads)
-    app.state.runtime, app.state.engine = runtime, engine
-    app.state.read_sessions = session_factory(engine)
-    app.state.write_sessions = session_factory(engine, write=True)
-    app.state.keys = KeyRing(enabled=settings.auth)
-    app.state.streams_by_key = {}  # key name → streams open
+    read_sessions, write_sessions = session_factory(engine), session_factory(engine, write=True)
+    keys = KeyRing(enabled=settings.auth)
     if settings.auth and settings.plane != "predict":  # the predict plane writes only its live summary
-        _first_keys(app, settings)
-    app.state.quality = _live_quality(app, settings, runtime)
-    app.state.books = Books(
-        app.state.quality,
-        app.state.read_sessions,
-        app.state.write_sessions,
+        _first_keys(write_sessions, settings)
+    offload = []  # the adapt processes start last; drift re-adaptation reaches them through this
+    quality = _live_quality(settings, runtime, keys, write_sessions, lambda: offload[0])
+    books = Books(
+        quality,
+        read_sessions,
+        write_sessions,
         settings.plane,
         settings.quality_publish_s,
         settings.quality_publish_people,
     )
-    app.state.feed = _feed(app, settings, runtime)
-    for role, model in (("model", runtime.model), ("window", runtime.window)):
+    feed = _feed(settings, engine, read_sessions, write_sessions, runtime, keys, quality, books)
+    for role, model in (("model", runtime.model), ("window", runtime.window), ("horizon", runtime.horizon)):
         if model is not None:
-            observe.MODEL.labels(model.version, model.info["method"], role).set(1)
-    observe.update_gauges(runtime, app.state.quality)
-    app.state.embedding_space = SpaceCache(
+            metrics.MODEL.labels(model.version, model.info["method"], role).set(1)
+    metrics.update_gauges(runtime, quality)
+    space = SpaceCache(
         runtime, dashboard.map_json(runtime.model.version, settings.map_points), settings.snapshot_interval_s
     )
-    app.state.offload = adapt_processes.start(
-        settings,
-        settings.plane != "predict",
-        runtime.models,
-        app.state.contract,
-        app.state.write_sessions,
-        on_restart=lambda why: observe.ADAPT_RESTARTS.labels(why.split(" ")[1]).inc(),
-        on_busy=observe.ADAPT_BUSY.inc,
+    contract = app.state.contract
+    offload.append(
+        adapt_processes.start(
+            settings,
+            settings.plane != "predict",
+            runtime.models,
+            contract,
+            write_sessions,
+            on_restart=lambda why: metrics.ADAPT_RESTARTS.labels(why.split(" ")[1]).inc(),
+            on_busy=metrics.ADAPT_BUSY.inc,
+        )
     )
+    services = Services(
+        settings=settings,
+        contract=contract,
+        schema_head=app.state.schema_head,
+        stream_origins=app.state.stream_origins,
+        runtime=runtime,
+        engine=engine,
+        read_sessions=read_sessions,
+        write_sessions=write_sessions,
+        keys=keys,
+        quality=quality,
+        books=books,
+        feed=feed,
+        embedding_space=space,
+        offload=offload[0],
+    )
+    app.state.services = services
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     # Everything loaded so far lives as long as the process. Freezing it keeps the collector's
     # full passes from walking torch's and the model's objects: they cost /adapt 150 ms spikes.
     gc.freeze()
     if settings.realtime_priority:
         realtime(settings.realtime_priority)
+    return services
 
 
-def stop(app: FastAPI) -> None:
-    app.state.offload.close()
-    app.state.feed.stop()
-    app.state.engine.dispose()
+def stop(services: Services) -> None:
+    services.offload.close()
+    services.feed.stop()
+    services.engine.dispose()
 
 
-def _first_keys(app: FastAPI, settings: Settings) -> None:
-    with app.state.write_sessions() as session:
+def _first_keys(write_sessions, settings: Settings) -> None:
+    with write_sessions() as session:
         first = queries.create_first_keys(session, ROLES, actor="first-start")
     if first:
         path = settings.resolved_key_file()
@@ -263,80 +281,45 @@ def _first_keys(app: FastAPI, settings: Settings) -> None:
         log.warning("no API keys in the store: made one per role; they are in %s (mode 0600)", path)
 
 
-def _feed(app: FastAPI, settings: Settings, runtime: Runtime) -> ChangeFeed:
-    engine = app.state.engine
+def _feed(settings: Settings, engine, read_sessions, write_sessions, runtime, keys, quality, books) -> ChangeFeed:
     listen = engine.url.set(drivername="postgresql") if engine.dialect.name == "postgresql" else None
-    gauges = _every(5.0, lambda: observe.update_gauges(runtime, app.state.quality))
+    gauges = _every(5.0, lambda: metrics.update_gauges(runtime, quality))
 
     def live() -> None:  # the live books expire and publish here, off the serving thread
-        app.state.quality.expire()
-        app.state.books.publish()
+        quality.expire()
+        books.publish()
 
-    prune = _every(settings.prune_interval_s, pruner(app.state.write_sessions, settings))
+    prune = _every(settings.prune_interval_s, pruner(write_sessions, settings))
     feed = ChangeFeed(
         engine,
-        app.state.read_sessions,
+        read_sessions,
         runtime,
-        app.state.keys,
+        keys,
         settings.sync_interval_s,
         listen.render_as_string(hide_password=False) if listen is not None else None,
         # The predict plane writes no housekeeping (only its live summary): the control plane prunes.
         on_sync=(lambda: (gauges(), live())) if settings.plane == "predict" else lambda: (gauges(), live(), prune()),
-        on_error=observe.STORE_ERRORS.labels("change_feed").inc,
+        on_error=metrics.STORE_ERRORS.labels("change_feed").inc,
     )
     feed.load()
     feed.start()
     return feed
 
 
-def _live_quality(app: FastAPI, settings: Settings, runtime: Runtime) -> LiveQuality:
-    """Live quality with its metrics, audit events (not on the predict plane, which writes none)
-    and, if asked, re-adaptation on drift (at most once per person per interval)."""
-    loop = asyncio.get_running_loop()
-    last_auto: dict[str, float] = {}
-    writes = settings.plane != "predict"
-
-    def on_scored(rows: int, ratio: float | None) -> None:
-        observe.LIVE_ROWS.inc(rows)
-        if ratio is not None:
-            observe.LIVE_RATIO.observe(ratio)
-
-    def on_drift(user_id: str, event: str, report: dict) -> None:
-        observe.DRIFT_EVENTS.labels(event).inc()
-        log.warning(
-            "%s %s drift: live MSE %.3g, support MSE %.3g", user_id, event, report["live_mse"], report["support_mse"]
-        )
-        if writes:
-            loop.run_in_executor(None, record_drift, app.state.write_sessions, user_id, event, report)
-        now = time.monotonic()
-        if event == "entered" and writes and settings.auto_readapt:
-            if now - last_auto.get(user_id, -math.inf) >= settings.auto_readapt_interval_s:
-                last_auto[user_id] = now
-                loop.create_task(_auto_readapt(app, user_id))
-
-    quality = LiveQuality(runtime, settings.quality(), on_drift, on_scored)
+def _live_quality(settings: Settings, runtime: Runtime, keys, write_sessions, offload) -> LiveQuality:
+    """Live quality, with what it does on drift (service/domain/drift_policy.py)."""
+    policy = DriftPolicy(
+        runtime,
+        keys,
+        write_sessions,
+        settings,
+        readapt=lambda user_id, actor, live: offload().run(adapt_processes.readapt, user_id, actor, live),
+    )
+    quality = LiveQuality(runtime, settings.quality(), policy.on_drift, policy.on_scored)
+    policy.quality = quality
     quality.enabled = settings.live_quality
     runtime.on_forget.append(quality.forget)
     return quality
-
-
-async def _auto_readapt(app: FastAPI, user_id: str) -> None:
-    runtime = app.state.runtime
-    try:
-        version = runtime.cached(user_id).embedding_version
-        support, detail = await allowed_live_support(
-            app.state.quality, app.state.keys, app.state.write_sessions, user_id
-        )
-        live = Live(support, version, app.state.settings.min_support, detail)
-        row, _ = await app.state.offload.run(
-            adapt_processes.readapt, user_id, (AUTO_READAPT.name, AUTO_READAPT.role), live
-        )
-    except (ServiceError, CannotReadapt, SQLAlchemyError) as e:
-        log.warning("could not re-adapt %s from live rows: %s", user_id, e)
-        return
-    if row is not None:
-        runtime.remember(row)
-        log.warning("re-adapted %s from %d live rows: version %d", user_id, len(support["state"]), row.version)
 
 
 def _every(seconds: float, fn):

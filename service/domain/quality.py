@@ -164,7 +164,7 @@ class LiveQuality:
                 person, buffer = None, None  # scored under an older version: nothing yet for this one
             live, population, rows = person.live(now) if person else (None, None, 0)
             state = person.state(now) if person else "no_data"
-            by_source = self._count_in(self._names, buffer.rows()[3]) if buffer else {}
+            by_source = {self._names[k]: n for k, n in buffer.source_counts().items()} if buffer else {}
             implausible = {self._names[k]: n for k, n in self.implausible.get(user_id, {}).items()} if person else {}
             return {
                 "user_id": user_id,

@@ -16,7 +16,7 @@ from models.folded import FoldedPredictor
 from models.history import join_windows
 from models.horizon import Kinematics, forecast
 from service.domain.embedding_space import ServedSpace
-from service.errors import NoForecasts, StaleEmbedding, UnknownUser
+from service.errors import BadInput, NoForecasts, StaleEmbedding, UnknownUser
 from service.store.orm import Embedding
 
 
@@ -197,6 +197,8 @@ class Runtime:
         if self.horizon is not None and user.model_version == self.horizon_base:
             folded, bias, version = self.horizon_folded, self.horizon_folded.bias_for(user.phi), self.horizon.version
         pos, vel = forecast(folded, bias, self.kinematics, self._kin_mats, x, reference, gains, recent)
+        if not (np.isfinite(pos).all() and np.isfinite(vel).all()):  # a plan far outside anything trained on
+            raise BadInput("plan", "the forecast left the range of float32: the plan is far outside the model's data")
         return pos, vel, user, version
 
     def predict_steps(

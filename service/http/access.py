@@ -6,6 +6,7 @@ from fastapi import Depends, Request
 
 from service.domain.access import roles_for
 from service.http.errors import documented
+from service.http.services import services
 from service.store.keys import Caller
 
 SCHEME = "ApiKey"  # the name of the security scheme in the OpenAPI document
@@ -16,7 +17,7 @@ class _Require:
         self.roles = roles
 
     async def __call__(self, request: Request) -> None:
-        request.state.caller = request.app.state.keys.check(request.scope["headers"], self.roles)
+        request.state.caller = services(request).keys.check(request.scope["headers"], self.roles)
 
 
 def allowed(role: str, openapi_extra: dict | None = None, errors: tuple[int, ...] = ()) -> dict:

@@ -8,30 +8,36 @@ from sqlalchemy.orm import Session
 
 from service.domain.runtime import Runtime
 from service.http.access import get_caller
+from service.http.services import Services, services
 from service.settings import Settings
 from service.store.keys import Caller
 
 
 # async although they do no I/O: FastAPI runs a sync dependency in the thread pool, and that hop
 # would cost /predict more than its model arithmetic.
+async def get_services(request: Request) -> Services:
+    return services(request)
+
+
 async def get_runtime(request: Request) -> Runtime:
-    return request.app.state.runtime
+    return services(request).runtime
 
 
 async def get_settings(request: Request) -> Settings:
-    return request.app.state.settings
+    return services(request).settings
 
 
 def get_session(request: Request) -> Iterator[Session]:
-    with request.app.state.read_sessions() as session:
+    with services(request).read_sessions() as session:
         yield session
 
 
 def get_write_session(request: Request) -> Iterator[Session]:
-    with request.app.state.write_sessions() as session:
+    with services(request).write_sessions() as session:
         yield session
 
 
+ServicesDep = Annotated[Services, Depends(get_services)]  # everything start-up made (service/http/services.py)
 RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 SessionDep = Annotated[Session, Depends(get_session)]

@@ -11,6 +11,7 @@ from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.exceptions import HTTPException
 from starlette.routing import Match
 
+from service import metrics
 from service.errors import ServiceError, StoreUnavailable
 from service.http import observe
 from service.http.errors import Internal, MethodNotAllowed, NotFound, error_response, handle, validation_body
@@ -42,7 +43,7 @@ async def _http_error(request: Request, exc: HTTPException):
 
 
 async def _store_down(request: Request, exc: Exception):
-    observe.STORE_ERRORS.labels("request").inc()
+    metrics.STORE_ERRORS.labels("request").inc()
     log.warning(
         "store unavailable on %s %s (%s), request %s",
         request.method,

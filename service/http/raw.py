@@ -12,6 +12,8 @@ that declares none is refused at start-up). OpenAPI still comes from `response_m
 from fastapi import Request
 from fastapi.routing import APIRoute
 
+from service.http.services import services
+
 
 class RawRoute(APIRoute):
     def __init__(self, *args, **kwargs):
@@ -33,7 +35,7 @@ class RawRoute(APIRoute):
             return endpoint
 
         async def checked(request: Request):
-            request.app.state.keys.check(request.scope["headers"], roles)
+            services(request).keys.check(request.scope["headers"], roles)
             return await endpoint(request)
 
         return checked

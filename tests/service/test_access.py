@@ -32,7 +32,7 @@ def keyed(make_client, store_url):
         revoked = queries.create_key(s, "old-robot", "robot", "test")
     with sessions() as s:
         assert queries.revoke_key(s, "old-robot", "test")
-    client.app.state.feed.catch_up()  # what the feed thread does within its interval
+    client.app.state.services.feed.catch_up()  # what the feed thread does within its interval
     keys = {**client.keys, "none": None, "unknown": "fa_" + "x" * 43, "revoked": revoked}
     return client, keys
 
@@ -79,14 +79,14 @@ def test_keys_cli_creates_lists_and_revokes(make_client, store_url, capsys):
     url = store_url
     assert main(["keys", "--database-url", url, "create", "--role", "dashboard", "--name", "wall"]) == 0
     key = capsys.readouterr().out.strip()
-    client.app.state.feed.catch_up()
+    client.app.state.services.feed.catch_up()
     assert client.get("/users", headers={"Authorization": f"Bearer {key}"}).status_code == 200
     assert main(["keys", "--database-url", url, "list"]) == 0
     listing = capsys.readouterr().out
     assert "| wall | dashboard |" in listing and key not in listing
     assert main(["keys", "--database-url", url, "create", "--role", "robot", "--name", "wall"]) == 2
     assert main(["keys", "--database-url", url, "revoke", "wall"]) == 0
-    client.app.state.feed.catch_up()
+    client.app.state.services.feed.catch_up()
     assert client.get("/users", headers={"Authorization": f"Bearer {key}"}).status_code == 401
     assert main(["keys", "--database-url", url, "revoke", "wall"]) == 2  # already revoked
     trail = client.get("/audit").json()["events"]

@@ -159,7 +159,7 @@ def test_readyz_names_no_driver_detail_and_sees_a_deleted_database(client, tmp_p
     if not store_url.startswith("sqlite"):
         pytest.skip("deleting the database file is a SQLite case; PostgreSQL's outage test is test_outage.py")
     assert client.get("/readyz").json()["status"] == "ready"
-    client.app.state.engine.dispose()
+    client.app.state.services.engine.dispose()
     for suffix in ("", "-wal", "-shm"):
         (tmp_path / f"store.db{suffix}").unlink(missing_ok=True)
     r = client.get("/readyz")

@@ -46,7 +46,7 @@ def test_readapt_moves_everyone_to_the_new_model_and_both_models_keep_serving(
         history = new.get(f"/users/{user}/embeddings").json()["embeddings"]
         assert [h["model_version"] for h in history] == [Model(trained).version, new_version]
     # The old model's server keeps serving each person's old embedding.
-    old.app.state.feed.catch_up()
+    old.app.state.services.feed.catch_up()
     for user, s in supports.items():
         p = old.post("/predict", json={"user_id": user, **_row(s)})
         assert p.status_code == 200 and p.json()["embedding_version"] == 1

@@ -6,14 +6,14 @@ from pathlib import Path
 
 import numpy as np
 import orjson
-from fastapi import APIRouter, Query, Request
+from fastapi import APIRouter, Query
 from fastapi.responses import FileResponse, Response
 from starlette.concurrency import run_in_threadpool
 
 from service.domain.embedding_space import nearest
 from service.errors import UnknownUser
 from service.http.access import allowed, open_to_all
-from service.http.deps import RuntimeDep, SessionDep
+from service.http.deps import RuntimeDep, ServicesDep, SessionDep
 from service.http.schemas import (
     AdaptationReport,
     DayCount,
@@ -87,16 +87,16 @@ def map_json(model_version: str, max_points: int):
 # large one the nearest people are found in the thread pool, where numpy's product and partition
 # let go of the lock.
 @router.get("/dashboard/map", response_model=EmbeddingMapOut, **allowed("dashboard"))
-async def embedding_map(request: Request):
+async def embedding_map(svc: ServicesDep):
     """Every served person on the first two principal components of the served embeddings;
     recomputed when they change."""
-    return Response(request.app.state.embedding_space.get().map_json, media_type="application/json")
+    return Response(svc.embedding_space.get().map_json, media_type="application/json")
 
 
 @router.get("/users/{user_id}/similar", response_model=SimilarOut, **allowed("dashboard", errors=(404,)))
-async def similar(request: Request, user_id: UserIdPath, k: int = Query(5, ge=1, le=100)):
+async def similar(svc: ServicesDep, user_id: UserIdPath, k: int = Query(5, ge=1, le=100)):
     """The k people whose embeddings are closest to this person's (this server's model)."""
-    snap = request.app.state.embedding_space.get()
+    snap = svc.embedding_space.get()
     if len(snap.user_ids) > NEAREST_ON_LOOP:
         found = await run_in_threadpool(nearest, snap, user_id, k)
     else:

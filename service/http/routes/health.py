@@ -1,10 +1,10 @@
-from fastapi import APIRouter, Request
+from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 from sqlalchemy import text
 from sqlalchemy.exc import SQLAlchemyError
 
 from service.http.access import allowed, open_to_all
-from service.http.deps import RuntimeDep, SessionDep
+from service.http.deps import RuntimeDep, ServicesDep, SessionDep
 from service.http.schemas import HorizonInfo, ModelInfo, WindowModelInfo
 from service.store import queries
 
@@ -17,7 +17,7 @@ async def healthz():
 
 
 @router.get("/readyz", **open_to_all(), responses={503: {"description": "not ready; `reason` says why"}})
-def readyz(request: Request, runtime: RuntimeDep, session: SessionDep):
+def readyz(svc: ServicesDep, runtime: RuntimeDep, session: SessionDep):
     """Ready when the model is loaded and the database answers with this code's schema. The reason
     for not being ready never carries the driver's message (it may name hosts and users)."""
     try:
@@ -25,11 +25,11 @@ def readyz(request: Request, runtime: RuntimeDep, session: SessionDep):
     except SQLAlchemyError:
         return _unready("the database does not answer")
     revision = queries.schema_revision(session)
-    if revision != request.app.state.schema_head:
-        return _unready(f"the database schema is at {revision or 'nothing'}, not {request.app.state.schema_head}")
-    if not request.app.state.feed.healthy:
+    if revision != svc.schema_head:
+        return _unready(f"the database schema is at {revision or 'nothing'}, not {svc.schema_head}")
+    if not svc.feed.healthy:
         return _unready("the change feed cannot read the database")
-    if request.app.state.offload.restarting:
+    if svc.offload.restarting:
         return _unready("adapt processes restarting")
     return {"status": "ready", "model_version": runtime.model.version}
 
@@ -39,7 +39,7 @@ def _unready(reason: str) -> JSONResponse:
 
 
 @router.get("/model", response_model=ModelInfo, **allowed("dashboard"))
-async def model_info(request: Request, runtime: RuntimeDep):
+async def model_info(svc: ServicesDep, runtime: RuntimeDep):
     m, w = runtime.model, runtime.window
     return ModelInfo(
         model_version=m.version,
@@ -50,14 +50,14 @@ async def model_info(request: Request, runtime: RuntimeDep):
         history=m.history,
         adaptation=m.adapt_cfg.to_dict(),
         target=m.norm.target,
-        input_bounds=request.app.state.contract.bounds,
+        input_bounds=svc.contract.bounds,
         training=_training(m),
         window_model=_info(w),
         horizon=None
         if runtime.kinematics is None
         else HorizonInfo(
-            max_horizon=request.app.state.contract.max_horizon,
-            max_plans=request.app.state.contract.max_plans,
+            max_horizon=svc.contract.max_horizon,
+            max_plans=svc.contract.max_plans,
             dt=runtime.kinematics.dt,
             model=_info(runtime.horizon),
             base_model_version=runtime.horizon_base,

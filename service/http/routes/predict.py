@@ -17,6 +17,7 @@ from service.http.schemas import (
     PredictRequest,
     PredictResponse,
 )
+from service.http.services import services
 
 # The hot path; each choice is measured in docs/BENCHMARKS.md. The handlers are async: a few
 # microseconds of numpy and no I/O, so they run on the event loop rather than paying a thread-pool
@@ -38,7 +39,7 @@ async def predict(request: Request) -> Response:
     """Next position of the user's handle for one state, from their stored embedding."""
     body = await parse_body(request, PredictRequest)
     note_user(request, body.user_id)
-    contract, runtime = request.app.state.contract, request.app.state.runtime
+    contract, runtime = services(request).contract, services(request).runtime
     x = contract.row(body.state, body.robot, body.human)
     nxt, user = runtime.predict_row(body.user_id, x, contract.recent(body.recent))
     return answer(nxt, user)
@@ -51,7 +52,7 @@ async def predict(request: Request) -> Response:
 )
 async def predict_batch(request: Request) -> Response:
     """The same for a list of rows; predictions come back in order."""
-    raw, content_type, state = await request.body(), request.headers.get("content-type", ""), request.app.state
+    raw, content_type, state = await request.body(), request.headers.get("content-type", ""), services(request)
     if len(raw) <= INLINE_BYTES:
         user_id, rows, recent = batch_body(state.contract, content_type, raw)
     else:
@@ -74,7 +75,7 @@ async def predict_horizon(request: Request) -> Response:
     """Where the person's hand will be over the next T steps under the robot's plan (or under each
     of K plans): the one-step model rolled out, the guidance force recomputed at every step from
     the plan and the forecast hand (docs/OPERATIONS.md, "Forecasts over a horizon")."""
-    contract, runtime = request.app.state.contract, request.app.state.runtime
+    contract, runtime = services(request).contract, services(request).runtime
     raw = await request.body()
     body = parse_json(request.headers.get("content-type", ""), raw, PredictHorizonRequest, contract.horizon_tokens)
     note_user(request, body.user_id)

@@ -16,12 +16,13 @@ from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from models.contract import INPUTS
 from models.history import join_windows
+from service import metrics
 from service.domain.access import roles_for
 from service.errors import BadInput, NoForecasts, ServiceError, StaleEmbedding, UnknownUser
-from service.http import observe
 from service.http.errors import ForeignOrigin, InvalidBody, TooManyStreams, error_response
 from service.http.inputs import parse_json
 from service.http.schemas import USER_ID_RULE, StreamRow, is_user_id
+from service.http.services import Services, services
 
 router = APIRouter()
 ROLES = roles_for("robot")
@@ -34,48 +35,49 @@ WATCH_S = 0.1  # how often a stream checks that its person is still served
 
 @router.websocket("/predict/stream")
 async def predict_stream(ws: WebSocket):
-    app = ws.app
-    runtime, contract = app.state.runtime, app.state.contract
+    svc = services(ws)
+    runtime = svc.runtime
     user_id = ws.query_params.get("user_id", "")
-    held = app.state.streams_by_key
+    held = svc.streams_by_key
     try:
-        caller = app.state.keys.check(ws.scope["headers"], ROLES)
+        caller = svc.keys.check(ws.scope["headers"], ROLES)
         origin = ws.headers.get("origin")
-        if origin is not None and origin not in app.state.stream_origins:
+        if origin is not None and origin not in svc.stream_origins:
             raise ForeignOrigin(origin)  # a browser page of another site, with a key it was given
         if not is_user_id(user_id):
             raise BadInput("user_id", f"a query parameter of {USER_ID_RULE}")
         user = runtime.cached(user_id)
-        limit = app.state.settings.streams_per_key
+        limit = svc.settings.streams_per_key
         if held.get(caller.name, 0) >= limit:  # each stream has its own rate budget: bound them per key
-            observe.STREAMS_REFUSED.inc()
+            metrics.STREAMS_REFUSED.inc()
             raise TooManyStreams(caller.name, limit)
     except ServiceError as e:  # refused at the handshake, with the HTTP status and body of the API
         return await ws.send_denial_response(error_response(e))
     held[caller.name] = held.get(caller.name, 0) + 1
     try:
-        await _serve(ws, app, runtime, contract, user_id, user, caller.name)
+        await _serve(ws, svc, user_id, user, caller.name)
     finally:
         held[caller.name] -= 1
         if not held[caller.name]:
             del held[caller.name]
 
 
-async def _serve(ws: WebSocket, app, runtime, contract, user_id: str, user, key_name: str) -> None:
+async def _serve(ws: WebSocket, svc: Services, user_id: str, user, key_name: str) -> None:
+    runtime, contract = svc.runtime, svc.contract
     await ws.accept()
-    observe.STREAMS_OPEN.inc()
+    metrics.STREAMS_OPEN.inc()
     width = sum(contract.dims[g] for g in INPUTS)
     version_bytes = {m.version: bytes.fromhex(m.version) for m in filter(None, (runtime.model, runtime.window))}
     last_version = user.embedding_version
     state = {"sending_since": None}
-    send_timeout = app.state.settings.stream_send_timeout_s
+    send_timeout = svc.settings.stream_send_timeout_s
     main = asyncio.current_task()
-    scoring = app.state.quality.connection(user_id, user, key_name)  # live quality (service/domain/quality.py)
+    scoring = svc.quality.connection(user_id, user, key_name)  # live quality (service/domain/quality.py)
     watcher = asyncio.create_task(_watch(ws, runtime, user_id, state, send_timeout, main, scoring))
     history = runtime.history  # the longest window either model reads
     past: deque[np.ndarray] = deque(maxlen=history)  # this connection's last rows; stacked only for a window
     seq = -1
-    pace = Pacer(app.state.settings.stream_max_rate_hz)
+    pace = Pacer(svc.settings.stream_max_rate_hz)
     try:
         while True:
             await pace()
@@ -102,8 +104,9 @@ async def _serve(ws: WebSocket, app, runtime, contract, user_id: str, user, key_
                 try:
                     before = np.stack(list(past)[:-1]) if len(past) > 1 else None
                     forecast = runtime.forecast(person, True, raw, before, plans[0], plans[1])
-                except NoForecasts as e:
-                    await _send(ws, state, text=orjson.dumps({"seq": seq, "error": e.code, "message": e.message}))
+                except (NoForecasts, BadInput) as e:  # the row stays in the window: it was a good row
+                    error = {"seq": seq, "error": e.code, **e.detail, "message": e.message}
+                    await _send(ws, state, text=orjson.dumps(error))
                     continue
             # The connection feeds a window: the window model answers a person who has its embedding.
             user, folded, h = runtime.answering(user, fed=True)
@@ -140,7 +143,7 @@ async def _serve(ws: WebSocket, app, runtime, contract, user_id: str, user, key_
     except asyncio.CancelledError:
         if not state.get("dropped"):
             raise  # the server is shutting down
-        observe.STREAMS_DROPPED.inc()
+        metrics.STREAMS_DROPPED.inc()
         try:  # the buffer is full, so even the close frame may not get out
             await asyncio.wait_for(ws.close(CLOSE_NOT_READING, "answers are not being read"), 1)
         except (TimeoutError, RuntimeError):
@@ -148,7 +151,7 @@ async def _serve(ws: WebSocket, app, runtime, contract, user_id: str, user, key_
     finally:
         watcher.cancel()
         scoring.flush()
-        observe.STREAMS_OPEN.dec()
+        metrics.STREAMS_OPEN.dec()
 
 
 class Pacer:

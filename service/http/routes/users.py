@@ -8,7 +8,7 @@ from service.errors import BadInput, Conflict, UnknownUser
 from service.http import adapt_processes
 from service.http.access import allowed
 from service.http.convert import embedding_out, user_summary
-from service.http.deps import CallerDep, RuntimeDep, SessionDep
+from service.http.deps import CallerDep, RuntimeDep, ServicesDep, SessionDep
 from service.http.inputs import documented_body, parse_json
 from service.http.schemas import EmbeddingOut, ReadaptRequest, UserDetail, UserIdPath, UserPage, Versions
 from service.store import queries
@@ -59,7 +59,7 @@ def _optional_body() -> dict:
 @router.post(
     "/{user_id}/readapt", response_model=EmbeddingOut, **allowed("operator", _optional_body(), (404, 409, 415))
 )
-async def readapt_user(user_id: UserIdPath, request: Request, runtime: RuntimeDep, caller: CallerDep):
+async def readapt_user(user_id: UserIdPath, request: Request, svc: ServicesDep, runtime: RuntimeDep, caller: CallerDep):
     """Re-adapt the person to this server's model, stored as a new version: from the support set of
     their newest version (`source` stored, the default), or from the rows this process's streams
     buffered for them (`live`; they become the new version's support set). 422 names why it
@@ -68,17 +68,17 @@ async def readapt_user(user_id: UserIdPath, request: Request, runtime: RuntimeDe
     raw = await request.body()
     # The strict parser of every body (one key once, no unknown keys), not the framework's.
     body = parse_json(request.headers.get("content-type", ""), raw, ReadaptRequest) if raw.strip() else None
-    state, live = request.app.state, None
+    live = None
     try:
         if body is not None and body.source == "live":  # rows only of keys allowed to supply the person
             version = runtime.cached(user_id).embedding_version
-            support, detail = await allowed_live_support(state.quality, state.keys, state.write_sessions, user_id)
-            live = Live(support, version, state.settings.min_support, detail)
-        row, answer = await state.offload.run(adapt_processes.readapt, user_id, (caller.name, caller.role), live)
+            support, detail = await allowed_live_support(svc.quality, svc.keys, svc.write_sessions, user_id)
+            live = Live(support, version, svc.settings.min_support, detail)
+        row, answer = await svc.offload.run(adapt_processes.readapt, user_id, (caller.name, caller.role), live)
     except CannotReadapt as e:
         raise BadInput("support", f"cannot re-adapt {user_id!r}: {e}") from None
     if row is None:
-        with request.app.state.read_sessions() as s:
+        with svc.read_sessions() as s:
             if queries.get_user(s, user_id) is None:
                 raise UnknownUser(user_id)
         raise Conflict(f"user {user_id!r} changed while re-adapting: try again")
@@ -87,8 +87,8 @@ async def readapt_user(user_id: UserIdPath, request: Request, runtime: RuntimeDe
 
 
 @router.delete("/{user_id}", status_code=204, **allowed("operator", errors=(404,)))
-def delete_user(user_id: UserIdPath, request: Request, runtime: RuntimeDep, caller: CallerDep):
+def delete_user(user_id: UserIdPath, svc: ServicesDep, runtime: RuntimeDep, caller: CallerDep):
     """Remove the user, every embedding version and support set."""
-    if not delete(request.app.state.write_sessions, runtime, user_id, caller):
+    if not delete(svc.write_sessions, runtime, user_id, caller):
         raise UnknownUser(user_id)
     return Response(status_code=204)

@@ -1,0 +1,75 @@
+"""What live quality does when a person's drift test signals (service/domain/quality.py): count it,
+log it, audit it where this process writes (not on the predict plane) and, with
+FASTADAPT_AUTO_READAPT, re-adapt the person from their allowed live rows, at most once per person
+per FASTADAPT_AUTO_READAPT_INTERVAL_S. The re-adaptation itself runs off the serving thread
+through `readapt` (start-up passes the offload seam's call)."""
+
+import asyncio
+import logging
+import math
+import time
+from collections.abc import Awaitable, Callable
+
+from sqlalchemy.exc import SQLAlchemyError
+
+from service import metrics
+from service.domain.quality import allowed_live_support, record_drift
+from service.domain.readapt import CannotReadapt, Live
+from service.errors import ServiceError
+from service.settings import Settings
+from service.store.keys import AUTOMATIC, Caller
+
+log = logging.getLogger("fastadapt")
+AUTO_READAPT = Caller(AUTOMATIC, "operator")  # who the audit trail says made an automatic re-adaptation
+
+
+class DriftPolicy:
+    """The callbacks live quality is built with (`on_drift`, `on_scored`); `quality` is set once it
+    exists, since it is built with them."""
+
+    def __init__(
+        self,
+        runtime,
+        keys,
+        write_sessions,
+        settings: Settings,
+        readapt: Callable[[str, tuple[str, str], Live], Awaitable],
+    ):
+        self.runtime, self.keys, self.write_sessions, self.settings = runtime, keys, write_sessions, settings
+        self.readapt = readapt
+        self.quality = None
+        self.writes = settings.plane != "predict"
+        self.loop = asyncio.get_running_loop()
+        self._last_auto: dict[str, float] = {}
+
+    def on_scored(self, rows: int, ratio: float | None) -> None:
+        metrics.LIVE_ROWS.inc(rows)
+        if ratio is not None:
+            metrics.LIVE_RATIO.observe(ratio)
+
+    def on_drift(self, user_id: str, event: str, report: dict) -> None:
+        metrics.DRIFT_EVENTS.labels(event).inc()
+        log.warning(
+            "%s %s drift: live MSE %.3g, support MSE %.3g", user_id, event, report["live_mse"], report["support_mse"]
+        )
+        if not self.writes:
+            return
+        self.loop.run_in_executor(None, record_drift, self.write_sessions, user_id, event, report)
+        now = time.monotonic()
+        if event == "entered" and self.settings.auto_readapt:
+            if now - self._last_auto.get(user_id, -math.inf) >= self.settings.auto_readapt_interval_s:
+                self._last_auto[user_id] = now
+                self.loop.create_task(self.auto_readapt(user_id))
+
+    async def auto_readapt(self, user_id: str) -> None:
+        try:
+            version = self.runtime.cached(user_id).embedding_version
+            support, detail = await allowed_live_support(self.quality, self.keys, self.write_sessions, user_id)
+            live = Live(support, version, self.settings.min_support, detail)
+            row, _ = await self.readapt(user_id, (AUTO_READAPT.name, AUTO_READAPT.role), live)
+        except (ServiceError, CannotReadapt, SQLAlchemyError) as e:
+            log.warning("could not re-adapt %s from live rows: %s", user_id, e)
+            return
+        if row is not None:
+            self.runtime.remember(row)
+            log.warning("re-adapted %s from %d live rows: version %d", user_id, len(support["state"]), row.version)

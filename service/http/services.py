@@ -1,0 +1,43 @@
+"""Everything a route reaches, made once by start-up (service/start.py) and held by the app as one
+typed object: routes reach it through `ServicesDep` (service/http/deps.py), and the RawRoutes of
+the hot path and the stream through `services(request)`, which costs no dependency resolution."""
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from sqlalchemy import Engine
+from sqlalchemy.orm import Session
+
+from service.domain.access import KeyRing
+from service.domain.embedding_space import SpaceCache
+from service.domain.feed import ChangeFeed
+from service.domain.live_books import Books
+from service.domain.offload import Offload
+from service.domain.quality import LiveQuality
+from service.domain.runtime import Runtime
+from service.http.inputs import InputContract
+from service.settings import Settings
+
+
+@dataclass(frozen=True, eq=False)
+class Services:
+    settings: Settings
+    contract: InputContract  # what a request body may hold (widths, counts, ranges)
+    schema_head: str  # the store schema this code needs
+    stream_origins: frozenset[str]  # browser origins whose pages may open the stream
+    runtime: Runtime  # the models and every person's folded vector
+    engine: Engine
+    read_sessions: Callable[[], Session]
+    write_sessions: Callable[[], Session]
+    keys: KeyRing
+    quality: LiveQuality  # this process's live books
+    books: Books  # every process's live summaries
+    feed: ChangeFeed
+    embedding_space: SpaceCache  # the dashboard's snapshot
+    offload: Offload  # work off the serving thread: the adapt processes (or a thread)
+    streams_by_key: dict[str, int] = field(default_factory=dict)  # key name → streams open
+
+
+def services(request) -> Services:
+    """A request's (or a WebSocket's) services."""
+    return request.app.state.services
