@@ -55,6 +55,7 @@ def _loop(model: Model, vector, pr, kin: Kinematics, forces=None):
     return np.stack(out, 1)
 
 
+@pytest.mark.full  # a loop of Model.predict calls, row by row: seconds
 @pytest.mark.parametrize("stem", ["trained", "trained_reptile_bias"])
 def test_the_rollout_recomputes_the_force_from_its_own_forecast(stem, request, problems, kin, planned_dataset):
     """The serving rollout is the loop with the force recomputed from the forecast hand, and not
