@@ -10,7 +10,9 @@ import numpy as np
 
 from research.horizon.study import ROWS
 
-COLUMNS = ("ade5_mm", "ade20_mm", "ade50_mm", "fde5_mm", "fde10_mm", "fde20_mm", "fde50_mm", "fde20")
+STEPS = (5, 10, 20, 50)
+MM = tuple(f"{k}{s}_mm" for k in ("ade", "fde") for s in STEPS)
+NORMALIZED = tuple(f"{k}{s}" for k in ("ade", "fde") for s in STEPS)
 REFERENCE, AWARE, BLIND = "constant_velocity", "served_horizon", "plan_blind"
 
 
@@ -30,7 +32,8 @@ def summary(runs: list[dict]) -> dict:
     """{method: {metric: (mean, sd) over seeds}} and the per-seed goal numbers."""
     out = {}
     for m in ROWS:
-        per_seed = {k: [_mean(r["cells"][m], k) for r in runs] for k in (*COLUMNS, "contrast20_mm", "contrast50_mm")}
+        keys = (*MM, *NORMALIZED, "contrast20_mm", "contrast50_mm")
+        per_seed = {k: [_mean(r["cells"][m], k) for r in runs] for k in keys}
         per_seed["fde20_to_cv"] = [_ratio(r["cells"][m], r["cells"][REFERENCE], "fde20_mm") for r in runs]
         out[m] = {k: (float(np.mean(v)), float(np.std(v, ddof=1)) if len(v) > 1 else 0.0) for k, v in per_seed.items()}
     goals = {
@@ -53,27 +56,35 @@ def _cell(v: tuple[float, float], digits: int = 2) -> str:
 def markdown(cells_dir: Path) -> str:
     s = summary(load(cells_dir))
     g = s["goals"]
-    head = (
-        "| forecaster | ADE 5 | ADE 20 | ADE 50 | FDE 5 | FDE 10 | FDE 20 | FDE 50 | FDE 20 (norm.) "
-        "| FDE 20 / const. velocity | contrast 20 | contrast 50 |\n"
-    )
-    lines = [head, "|" + "---|" * 12 + "\n"]
+    steps = [f"ADE {n}" for n in STEPS] + [f"FDE {n}" for n in STEPS]
+    lines = [
+        "| forecaster, millimetres | "
+        + " | ".join(steps)
+        + " | FDE 20 / const. velocity | contrast 20 | contrast 50 |\n"
+    ]
+    lines.append("|" + "---|" * 12 + "\n")
     for m, what in ROWS.items():
         r = s["rows"][m]
-        cells = [_cell(r[k]) for k in COLUMNS[:-1]] + [_cell(r["fde20"], 3), _cell(r["fde20_to_cv"], 3)]
-        cells += [_cell(r["contrast20_mm"]), _cell(r["contrast50_mm"])]
+        cells = [_cell(r[k]) for k in MM] + [
+            _cell(r["fde20_to_cv"], 3),
+            _cell(r["contrast20_mm"]),
+            _cell(r["contrast50_mm"]),
+        ]
         lines.append(f"| `{m}`: {what} | " + " | ".join(cells) + " |\n")
+    lines.append("\n| forecaster, the paper's units | " + " | ".join(steps) + " |\n")
+    lines.append("|" + "---|" * 9 + "\n")
+    for m in ROWS:
+        lines.append(f"| `{m}` | " + " | ".join(_cell(s["rows"][m][k], 3) for k in NORMALIZED) + " |\n")
     seeds = ", ".join(str(x) for x in g["seeds"])
     ratio = " / ".join(f"{x:.3f}" for x in g["fde20_to_cv"])
     aware = " / ".join(f"{x:.2f}" for x in g["contrast50_aware"])
     blind = " / ".join(f"{x:.2f}" for x in g["contrast50_blind"])
     gap = " / ".join(f"{x:.2f}" for x in g["outcome_gap50"])
     lines.append(
-        f"\nMillimetres unless marked (norm.: the paper's units, the hand's distance over the training people's "
-        f"SD of its position). Mean ± SD over seeds {seeds}, each seed the mean over {g['people']} people "
-        f"({g['problems']} segments, {g['pairs']} pairs a seed). Per seed, `{AWARE}`'s FDE at 20 steps over "
-        f"constant velocity's, paired per person: {ratio}; its contrast error at 50 steps {aware} mm against "
-        f"{blind} mm for `{BLIND}`; the two plans' outcomes lie {gap} mm apart at 50 steps (the contrast error of "
-        "a forecaster that gives both twins one forecast).\n"
+        f"\nThe paper's units: the hand's distance over the training people's SD of its position. Mean ± SD over "
+        f"seeds {seeds}, each seed the mean over {g['people']} people ({g['problems']} segments, {g['pairs']} pairs "
+        f"a seed). Per seed, `{AWARE}`'s FDE at 20 steps over constant velocity's, paired per person: {ratio}; its "
+        f"contrast error at 50 steps {aware} mm against {blind} mm for `{BLIND}`; the two plans' outcomes lie {gap} mm "
+        "apart at 50 steps (the contrast error of a forecaster that gives both twins one forecast).\n"
     )
     return "".join(lines)
