@@ -9,7 +9,7 @@ class ServiceError(Exception):
         super().__init__(message)
         self.message, self.detail = message, detail
 
-    def __reduce__(self):  # raised in a worker process, raised again in the server as it was
+    def __reduce__(self):  # raised in an adapt process, raised again in the server as it was
         return _rebuilt, (type(self), self.message, self.detail)
 
 

@@ -200,7 +200,7 @@ def preflight(settings: Settings) -> None:
 
 
 def start(app: FastAPI, prepared: Prepared) -> Services:
-    """The lifespan's start: the cache, the keys, live quality, the change feed, the worker
+    """The lifespan's start: the cache, the keys, live quality, the change feed, the adapt
     processes; returns the services (also held by the app, where routes reach them)."""
     settings, engine = prepared.settings, prepared.engine
     if os.environ.get(SUPERVISOR) == str(os.getppid()):  # a process of `serve --workers N`

@@ -21,7 +21,7 @@ from service.errors import (
 
 class InvalidBody(ServiceError):
     """A body that fails its schema, in the form of FastAPI's 422 (`validation_body`), and one
-    that can travel out of a worker process."""
+    that can travel out of an adapt process."""
 
     code = "bad_input"
 

@@ -66,7 +66,7 @@ def test_metrics_scrape_and_json_logs_from_a_real_server(trained, tmp_path, supp
         ages = {s.labels["stat"]: s.value for s in f["fastadapt_embedding_age_seconds"].samples}
         assert 0 <= ages["median"] <= ages["oldest"] < 60
         info = {s.labels["role"]: s.labels for s in f["fastadapt_model_info"].samples}
-        assert set(info) == {"model", "window"}  # the shipped history model beside the checkpoint
+        assert set(info) == {"model", "window", "horizon"}  # the shipped window and horizon models beside it
         assert info["model"]["method"] == "ours" and len(info["model"]["model_version"]) == 16
         assert info["window"]["model_version"] != info["model"]["model_version"]
         assert "fastadapt_store_errors" in f

@@ -27,7 +27,7 @@ from service.http.services import services
 router = APIRouter(tags=["predict"], route_class=RawRoute)
 ERRORS = (404, 409, 413, 415)
 BATCH_ERRORS = (*ERRORS, 503)  # a large body waits for the adapt processes, which may be full or restarting
-# Batch bodies over this many bytes are parsed by a worker process and predicted in a thread (numpy
+# Batch bodies over this many bytes are parsed by an adapt process and predicted in a thread (numpy
 # releases the interpreter lock): parsing 1 MiB of JSON holds it for ~15 ms, which no robot
 # sharing the event loop should wait for.
 INLINE_BYTES = 64 * 1024
