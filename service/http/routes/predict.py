@@ -21,7 +21,7 @@ from service.http.services import services
 
 # The hot path; each choice is measured in docs/BENCHMARKS.md. The handlers are async: a few
 # microseconds of numpy and no I/O, so they run on the event loop rather than paying a thread-pool
-# hop. They are RawRoutes: the runtime and settings come from the app state rather than through
+# hop. They are RawRoutes: the services come from `services(request)` rather than through
 # dependency aliases, the role check is RawRoute's own, and the answer is encoded here (orjson)
 # rather than re-validated against the response model, which only documents it.
 router = APIRouter(tags=["predict"], route_class=RawRoute)
@@ -39,7 +39,8 @@ async def predict(request: Request) -> Response:
     """Next position of the user's handle for one state, from their stored embedding."""
     body = await parse_body(request, PredictRequest)
     note_user(request, body.user_id)
-    contract, runtime = services(request).contract, services(request).runtime
+    svc = services(request)
+    contract, runtime = svc.contract, svc.runtime
     x = contract.row(body.state, body.robot, body.human)
     nxt, user = runtime.predict_row(body.user_id, x, contract.recent(body.recent))
     return answer(nxt, user)
@@ -75,7 +76,8 @@ async def predict_horizon(request: Request) -> Response:
     """Where the person's hand will be over the next T steps under the robot's plan (or under each
     of K plans): the one-step model rolled out, the guidance force recomputed at every step from
     the plan and the forecast hand (docs/OPERATIONS.md, "Forecasts over a horizon")."""
-    contract, runtime = services(request).contract, services(request).runtime
+    svc = services(request)
+    contract, runtime = svc.contract, svc.runtime
     raw = await request.body()
     body = parse_json(request.headers.get("content-type", ""), raw, PredictHorizonRequest, contract.horizon_tokens)
     note_user(request, body.user_id)
