@@ -59,7 +59,7 @@ class Kinematics:
         }
 
     def matrices(self, state_dim: int, human_dim: int) -> tuple[np.ndarray, ...]:
-        """(M, H, c) with next state = state M + [h, ḣ] H + c (float32)."""
+        """(M, A, c) with next state = state M + [h, ḣ] A + c (float32)."""
         m = np.eye(state_dim)
         hand, c = np.zeros((2 * human_dim, state_dim)), np.zeros(state_dim)
         for i, (cp, cv) in enumerate(zip(self.hand_position, self.hand_velocity, strict=True)):
@@ -109,7 +109,6 @@ def rollout(step, kin: Kinematics, mats, state, robot, human, reference, gains, 
 def window_of(past, row, history: int):
     """The rows a window starts from: `past` (B, n, Σd) before the row at t, oldest first, cut
     or padded (its oldest row repeated, or the row at t where it is empty) to history − 1."""
-    b, width = row.shape
     if past is None or past.shape[1] == 0:
         past = row[:, None]
     past = past[:, -(history - 1) :] if history > 1 else past[:, :0]
