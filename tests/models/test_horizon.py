@@ -86,6 +86,7 @@ def test_a_plan_blind_rollout_holds_the_force_measured_now(request, problems, ki
     np.testing.assert_allclose(pos, _loop(model, model.zero_embedding(), pr, kin, forces=held), atol=2e-5)
 
 
+@pytest.mark.full  # trains the small window model of Reptile's
 def test_training_and_serving_roll_out_alike(request, problems, kin):
     """research's torch step (differentiable, for the rollout loss) and the folded numpy step."""
     stem = request.getfixturevalue("trained_reptile_bias")
@@ -104,6 +105,7 @@ def test_training_and_serving_roll_out_alike(request, problems, kin):
     np.testing.assert_allclose(pos_t.numpy(), pos, atol=2e-5)
 
 
+@pytest.mark.full  # trains the small window model of Reptile's
 def test_the_serving_call_reads_recent_rows_and_answers_each_plan(request, problems, kin):
     model = Model(request.getfixturevalue("trained_reptile_bias"))
     folded, pr = model.folded(), problems

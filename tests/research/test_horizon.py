@@ -66,6 +66,7 @@ def test_a_plan_blind_forecaster_has_the_outcome_gap_as_its_contrast(paired_data
     assert c["outcome_gap50_mm"] > 0
 
 
+@pytest.mark.full  # trains the small window model of Reptile's, then tunes it
 def test_rollout_tuning_keeps_the_base_models_vectors(planned_dataset, trained_reptile_bias, tmp_path):
     version = rollout_tune(
         trained_reptile_bias, planned_dataset, 8, 0, tmp_path / "tuned", per_user=4, log=lambda m: None
