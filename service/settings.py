@@ -220,16 +220,9 @@ class Settings(BaseSettings):
     def _checkpoint_exists(cls, v: Path) -> Path:
         return _checkpoint_exists(v)
 
-    @field_validator("window_checkpoint")
+    @field_validator("window_checkpoint", "horizon_checkpoint")
     @classmethod
-    def _window_checkpoint_exists(cls, v: str) -> str:
-        if v not in ("auto", "none"):
-            _checkpoint_exists(Path(v))
-        return v
-
-    @field_validator("horizon_checkpoint")
-    @classmethod
-    def _horizon_checkpoint_exists(cls, v: str) -> str:
+    def _checkpoint_or_keyword_exists(cls, v: str) -> str:
         if v not in ("auto", "none"):
             _checkpoint_exists(Path(v))
         return v

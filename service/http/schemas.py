@@ -131,14 +131,9 @@ class Plan(Body):
     gains: Gains
 
 
-class PredictHorizonRequest(Body):
+class PredictHorizonRequest(PredictRequest):
     """Where the hand will be over the next T steps under a plan, or under each of K plans."""
 
-    user_id: str = UserId
-    state: Row
-    robot: Row
-    human: Row
-    recent: Recent | None = RECENT
     plan: Plan | None = Field(None, description="one plan; answered as T rows (send this or `plans`)")
     plans: Annotated[list[Plan], Field(fail_fast=True)] | None = Field(
         None, description="K plans of one length T from the same present; answered as K lists of T rows"
