@@ -25,7 +25,7 @@ from research.simulated import simulate_dataset  # noqa: E402
 
 def meta_update_rate(name: str, d, norm: Normalizer, n: int) -> float:
     m = make(name)
-    data, users = UserBatches(d, norm, m.cfg.widths.history), d.users
+    data, users = UserBatches(d, norm, m.cfg.widths.window), d.users
     m.prepare(data)
     net = m.build(m.cfg.widths.net_config(data.raw.dims))
     opt = torch.optim.Adam(net.parameters(), 1e-3)
@@ -70,7 +70,7 @@ def main():
     bias = folded.bias_for(phi)
     one = [d.state[rows[0]], d.robot[rows[0]], d.human[rows[0]]]
     many = [d.state[rows[:1000]], d.robot[rows[:1000]], d.human[rows[:1000]]]
-    hist = Model(SHIPPED.with_name("history"))
+    hist = Model(SHIPPED.with_name("ours_window"))
     hist_folded = hist.folded()
     hist_phi, _ = hist.adapt(*sup)
     hist_bias = hist_folded.bias_for(hist_phi)
@@ -84,9 +84,9 @@ def main():
         ("predict 1,000 states, folded numpy path", lambda: folded.predict(bias, *many), 200),
         ("predict 1 state, torch model", lambda: model.predict(phi, *[x[None] for x in one]), 2000),
         ("predict 1,000 states, torch model", lambda: model.predict(phi, *many), 200),
-        ("history model (H = 10): adapt, 1,000 consecutive samples", lambda: hist.adapt(*sup), 100),
+        ("window model (H = 10): adapt, 1,000 consecutive samples", lambda: hist.adapt(*sup), 100),
         (
-            "history model: predict 1 state from its window, folded",
+            "window model: predict 1 state from its window, folded",
             lambda: hist_folded.predict(hist_bias, *window),
             5000,
         ),

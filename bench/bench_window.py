@@ -24,7 +24,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_service import binary_support, latencies, start  # noqa: E402
 
-from models.files import SHIPPED_HISTORY  # noqa: E402
+from models.files import SHIPPED_OURS_WINDOW  # noqa: E402
 from research.simulated import simulate_dataset  # noqa: E402
 
 GROUPS = ("state", "robot", "human", "next_human")
@@ -50,7 +50,7 @@ def main() -> None:
     servers = {}
     configurations = {
         "the default (window model: models/checkpoints/window)": "auto",
-        "the window model before (models/checkpoints/history)": str(SHIPPED_HISTORY),
+        "the window model before (models/checkpoints/ours_window)": str(SHIPPED_OURS_WINDOW),
         "one-step model alone": "none",
     }
     for i, (name, window) in enumerate(configurations.items()):

@@ -110,7 +110,7 @@ def _support(user_id: str, state, robot, human, next_human, episode=None) -> byt
 
 def _predict_body(user_id, state, robot, human, recent) -> dict:
     """`recent`: (state, robot, human) rows before these, oldest first (empty at an episode's start),
-    for a model that reads a window: a history model, or the window model beside a one-step one."""
+    for a model that reads a window: a window model, or the window model beside a one-step one."""
     body = {"user_id": user_id, "state": _rows(state), "robot": _rows(robot), "human": _rows(human)}
     if recent is not None:
         body["recent"] = dict(zip(("state", "robot", "human"), (_rows(r) for r in recent), strict=True))
@@ -165,7 +165,7 @@ class _API:
 
     def adapt(self, user_id, state, robot, human, next_human, idempotency_key: str | None = None, episode=None):
         """Register a person from a support batch; returns the stored embedding. `episode`: an id per
-        row (rows in time order), where a history model's windows restart; beside a one-step model
+        row (rows in time order), where a window model's windows restart; beside a one-step model
         it also gets the person the window model's embedding (docs/OPERATIONS.md, "Which model answers")."""
         headers = {"Idempotency-Key": idempotency_key or uuid.uuid4().hex, "Content-Type": SUPPORT_MEDIA}
         body = _support(user_id, state, robot, human, next_human, episode)

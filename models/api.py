@@ -17,8 +17,8 @@ from models.adaptation import adapt_bias, embed
 from models.contract import INPUTS
 from models.files import SHIPPED
 from models.folded import FoldedPredictor
-from models.history import segment_starts, window_rows
 from models.metrics import target_mse
+from models.window import segment_starts, window_rows
 
 
 @dataclass
@@ -36,7 +36,7 @@ class Model:
         self.dims = dict(zip(INPUTS, (p.config.state_dim, p.config.robot_dim, p.config.human_dim), strict=True))
         self.personal = "embedding" if p.embedding_dim else "bias"
         self.embedding_dim = p.embedding_dim or p.config.hidden  # floats of a person's stored vector
-        self.history = p.config.history  # rows of each input block one prediction reads
+        self.window = p.config.window  # rows of each input block one prediction reads
         self._scale = self.norm.target_to_position_scale()
 
     def zero_embedding(self) -> np.ndarray:
@@ -45,12 +45,12 @@ class Model:
     def adapt(self, state, robot, human, next_human, episode=None) -> tuple[np.ndarray, AdaptReport]:
         """UE initialization from the support batch, then the checkpoint's SGD steps on φ.
 
-        With a history model the rows are read in time order, one episode unless `episode` (an id
+        With a window model the rows are read in time order, one episode unless `episode` (an id
         per row) says where each begins; for a one-step model their order does not matter."""
         b = self.norm.batch(state, robot, human, next_human)
-        if self.history > 1:
+        if self.window > 1:
             starts = None if episode is None else segment_starts(np.asarray(episode))
-            b.xs, b.xr, b.xh = window_rows((b.xs, b.xr, b.xh), starts, self.history)
+            b.xs, b.xr, b.xh = window_rows((b.xs, b.xr, b.xh), starts, self.window)
         p = self.net.predictor
         if self.personal == "bias":
             with torch.no_grad():
@@ -67,10 +67,10 @@ class Model:
         return phi.detach().reshape(-1).numpy(), AdaptReport(before, after, len(b.target))
 
     def predict(self, phi, state, robot, human) -> np.ndarray:
-        """Next position for each row (state (N, ds), ...) under embedding phi (E,). With a history
+        """Next position for each row (state (N, ds), ...) under embedding phi (E,). With a window
         model the rows are consecutive steps of one episode, oldest first: each row's prediction
         reads the rows before it (the first row's window repeats it)."""
-        xs, xr, xh = window_rows(self.norm.inputs(state, robot, human), None, self.history)
+        xs, xr, xh = window_rows(self.norm.inputs(state, robot, human), None, self.window)
         p, v = self.net.predictor, torch.as_tensor(phi, dtype=torch.float32).reshape(1, -1)
         with torch.no_grad():
             if self.personal == "bias":

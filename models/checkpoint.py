@@ -68,6 +68,19 @@ def describe(stem) -> dict:
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         got = doc.get("format") if isinstance(doc, dict) else None
         raise CheckpointError(f"{meta}: format {got!r}, this code reads format {FORMAT}")
+    return _renamed(doc)
+
+
+def _renamed(doc: dict) -> dict:
+    """A checkpoint written before the window was called so (`history` H, methods named
+    NAME_history), read with today's names. Kept for one release."""
+    training = doc.get("training") if isinstance(doc.get("training"), dict) else {}
+    for block in (doc.get("net"), training.get("method_config", {}).get("widths")):
+        if isinstance(block, dict) and "history" in block:
+            block["window"] = block.pop("history")
+    for d in (doc, training):
+        if isinstance(d.get("method"), str):
+            d["method"] = d["method"].replace("_history", "_window")
     return doc
 
 

@@ -3,9 +3,9 @@
 import numpy as np
 
 from models.contract import INPUTS
-from models.history import join_windows
 from models.networks import PredictionNet
 from models.normalization import Normalizer
+from models.window import join_windows
 
 
 class FoldedPredictor:
@@ -14,15 +14,15 @@ class FoldedPredictor:
     The second integrating layer is W [h; φ] + b = W_h h + (W_φ φ + b): a user's embedding folds
     into one bias vector computed once per adaptation. The three input blocks become one
     block-diagonal network with the input normalization folded into its first layer, so a
-    prediction is five small matmuls. A history model's blocks read windows of H rows
-    (models/history.py): `predict` builds them from consecutive rows, `predict_joined` takes them
+    prediction is five small matmuls. A window model's blocks read windows of H rows
+    (models/window.py): `predict` builds them from consecutive rows, `predict_joined` takes them
     joined as [state window, robot window, human window].
     """
 
     def __init__(self, p: PredictionNet, n: Normalizer):
         sd = {k: v.detach().numpy().astype(np.float64) for k, v in p.state_dict().items()}
         blocks = ("state_block", "robot_block", "human_block")
-        self.history = h = p.config.history
+        self.window = h = p.config.window
         mean = np.concatenate([np.tile(n.mean[k], h) for k in INPUTS])
         inv_std = 1 / np.concatenate([np.tile(n.std[k], h) for k in INPUTS])
         w1 = _block_diag([sd[f"{b}.0.weight"].T for b in blocks])
@@ -61,10 +61,10 @@ class FoldedPredictor:
 
     def predict(self, bias: np.ndarray, state, robot, human) -> np.ndarray:
         """Rows (N, ·) or single rows (·) in raw units → next position, same leading shape. With a
-        history the N rows are consecutive steps of one episode, oldest first."""
+        window the N rows are consecutive steps of one episode, oldest first."""
         x = np.concatenate([np.asarray(v, np.float32) for v in (state, robot, human)], -1)
-        if self.history > 1:
-            return self.predict_joined(bias, join_windows(np.atleast_2d(x), self.dims, self.history)).reshape(
+        if self.window > 1:
+            return self.predict_joined(bias, join_windows(np.atleast_2d(x), self.dims, self.window)).reshape(
                 *x.shape[:-1], -1
             )
         return self.predict_joined(bias, x)

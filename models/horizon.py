@@ -106,13 +106,13 @@ def rollout(step, kin: Kinematics, mats, state, robot, human, reference, gains, 
     return xp.stack(positions, 1), xp.stack(velocities, 1)
 
 
-def window_of(past, row, history: int):
+def window_of(past, row, window: int):
     """The rows a window starts from: `past` (B, n, Σd) before the row at t, oldest first, cut
-    or padded (its oldest row repeated, or the row at t where it is empty) to history − 1."""
+    or padded (its oldest row repeated, or the row at t where it is empty) to window − 1."""
     if past is None or past.shape[1] == 0:
         past = row[:, None]
-    past = past[:, -(history - 1) :] if history > 1 else past[:, :0]
-    pad = history - 1 - past.shape[1]
+    past = past[:, -(window - 1) :] if window > 1 else past[:, :0]
+    pad = window - 1 - past.shape[1]
     return np.concatenate([np.repeat(past[:, :1], pad, 1), past], 1) if pad > 0 else past
 
 
@@ -120,7 +120,7 @@ def folded_step(folded, bias: np.ndarray, past: np.ndarray | None, steps: int):
     """The serving path's step: a FoldedPredictor under one person's bias (or one bias per
     problem, (B, hidden)), its window the consecutive rows of one preallocated buffer, so each
     step's window is a view (FoldedPredictor.predict_rows)."""
-    h = folded.history
+    h = folded.window
     buf, k = None, 0
 
     def step(row: np.ndarray) -> np.ndarray:

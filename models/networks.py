@@ -24,7 +24,7 @@ class NetConfig:
     human_width: int = 32
     hidden: int = 128  # integrating layers
     encoder_hidden: int = 128  # UE and weight encoders
-    history: int = 1  # input rows per block: the last H steps (models/history.py); 1 in the paper
+    window: int = 1  # input rows per block: the last H steps (models/window.py); 1 in the paper
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -47,9 +47,9 @@ class PredictionNet(nn.Module):
         super().__init__()
         self.config = c
         self.embedding_dim = c.embedding_dim if use_embedding else 0
-        self.state_block = mlp([c.state_dim * c.history, c.state_width, c.state_width])
-        self.robot_block = mlp([c.robot_dim * c.history, c.robot_width, c.robot_width])
-        self.human_block = mlp([c.human_dim * c.history, c.human_width, c.human_width])
+        self.state_block = mlp([c.state_dim * c.window, c.state_width, c.state_width])
+        self.robot_block = mlp([c.robot_dim * c.window, c.robot_width, c.robot_width])
+        self.human_block = mlp([c.human_dim * c.window, c.human_width, c.human_width])
         self.integrate1 = nn.Linear(c.state_width + c.robot_width + c.human_width, c.hidden)
         self.integrate2 = nn.Linear(c.hidden + self.embedding_dim, c.hidden)
         self.out = nn.Linear(c.hidden, c.human_dim)

@@ -1,6 +1,6 @@
 """Live prediction quality: each answered prediction scored against the position that the next row
 of the same episode reports, in the paper's metric (normalized position MSE, models/metrics.py),
-beside the population prediction (φ = 0) on the same rows; a rolling window per person, two
+beside the population prediction (φ = 0) on the same rows; a rolling span per person, two
 sequential change tests, and a bounded buffer of the most recent rows. Pure numpy, with the time passed in, so the
 service and the experiments run the same code.
 
@@ -15,8 +15,8 @@ import numpy as np
 
 @dataclass(frozen=True)
 class QualitySettings:
-    window_s: float = 10.0  # the rolling window of live MSE
-    min_rows: int = 200  # fewer scored rows in the window: no verdict yet
+    span_s: float = 10.0  # the rolling span of live MSE
+    min_rows: int = 200  # fewer scored rows in the span: no verdict yet
     # Chosen on a population of its own (docs/RESULTS.md §10), not on the one reported.
     slice_s: float = 0.5  # the change tests read the live rows in slices this long ...
     learn_s: float = 10.0  # ... and learn a person's in-control level from their first seconds
@@ -29,8 +29,8 @@ class QualitySettings:
     implausible_factor: float = 100.0  # a row whose φ = 0 error is above this × the support MSE is never kept
 
 
-class Window:
-    """Sums of squared errors in `buckets` slices of the last `seconds` (so the window spans 90 to
+class Span:
+    """Sums of squared errors in `buckets` slices of the last `seconds` (so the span covers 90 to
     100 % of it): adding and reading cost the same however many rows arrive."""
 
     __slots__ = ("n", "width", "start", "sums")  # one per person held: no instance dict
@@ -130,13 +130,13 @@ class PersonQuality:
     `log_mse` (the error rose, whatever the cause)."""
 
     __slots__ = (
-        *("version", "support_mse", "s", "window", "scored", "since"),
+        *("version", "support_mse", "s", "span", "scored", "since"),
         *("helps", "rose", "drift_since", "created", "last"),
     )
 
     def __init__(self, version: int, support_mse: float, settings: QualitySettings, now: float):
         self.version, self.support_mse, self.s = version, support_mse, settings
-        self.window = Window(settings.window_s)
+        self.span = Span(settings.span_s)
         self.scored = 0  # rows scored under this version
         self.since: float | None = None  # when the first of them was scored
         self.helps, self.rose = ChangeTest(log_ratio, settings), ChangeTest(log_mse, settings)
@@ -158,7 +158,7 @@ class PersonQuality:
         if not len(adapted_sq):
             return None
         sums = (float(adapted_sq.sum()), float(population_sq.sum()), len(adapted_sq))
-        self.window.add(now, *sums)
+        self.span.add(now, *sums)
         self.scored += len(adapted_sq)
         self.last = now
         self.since = now if self.since is None else self.since
@@ -170,7 +170,7 @@ class PersonQuality:
 
     def live(self, now: float) -> tuple[float | None, float | None, int]:
         """(live MSE, live φ = 0 MSE, rows) over the window."""
-        adapted, population, rows = self.window.totals(now)
+        adapted, population, rows = self.span.totals(now)
         if not rows:
             return None, None, 0
         return adapted / rows, population / rows, int(rows)

@@ -45,7 +45,7 @@ def data_needs(data_path: str, out: str, proto: Protocol) -> str:
             if loaded is None:
                 continue
             net, norm, _, _ = loaded
-            data = UserBatches(d.of_users(test), norm, net.config.history)
+            data = UserBatches(d.of_users(test), norm, net.config.window)
             for n in SUPPORT_SIZES:
                 r = evaluate_users(
                     base, net, norm, data, test, np.random.default_rng(f), n, proto.n_query, proto.repeats
@@ -161,7 +161,7 @@ def embedding_analysis(
         return "no checkpoint of ours for the embedding analysis"
     net, norm, adapt, _ = loaded
     unseen = set(folds_of(d.users, proto.folds)[fold].tolist())
-    data = UserBatches(d, norm, net.config.history)
+    data = UserBatches(d, norm, net.config.window)
     rng = np.random.default_rng(0)
     emb, who = [], []
     for u in d.users:

@@ -31,7 +31,7 @@ def assess(stem, data_path, repeats: int = 5, seed: int = 0) -> dict:
     net, norm, _, doc = checkpoint.load(stem)
     method = method_of(doc)
     d = load_npz(data_path)
-    data = UserBatches(d, norm, net.config.history)
+    data = UserBatches(d, norm, net.config.window)
     method.prepare(data)
     r = evaluate_users(method, net, norm, data, d.users, np.random.default_rng(seed), repeats=repeats)
     gains = np.array([1 - u["adapted_mse"] / u["population_mse"] for u in r["per_user"]])
@@ -41,15 +41,15 @@ def assess(stem, data_path, repeats: int = 5, seed: int = 0) -> dict:
 
 
 def without_recent(stem, data_path, repeats: int = 5, seed: int = 0) -> dict:
-    """A history model's MSE per user when the client sends no `recent` rows: the support is read
+    """A window model's MSE per user when the client sends no `recent` rows: the support is read
     as the consecutive rows it is (a registration), each query row's window is that row alone
     repeated, as the service fills a window it was not sent. The draws are `assess`'s."""
     net, norm, _, doc = checkpoint.load(stem)
     method = method_of(doc)
     d = load_npz(data_path)
-    data = UserBatches(d, norm, net.config.history)
+    data = UserBatches(d, norm, net.config.window)
     rows = data.data.rows if isinstance(data.data, WindowedRows) else data.data
-    alone = WindowedRows(rows, np.repeat(np.arange(len(d))[:, None], net.config.history, 1))
+    alone = WindowedRows(rows, np.repeat(np.arange(len(d))[:, None], net.config.window, 1))
     method.prepare(data)
     rng, scale, per_user = np.random.default_rng(seed), norm.target_to_position_scale(), []
     for u in d.users:

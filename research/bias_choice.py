@@ -5,7 +5,7 @@ different trials, three draws a person), beside fine-tuning every weight as Rept
 
     python -m research.bias_choice --data data/default.npz --out docs/bias_choice.json
 
-With `--work` holding a `reptile_history` checkpoint of users 0-16 already (e.g. the 20,000-update
+With `--work` holding a `reptile_window` checkpoint of users 0-16 already (e.g. the 20,000-update
 one of `fastadapt curves`), that one is read instead of training one:
 
     python -m research.bias_choice --work runs/bias_choice_20k --out docs/bias_choice_20k.json
@@ -32,25 +32,25 @@ RATES, STEPS = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0), (5, 20, 50)
 def choose(data: str, work: Path, steps: int = 2000) -> dict:
     torch.set_num_threads(1)
     d = load_npz(data)
-    stem = work / "reptile_history"
+    stem = work / "reptile_window"
     if stem.with_suffix(".json").exists():
         net, norm, _, _ = checkpoint.load(stem)
     else:
-        net, norm, _, _ = train(d.of_users(TRAIN), make("reptile_history"), steps, seed=0, progress=False, out=stem)
-    batches = UserBatches(d.of_users(VAL), norm, net.config.history)
+        net, norm, _, _ = train(d.of_users(TRAIN), make("reptile_window"), steps, seed=0, progress=False, out=stem)
+    batches = UserBatches(d.of_users(VAL), norm, net.config.window)
 
     def score(method) -> dict:
         r = evaluate_users(method, net, norm, batches, VAL, np.random.default_rng(1), repeats=3)
         return {"adapted_mse": r["adapted_mse"], "population_mse": r["population_mse"]}
 
     rows = [
-        {"steps": n, "lr": lr, **score(make("reptile_bias_history", inner_lr=lr, inner_steps=n, decay=1.0))}
+        {"steps": n, "lr": lr, **score(make("reptile_bias_window", inner_lr=lr, inner_steps=n, decay=1.0))}
         for n in STEPS
         for lr in RATES
     ]
     return {
         "train_users": "0-16", "val_users": VAL, "meta_updates": steps, "data": data,
-        "bias": rows, "every_weight": score(make("reptile_history")),
+        "bias": rows, "every_weight": score(make("reptile_window")),
     }  # fmt: skip
 
 

@@ -41,7 +41,7 @@ SETTING_FLAGS = {
     "human_width": int,
     "hidden": int,
     "encoder_hidden": int,
-    "history": int,
+    "window": int,
 }
 
 
@@ -230,7 +230,7 @@ def _add_assess(sub) -> None:
     s.add_argument(
         "--without-recent",
         action="store_true",
-        help="a history model as a client that sends no recent rows gets it: each query window is its row repeated",
+        help="a window model as a client that sends no recent rows gets it: each query window is its row repeated",
     )
     s.add_argument("--out", type=Path, help="also write the adapted MSE, mean and per person, to this JSON file")
     s.set_defaults(run=_assess)
@@ -291,8 +291,8 @@ def _add_evaluate(sub) -> None:
         "--methods",
         default="all",
         help="'all' (the paper's rows, ours with the window, the oracle), 'window' (every row with the "
-        "history window, ratios paired with ours_history), 'served' (the candidates for the served "
-        "model, paired with ours_history) or comma-separated names",
+        "window, ratios paired with ours_window), 'served' (the candidates for the served "
+        "model, paired with ours_window) or comma-separated names",
     )
     s.add_argument("--config", choices=["cpu", "paper", "test"], default="cpu", help="preset protocol")
     s.add_argument("--folds", type=int)
@@ -303,7 +303,7 @@ def _add_evaluate(sub) -> None:
     s.add_argument("--device", help="torch device for training and evaluation: cpu (default) or cuda")
     s.add_argument("--analysis", action="store_true", help="also the data-needs sweep and the embedding analysis")
     s.add_argument(
-        "--paired-with", help="the row every ratio is paired with (default: ours; ours_history with --methods window)"
+        "--paired-with", help="the row every ratio is paired with (default: ours; ours_window with --methods window)"
     )
     s.add_argument("--out", required=True)
     _executor_flags(s)
@@ -326,7 +326,7 @@ def _evaluate(a):
     unknown = sorted(set(methods) - set(rows))
     if unknown:
         raise UsageError(f"unknown methods {unknown}; choose from {list(rows)}")
-    reference = a.paired_with or ("ours_history" if a.methods in ("window", "served") else "ours")
+    reference = a.paired_with or ("ours_window" if a.methods in ("window", "served") else "ours")
     if a.paired_with and reference not in methods:  # without it, a run without ours has no ratios
         raise UsageError(f"--paired-with {reference}: not among the methods evaluated")
     result = evaluate(
@@ -362,7 +362,7 @@ def _add_curves(sub) -> None:
     s.add_argument(
         "--methods",
         default="all",
-        help="'all' (the main rows of Table I and fine-tuning), 'window' (those rows with the history window) "
+        help="'all' (the main rows of Table I and fine-tuning), 'window' (those rows with the window) "
         "or comma-separated",
     )
     s.add_argument("--budgets", default="1000,2000,5000,10000,20000", help="meta-updates at which to evaluate")

@@ -25,16 +25,16 @@ from research.training import train
 
 METHODS = ("supervised_fixed", "supervised_finetuned", "reptile", "cavia", "maml", "ours_no_ue_init",
            "ours_no_bias_reduction", "ours")  # fmt: skip
-# Not in 'all': ask for them with --methods. 'window' is the main rows with the history window.
-WINDOW = tuple(m.name for m in WINDOW_ROWS if m.name.removesuffix("_history") in METHODS)
-EXTRA = ("ours_history", "maml_at_training_rate", *(m.name for m in WINDOW_ROWS if m.name != "ours_history"))
-EXTRA += ("maml_at_training_rate_history", *(m.name for m in CANDIDATES))
+# Not in 'all': ask for them with --methods. 'window' is the main rows with the window.
+WINDOW = tuple(m.name for m in WINDOW_ROWS if m.name.removesuffix("_window") in METHODS)
+EXTRA = ("ours_window", "maml_at_training_rate", *(m.name for m in WINDOW_ROWS if m.name != "ours_window"))
+EXTRA += ("maml_at_training_rate_window", *(m.name for m in CANDIDATES))
 RATIO_TOP = 1.6  # the ratio plot's upper limit
 BUDGETS = (1000, 2000, 5000, 10000, 20000, 60000)
 # Slowest first, so two workers finish together (measured meta-updates per second, one thread).
 COST = {"maml": 4, "reptile": 2, "ours_no_bias_reduction": 1.5, "cavia": 1.5}
-COST |= {f"{m}_history": 1.2 * c for m, c in (*COST.items(), ("ours", 1), ("supervised_fixed", 0.5))}
-COST["ours_from_reptile_history"] = 1.8
+COST |= {f"{m}_window": 1.2 * c for m, c in (*COST.items(), ("ours", 1), ("supervised_fixed", 0.5))}
+COST["ours_from_reptile_window"] = 1.8
 
 
 def eval_path(out: Path, method: str, steps: int) -> Path:
@@ -93,7 +93,7 @@ def run_method(
 def evaluate_checkpoint(stem: Path, method: str, unseen, path: Path, info: dict, repeats: int, seed: int) -> None:
     net, norm, _, _ = checkpoint.load(stem)
     m = make(method)
-    data = UserBatches(unseen, norm, net.config.history)
+    data = UserBatches(unseen, norm, net.config.window)
     m.prepare(data)
     t0 = time.perf_counter()
     # The same generator seed for every method and budget: the same support and query rows.

@@ -7,7 +7,7 @@ model: each row's prediction reads the rows of its trial before it, as a stream'
 batch's sums are kept, so each drift test, and each of its settings, reads the same scores:
 the service's two change tests (`helps`, re-adapting would help: the CUSUM of the log ratio to
 φ = 0; `rose`, the error rose: the CUSUM of the log MSE) and the rule they replaced (`old`: the
-median of a 10 s window's one-second slices above 1.5× the support MSE for 3 s). Per person: when
+median of a 10 s span's one-second slices above 1.5× the support MSE for 3 s). Per person: when
 each test flagged after the change, how often each signalled on the same person streamed without
 the change, the MSE with the stale embedding and with one adapted offline on 1,000 post-change
 samples, and the MSE after re-adapting from the live rows at the flag (as `readapt` with source
@@ -19,8 +19,8 @@ import numpy as np
 from airhockey import Drift, simulate_population
 from models.api import Model
 from models.contract import INPUTS
-from models.history import join_windows
-from models.quality import PersonQuality, QualitySettings, RowBuffer, Scoring, Window
+from models.quality import PersonQuality, QualitySettings, RowBuffer, Scoring, Span
+from models.window import join_windows
 
 DT = 0.01  # the simulator's step: rows arrive at 100 Hz
 WATCH_S = 0.1  # the stream's watcher scores what is held this often
@@ -70,7 +70,7 @@ class Stream:
 
     def trial(self, pop, idx) -> None:
         x = np.concatenate([pop.state[idx], pop.robot[idx], pop.human[idx]], 1).astype(np.float32)
-        answers, a = self.folded.predict_keeping(self.bias, join_windows(x, self.model.dims, self.model.history))
+        answers, a = self.folded.predict_keeping(self.bias, join_windows(x, self.model.dims, self.model.window))
         scorer, self.episodes = self.scoring.scorer(self.s.batch_rows), self.episodes + 1
         every = round(WATCH_S / DT)
         for i in range(len(x)):
@@ -93,19 +93,19 @@ class Stream:
 
 
 class OldRule:
-    """The drift test the service had: the median of a 10 s window's one-second slices' MSE above
+    """The drift test the service had: the median of a 10 s span's one-second slices' MSE above
     `factor` × the support MSE for `hold_s` (and out of drift after as long below)."""
 
     def __init__(self, support_mse: float, factor: float = 1.5, hold_s: float = 3.0, min_rows: int = 200):
         self.support_mse, self.factor, self.hold_s, self.min_rows = support_mse, factor, hold_s, min_rows
-        self.window, self.alarm, self._crossed = Window(10.0), False, None
+        self.span, self.alarm, self._crossed = Span(10.0), False, None
         self.left_zero = None
 
     def add(self, now, adapted, population, rows) -> str | None:
-        self.window.add(now, adapted, population, rows)
-        if self.window.totals(now)[2] < self.min_rows:
+        self.span.add(now, adapted, population, rows)
+        if self.span.totals(now)[2] < self.min_rows:
             return None
-        above = self.window.median(now) > self.factor * self.support_mse
+        above = self.span.median(now) > self.factor * self.support_mse
         if above == self.alarm:
             self._crossed = None
             return None

@@ -49,11 +49,11 @@ LABELS = {
     "ours_no_ue_init": "Ours w/o UE initialization",
     "ours_no_bias_reduction": "Ours w/o UE bias reduction",
     "ours": "**Ours**",
-    "ours_history": "Ours + history window (not in the paper)",
+    "ours_window": "Ours + window (not in the paper)",
     "maml_at_training_rate": "MAML, evaluated at its training inner rate",
-    "maml_at_training_rate_history": "MAML + window, evaluated at its training inner rate",
-    "reptile_bias_history": "Reptile + window, a person's 128-float bias adapted",
-    "ours_from_reptile_history": "Ours + window, started as Reptile",
+    "maml_at_training_rate_window": "MAML + window, evaluated at its training inner rate",
+    "reptile_bias_window": "Reptile + window, a person's 128-float bias adapted",
+    "ours_from_reptile_window": "Ours + window, started as Reptile",
     "oracle": "Oracle (true user parameters)",
     "noise_floor": "Simulator noise floor",
 }
@@ -61,7 +61,7 @@ LABELS |= {f"{m}{WINDOWED}": f"{LABELS[m].strip('*')} + window" for m in PAPER_M
 # Trained once, evaluated as several rows.
 SHARED_TRAINING = {name for name, m in METHODS.items() if m.checkpoint_of}
 # Reused by the data-needs sweep and Fig. 5, and by the rows evaluated from another's training.
-KEEP_CHECKPOINTS = {"ours", "cavia", "supervised_fixed", "reptile_history"}
+KEEP_CHECKPOINTS = {"ours", "cavia", "supervised_fixed", "reptile_window"}
 
 
 @dataclass
@@ -131,7 +131,7 @@ def run_cell(
                 data_name=data_name or data_path,
                 device=proto.device,
             )
-        data = UserBatches(d.of_users(test), norm, net.config.history, proto.device)
+        data = UserBatches(d.of_users(test), norm, net.config.window, proto.device)
         m.prepare(data)
         res = evaluate_users(m, net, norm, data, test, rng, proto.n_support, proto.n_query, proto.repeats)
         rows = {r["user"]: r["adapted_mse"] for r in res["per_user"]}

@@ -30,10 +30,10 @@ def table1(figures: Path | None) -> str:
     return markdown(_json("table1_results.json"))
 
 
-def table1_history(figures: Path | None) -> str:
+def table1_ours_window(figures: Path | None) -> str:
     from research.evaluation import markdown
 
-    return markdown(_json("table1_history.json"))
+    return markdown(_json("table1_ours_window.json"))
 
 
 def table1_window(figures: Path | None) -> str:
@@ -54,7 +54,7 @@ def data_needs(figures: Path | None) -> str:
 def curves(figures: Path | None) -> str:
     from research import curves as c
 
-    result = c.summarize(DOCS / "curves", write=False, methods=(*c.METHODS, "ours_history", "maml_at_training_rate"))
+    result = c.summarize(DOCS / "curves", write=False, methods=(*c.METHODS, "ours_window", "maml_at_training_rate"))
     if figures:
         c.plot(result, figures / "learning_curves.png")
     return c.markdown(result)
@@ -63,8 +63,8 @@ def curves(figures: Path | None) -> str:
 def curves_window(figures: Path | None) -> str:
     from research import curves as c
 
-    methods = (*c.WINDOW, "maml_at_training_rate_history", "ours")
-    return c.markdown(c.summarize(DOCS / "curves", write=False, methods=methods, reference="ours_history"))
+    methods = (*c.WINDOW, "maml_at_training_rate_window", "ours")
+    return c.markdown(c.summarize(DOCS / "curves", write=False, methods=methods, reference="ours_window"))
 
 
 def sensors(figures: Path | None) -> str:
@@ -73,10 +73,10 @@ def sensors(figures: Path | None) -> str:
     return markdown(_json("sensors.json"))
 
 
-def history_choice(figures: Path | None) -> str:
-    from research.history_choice import markdown
+def window_choice(figures: Path | None) -> str:
+    from research.window_choice import markdown
 
-    return markdown(_json("history_choice.json"))
+    return markdown(_json("window_choice.json"))
 
 
 def embeddings(figures: Path | None) -> str:
@@ -125,13 +125,13 @@ def horizon_device(figures: Path | None) -> str:
 GENERATORS = {
     "sim-report": sim_report,
     "table1": table1,
-    "table1-history": table1_history,
+    "table1-ours-window": table1_ours_window,
     "table1-window": table1_window,
     "data-needs": data_needs,
     "curves": curves,
     "curves-window": curves_window,
     "sensors": sensors,
-    "history-choice": history_choice,
+    "window-choice": window_choice,
     "embeddings": embeddings,
     "drift": drift,
     "drift-one-step": drift_one_step,

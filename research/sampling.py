@@ -3,13 +3,13 @@ for evaluation (the paper's realistic protocol, §IV-B)."""
 
 import numpy as np
 
-from models.history import segment_starts, window_index, windowed
 from models.normalization import Batch, Normalizer
+from models.window import segment_starts, window_index, windowed
 from research.data import Dataset
 
 
 class WindowedRows:
-    """Rows normalized once whose inputs are read as history windows when indexed (a window is
+    """Rows normalized once whose inputs are read as window windows when indexed (a window is
     gathered only for the rows asked for, not stored for the whole dataset)."""
 
     def __init__(self, rows: Batch, window: np.ndarray):
@@ -21,16 +21,16 @@ class WindowedRows:
 
 
 class UserBatches:
-    """A dataset normalized once, with each user's rows and episodes indexed. With `history` H > 1
-    a row's inputs are its last H steps within its episode (models/history.py). `device`: where
+    """A dataset normalized once, with each user's rows and episodes indexed. With `window` H > 1
+    a row's inputs are its last H steps within its episode (models/window.py). `device`: where
     the tensors live (a GPU for training there; indices stay numpy)."""
 
-    def __init__(self, d: Dataset, norm: Normalizer, history: int = 1, device: str = "cpu"):
+    def __init__(self, d: Dataset, norm: Normalizer, window: int = 1, device: str = "cpu"):
         self.norm = norm
         b = norm.batch(d.state, d.robot, d.human, d.next_human)
         self.data = Batch(*(t.to(device) for t in b.fields()))
-        if history > 1:
-            self.data = WindowedRows(self.data, window_index(segment_starts(d.user, d.episode), history))
+        if window > 1:
+            self.data = WindowedRows(self.data, window_index(segment_starts(d.user, d.episode), window))
         self.raw = d
         self.user_ids = d.users
         self.rows = {int(u): np.flatnonzero(d.user == u) for u in self.user_ids}

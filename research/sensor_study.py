@@ -44,7 +44,7 @@ def collect(runs: Path, folds: int = 5, data: Path = Path("data"), kept: dict | 
     sweep = []
     for name, (sensors, counts) in LEVELS.items():
         cells = runs / name / "cells"
-        rows = [tuple(_mse(cells, m, f) for m in ("ours", "ours_history", "noise_floor")) for f in range(folds)]
+        rows = [tuple(_mse(cells, m, f) for m in ("ours", "ours_window", "noise_floor")) for f in range(folds)]
         rows = [r for r in rows if None not in r]
         if not rows:
             sweep += [r for r in kept["sweep"] if (r["sensors"], r["noise_counts"]) == (sensors, counts)]
@@ -57,7 +57,7 @@ def collect(runs: Path, folds: int = 5, data: Path = Path("data"), kept: dict | 
                 "noise_counts": counts,
                 "folds": len(rows),
                 "ours": float(ours.mean()),
-                "ours_history": float(hist.mean()),
+                "ours_window": float(hist.mean()),
                 "noise_floor": float(floor.mean()),
                 "ratio": float(ratio.mean()),
                 "ratio_sd": float(ratio.std(ddof=1)) if len(ratio) > 1 else 0.0,
@@ -97,7 +97,7 @@ def markdown(doc: dict) -> str:
             n = r["noise_counts"]
             what, noise = "device sensors", f"{n} count{'' if n == 1 else 's'} ({n * q * 1e3:.3f} mm)" if n else "none"
         lines.append(
-            f"| {what} | {noise} | {r['folds']} | {r['ours']:.3e} | {r['ours_history']:.3e} | {r['noise_floor']:.3e} | "
+            f"| {what} | {noise} | {r['folds']} | {r['ours']:.3e} | {r['ours_window']:.3e} | {r['noise_floor']:.3e} | "
             f"{r['ratio']:.3f} ± {r['ratio_sd']:.3f} | {r['excess_ratio']:.3f} ± {r['excess_ratio_sd']:.3f} |"
         )
     return "\n".join(lines) + "\n"

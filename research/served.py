@@ -2,7 +2,7 @@
 cross-validation of the candidates (`fastadapt evaluate --methods served --seeds 3`, its cells in
 docs/served/cells/) and their learning curves on the unseen people, one run a seed
 (docs/served/curves/s{seed}/), each paired person by person with today's served model (ours with the
-window, docs/curves/evals/ours_history_{steps}.json) and with Reptile's weights unadapted."""
+window, docs/curves/evals/ours_window_{steps}.json) and with Reptile's weights unadapted."""
 
 import json
 from pathlib import Path
@@ -11,8 +11,8 @@ import numpy as np
 
 from research.evaluation import LABELS
 
-REFERENCE = "ours_history"
-UNADAPTED = "reptile_history (unadapted)"  # Reptile's weights as they are: the row to beat
+REFERENCE = "ours_window"
+UNADAPTED = "reptile_window (unadapted)"  # Reptile's weights as they are: the row to beat
 
 
 def _cells(cells_dir: Path) -> dict[str, dict[tuple, dict]]:
@@ -20,8 +20,8 @@ def _cells(cells_dir: Path) -> dict[str, dict[tuple, dict]]:
     for p in sorted(cells_dir.glob("*.json")):
         c = json.loads(p.read_text())
         out.setdefault(c["method"], {})[c["fold"], c["seed"]] = c
-    if "reptile_history" in out:  # the same cells read before adapting
-        out[UNADAPTED] = {k: {**c, "per_user": c["per_user_unadapted"]} for k, c in out["reptile_history"].items()}
+    if "reptile_window" in out:  # the same cells read before adapting
+        out[UNADAPTED] = {k: {**c, "per_user": c["per_user_unadapted"]} for k, c in out["reptile_window"].items()}
     return out
 
 
@@ -58,7 +58,7 @@ def curves(curves_dir: Path, reference_dir: Path, steps: int) -> dict:
             e = json.loads(p.read_text())
             seed = seed_dir.name
             for name, values in ((e["method"], e["per_user"]), (UNADAPTED, e["population_per_user"])):
-                if name == UNADAPTED and e["method"] != "reptile_history":
+                if name == UNADAPTED and e["method"] != "reptile_window":
                     continue
                 r = np.array([values[u] / served[u] for u in served])
                 gain = [1 - e["per_user"][u] / e["population_per_user"][u] for u in served]
@@ -72,10 +72,10 @@ def curves(curves_dir: Path, reference_dir: Path, steps: int) -> dict:
 
 NAMES = {
     UNADAPTED: "Reptile + window, unadapted",
-    "reptile_history": "Reptile + window, every weight fine-tuned (not servable: a person would be every weight)",
+    "reptile_window": "Reptile + window, every weight fine-tuned (not servable: a person would be every weight)",
     REFERENCE: "Ours + window (served today)",
 }
-ORDER = (REFERENCE, UNADAPTED, "reptile_history", "reptile_bias_history", "ours_from_reptile_history")
+ORDER = (REFERENCE, UNADAPTED, "reptile_window", "reptile_bias_window", "ours_from_reptile_window")
 
 
 def _label(m: str) -> str:

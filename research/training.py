@@ -10,8 +10,8 @@ import torch
 from tqdm import tqdm
 
 from models import checkpoint
-from models.history import alone
 from models.normalization import Batch, Normalizer
+from models.window import alone
 from research.data import Dataset
 from research.methods.base import Method
 from research.protocol import evaluate_users
@@ -60,18 +60,18 @@ def train(
     val_users = list(val_users or [])
     train_users = np.array([u for u in d.users if u not in val_users])
     norm = Normalizer.fit(d.of_users(train_users), method.cfg.target)
-    data = UserBatches(d, norm, method.cfg.widths.history, device)
+    data = UserBatches(d, norm, method.cfg.widths.window, device)
     method.prepare(data)
     net = method.build(method.cfg.widths.net_config(d.dims)).to(device)
     opt = torch.optim.Adam(net.parameters(), lr=method.cfg.outer_lr)
-    start, history, spent = 0, [], 0.0
+    start, validation_log, spent = 0, [], 0.0
     if state_path and Path(state_path).exists():
         saved = torch.load(state_path, weights_only=False, map_location=device)
         net.load_state_dict(saved["net"])
         opt.load_state_dict(saved["opt"])
         rng.bit_generator.state = saved["rng"]
         torch.set_rng_state(saved["torch_rng"].cpu())
-        start, history, spent = saved["step"], saved["validation_log"], saved["seconds"]
+        start, validation_log, spent = saved["step"], saved["validation_log"], saved["seconds"]
     log = open(log_path, "a") if log_path else None  # noqa: SIM115
     t0 = time.perf_counter() - spent
     bar = tqdm(range(start + 1, steps + 1), desc=f"train {method.name}", disable=not progress, mininterval=2)
@@ -79,7 +79,7 @@ def train(
         method.begin_step(step, steps)
         support, query = method.sample(data, train_users, rng)
         if method.cfg.window_dropout:
-            query = without_windows(query, method.cfg.widths.history, method.cfg.window_dropout, rng)
+            query = without_windows(query, method.cfg.widths.window, method.cfg.window_dropout, rng)
         loss, stats = method.meta_loss(net, support, query)
         opt.zero_grad()
         loss.backward()
@@ -99,7 +99,7 @@ def train(
                 "val_population_mse": v["population_mse"],
                 "val_zero_velocity_mse": v["zero_velocity_mse"],
             }
-            history.append(row)
+            validation_log.append(row)
             msg = json.dumps(row)
             if progress:
                 tqdm.write(msg)
@@ -114,27 +114,27 @@ def train(
                     step,
                     net,
                     norm,
-                    describe(d, method, train_users, val_users, step, seed, seconds, history, data_name),
+                    describe(d, method, train_users, val_users, step, seed, seconds, validation_log, data_name),
                 )
                 net.train()
             if state_path:
-                save_state(state_path, net, opt, rng, step, history, seconds)
+                save_state(state_path, net, opt, rng, step, validation_log, seconds)
     elapsed = time.perf_counter() - t0
     if log:
         log.close()
     net.eval()
-    info = describe(d, method, train_users, val_users, steps, seed, elapsed, history, data_name)
+    info = describe(d, method, train_users, val_users, steps, seed, elapsed, validation_log, data_name)
     version = checkpoint.save(out, net, norm, method.cfg.adapt, method.name, info) if out else None
     return net, norm, info, version
 
 
-def without_windows(b: Batch, history: int, p: float, rng: np.random.Generator) -> Batch:
-    """`b` with a random fraction `p` of its rows reading their row alone (models/history.alone)."""
+def without_windows(b: Batch, window: int, p: float, rng: np.random.Generator) -> Batch:
+    """`b` with a random fraction `p` of its rows reading their row alone (models/window.alone)."""
     rows = torch.as_tensor(rng.random(b.xs.shape[:-1]) < p, device=b.xs.device)
-    return Batch(*(alone(x, history, rows) for x in (b.xs, b.xr, b.xh)), b.y, b.target)
+    return Batch(*(alone(x, window, rows) for x in (b.xs, b.xr, b.xh)), b.y, b.target)
 
 
-def describe(d, method, train_users, val_users, steps, seed, seconds, history, data_name) -> dict:
+def describe(d, method, train_users, val_users, steps, seed, seconds, validation_log, data_name) -> dict:
     """The checkpoint's `training` record (and the data's kinematics, which forecasts read)."""
     return {
         **({"kinematics": d.meta["kinematics"]} if "kinematics" in d.meta else {}),
@@ -149,12 +149,12 @@ def describe(d, method, train_users, val_users, steps, seed, seconds, history, d
             "method_config": method.cfg.to_dict(),
             "code_revision": code_revision(),
             "torch": torch.__version__,
-            "validation_log": list(history),
+            "validation_log": list(validation_log),
         },
     }
 
 
-def save_state(path, net, opt, rng, step, history, seconds) -> None:
+def save_state(path, net, opt, rng, step, validation_log, seconds) -> None:
     """Written whole or not at all: a run killed mid-write resumes from the previous milestone."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -164,7 +164,7 @@ def save_state(path, net, opt, rng, step, history, seconds) -> None:
         "rng": rng.bit_generator.state,
         "torch_rng": torch.get_rng_state(),
         "step": step,
-        "validation_log": history,
+        "validation_log": validation_log,
         "seconds": seconds,
     }
     torch.save(state, path.with_suffix(".tmp"))

@@ -9,10 +9,10 @@ set -e
 JOBS=${JOBS:-1}
 fastadapt simulate --users 20 --seed 0 --sensors device --out data/device.npz
 fastadapt evaluate --data data/device.npz --config cpu --jobs "$JOBS" --out runs/device \
-  --methods ours,ours_history,supervised_fixed,supervised_finetuned,supervised_fixed_history,supervised_finetuned_history,zero_velocity,noise_floor
+  --methods ours,ours_window,supervised_fixed,supervised_finetuned,supervised_fixed_window,supervised_finetuned_window,zero_velocity,noise_floor
 for n in ${NOISE_LEVELS:-4}; do
   fastadapt simulate --users 20 --seed 0 --sensors device --sensor-noise "$n" --out "data/device_noise$n.npz"
   fastadapt evaluate --data "data/device_noise$n.npz" --config cpu --jobs "$JOBS" --out "runs/device_noise$n" \
-    --methods ours,ours_history,noise_floor
+    --methods ours,ours_window,noise_floor
 done
 python -m research.sensor_study runs docs/sensors.json

@@ -1,11 +1,13 @@
 """Settings, validated once at start-up (environment variables prefixed FASTADAPT_)."""
 
 import ipaddress
+import os
+import warnings
 from pathlib import Path
 from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError
 
@@ -29,13 +31,43 @@ def _checkpoint_exists(stem: Path) -> Path:
     return stem
 
 
+# Settings renamed in this release, still read under their old names until the next one.
+RENAMED = {"quality_window_s": "quality_span_s"}
+
+
+class _RenamedEnv(PydanticBaseSettingsSource):
+    """FASTADAPT_ variables under an old name of RENAMED, where the new name is not set."""
+
+    def get_field_value(self, field, field_name):  # unused: __call__ reads the old names itself
+        return None, field_name, False
+
+    def __call__(self) -> dict:
+        found = {}
+        for old, new in RENAMED.items():
+            value = os.environ.get(f"FASTADAPT_{old.upper()}")
+            if value is not None:
+                warnings.warn(
+                    f"FASTADAPT_{old.upper()} is now FASTADAPT_{new.upper()}; the old name goes in the next release",
+                    FutureWarning,
+                    stacklevel=2,
+                )
+                found[new] = value
+        return found
+
+
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="FASTADAPT_", extra="forbid")
+
+    @classmethod
+    def settings_customise_sources(
+        cls, settings_cls, init_settings, env_settings, dotenv_settings, file_secret_settings
+    ):
+        return init_settings, env_settings, _RenamedEnv(settings_cls), dotenv_settings, file_secret_settings
 
     checkpoint: Path = Field(SHIPPED, description="checkpoint stem (NAME for NAME.safetensors + NAME.json)")
     window_checkpoint: str = Field(
         "auto",
-        description="a second model that reads a history window, answering the clients that feed it one for the "
+        description="a second model that reads a window, answering the clients that feed it one for the "
         "people registered with episodes: a checkpoint stem, none, or auto (the shipped window model beside a "
         "one-step checkpoint, none beside one that reads a window itself)",
     )
@@ -165,10 +197,10 @@ class Settings(BaseSettings):
         0.2, gt=0, le=60, description="how often the change feed is read (the backstop interval on PostgreSQL)"
     )
     live_quality: bool = Field(True, description="score each stream answer against the next row (live quality)")
-    quality_window_s: float = Field(
-        10.0, gt=0, le=3600, description="live quality: the rolling window of each person's scored stream rows"
+    quality_span_s: float = Field(
+        10.0, gt=0, le=3600, description="live quality: the rolling span of each person's scored stream rows"
     )
-    quality_min_rows: int = Field(200, ge=1, description="live quality: fewer rows in the window give no verdict")
+    quality_min_rows: int = Field(200, ge=1, description="live quality: fewer rows in the span give no verdict")
     drift_slice_s: float = Field(
         0.5, gt=0, le=60, description="the drift tests read each person's scored rows in slices this long ..."
     )
@@ -235,12 +267,12 @@ class Settings(BaseSettings):
             raise ValueError(f"auth can be turned off only on a loopback host, not {self.host!r}")
         return self
 
-    def resolved_window_checkpoint(self, primary_history: int) -> Path | None:
+    def resolved_window_checkpoint(self, primary_window: int) -> Path | None:
         """The window model's stem, or None to serve the checkpoint alone."""
         if self.window_checkpoint == "none":
             return None
         if self.window_checkpoint == "auto":
-            return SHIPPED_WINDOW if primary_history == 1 else None
+            return SHIPPED_WINDOW if primary_window == 1 else None
         return Path(self.window_checkpoint)
 
     def resolved_horizon_checkpoint(self) -> Path | None:
@@ -253,7 +285,7 @@ class Settings(BaseSettings):
 
     def quality(self) -> QualitySettings:
         return QualitySettings(
-            window_s=self.quality_window_s,
+            span_s=self.quality_span_s,
             min_rows=self.quality_min_rows,
             slice_s=self.drift_slice_s,
             learn_s=self.drift_learn_s,

@@ -77,15 +77,15 @@ def load_models(settings: Settings) -> Models:
     """The checkpoint and the window model beside it (FASTADAPT_WINDOW_CHECKPOINT), which must read
     a window, take the same rows and stand beside a model that reads none."""
     model = _load(settings.checkpoint, "FASTADAPT_CHECKPOINT")
-    stem = settings.resolved_window_checkpoint(model.history)
+    stem = settings.resolved_window_checkpoint(model.window)
     window = None
     if stem is not None:
         window = _load(stem, "FASTADAPT_WINDOW_CHECKPOINT")
         why = None
-        if model.history > 1:
-            why = f"the checkpoint reads a window itself (history {model.history}): set none"
-        elif window.history == 1:
-            why = f"{stem} reads no window (history 1)"
+        if model.window > 1:
+            why = f"the checkpoint reads a window itself (window {model.window}): set none"
+        elif window.window == 1:
+            why = f"{stem} reads no window (window 1)"
         elif window.dims != model.dims:
             why = f"{stem} takes rows of widths {window.dims}, the checkpoint {model.dims}"
         if why:
@@ -107,7 +107,7 @@ def _horizon_model(settings: Settings, model: Model, window: Model | None) -> Mo
         why = f"{stem} is not a horizon model (no horizon.base_model_version and kinematics in its JSON)"
     elif base not in served:
         why = f"{stem} reads the vectors of model {base}, which this server does not serve ({', '.join(served)})"
-    elif served[base].history != horizon.history or served[base].personal != horizon.personal:
+    elif served[base].window != horizon.window or served[base].personal != horizon.personal:
         why = f"{stem} reads another window or person's vector than its base model {base}"
     if why and settings.horizon_checkpoint == "auto":
         log.info("no horizon model: %s", why)

@@ -70,13 +70,13 @@ def trained_again(small_dataset, tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
-def trained_history(small_dataset, tmp_path_factory):
+def trained_window(small_dataset, tmp_path_factory):
     """A small model of ours that reads the last 4 steps of each input block."""
     from research.methods import make
     from research.training import train
 
-    stem = tmp_path_factory.mktemp("ckpt_history") / "history"
-    train(small_dataset, make("ours", hidden=32, history=4), steps=150, seed=0, out=stem, progress=False)
+    stem = tmp_path_factory.mktemp("ckpt_window") / "window"
+    train(small_dataset, make("ours", hidden=32, window=4), steps=150, seed=0, out=stem, progress=False)
     return stem
 
 
@@ -87,7 +87,7 @@ def trained_reptile_bias(small_dataset, tmp_path_factory):
     from research.training import train
 
     stem = tmp_path_factory.mktemp("ckpt_reptile_bias") / "reptile_bias"
-    method = make("reptile_bias_history", hidden=32, history=4)
+    method = make("reptile_bias_window", hidden=32, window=4)
     train(small_dataset, method, steps=60, seed=0, out=stem, progress=False)
     return stem
 

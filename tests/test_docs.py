@@ -3,6 +3,8 @@
 import re
 from pathlib import Path
 
+from models.files import RENAMED
+
 ROOT = Path(__file__).parent.parent
 TOP = ("models", "service", "research", "bench", "tests", "docs", "airhockey", "clients", "migrations", "scripts")
 PATH = re.compile(r"(?<![\w./-])((?:" + "|".join(TOP) + r")/[\w./*{}-]*[\w*}])")
@@ -18,10 +20,12 @@ def _sources() -> list[Path]:
 
 
 def _exists(path: str) -> bool:
-    """A file or folder, a checkpoint's stem (`NAME` for NAME.json), or `module.name` of a module."""
+    """A file or folder, a checkpoint's stem (`NAME` for NAME.json) or its old name still kept, or
+    `module.name` of a module."""
     p = ROOT / path
     module = p.with_suffix(".py") if p.suffix and not p.suffix[1:].isdigit() else None
-    return p.exists() or p.with_suffix(".json").exists() or (module is not None and module.exists())
+    kept = p.resolve() in {old.resolve() for old in RENAMED}
+    return p.exists() or p.with_suffix(".json").exists() or kept or (module is not None and module.exists())
 
 
 def _missing(text: str) -> set[str]:

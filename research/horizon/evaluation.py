@@ -118,10 +118,10 @@ def contrast(forecaster, pairs_source: ProblemSource, a_rows, b_rows, bias, hori
     }
 
 
-def cells(forecasters: dict, plans: Dataset, pairs: Dataset, seed: int, human_std, history: int = 10) -> dict:
+def cells(forecasters: dict, plans: Dataset, pairs: Dataset, seed: int, human_std, window: int = 10) -> dict:
     """{method: {user: metrics}} for every forecaster on every person of `plans` (and `pairs`)."""
     horizon = int(plans.meta["plans"]["horizon"])
-    src, pair_src = ProblemSource(plans, history), ProblemSource(pairs, history)
+    src, pair_src = ProblemSource(plans, window), ProblemSource(pairs, window)
     out = {name: {} for name in forecasters}
     for u in plans.users:
         rng = np.random.default_rng([seed, int(u)])

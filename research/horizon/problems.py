@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.history import segment_starts
+from models.window import segment_starts
 from research.data import Dataset
 
 
@@ -54,15 +54,15 @@ class Problems:
 class ProblemSource:
     """Builds Problems from a dataset's rows (the episode starts computed once)."""
 
-    def __init__(self, d: Dataset, history: int):
-        self.d, self.history = d, history
+    def __init__(self, d: Dataset, window: int):
+        self.d, self.window = d, window
         self.rows = joined(d)
         self.episode_start = segment_starts(d.user, d.episode)
 
     def at(self, starts: np.ndarray, horizon: int) -> Problems:
         d, starts = self.d, np.asarray(starts)
         ahead = starts[:, None] + np.arange(horizon)[None]
-        lags = np.arange(self.history - 1, 0, -1)[None]
+        lags = np.arange(self.window - 1, 0, -1)[None]
         past = np.maximum(starts[:, None] - lags, self.episode_start[starts][:, None])
         return Problems(
             state=d.state[starts].astype(np.float32),

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from models import checkpoint
-from models.files import SHIPPED, SHIPPED_HISTORY, SHIPPED_WINDOW
+from models.files import SHIPPED, SHIPPED_OURS_WINDOW, SHIPPED_WINDOW
 from models.horizon import Kinematics
 from research.data import load_npz
 from research.horizon import evaluation as ev
@@ -35,7 +35,7 @@ def forecasters(kin: Kinematics, runs: Path, seed: int, base=SHIPPED_WINDOW) -> 
         "constant_velocity": ev.Kinematic(1, kin, hd),
         "constant_acceleration": ev.Kinematic(2, kin, hd),
         "ours": ev.Rolled(SHIPPED, kin),
-        "ours_window": ev.Rolled(SHIPPED_HISTORY, kin),
+        "ours_window": ev.Rolled(SHIPPED_OURS_WINDOW, kin),
         "served": ev.Rolled(base, kin),
         "served_horizon": ev.Rolled(runs / f"horizon_s{seed}", kin, vectors_from=base),
         "plan_blind": ev.Rolled(runs / f"plan_blind_s{seed}", kin, vectors_from=base, hold_force=True),

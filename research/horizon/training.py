@@ -44,7 +44,7 @@ def torch_step(p, norm, vector: torch.Tensor, personal: str, past: torch.Tensor)
     out_std = torch.as_tensor(norm.std[key], dtype=torch.float32)
     c = p.config
     cuts = (c.state_dim, c.state_dim + c.robot_dim)
-    window = past[:, -(c.history - 1) :] if c.history > 1 else past[:, :0]
+    window = past[:, -(c.window - 1) :] if c.window > 1 else past[:, :0]
 
     def step(row: torch.Tensor) -> torch.Tensor:
         nonlocal window
@@ -100,7 +100,7 @@ def rollout_tune(
     human_std = torch.as_tensor(norm.std["human"], dtype=torch.float32)
     users = d.users
     vectors = person_vectors(base, d, users, rng)
-    source = ProblemSource(d, p.config.history)
+    source = ProblemSource(d, p.config.window)
     curriculum = tuple(sorted({min(h, segment_length(d)) for h in CURRICULUM}))
     starts = {h: {int(u): start_rows(d, h, np.flatnonzero(d.user == u)) for u in users} for h in curriculum}
     opt = torch.optim.Adam(p.parameters(), lr=lr)

@@ -1,6 +1,6 @@
 """One module per method of the paper's Table I. `make(name)` builds one with its settings from
 `config.config_for`; `TABLE_I` lists the rows in the paper's order. Every row that takes the
-network's inputs also has a `NAME_history` variant reading the history window (`WINDOW_ROWS`)."""
+network's inputs also has a `NAME_window` variant reading the window (`WINDOW_ROWS`)."""
 
 from research.methods.base import Method
 from research.methods.cavia import CAVIA, OursNoBiasReduction, OursNoInit
@@ -16,12 +16,12 @@ PAPER_ROWS = (Fixed, FineTuned, MAML, Reptile, MAMLMRN, ANIL, CAVIA, OursNoInit,
 
 
 def with_window(cls: type[Method]) -> type[Method]:
-    """`cls` reading the last H steps of each input block (models/history.py; H from config.py)
+    """`cls` reading the last H steps of each input block (models/window.py; H from config.py)
     instead of the current row only; its training, inner loop and evaluation are unchanged."""
-    attrs = {"name": f"{cls.name}{WINDOWED}", "__doc__": f"{cls.__name__} with the history window."}
+    attrs = {"name": f"{cls.name}{WINDOWED}", "__doc__": f"{cls.__name__} with the window."}
     if cls.checkpoint_of:
         attrs["checkpoint_of"] = f"{cls.checkpoint_of}{WINDOWED}"
-    return type(f"{cls.__name__}WithHistory", (cls,), attrs)
+    return type(f"{cls.__name__}WithWindow", (cls,), attrs)
 
 
 WINDOW_ROWS = tuple(with_window(m) for m in PAPER_ROWS)
@@ -43,12 +43,12 @@ METHODS: dict[str, type[Method]] = {
 }
 # Rows computed without training.
 REFERENCE_ROWS = ("zero_velocity", "noise_floor")
-DIAGNOSTICS = ("maml_at_training_rate", "maml_at_training_rate_history")  # evaluated in the learning curves only
+DIAGNOSTICS = ("maml_at_training_rate", "maml_at_training_rate_window")  # evaluated in the learning curves only
 # The paper's rows, ours with the window and the oracle (`--methods all`); then every row with the
-# window (`--methods window`: Table I again, each ratio paired with ours_history).
-TABLE_I = ("zero_velocity", *(m.name for m in PAPER_ROWS), "ours_history", "oracle", "noise_floor")
+# window (`--methods window`: Table I again, each ratio paired with ours_window).
+TABLE_I = ("zero_velocity", *(m.name for m in PAPER_ROWS), "ours_window", "oracle", "noise_floor")
 TABLE_I_WINDOW = ("zero_velocity", *(m.name for m in WINDOW_ROWS), "ours", "noise_floor")
-SERVED = ("ours_history", "reptile_history", *(m.name for m in CANDIDATES))  # `--methods served`
+SERVED = ("ours_window", "reptile_window", *(m.name for m in CANDIDATES))  # `--methods served`
 
 
 def trained_as(name: str) -> str:

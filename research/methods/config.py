@@ -9,10 +9,10 @@ from models.normalization import TARGETS
 
 # Not given by the paper; chosen on training users only (docs/RESULTS.md, "Choosing λ1, λ2 and d").
 LAMBDA_INIT, LAMBDA_BIAS, DECAY = 1.0, 1.0, 0.9
-# Not in the paper: the history window of every NAME_history method, chosen for ours on training
-# users only (scripts/choose_history.sh; docs/RESULTS.md, "A model that sees intention").
-HISTORY = 10
-WINDOWED = "_history"  # the suffix of a method's windowed variant
+# Not in the paper: the window of every NAME_window method, chosen for ours on training
+# users only (scripts/choose_window.sh; docs/RESULTS.md, "A model that sees intention").
+WINDOW_STEPS = 10
+WINDOWED = "_window"  # the suffix of a method's windowed variant
 # Not in the paper: reptile_bias's rate on the bias of integrating layer 2 (5 SGD steps), chosen on
 # training users only (research/bias_choice.py, docs/bias_choice.json: 0.8 % gain at 0.01, 18.4 %
 # from 1 on), and the share of ours_from_reptile's meta-updates trained as Reptile.
@@ -29,7 +29,7 @@ class Widths:
     human_width: int = 32
     hidden: int = 128
     encoder_hidden: int = 128
-    history: int = 1  # steps of each input block the network sees (1: the paper's one-step input)
+    window: int = 1  # steps of each input block the network sees (1: the paper's one-step input)
 
     def net_config(self, dims: dict[str, int]) -> NetConfig:
         return NetConfig(dims["state"], dims["robot"], dims["human"], **asdict(self))
@@ -47,7 +47,7 @@ class MethodConfig:
     lambda_bias: float = LAMBDA_BIAS  # λ2: pushes the mean adapted φ′ toward zero
     target: str = "residual"  # or "position"; the step y − human measured better (docs/RESULTS.md)
     widths: Widths = field(default_factory=Widths)
-    # With a history window: the fraction of query rows trained with their row alone repeated (what
+    # With a window: the fraction of query rows trained with their row alone repeated (what
     # the service reads from a client that sends no recent rows); 0 in the paper's protocol.
     window_dropout: float = 0.0
     # ours_from_reptile: the fraction of the meta-updates trained as Reptile before Algorithm 1.
@@ -99,7 +99,7 @@ OVERRIDES = (
 
 def config_for(name: str, **overrides) -> MethodConfig:
     """The settings of method `name`, with `overrides` (names from OVERRIDES) applied. A windowed
-    variant (NAME_history) has NAME's settings and the history window."""
+    variant (NAME_window) has NAME's settings and the window."""
     windowed = name.endswith(WINDOWED)
     name = name.removesuffix(WINDOWED)
     k, n = (5, 200) if name in _SEVERAL_USERS else (1, 1000)
@@ -111,7 +111,7 @@ def config_for(name: str, **overrides) -> MethodConfig:
         adapt = train_adapt
     if name == "reptile_bias":  # a person's 128 bias floats, at the rate chosen on training users
         adapt = replace(adapt, lr=BIAS_LR)
-    widths = Widths(history=HISTORY if windowed else 1)
+    widths = Widths(window=WINDOW_STEPS if windowed else 1)
     warm = {"reptile_start": REPTILE_START} if name == "ours_from_reptile" else {}
     return override(MethodConfig(k, n, n, train_adapt, adapt, widths=widths, **warm), **overrides)
 

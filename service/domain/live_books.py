@@ -98,4 +98,4 @@ class Books:
 
 def _recency(report: dict) -> tuple:
     idle = report.get("idle_s")
-    return (idle if idle is not None else float("inf"), -report["rows_in_window"])
+    return (idle if idle is not None else float("inf"), -report["rows_in_span"])

@@ -173,7 +173,7 @@ class LiveQuality:
                 "live_mse": live,
                 "live_mse_population": population,
                 "live_gain": None if not population else 1 - live / population,
-                "rows_in_window": rows,
+                "rows_in_span": rows,
                 "rows_scored": person.scored if person else 0,
                 "scored_for_s": None if person is None or person.since is None else now - person.since,
                 "idle_s": None if person is None else now - person.last,
@@ -183,7 +183,7 @@ class LiveQuality:
                     "readapt_helps": self._signal(person.helps if person else None),
                     "error_rose": self._signal(person.rose if person else None),
                 },
-                "window_s": self.s.window_s,
+                "span_s": self.s.span_s,
                 "buffered_rows": len(buffer) if buffer else 0,
                 "buffered_by": by_source,
                 "refused_implausible": implausible,
@@ -332,7 +332,7 @@ def record_refusals(sessions, user_id: str, refused: dict[str, dict]) -> None:
 def record_drift(sessions, user_id: str, event: str, report: dict) -> None:
     """The audit event of entering or leaving drift (where the store can take it: the state and its
     counter change either way)."""
-    detail = {k: report[k] for k in ("embedding_version", "live_mse", "support_mse", "rows_in_window")}
+    detail = {k: report[k] for k in ("embedding_version", "live_mse", "support_mse", "rows_in_span")}
     try:
         with sessions() as s, s.begin():
             queries.audit(s, "live-quality", "drift", user_id, event, detail)

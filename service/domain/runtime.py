@@ -13,8 +13,8 @@ from threadpoolctl import threadpool_limits
 
 from models.api import Model
 from models.folded import FoldedPredictor
-from models.history import join_windows
 from models.horizon import Kinematics, forecast
+from models.window import join_windows
 from service.domain.embedding_space import ServedSpace
 from service.errors import BadInput, NoForecasts, StaleEmbedding, UnknownUser
 from service.store.orm import Embedding
@@ -22,7 +22,7 @@ from service.store.orm import Embedding
 
 @dataclass(frozen=True)
 class Models:
-    """The model a server serves and, beside it, a model that reads a history window: it answers
+    """The model a server serves and, beside it, a model that reads a window: it answers
     the clients that feed it a window (a stream, `recent`) for the people registered with episodes,
     whose version then holds an embedding of each (docs/RESULTS.md §11, "The shipped default")."""
 
@@ -79,7 +79,7 @@ class Runtime:
         self.model, self.window = models.model, models.window
         self.folded = self.model.folded()
         self.window_folded = self.window.folded() if self.window is not None else None
-        self.history = max(self.model.history, self.window.history if self.window is not None else 1)
+        self.longest_window = max(self.model.window, self.window.window if self.window is not None else 1)
         self.horizon = models.horizon
         self.horizon_folded = self.horizon.folded() if self.horizon is not None else None
         self.horizon_base = self.horizon.info["horizon"]["base_model_version"] if self.horizon is not None else None
@@ -181,10 +181,10 @@ class Runtime:
     # The math ------------------------------------------------------------------------------
     def answering(self, user: CachedUser, fed: bool) -> tuple[CachedUser, FoldedPredictor, int]:
         """Who answers a person: the window model's embedding where the client feeds a window and
-        the person has one, else this server's model's. (embedding, its predictor, its history H)."""
+        the person has one, else this server's model's. (embedding, its predictor, its window H)."""
         if fed and user.window is not None:
-            return user.window, self.window_folded, self.window.history
-        return user, self.folded, self.model.history
+            return user.window, self.window_folded, self.window.window
+        return user, self.folded, self.model.window
 
     def forecast(self, user: CachedUser, fed: bool, x: np.ndarray, recent: np.ndarray | None, reference, gains):
         """Positions and velocities (K, T, dh) of a person's hand under K plans (models/horizon.py),
@@ -205,21 +205,21 @@ class Runtime:
         self, user_id: str, rows: np.ndarray, recent: np.ndarray | None = None
     ) -> tuple[np.ndarray, CachedUser]:
         """Joined, checked float32 rows in time order, each asked about, and the rows before them if
-        the client sent them (`recent`; then the window model may answer). With a history model
+        the client sent them (`recent`; then the window model may answer). With a window model
         each row reads its window from the rows before it."""
-        user, folded, history = self.answering(self.cached(user_id), recent is not None)
+        user, folded, window = self.answering(self.cached(user_id), recent is not None)
         n = len(rows)
-        if history > 1 and recent is not None:
-            rows = np.vstack([recent[-(history - 1) :], rows])
-        return folded.predict_joined(user.bias, join_windows(rows, self.model.dims, history, n)), user
+        if window > 1 and recent is not None:
+            rows = np.vstack([recent[-(window - 1) :], rows])
+        return folded.predict_joined(user.bias, join_windows(rows, self.model.dims, window, n)), user
 
     def predict_row(
         self, user_id: str, x: np.ndarray, recent: np.ndarray | None = None
     ) -> tuple[np.ndarray, CachedUser]:
         """/predict's path: one joined, checked float32 row [state, robot, human], and the joined
         rows before it if the client sent them."""
-        user, folded, history = self.answering(self.cached(user_id), recent is not None)
-        if history == 1:
+        user, folded, window = self.answering(self.cached(user_id), recent is not None)
+        if window == 1:
             return folded.predict_joined(user.bias, x), user
-        rows = x[None] if recent is None else np.vstack([recent[-(history - 1) :], x])
-        return folded.predict_joined(user.bias, join_windows(rows, self.model.dims, history, 1))[0], user
+        rows = x[None] if recent is None else np.vstack([recent[-(window - 1) :], x])
+        return folded.predict_joined(user.bias, join_windows(rows, self.model.dims, window, 1))[0], user

@@ -54,7 +54,7 @@ def initialize(settings_fields: dict, adapts: bool, parent: int) -> None:
     torch.set_num_threads(settings.torch_threads)
     engine = make_engine(settings.database_url, 2, settings.db_pool_timeout_s, settings.db_connect_timeout_s)
     model = Model(settings.checkpoint)  # the server checked both models before it started this process
-    window = settings.resolved_window_checkpoint(model.history)
+    window = settings.resolved_window_checkpoint(model.window)
     models = Models(model, Model(window) if window is not None else None)
     use_in_this_process(settings, models, contract, session_factory(engine, write=True))
 

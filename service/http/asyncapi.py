@@ -122,7 +122,7 @@ def asyncapi(contract: InputContract) -> dict:
             "user id, 429 the key holds FASTADAPT_STREAMS_PER_KEY open streams already). "
             "Each connection is answered one message per turn of the server's loop and at most "
             "FASTADAPT_STREAM_MAX_RATE_HZ messages a second; faster frames wait. With a model that reads a "
-            "history window (GET /model: history H > 1, or a window_model beside a one-step model, which answers "
+            "window (GET /model: window H > 1, or a window_model beside a one-step model, which answers "
             "the stream of a person registered with episodes) a connection's rows are consecutive steps of one "
             "episode: each answer reads the last H rows sent on it (at first fewer: the window repeats the first "
             "row), so a new episode takes a new connection; each answer names the model that gave it. "

@@ -116,7 +116,7 @@ class InputContract:
             return None
         n = len(recent.state)
         if n > self.max_recent:
-            raise BadInput("recent.state", f"at most {self.max_recent} rows (a model reads its last history - 1)")
+            raise BadInput("recent.state", f"at most {self.max_recent} rows (a model reads its last window - 1)")
         return self.joined("recent.", recent, n)
 
     def batch(self, body) -> tuple[np.ndarray, np.ndarray | None]:

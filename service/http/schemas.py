@@ -46,14 +46,14 @@ class Support(Body):
     episode: Annotated[list[EpisodeId], Field(fail_fast=True)] | None = Field(
         None,
         description="an id per row, rows in time order; a new id starts a new episode, so no window reaches across. "
-        "Read by a model with a history window (GET /model `history` > 1; without it the rows are one episode) and "
+        "Read by a model with a window (GET /model `window` > 1; without it the rows are one episode) and "
         "by the window model beside a one-step one (GET /model `window_model`): only a support with it gets that "
         "model's embedding too. A one-step model alone ignores it.",
     )
 
 
 class Recent(Body):
-    """The steps before this one, oldest first, for a model that reads a history window."""
+    """The steps before this one, oldest first, for a model that reads a window."""
 
     state: Rows
     robot: Rows
@@ -63,7 +63,7 @@ class Recent(Body):
 RECENT = Field(
     None,
     description="the rows before the first one asked about, oldest first, of the same episode (no rows, each "
-    "list `[]`, at its start). A model with a history window H (GET /model `history`, or `window_model` "
+    "list `[]`, at its start). A model with a window H (GET /model `window`, or `window_model` "
     "beside a one-step model, which answers a request that sends them for a person registered with "
     "episodes) reads the last H - 1; with fewer the window repeats the oldest row it has, as in training. "
     "A one-step model alone ignores them.",
@@ -168,7 +168,7 @@ class PredictResponse(BaseModel):
 
 
 class PredictBatchRequest(Body):
-    """With a history model the rows are consecutive steps of one episode: each row's window is
+    """With a window model the rows are consecutive steps of one episode: each row's window is
     read from the rows before it (and from `recent`)."""
 
     user_id: str = UserId
@@ -240,7 +240,7 @@ PERSONAL = Field(
 class WindowModelInfo(BaseModel):
     model_version: str
     method: str
-    history: int = Field(description="steps of each input block one prediction reads")
+    window: int = Field(description="steps of each input block one prediction reads")
     personal: Literal["embedding", "bias"] = PERSONAL
     embedding_dim: int = Field(description="floats in a person's stored vector of this model (`window`)")
     training: dict
@@ -252,7 +252,7 @@ class ModelInfo(BaseModel):
     dims: dict[str, int]
     embedding_dim: int = Field(description="floats in a person's stored vector (`embedding`)")
     personal: Literal["embedding", "bias"] = PERSONAL
-    history: int = Field(description="steps of each input block one prediction reads (1: the current row only)")
+    window: int = Field(description="steps of each input block one prediction reads (1: the current row only)")
     adaptation: dict
     target: str
     input_bounds: dict[str, float] = Field(
@@ -260,7 +260,7 @@ class ModelInfo(BaseModel):
     )
     training: dict
     window_model: WindowModelInfo | None = Field(
-        description="the model that reads a history window served beside this one (FASTADAPT_WINDOW_CHECKPOINT): it "
+        description="the model that reads a window served beside this one (FASTADAPT_WINDOW_CHECKPOINT): it "
         "answers a stream, and a /predict or /predict/batch that sends `recent`, for a person whose version holds "
         "its embedding (registered with `support.episode`); null where none is served"
     )
@@ -290,7 +290,7 @@ class SignalOut(BaseModel):
 class DriftOut(BaseModel):
     state: Literal["no_data", "warming_up", "ok", "drift"] = Field(
         description="no_data: no stream row scored yet; warming_up: the in-control level is still being learned, or "
-        "fewer than FASTADAPT_QUALITY_MIN_ROWS in the window; drift: readapt_helps signals"
+        "fewer than FASTADAPT_QUALITY_MIN_ROWS in the span; drift: readapt_helps signals"
     )
     for_s: float | None = Field(description="seconds in the current state (ok or drift)")
     readapt_helps: SignalOut = Field(
@@ -312,11 +312,11 @@ class QualityOut(BaseModel):
     live_mse: float | None = Field(description="over the window: each answer against the position that followed")
     live_mse_population: float | None = Field(description="the same rows predicted with φ = 0")
     live_gain: float | None = Field(description="1 − live_mse / live_mse_population")
-    rows_in_window: int
+    rows_in_span: int
     rows_scored: int = Field(description="rows scored under this version in this process")
     scored_for_s: float | None = Field(description="seconds since the first of them")
     drift: DriftOut
-    window_s: float
+    span_s: float
     buffered_rows: int = Field(description="recent rows kept for POST /users/{id}/readapt with source live")
     buffered_by: dict[str, int] = Field(description="those rows by the name of the key that streamed them")
     idle_s: float | None = Field(None, description="seconds since that process last scored the person's rows")

@@ -84,3 +84,23 @@ def test_short_training_beats_zero_velocity(trained):
     last = doc["training"]["validation_log"][-1]
     assert last["val_adapted_mse"] < last["val_zero_velocity_mse"] / 5
     assert np.isfinite(last["val_population_mse"])
+
+
+def test_a_checkpoint_written_before_the_rename_is_read_under_the_new_names(trained, tmp_path):
+    stem = _copy(trained, tmp_path)
+    meta = stem.with_suffix(".json")
+    doc = json.loads(meta.read_text())
+    doc["net"]["history"] = doc["net"].pop("window")
+    doc["training"]["method_config"]["widths"]["history"] = doc["training"]["method_config"]["widths"].pop("window")
+    doc["method"] = "ours_history"
+    meta.write_text(json.dumps(doc))
+    net, _, _, read = checkpoint.load(stem)
+    assert net.config.window == 1 and read["method"] == "ours_window"
+    assert "history" not in read["training"]["method_config"]["widths"]
+
+
+def test_the_renamed_shipped_stem_is_found_under_its_old_name_with_a_warning():
+    from models.files import SHIPPED, SHIPPED_OURS_WINDOW, paths
+
+    with pytest.warns(FutureWarning, match="ours_window"):
+        assert paths(SHIPPED.with_name("history")) == paths(SHIPPED_OURS_WINDOW)

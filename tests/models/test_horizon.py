@@ -32,7 +32,7 @@ def _force(ref, hand, vel, gains):
 def _loop(model: Model, vector, pr, kin: Kinematics, forces=None):
     """The forecast step by step through Model.predict: each step's window of raw rows, the state
     moved by hand, the force recomputed from the forecast hand (or taken from `forces`)."""
-    h = model.history
+    h = model.window
     rows = [list(np.concatenate([pr.past[i, -(h - 1) :] if h > 1 else pr.past[i, :0]], 0)) for i in range(len(pr))]
     state, robot, hand = pr.state.astype(np.float64), pr.robot.astype(np.float64), pr.human.astype(np.float64)
     out = []

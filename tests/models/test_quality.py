@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from models.quality import EpisodeScorer, PersonQuality, QualitySettings, RowBuffer, Window
+from models.quality import EpisodeScorer, PersonQuality, QualitySettings, RowBuffer, Span
 
 
 def test_the_window_forgets_rows_older_than_its_span():
-    w = Window(10.0)
+    w = Span(10.0)
     w.add(0.5, 1.0, 2.0, 1)
     w.add(5.0, 3.0, 4.0, 1)
     assert list(w.totals(5.0)) == [4.0, 6.0, 2.0]

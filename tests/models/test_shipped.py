@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 
 from models.api import Model
+from models.files import SHIPPED_OURS_WINDOW
 
 DATA = Path(__file__).parent.parent / "data" / "shipped_adapt.npz"
 
@@ -18,16 +19,14 @@ def test_the_shipped_model_adapts_as_it_always_has():
     assert report.support_mse_after < report.support_mse_before and report.n_support == 500
 
 
-def test_the_shipped_history_model_reads_ten_steps_and_beats_the_one_step_model():
-    from models.files import SHIPPED
-
+def test_the_shipped_ours_window_model_reads_ten_steps_and_beats_the_one_step_model():
     z = np.load(DATA)
-    one_step, history = Model(), Model(SHIPPED.with_name("history"))
-    assert history.history == 10 and one_step.history == 1
+    one_step, window = Model(), Model(SHIPPED_OURS_WINDOW)
+    assert window.window == 10 and one_step.window == 1
     s, q = slice(0, 400), slice(400, 500)  # the batch's rows are consecutive steps of one trial
     arrays = [z[k] for k in ("state", "robot", "human", "next_human")]
     errors = []
-    for m in (one_step, history):
+    for m in (one_step, window):
         phi, _ = m.adapt(*(a[s] for a in arrays))
         pred = m.predict(phi, z["state"][q], z["robot"][q], z["human"][q])
         errors.append(np.mean((pred - z["next_human"][q]) ** 2))

@@ -59,11 +59,11 @@ def test_bad_paths_checkpoints_and_data_give_one_line(args, message, trained, da
     assert message in err and len(err.splitlines()) == 1 and "Traceback" not in err, err
 
 
-def test_without_recent_reads_each_query_row_alone(trained, trained_history, data_path):
+def test_without_recent_reads_each_query_row_alone(trained, trained_window, data_path):
     from research.assess import assess, without_recent
 
     # A one-step model reads no window: the same draws give the same numbers.
     one_step = [u["adapted_mse"] for u in assess(trained, data_path, repeats=1)["per_user"]]
     assert [u["adapted_mse"] for u in without_recent(trained, data_path, repeats=1)["per_user"]] == one_step
-    with_window = assess(trained_history, data_path, repeats=1)["adapted_mse"]
-    assert without_recent(trained_history, data_path, repeats=1)["adapted_mse"] != with_window
+    with_window = assess(trained_window, data_path, repeats=1)["adapted_mse"]
+    assert without_recent(trained_window, data_path, repeats=1)["adapted_mse"] != with_window

@@ -141,7 +141,7 @@ def test_window_dropout_gives_a_fraction_of_query_rows_their_row_alone(small_dat
     from research.sampling import UserBatches
     from research.training import without_windows
 
-    data = UserBatches(small_dataset, Normalizer.fit(small_dataset), history=5)
+    data = UserBatches(small_dataset, Normalizer.fit(small_dataset), window=5)
     _, q = data.random_pairs(small_dataset.users[:2], 10, 2000, np.random.default_rng(0))
     dropped = without_windows(q, 5, 0.3, np.random.default_rng(1))
     w, d = q.xs.unflatten(-1, (5, -1)), dropped.xs.unflatten(-1, (5, -1))

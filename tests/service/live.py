@@ -22,7 +22,7 @@ def free_port() -> int:
 # Live-quality settings for tests whose rows come faster than a robot's: slices of 0.05 s and a
 # 0.5 s learning time, so a person's level is learned and a change found within a second or two.
 FAST_DRIFT = {
-    "quality_window_s": 1,
+    "quality_span_s": 1,
     "quality_min_rows": 50,
     "drift_slice_s": 0.05,
     "drift_learn_s": 0.5,

@@ -63,7 +63,7 @@ def test_the_dashboard_lists_searches_opens_and_maps_people(browser, trained, sm
         page.wait_for_selector("#people-rows tr")
         assert page.locator("#people-rows tr").count() == 6
         expect(page.locator("#summary")).to_contain_text("6 people")
-        expect(page.locator("#service")).to_contain_text("window model")  # the history model beside it
+        expect(page.locator("#service")).to_contain_text("window model")  # the window model beside it
         page.screenshot(path=str(shots / "dashboard_people.png"), full_page=True)
 
         page.fill("#search", "cell3")

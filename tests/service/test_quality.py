@@ -28,7 +28,7 @@ def _offline(pred, human, std):
 def server(trained, tmp_path_factory):
     """One server for the module's tests (each has its own people)."""
     db = f"sqlite:///{tmp_path_factory.mktemp('quality') / 'q.db'}"
-    settings = {"quality_window_s": 60, "quality_min_rows": 50, "stream_max_rate_hz": 1e6}
+    settings = {"quality_span_s": 60, "quality_min_rows": 50, "stream_max_rate_hz": 1e6}
     with live_server(checkpoint=trained, database_url=db, **settings) as (url, keys):
         with Client(url, keys["operator"]) as c:
             yield url, keys, c
@@ -60,7 +60,7 @@ def test_live_mse_is_the_offline_mse_of_the_same_rows(server, small_dataset, tra
     model = Model(trained)
     std = model.norm.std["human"]
     population = model.predict(model.zero_embedding(), state, robot, human)
-    assert q["rows_scored"] == q["rows_in_window"] == len(state) - 1
+    assert q["rows_scored"] == q["rows_in_span"] == len(state) - 1
     assert q["live_mse"] == pytest.approx(_offline(answers, human, std), rel=1e-4)
     assert q["live_mse_population"] == pytest.approx(_offline(population, human, std), rel=1e-3)
     assert q["support_mse"] == pytest.approx(c.user("p")["current"]["support_mse_after"])

@@ -43,8 +43,8 @@ def test_readapt_moves_everyone_to_the_new_model_and_both_models_keep_serving(
         current = new.get(f"/users/{user}").json()["current"]
         assert current["model_version"] == new_version and current["created_by"].startswith("cli:")
         assert current["support_mse_after"] < current["support_mse_before"]  # better than φ = 0
-        history = new.get(f"/users/{user}/embeddings").json()["embeddings"]
-        assert [h["model_version"] for h in history] == [Model(trained).version, new_version]
+        versions = new.get(f"/users/{user}/embeddings").json()["embeddings"]
+        assert [h["model_version"] for h in versions] == [Model(trained).version, new_version]
     # The old model's server keeps serving each person's old embedding.
     old.app.state.services.feed.catch_up()
     for user, s in supports.items():

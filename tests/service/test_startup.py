@@ -147,3 +147,14 @@ def test_the_predict_plane_reads_the_schema_and_never_writes_it(trained, tmp_pat
         prepare(Settings(checkpoint=trained, database_url=f"sqlite:///{empty}", plane="predict", schema_wait_s=0))
     with sqlite3.connect(empty) as conn:
         assert conn.execute("SELECT count(*) FROM sqlite_master").fetchone() == (0,)
+
+
+def test_a_renamed_setting_is_read_under_its_old_name_with_a_warning_and_the_new_name_wins(monkeypatch):
+    from service.settings import Settings
+
+    monkeypatch.setenv("FASTADAPT_QUALITY_WINDOW_S", "30")
+    with pytest.warns(FutureWarning, match="FASTADAPT_QUALITY_SPAN_S"):
+        assert Settings().quality_span_s == 30
+    monkeypatch.setenv("FASTADAPT_QUALITY_SPAN_S", "20")
+    with pytest.warns(FutureWarning):
+        assert Settings().quality_span_s == 20

@@ -1,4 +1,4 @@
-"""Two models in one server: a one-step model and, beside it, a model that reads a history window.
+"""Two models in one server: a one-step model and, beside it, a model that reads a window.
 A person registered with episodes gets an embedding of each in one version; the window model
 answers the clients that feed it a window (a stream, `recent`), the one-step model every other
 call and every person registered without episodes. Over real servers: an adapt process, and a
@@ -16,7 +16,7 @@ from models.api import Model
 from tests.service.live import live_server
 
 
-@pytest.fixture(scope="module", params=["trained_history", "trained_reptile_bias"])
+@pytest.fixture(scope="module", params=["trained_window", "trained_reptile_bias"])
 def served(request, trained, tmp_path_factory):
     """Beside the one-step model, a window model of ours (φ) and one of Reptile's (a person's bias)."""
     window_stem = request.getfixturevalue(request.param)
@@ -45,9 +45,9 @@ def _register(client, d, user_id, user, episodes=True):
 def test_the_model_names_the_window_model_beside_it(served):
     client, one_step, window, _ = served
     info = client.model()
-    assert (info["model_version"], info["history"]) == (one_step.version, 1)
+    assert (info["model_version"], info["window"]) == (one_step.version, 1)
     assert info["window_model"]["model_version"] == window.version
-    assert info["window_model"]["history"] == 4
+    assert info["window_model"]["window"] == 4
 
 
 @pytest.mark.full  # real server processes (an adapt process)
@@ -149,10 +149,10 @@ def test_another_server_on_the_store_learns_both_through_the_change_feed(served,
             assert got.next_human == want.next_human
 
 
-def test_in_process_recent_is_answered_by_the_window_model(make_client, small_dataset, trained_history):
+def test_in_process_recent_is_answered_by_the_window_model(make_client, small_dataset, trained_window):
     """The fast loop's check of the routing (the live servers above are in the full suite)."""
-    d, window = small_dataset, Model(trained_history)
-    client = make_client(window_checkpoint=str(trained_history))
+    d, window = small_dataset, Model(trained_window)
+    client = make_client(window_checkpoint=str(trained_window))
     s, q = _rows(d, 4)
     support = {k: getattr(d, k)[s].tolist() for k in ("state", "robot", "human", "next_human")}
     stored = client.post("/adapt", json={"user_id": "p", "support": support | {"episode": d.episode[s].tolist()}})
@@ -166,16 +166,16 @@ def test_in_process_recent_is_answered_by_the_window_model(make_client, small_da
     assert client.post("/predict", json={"user_id": "p", **row}).json()["model_version"] != window.version
 
 
-def test_by_default_the_shipped_history_model_stands_beside_a_one_step_checkpoint(make_client, trained_history):
+def test_by_default_the_shipped_window_model_stands_beside_a_one_step_checkpoint(make_client, trained_window):
     from models.files import SHIPPED_WINDOW
 
     assert make_client().get("/model").json()["window_model"]["model_version"] == Model(SHIPPED_WINDOW).version
     assert make_client(window_checkpoint="none").get("/model").json()["window_model"] is None
-    assert make_client(checkpoint=trained_history).get("/model").json()["window_model"] is None  # it reads one
+    assert make_client(checkpoint=trained_window).get("/model").json()["window_model"] is None  # it reads one
 
 
 def test_readapt_gives_the_people_registered_with_episodes_a_new_window_model(
-    make_client, store_url, small_dataset, trained, trained_history, monkeypatch, capsys
+    make_client, store_url, small_dataset, trained, trained_window, monkeypatch, capsys
 ):
     from fastadapt import main
 
@@ -187,11 +187,11 @@ def test_readapt_gives_the_people_registered_with_episodes_a_new_window_model(
         if episodes:
             support["episode"] = d.episode[s].tolist()
         assert one.post("/adapt", json={"user_id": user_id, "support": support}).json()["window"] is None
-    monkeypatch.setenv("FASTADAPT_WINDOW_CHECKPOINT", str(trained_history))
+    monkeypatch.setenv("FASTADAPT_WINDOW_CHECKPOINT", str(trained_window))
     readapt = ["readapt", "--checkpoint", str(trained), "--database-url", store_url]
     assert main(readapt) == 0
     assert "re-adapted 1 people" in capsys.readouterr().out
-    both = make_client(window_checkpoint=str(trained_history))
-    assert both.get("/users/eps").json()["current"]["window"]["model_version"] == Model(trained_history).version
+    both = make_client(window_checkpoint=str(trained_window))
+    assert both.get("/users/eps").json()["current"]["window"]["model_version"] == Model(trained_window).version
     assert both.get("/users/rows").json()["current"]["version"] == 1  # no episodes: nothing for a window to read
     assert main(readapt) == 0 and "re-adapted 0 people" in capsys.readouterr().out

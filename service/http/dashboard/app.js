@@ -52,7 +52,7 @@ async function health() {
     const m = await api("/model");
     model = `model ${m.model_version} (${m.method})`;
     const w = m.window_model;
-    if (w) model += `, window model ${w.model_version} (H = ${w.history})`;
+    if (w) model += `, window model ${w.model_version} (H = ${w.window})`;
   } catch (e) { /* login */ }
   $("service").textContent = `${model} · service ${ready}`;
   $("service").className = ready === "ready" ? "ok" : "error";
@@ -103,7 +103,7 @@ async function loadQuality() {
     if (q.drift.state === "drift") tr.className = "drift";
     const ratio = q.live_mse === null ? "–" : (q.live_mse / q.support_mse).toFixed(2);
     tr.append(personCell(q.user_id), text("td", q.drift.state.replace("_", " ")), text("td", exp(q.live_mse)),
-      text("td", exp(q.support_mse)), text("td", ratio), text("td", pct(q.live_gain)), text("td", q.rows_in_window));
+      text("td", exp(q.support_mse)), text("td", ratio), text("td", pct(q.live_gain)), text("td", q.rows_in_span));
     rows.append(tr);
   }
   const drifting = page.people.filter((q) => q.drift.state === "drift").length;
@@ -143,11 +143,11 @@ async function openPerson(userId) {
   try {
     const q = await api(`/users/${encodeURIComponent(userId)}/quality`);
     const drift = q.drift.state.replace("_", " ");
-    // Rows scored earlier but none in the window (the stream stopped): the drift state still holds.
+    // Rows scored earlier but none in the span (the stream stopped): the drift state still holds.
     $("person-live").textContent = q.rows_scored === 0 ? "No live rows scored yet for this version." :
-      q.live_mse === null ? `No rows in the last ${q.window_s} s (${q.rows_scored} scored; ${drift})` :
+      q.live_mse === null ? `No rows in the last ${q.span_s} s (${q.rows_scored} scored; ${drift})` :
       `Live MSE ${exp(q.live_mse)} against ${exp(q.support_mse)} on the support (${drift}), ` +
-      `${q.rows_in_window} rows in the last ${q.window_s} s`;
+      `${q.rows_in_span} rows in the last ${q.span_s} s`;
     $("person-live").className = q.drift.state === "drift" ? "error" : "";
   } catch (e) { $("person-live").textContent = ""; }
 }

@@ -47,7 +47,7 @@ async def model_info(svc: ServicesDep, runtime: RuntimeDep):
         dims=m.dims,
         embedding_dim=m.embedding_dim,
         personal=m.personal,
-        history=m.history,
+        window=m.window,
         adaptation=m.adapt_cfg.to_dict(),
         target=m.norm.target,
         input_bounds=svc.contract.bounds,
@@ -71,7 +71,7 @@ def _info(m) -> WindowModelInfo | None:
     return WindowModelInfo(
         model_version=m.version,
         method=m.info["method"],
-        history=m.history,
+        window=m.window,
         personal=m.personal,
         embedding_dim=m.embedding_dim,
         training=_training(m),

@@ -1,5 +1,5 @@
 """/predict/stream: a WebSocket for control loops. One person per connection, one input row per
-message, one answer per message, in order; with a history model the connection's rows are one
+message, one answer per message, in order; with a window model the connection's rows are one
 episode's consecutive steps and it keeps their window. The protocol is in docs/OPERATIONS.md
 ("Streaming") and, machine readable, in asyncapi.json (`fastadapt asyncapi`); the constants below
 are its numbers."""
@@ -15,7 +15,7 @@ from fastapi import APIRouter, WebSocket
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from models.contract import INPUTS
-from models.history import join_windows
+from models.window import join_windows
 from service import metrics
 from service.domain.access import roles_for
 from service.errors import BadInput, NoForecasts, ServiceError, StaleEmbedding, UnknownUser
@@ -74,8 +74,8 @@ async def _serve(ws: WebSocket, svc: Services, user_id: str, user, key_name: str
     main = asyncio.current_task()
     scoring = svc.quality.connection(user_id, user, key_name)  # live quality (service/domain/quality.py)
     watcher = asyncio.create_task(_watch(ws, runtime, user_id, state, send_timeout, main, scoring))
-    history = runtime.history  # the longest window either model reads
-    past: deque[np.ndarray] = deque(maxlen=history)  # this connection's last rows; stacked only for a window
+    window = runtime.longest_window  # the longest window either model reads
+    past: deque[np.ndarray] = deque(maxlen=window)  # this connection's last rows; stacked only for a window
     seq = -1
     pace = Pacer(svc.settings.stream_max_rate_hz)
     try:
