@@ -16,7 +16,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from service.domain.access import KeyRing
 from service.domain.runtime import Runtime
 from service.store import queries
-from service.store.queries import CHANNEL
+from service.store.notifications import NotificationsLost, notifications
 
 log = logging.getLogger("fastadapt.feed")
 _MANY = 500  # above this many users changed at once, reload every current embedding
@@ -161,23 +161,16 @@ class ChangeFeed:
                 backoff = self.interval_s if self._safe_catch_up() else min(max(2 * backoff, 0.5), 5.0)
 
     def _listen(self) -> None:
-        """Wait on NOTIFY; read the feed at each one, and every interval in any case. A dropped
+        """Read the feed at each notification, and every interval in any case. A dropped
         connection is opened again (with back-off), followed by a catch-up: nothing is missed,
         because the feed, not the notification, says what changed."""
-        import psycopg
-
         backoff = self.interval_s
         while not self._stop.is_set():
             try:
-                with psycopg.connect(self.listen_url, autocommit=True, connect_timeout=5) as conn:
-                    conn.execute(f"LISTEN {CHANNEL}")
+                for _ in notifications(self.listen_url, self.interval_s, self._stop):
                     backoff = self.interval_s
                     self._safe_catch_up()
-                    while not self._stop.is_set():
-                        for _ in conn.notifies(timeout=self.interval_s, stop_after=1):
-                            pass
-                        self._safe_catch_up()
-            except psycopg.Error as e:
+            except NotificationsLost as e:
                 self._unhealthy(e)
                 self._stop.wait(backoff)
                 backoff = min(max(2 * backoff, 0.5), 5.0)
