@@ -10,6 +10,8 @@ from clients.errors import BadInput
 from models.api import Model
 from tests.service.live import live_server
 
+pytestmark = pytest.mark.full  # a live server of a window model trained for it; in process: test_window_serving.py
+
 
 @pytest.fixture(scope="module")
 def served(trained_window, tmp_path_factory):

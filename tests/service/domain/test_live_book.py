@@ -110,6 +110,7 @@ def test_a_new_version_during_a_stream_starts_the_book_and_the_rows_over(book):
     assert live.report("p")["buffered_rows"] == 3 and live.live_support("p", lambda k: True).used == {"robot": 3}
 
 
+@pytest.mark.full  # a population's worth of books
 def test_ten_thousand_people_streamed_once_leave_nothing_after_the_retention(book):
     runtime, live, clock = book
     for i in range(10_000):

@@ -81,6 +81,7 @@ def test_a_killed_process_is_replaced_and_the_call_in_flight_answers_restarting(
     asyncio.run(scenario())
 
 
+@pytest.mark.full  # waits out a deadline, then a new pool
 def test_a_task_past_its_deadline_is_killed_with_its_pool(offload):
     async def scenario():
         hung = offload.pids()
@@ -93,6 +94,7 @@ def test_a_task_past_its_deadline_is_killed_with_its_pool(offload):
     asyncio.run(scenario())
 
 
+@pytest.mark.full  # holds a pool busy for a second
 def test_calls_beyond_the_queue_limit_answer_busy_and_change_nothing():
     async def scenario():
         busy = []
