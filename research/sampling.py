@@ -9,7 +9,7 @@ from research.data import Dataset
 
 
 class WindowedRows:
-    """Rows normalized once whose inputs are read as window windows when indexed (a window is
+    """Rows normalized once whose inputs are read as windows when indexed (a window is
     gathered only for the rows asked for, not stored for the whole dataset)."""
 
     def __init__(self, rows: Batch, window: np.ndarray):
