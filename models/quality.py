@@ -169,7 +169,7 @@ class PersonQuality:
         return event
 
     def live(self, now: float) -> tuple[float | None, float | None, int]:
-        """(live MSE, live φ = 0 MSE, rows) over the window."""
+        """(live MSE, live φ = 0 MSE, rows) over the span."""
         adapted, population, rows = self.span.totals(now)
         if not rows:
             return None, None, 0
