@@ -17,8 +17,9 @@ def paths(stem: str | Path) -> tuple[Path, Path]:
     stem = Path(stem)
     if stem.suffix in (".json", ".safetensors"):
         stem = stem.with_suffix("")
-    for old, new in RENAMED.items():
-        if stem.resolve() == old.resolve() and not stem.with_suffix(".json").exists():
-            warnings.warn(f"{old} is now {new}; the old name goes in the next release", FutureWarning, stacklevel=2)
-            stem = new
+    for old, new in RENAMED.items():  # models/checkpoints/NAME wherever the checkout or the image has it
+        if stem.parts[-3:] == old.parts[-3:] and not stem.with_suffix(".json").exists():
+            renamed = stem.with_name(new.name)
+            warnings.warn(f"{stem} is now {renamed}; the old name goes next release", FutureWarning, stacklevel=2)
+            stem = renamed
     return stem.with_suffix(".safetensors"), stem.with_suffix(".json")

@@ -24,7 +24,7 @@ def _exists(path: str) -> bool:
     `module.name` of a module."""
     p = ROOT / path
     module = p.with_suffix(".py") if p.suffix and not p.suffix[1:].isdigit() else None
-    kept = p.resolve() in {old.resolve() for old in RENAMED}
+    kept = any(p.parts[-3:] == old.parts[-3:] for old in RENAMED)
     return p.exists() or p.with_suffix(".json").exists() or kept or (module is not None and module.exists())
 
 
