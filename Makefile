@@ -17,12 +17,12 @@ serve: setup
 
 # The dashboard's browser tests need Debian's chromium (.ci/run installs it); the store tests a
 # PostgreSQL server on 127.0.0.1:5432 (they skip without one, except in CI).
-# A process per core (pytest-xdist), each module on one of them, so a module's servers start once:
-# most of the suite waits on server processes, which the other core fills.
+# A process per core, at most 4 (pytest-xdist), each module in one of them so that its servers start
+# once: most of the suite waits on server processes, and another process uses the core meanwhile.
 test: setup
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
-	$(BIN)/python -m pytest -n auto --dist loadfile
+	$(BIN)/python -m pytest -n auto --maxprocesses 4 --dist loadfile
 
 # The edit-test loop: no server processes, no PostgreSQL, no browser (the tests marked `full`). In one
 # process: these tests keep the cores busy, and a second process would train its own fixtures.
