@@ -7,8 +7,10 @@ route this script does not call): the one-step model, the window model and the h
 A person registered with episodes; one client on a raw keep-alive socket (bench/bench_service.py)
 sends, in turn for `rounds` rounds, /predict with 9 `recent` rows and /predict/horizon with the
 same rows and K = 1 or K = 16 plans of T = 50 steps. Prints the p50 and p99 of each request over
-all rounds and the server's CPU time a request; then, in this process, what `forecast` alone costs
-(models/horizon.py, one BLAS thread as the server runs it) up to the default limits.
+all rounds and the server's CPU time a request; then the robot's /predict alone and beside a planner
+(a process of its own at niceness 10, bench_population.py's `under_load`) that loops
+/predict/horizon at the default limits, K = 32 plans of T = 100; then, in this process, what
+`forecast` alone costs (models/horizon.py, one BLAS thread as the server runs it) up to those limits.
 """
 
 import argparse
@@ -22,7 +24,8 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_service import binary_support, cpu_seconds, latencies, start  # noqa: E402
+from bench_population import under_load  # noqa: E402
+from bench_service import RawClient, binary_support, cpu_seconds, latencies, start  # noqa: E402
 
 from airhockey import Plans  # noqa: E402
 from models.api import Model  # noqa: E402
@@ -49,6 +52,7 @@ def main() -> None:
     gains = dict(zip(("stiffness", "damping", "force_limit"), d.guide_gains[t].tolist(), strict=True))
     plan = {"reference": d.reference[t : t + 50].tolist(), "gains": gains}
     shifted = [{**plan, "reference": (d.reference[t : t + 50] + 0.001 * i).tolist()} for i in range(16)]
+    longest = [{**plan, "reference": (d.reference[t : t + 100] + 0.001 * i).tolist()} for i in range(32)]
 
     tmp = tempfile.mkdtemp()
     proc, url = start("sync_variant:app", {"FASTADAPT_DATABASE_URL": f"sqlite:///{tmp}/s.db"})
@@ -67,6 +71,9 @@ def main() -> None:
                 before = cpu_seconds(proc.pid)
                 lat[c].append(latencies(url, path, body, a.requests, key))
                 cpu[c].append((cpu_seconds(proc.pid) - before) / (a.requests + min(200, a.requests)) * 1e3)
+        beside = {"alone": latencies(url, "/predict", now, a.requests, key)}
+        planner = (plan_loop, url, key, json.dumps({**now, "plans": longest}).encode())
+        beside["beside a planner looping K = 32, T = 100"] = under_load(url, key, now, a.requests, [planner])[0]
     finally:
         proc.terminate()
         proc.wait(10)
@@ -75,7 +82,18 @@ def main() -> None:
     for c in cases:
         x = np.concatenate(lat[c])
         print(f"| {c} | {np.median(x):.3f} | {np.percentile(x, 99):.3f} | {np.median(cpu[c]):.3f} |")
+    print("\n| the robot's /predict (9 `recent` rows) | p50 ms | p99 ms |\n|---|---:|---:|")
+    for c, x in beside.items():
+        print(f"| {c} | {np.median(x):.3f} | {np.percentile(x, 99):.3f} |")
     in_process(np.concatenate([d.state[t], d.robot[t], d.human[t]]).astype(np.float32), d.guide_gains[t])
+
+
+def plan_loop(url: str, key: str, body: bytes, stop, count) -> None:
+    client = RawClient(url, key)
+    request = client.request("/predict/horizon", body)
+    while not stop.is_set():
+        assert client.send(request)[0] == 200
+        count.value += 1
 
 
 def in_process(row: np.ndarray, gains: np.ndarray, repeats: int = 50) -> None:

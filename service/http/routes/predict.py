@@ -53,13 +53,13 @@ async def predict(request: Request) -> Response:
 )
 async def predict_batch(request: Request) -> Response:
     """The same for a list of rows; predictions come back in order."""
-    raw, content_type, state = await request.body(), request.headers.get("content-type", ""), services(request)
+    raw, content_type, svc = await request.body(), request.headers.get("content-type", ""), services(request)
     if len(raw) <= INLINE_BYTES:
-        user_id, rows, recent = batch_body(state.contract, content_type, raw)
+        user_id, rows, recent = batch_body(svc.contract, content_type, raw)
     else:
-        user_id, rows, recent = await state.offload.run(adapt_processes.batch, raw, content_type)
+        user_id, rows, recent = await svc.offload.run(adapt_processes.batch, raw, content_type)
     note_user(request, user_id)
-    runtime: Runtime = state.runtime
+    runtime: Runtime = svc.runtime
     if len(rows) <= INLINE_ROWS:
         nxt, user = runtime.predict_steps(user_id, rows, recent)
     else:
@@ -76,9 +76,15 @@ async def predict_horizon(request: Request) -> Response:
     """Where the person's hand will be over the next T steps under the robot's plan (or under each
     of K plans): the one-step model rolled out, the guidance force recomputed at every step from
     the plan and the forecast hand (docs/OPERATIONS.md, "Forecasts over a horizon")."""
-    svc = services(request)
-    contract, runtime = svc.contract, svc.runtime
     raw = await request.body()
+    # In the thread pool, unlike /predict: parsing up to 32 plans and the rollout's small numpy steps
+    # take milliseconds, which on the event loop every robot's /predict would wait out; in a thread
+    # the loop takes the interpreter back every switch interval (docs/BENCHMARKS.md, "Forecasts").
+    return await run_in_threadpool(_forecast, request, services(request), raw)
+
+
+def _forecast(request: Request, svc, raw: bytes) -> Response:
+    contract, runtime = svc.contract, svc.runtime
     body = parse_json(request.headers.get("content-type", ""), raw, PredictHorizonRequest, contract.horizon_tokens)
     note_user(request, body.user_id)
     x = contract.row(body.state, body.robot, body.human)

@@ -12,6 +12,7 @@ from collections import deque
 import numpy as np
 import orjson
 from fastapi import APIRouter, WebSocket
+from starlette.concurrency import run_in_threadpool
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from models.contract import INPUTS
@@ -103,7 +104,8 @@ async def _serve(ws: WebSocket, svc: Services, user_id: str, user, key_name: str
             if plans is not None:  # a forecast message: the rows before this one are its `recent`
                 try:
                     before = np.stack(list(past)[:-1]) if len(past) > 1 else None
-                    forecast = runtime.forecast(person, True, raw, before, plans[0], plans[1])
+                    # In the thread pool, as /predict/horizon: the other streams' rows need the loop.
+                    forecast = await run_in_threadpool(runtime.forecast, person, True, raw, before, plans[0], plans[1])
                 except (NoForecasts, BadInput) as e:  # the row stays in the window: it was a good row
                     error = {"seq": seq, "error": e.code, **e.detail, "message": e.message}
                     await _send(ws, state, text=orjson.dumps(error))
