@@ -26,6 +26,7 @@ from clients.errors import StreamClosed, error_for
 
 RETRY_STATUS = {502, 503, 504}
 ANSWER_HEADER = struct.Struct("<IIB3x8s")  # the binary stream answer's header (docs/OPERATIONS.md, "Streaming")
+REGION = 2  # its flag: the answer ends with a region (float32 radius, float32 level)
 SUPPORT_HEADER = struct.Struct("<4sIHHHBB")  # the binary support's header (docs/OPERATIONS.md, "Binary support")
 SUPPORT_MEDIA = "application/vnd.fastadapt.support"
 
@@ -39,12 +40,22 @@ class Timeouts:
 
 
 @dataclass(frozen=True)
+class Region:
+    """How sure a prediction is: the next position lies within `radius` (raw units) of it with
+    probability `level` (docs/OPERATIONS.md, "Regions")."""
+
+    level: float
+    radius: float
+
+
+@dataclass(frozen=True)
 class Prediction:
     next_human: list  # [x, y], or rows of them for a batch
     embedding_version: int
     model_version: str
     switched: bool = False  # streams: the person was re-registered and this answer uses the new one
     seq: int | None = None  # streams: the message's number on the connection
+    region: Region | None = None  # None where the answering model has no calibration
 
 
 @dataclass(frozen=True)
@@ -127,8 +138,13 @@ def _answer(r: httpx.Response):
     return r.json() if r.content else None
 
 
+def _region(r: dict | None) -> Region | None:
+    return None if r is None else Region(r["level"], r["radius"])
+
+
 def _prediction(body: dict) -> Prediction:
-    return Prediction(body["next_human"], body["embedding_version"], body["model_version"])
+    region = _region(body.get("region"))
+    return Prediction(body["next_human"], body["embedding_version"], body["model_version"], region=region)
 
 
 @dataclass(frozen=True)
@@ -322,13 +338,21 @@ class _StreamCodec:
     def decode_with_forecast(self, message) -> tuple[Prediction, Forecast | None]:
         if isinstance(message, bytes):
             seq, version, flags, model = ANSWER_HEADER.unpack_from(message)
-            nxt = np.frombuffer(message, "<f4", offset=ANSWER_HEADER.size).tolist()
-            return Prediction(nxt, version, model.hex(), bool(flags & 1), seq), None
+            values = np.frombuffer(message, "<f4", offset=ANSWER_HEADER.size).tolist()
+            region = None
+            if flags & REGION:  # the region's radius and level follow the position
+                values, region = values[:-2], Region(level=values[-1], radius=values[-2])
+            return Prediction(values, version, model.hex(), bool(flags & 1), seq, region), None
         body = json.loads(message)
         if "error" in body:
             raise error_for(501 if body["error"] == "no_forecasts" else 422, body)
         p = Prediction(
-            body["next_human"], body["embedding_version"], body["model_version"], body["switched"], body["seq"]
+            body["next_human"],
+            body["embedding_version"],
+            body["model_version"],
+            body["switched"],
+            body["seq"],
+            _region(body.get("region")),
         )
         return p, _forecast(body) if "positions" in body else None
 

@@ -18,7 +18,8 @@ from models.contract import INPUTS
 from models.files import SHIPPED
 from models.folded import FoldedPredictor
 from models.metrics import target_mse
-from models.window import segment_starts, window_rows
+from models.online import Calibration, OnlineHead, OnlineSettings
+from models.window import join_windows, segment_starts, window_rows
 
 
 @dataclass
@@ -38,6 +39,9 @@ class Model:
         self.embedding_dim = p.embedding_dim or p.config.hidden  # floats of a person's stored vector
         self.window = p.config.window  # rows of each input block one prediction reads
         self._scale = self.norm.target_to_position_scale()
+        # The region's calibration on people it was not trained on (`fastadapt calibrate`); None: no regions
+        self.calibration = Calibration.of(self.info)
+        self._folded: FoldedPredictor | None = None
 
     def zero_embedding(self) -> np.ndarray:
         return np.zeros(self.embedding_dim, dtype=np.float32)
@@ -80,4 +84,24 @@ class Model:
         return self.norm.to_position(human, out)
 
     def folded(self) -> FoldedPredictor:
-        return FoldedPredictor(self.net.predictor, self.norm)
+        """The numpy predictor, built once (its arrays are never written)."""
+        if self._folded is None:
+            self._folded = FoldedPredictor(self.net.predictor, self.norm)
+        return self._folded
+
+    def online_state(self, phi, support_mse: float, state, robot, human, next_human, episode=None,
+                     settings: OnlineSettings | None = None) -> dict | None:  # fmt: skip
+        """The online state (models/online.py) a person's streams start from: their support, in time
+        order (episodes restart the window), taught as a stream would. None without a calibration."""
+        if self.calibration is None:
+            return None
+        folded = self.folded()
+        bias = folded.bias_for(phi)
+        x = np.concatenate([np.asarray(v, np.float32) for v in (state, robot, human)], 1)
+        episode = np.zeros(len(x), np.int64) if episode is None else np.asarray(episode)
+        starts = np.flatnonzero(np.append(True, episode[1:] != episode[:-1]))
+        joined = np.concatenate([join_windows(part, self.dims, self.window) for part in np.split(x, starts[1:])])
+        _, a = folded.predict_keeping(bias, joined)
+        head = OnlineHead(folded, bias, support_mse, self.calibration, settings or OnlineSettings())
+        head.learn(a, np.asarray(human, np.float32), np.asarray(next_human, np.float32))
+        return head.state()

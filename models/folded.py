@@ -53,6 +53,8 @@ class FoldedPredictor:
         # Output de-normalization folded into the last layer.
         self._wo = (sd["out.weight"].T * n.std[key]).astype(np.float32)
         self._bo = (sd["out.bias"] * n.std[key] + n.mean[key]).astype(np.float32)
+        self.human_std = np.asarray(n.std["human"], np.float64)  # the metric's scale (models/metrics.py)
+        self.hidden_units = hidden
 
     def bias_for(self, phi: np.ndarray) -> np.ndarray:
         """The bias of integrating layer 2 for a person's vector: W_φ φ + b, or b + δ."""
@@ -92,7 +94,11 @@ class FoldedPredictor:
 
     def head(self, a: np.ndarray, bias: np.ndarray, human: np.ndarray) -> np.ndarray:
         """The prediction from predict_keeping's W_h h, a bias, and the current human position."""
-        out = np.maximum(a + bias, 0.0) @ self._wo + self._bo
+        return self.from_hidden(np.maximum(a + bias, 0.0), human)
+
+    def from_hidden(self, z: np.ndarray, human: np.ndarray) -> np.ndarray:
+        """The prediction from the head's hidden units relu(W_h h + bias) (what models/online.py adapts)."""
+        out = z @ self._wo + self._bo
         return human + out if self._residual else out
 
 

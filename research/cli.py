@@ -15,8 +15,8 @@ class UsageError(SystemExit):
 
 
 def add_commands(sub) -> None:
-    adders = (_add_simulate, _add_import_csv, _add_sim_report, _add_train, _add_assess, _add_evaluate)
-    for add in (*adders, _add_export, _add_curves, _add_results, _add_drift, _add_horizon, _add_demo):
+    adders = (_add_simulate, _add_import_csv, _add_sim_report, _add_train, _add_assess, _add_evaluate, _add_export)
+    for add in (*adders, _add_curves, _add_results, _add_drift, _add_calibrate, _add_online, _add_horizon, _add_demo):
         add(sub)
 
 
@@ -439,6 +439,67 @@ def _drift(a):
     doc = run(a.checkpoint or SHIPPED_WINDOW, a.users, a.seed)
     Path(a.out).write_text(json.dumps(doc, separators=(",", ":")) + "\n")  # every batch's sums: kept compact
     print(markdown(doc))
+
+
+def _add_calibrate(sub) -> None:
+    s = sub.add_parser("calibrate", help="a checkpoint's 90 %% region on people it was not trained on (RESULTS §14)")
+    s.add_argument("--checkpoint", required=True, help="checkpoint stem")
+    s.add_argument("--data", required=True, help="people the checkpoint was not trained on (data contract .npz)")
+    s.add_argument("--level", type=float, default=0.9)
+    s.add_argument("--record", action="store_true", help="write it into the checkpoint's JSON (its version stays)")
+    s.set_defaults(run=_calibrate)
+
+
+def _calibrate(a):
+    import torch
+
+    from models.checkpoint import update_info
+    from research.data import load_npz
+    from research.online import calibrate
+
+    torch.set_num_threads(1)
+    if not 0 < a.level < 1:
+        raise UsageError("--level is a coverage between 0 and 1")
+    doc = calibrate(a.checkpoint, load_npz(a.data), level=a.level)
+    if a.record:
+        update_info(a.checkpoint, calibration=doc)
+    print(json.dumps(doc, indent=1))
+
+
+def _add_online(sub) -> None:
+    s = sub.add_parser("online", help="replay people's streams through online adaptation and regions (RESULTS §14)")
+    s.add_argument("--checkpoint", default=None, help="checkpoint stem (default: the window model streams get)")
+    s.add_argument("--data", help="people to replay (data contract .npz: simulated or imported)")
+    s.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="disjoint draws of each person's trials")
+    s.add_argument("--choose", action="store_true", help="replay every candidate setting (on training people)")
+    s.add_argument("--drift", action="store_true", help="the people of `fastadapt drift` instead of --data")
+    s.add_argument("--out", required=True, help="a JSON file of every person's numbers")
+    s.set_defaults(run=_online)
+
+
+def _online(a):
+    import torch
+
+    from models.files import SHIPPED_WINDOW
+    from research import online
+
+    torch.set_num_threads(1)
+    checkpoint = a.checkpoint or SHIPPED_WINDOW
+    if a.drift:
+        doc = online.drift(checkpoint)
+    else:
+        from research.data import load_npz
+
+        if not a.data:
+            raise UsageError("--data names the people to replay (or --drift)")
+        data = load_npz(a.data)
+        if a.choose:
+            doc = online.choose(checkpoint, data, a.seeds, log=lambda m: print(m, flush=True))
+        else:
+            doc = online.replay(checkpoint, data, a.seeds)
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text(json.dumps(doc, separators=(",", ":")) + "\n")
+    print(online.markdown(doc))
 
 
 def _add_horizon(sub) -> None:

@@ -233,6 +233,18 @@ class Settings(BaseSettings):
     quality_publish_people: int = Field(
         500, ge=1, le=100_000, description="reports in a published summary at most (in drift first, then the newest)"
     )
+    online: bool = Field(
+        True,
+        description="each stream connection adapts the person's output layer to the rows it sends (models/online.py; "
+        "docs/RESULTS.md §14); a calibrated model's regions are answered either way",
+    )
+    online_store_s: float = Field(
+        30.0,
+        gt=0,
+        le=86400,
+        description="a stream's online state becomes a new version of the person at most this often and when the "
+        "connection closes, where its key may supply the person and this process writes (not on the predict plane)",
+    )
     auto_readapt: bool = Field(False, description="re-adapt a person from their live rows when they enter drift")
     auto_readapt_interval_s: float = Field(
         300, gt=0, description="automatic re-adaptations of one person at most once per this many seconds"

@@ -41,6 +41,11 @@ def new_embedding(models: Models, support: dict[str, np.ndarray]) -> queries.New
                 "support_mse_before": w_report.support_mse_before,
                 "support_mse_after": w_report.support_mse_after,
             }
+            # What the person's streams start from: the support taught to the online state (models/online.py)
+            online = models.window.online_state(w_phi, w_report.support_mse_after, *(support[k] for k in GROUPS),
+                                                episode=support["episode"])  # fmt: skip
+            if online is not None:
+                window["online"] = online
         else:  # the served model's embedding still serves every client
             log.warning("the window model gave non-finite numbers for a support set; stored without its embedding")
     m = models.model

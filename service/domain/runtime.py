@@ -14,6 +14,7 @@ from threadpoolctl import threadpool_limits
 from models.api import Model
 from models.folded import FoldedPredictor
 from models.horizon import Kinematics, forecast
+from models.online import support_rms
 from models.window import join_windows
 from service.domain.embedding_space import ServedSpace
 from service.errors import BadInput, NoForecasts, StaleEmbedding, UnknownUser
@@ -67,6 +68,7 @@ class CachedUser:
     phi: np.ndarray | None = None  # the embedding itself, for the dashboard's map and neighbours
     support_mse: float = float("nan")  # its MSE on its own support set, what live quality is held to
     window: "CachedUser | None" = None  # the same version under the window model, where there is one
+    online: dict | None = None  # the stored online state a stream starts from (models/online.py `state`)
 
 
 class Runtime:
@@ -132,7 +134,13 @@ class Runtime:
             return None
         phi = np.asarray(w["vector"], np.float32)
         return CachedUser(
-            self.window_folded.bias_for(phi), row.version, w["model_version"], made, phi, w["support_mse_after"]
+            self.window_folded.bias_for(phi),
+            row.version,
+            w["model_version"],
+            made,
+            phi,
+            w["support_mse_after"],
+            online=w.get("online"),
         )
 
     def forget(self, user_id: str, up_to_version: int) -> None:
@@ -179,6 +187,18 @@ class Runtime:
         return time.time() - np.array(made)
 
     # The math ------------------------------------------------------------------------------
+    def region(self, user: CachedUser) -> dict | None:
+        """/predict's region for the answering embedding `user`: a disc at the calibration's level
+        whose radius is the calibrated multiple of the person's support RMS (models/online.py);
+        None where that model has no calibration."""
+        ours = user.model_version == self.model.version
+        model, folded = (self.model, self.folded) if ours else (self.window, self.window_folded)
+        c = model.calibration if model is not None else None
+        if c is None:
+            return None
+        radius = c.predict_quantile * support_rms(user.support_mse, folded.human_std)
+        return {"level": c.level, "radius": radius}
+
     def answering(self, user: CachedUser, fed: bool) -> tuple[CachedUser, FoldedPredictor, int]:
         """Who answers a person: the window model's embedding where the client feeds a window and
         the person has one, else this server's model's. (embedding, its predictor, its window H)."""

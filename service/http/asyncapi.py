@@ -67,13 +67,26 @@ def asyncapi(contract: InputContract) -> dict:
             "summary": "the answer to a text frame",
             "payload": {
                 "type": "object",
-                "required": ["seq", "next_human", "embedding_version", "model_version", "switched"],
+                "required": ["seq", "next_human", "embedding_version", "model_version", "switched", "region"],
                 "properties": {
                     "seq": {"type": "integer", "minimum": 0, "description": "the message's number on this stream"},
                     "next_human": {"type": "array", "items": {"type": "number"}, "minItems": dh, "maxItems": dh},
                     "embedding_version": {"type": "integer"},
                     "model_version": {"type": "string"},
                     "switched": {"type": "boolean", "description": "true on the first answer after a re-registration"},
+                    "region": {
+                        "description": "how sure next_human is: the next position lies within `radius` (raw units) of "
+                        "it with probability `level`, kept calibrated on this connection's own rows; null where the "
+                        "answering model has no calibration (GET /model `calibration`)",
+                        "oneOf": [
+                            {
+                                "type": "object",
+                                "required": ["level", "radius"],
+                                "properties": {"level": {"type": "number"}, "radius": {"type": "number"}},
+                            },
+                            {"type": "null"},
+                        ],
+                    },
                     "positions": {**trajectory, "description": "a forecast message's hand at t+1 … t+T"},
                     "velocities": {**trajectory, "description": "its velocity over each step"},
                     "forecast_model_version": {"type": "string", "description": "the model that forecast"},
@@ -82,9 +95,11 @@ def asyncapi(contract: InputContract) -> dict:
         },
         "answerBinary": {
             "contentType": "application/octet-stream",
-            "summary": f"the answer to a binary frame, {stream.ANSWER_HEADER.size + 4 * dh} bytes, little-endian: "
-            "uint32 seq, uint32 embedding_version, uint8 flags (bit 0: switched), 3 bytes padding, the model "
-            f"version as 8 raw bytes (its 16 hex digits), then next_human as {dh} float32",
+            "summary": f"the answer to a binary frame, {stream.ANSWER_HEADER.size + 4 * dh} bytes, or "
+            f"{stream.ANSWER_HEADER.size + 4 * dh + stream.REGION_TAIL.size} with a region, little-endian: "
+            "uint32 seq, uint32 embedding_version, uint8 flags (bit 0: switched; bit 1: a region follows), 3 bytes "
+            f"padding, the model version as 8 raw bytes (its 16 hex digits), then next_human as {dh} float32, then "
+            "with bit 1 the region: float32 radius (raw units), float32 level",
             "payload": {"type": "string", "format": "binary"},
         },
         "error": {

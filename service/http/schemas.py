@@ -161,10 +161,23 @@ class StreamRow(Body):
     plans: Annotated[list[Plan], Field(fail_fast=True)] | None = None
 
 
+class Region(BaseModel):
+    """How sure a prediction is: the next position lies within `radius` (raw units, a disc around
+    `next_human`) with probability `level`, calibrated on people the model was not trained on and,
+    on the stream, kept calibrated online on the person's own errors (docs/OPERATIONS.md, "Regions")."""
+
+    level: float = Field(description="the share of next positions the disc covers, e.g. 0.9")
+    radius: float = Field(description="the disc's radius around next_human, in the position's raw units")
+
+
+REGION = Field(description="null where the answering model has no calibration (GET /model `calibration`)")
+
+
 class PredictResponse(BaseModel):
     next_human: list[float]
     embedding_version: int
     model_version: str
+    region: Region | None = REGION
 
 
 class PredictBatchRequest(Body):
@@ -182,6 +195,9 @@ class PredictBatchResponse(BaseModel):
     next_human: list[list[float]]
     embedding_version: int
     model_version: str
+    region: Region | None = Field(
+        description="one region for every row (its radius is the person's); " + REGION.description
+    )
 
 
 class UserSummary(BaseModel):
@@ -237,6 +253,13 @@ PERSONAL = Field(
 )
 
 
+CALIBRATION = Field(
+    None,
+    description="its regions' calibration on people it was not trained on (`fastadapt calibrate`): level, the "
+    "quantiles and where they were measured; null: its answers carry no region and its streams no online adaptation",
+)
+
+
 class WindowModelInfo(BaseModel):
     model_version: str
     method: str
@@ -244,6 +267,7 @@ class WindowModelInfo(BaseModel):
     personal: Literal["embedding", "bias"] = PERSONAL
     embedding_dim: int = Field(description="floats in a person's stored vector of this model (`window`)")
     training: dict
+    calibration: dict | None = CALIBRATION
 
 
 class ModelInfo(BaseModel):
@@ -259,6 +283,8 @@ class ModelInfo(BaseModel):
         description="each group's values must lie within ± this bound: |mean| + 1000 sd of the model's normalization"
     )
     training: dict
+    calibration: dict | None = CALIBRATION
+    online: bool = Field(description="whether streams adapt online (FASTADAPT_ONLINE and a calibrated model)")
     window_model: WindowModelInfo | None = Field(
         description="the model that reads a window served beside this one (FASTADAPT_WINDOW_CHECKPOINT): it "
         "answers a stream, and a /predict or /predict/batch that sends `recent`, for a person whose version holds "

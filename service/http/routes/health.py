@@ -52,6 +52,8 @@ async def model_info(svc: ServicesDep, runtime: RuntimeDep):
         target=m.norm.target,
         input_bounds=svc.contract.bounds,
         training=_training(m),
+        calibration=m.info.get("calibration"),
+        online=svc.settings.online,
         window_model=_info(w),
         horizon=None
         if runtime.kinematics is None
@@ -75,6 +77,7 @@ def _info(m) -> WindowModelInfo | None:
         personal=m.personal,
         embedding_dim=m.embedding_dim,
         training=_training(m),
+        calibration=m.info.get("calibration"),
     )
 
 

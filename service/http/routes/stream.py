@@ -19,17 +19,20 @@ from models.contract import INPUTS
 from models.window import join_windows
 from service import metrics
 from service.domain.access import roles_for
+from service.domain.online import ConnectionOnline, store_online
 from service.errors import BadInput, NoForecasts, ServiceError, StaleEmbedding, UnknownUser
 from service.http.errors import ForeignOrigin, InvalidBody, TooManyStreams, error_response
 from service.http.inputs import parse_json
 from service.http.schemas import USER_ID_RULE, StreamRow, is_user_id
 from service.http.services import Services, services
+from service.store.keys import Caller
 
 router = APIRouter()
 ROLES = roles_for("robot")
 MAX_MESSAGE_BYTES = 64 * 1024  # larger messages get an error answer; the stream stays open
 ANSWER_HEADER = struct.Struct("<IIB3x8s")  # seq, embedding version, flags (1: switched), model version
-SWITCHED = 1
+SWITCHED, REGION = 1, 2  # flags: the embedding changed; a region follows the position
+REGION_TAIL = struct.Struct("<ff")  # the region: radius, level
 CLOSE_DELETED, CLOSE_STALE, CLOSE_NOT_READING = 4404, 4409, 4408
 WATCH_S = 0.1  # how often a stream checks that its person is still served
 
@@ -56,14 +59,14 @@ async def predict_stream(ws: WebSocket):
         return await ws.send_denial_response(error_response(e))
     held[caller.name] = held.get(caller.name, 0) + 1
     try:
-        await _serve(ws, svc, user_id, user, caller.name)
+        await _serve(ws, svc, user_id, user, caller)
     finally:
         held[caller.name] -= 1
         if not held[caller.name]:
             del held[caller.name]
 
 
-async def _serve(ws: WebSocket, svc: Services, user_id: str, user, key_name: str) -> None:
+async def _serve(ws: WebSocket, svc: Services, user_id: str, user, caller: Caller) -> None:
     runtime, contract = svc.runtime, svc.contract
     await ws.accept()
     metrics.STREAMS_OPEN.inc()
@@ -73,12 +76,15 @@ async def _serve(ws: WebSocket, svc: Services, user_id: str, user, key_name: str
     state = {"sending_since": None}
     send_timeout = svc.settings.stream_send_timeout_s
     main = asyncio.current_task()
+    key_name = caller.name
     scoring = svc.quality.connection(user_id, user, key_name)  # live quality (service/domain/quality.py)
     watcher = asyncio.create_task(_watch(ws, runtime, user_id, state, send_timeout, main, scoring))
     window = runtime.longest_window  # the longest window either model reads
     past: deque[np.ndarray] = deque(maxlen=window)  # this connection's last rows; stacked only for a window
     seq = -1
     pace = Pacer(svc.settings.stream_max_rate_hz)
+    online = ConnectionOnline(runtime, svc.settings.online, svc.settings.online_store_s)
+    store = _Storing(svc, user_id, caller, online)
     try:
         while True:
             await pace()
@@ -114,13 +120,15 @@ async def _serve(ws: WebSocket, svc: Services, user_id: str, user, key_name: str
             user, folded, h = runtime.answering(user, fed=True)
             if h > 1:
                 x = join_windows(np.stack(list(past)[-h:]), runtime.model.dims, h, 1)[0]
-            nxt, a = folded.predict_keeping(user.bias, x)
+            static, a = folded.predict_keeping(user.bias, x)
+            nxt, region = online.answer(user, folded, a, raw[-len(static) :], static)
             switched = user.embedding_version != last_version
             last_version = user.embedding_version
             if binary:
-                flags = SWITCHED if switched else 0
+                flags = (SWITCHED if switched else 0) | (REGION if region is not None else 0)
                 head = ANSWER_HEADER.pack(seq, user.embedding_version, flags, version_bytes[user.model_version])
-                await _send(ws, state, data=head + nxt.astype("<f4").tobytes())
+                tail = REGION_TAIL.pack(region["radius"], region["level"]) if region is not None else b""
+                await _send(ws, state, data=head + nxt.astype("<f4").tobytes() + tail)
             else:
                 answer = {
                     "seq": seq,
@@ -128,6 +136,7 @@ async def _serve(ws: WebSocket, svc: Services, user_id: str, user, key_name: str
                     "embedding_version": user.embedding_version,
                     "model_version": user.model_version,
                     "switched": switched,
+                    "region": region,
                 }
                 if forecast is not None:
                     pos, vel, _, version = forecast
@@ -136,6 +145,8 @@ async def _serve(ws: WebSocket, svc: Services, user_id: str, user, key_name: str
                     answer["forecast_model_version"] = version
                 await _send(ws, state, text=orjson.dumps(answer, option=orjson.OPT_SERIALIZE_NUMPY))
             scoring.add(raw, a, nxt, user)  # after the answer is out: its bookkeeping never delays it
+            if online.due():
+                store.now()
     except WebSocketDisconnect:
         return
     except RuntimeError:
@@ -153,7 +164,40 @@ async def _serve(ws: WebSocket, svc: Services, user_id: str, user, key_name: str
     finally:
         watcher.cancel()
         scoring.flush()
+        store.now()
         metrics.STREAMS_OPEN.dec()
+
+
+class _Storing:
+    """Stores a connection's online state as a new version off the event loop (service/domain/online.py),
+    where the key may supply the person and this process writes; one store at a time, and the last
+    one, at close, still runs after the connection is gone (the server waits for its thread)."""
+
+    def __init__(self, svc: Services, user_id: str, caller: Caller, online: ConnectionOnline):
+        self.svc, self.user_id, self.caller, self.online = svc, user_id, caller, online
+        self.allowed = svc.settings.plane != "predict"
+        self.running: asyncio.Future | None = None
+
+    def now(self) -> None:
+        svc = self.svc
+        if not self.allowed or (self.running is not None and not self.running.done()):
+            return
+        if not svc.keys.may_supply(self.caller.name, self.user_id):
+            self.online.snapshot()  # what it learned serves this connection alone
+            return
+        taken = self.online.snapshot()
+        if taken is None:
+            return
+        base, state, rows = taken
+        loop = asyncio.get_running_loop()
+        self.running = loop.run_in_executor(None, self._store, base, state, rows)
+
+    def _store(self, base, state, rows) -> None:
+        svc = self.svc
+        row = store_online(svc.write_sessions, self.user_id, base, state, rows, self.caller, svc.settings.keep_versions)
+        if row is not None:
+            self.online.own_version = row.version
+            svc.runtime.remember(row)
 
 
 class Pacer:
