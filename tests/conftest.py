@@ -143,3 +143,20 @@ def store_url(request, tmp_path):
     if request.param == "sqlite":
         return f"sqlite:///{tmp_path / 'store.db'}"
     return pg_schema_url(request.getfixturevalue("pg_database"))
+
+
+@pytest.fixture(scope="session")
+def calibrated_window(trained_reptile_bias, tmp_path_factory):
+    """trained_reptile_bias (the kind of model the stream is answered by) with its region calibrated
+    on 4 people it was not trained on (`fastadapt calibrate`): regions and online adaptation on."""
+    import shutil
+
+    from models.checkpoint import update_info
+    from research.online import Draw, calibrate
+
+    stem = tmp_path_factory.mktemp("ckpt_calibrated") / "calibrated"
+    for ext in (".json", ".safetensors"):
+        shutil.copy(str(trained_reptile_bias) + ext, str(stem) + ext)
+    others = simulate_dataset(n_users=4, seed=12, trials=(5, 5))
+    update_info(stem, calibration=calibrate(stem, others, draw=Draw(support_trials=2, session_trials=3, later_trials=0)))
+    return stem
