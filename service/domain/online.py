@@ -107,10 +107,12 @@ def store_online(
                 window,
             )
             detail = {"from_version": row.version, "online_rows": rows, "rows_from": caller.name}
+        with sessions() as s:  # a transaction of its own: only if the person is still at that version
             stored, _ = queries.add_embedding(
-                s, user_id, new, caller, keep_versions, action="online", only_if_version=row.version, detail=detail
-            )
-            return stored
+                s, user_id, new, caller, keep_versions, action="online", only_if_version=detail["from_version"],
+                detail=detail,
+            )  # fmt: skip
+        return stored
     except SQLAlchemyError as e:
         log.warning("could not store %s's online state (%s)", user_id, type(e).__name__)
         return None

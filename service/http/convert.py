@@ -29,6 +29,7 @@ def _window_out(w: dict | None) -> WindowEmbeddingOut | None:
         embedding=w["vector"],
         support_mse_before=w["support_mse_before"],
         support_mse_after=w["support_mse_after"],
+        online_rows=w["online"]["updates"] if "online" in w else None,
     )
 
 

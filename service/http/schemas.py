@@ -82,6 +82,11 @@ class WindowEmbeddingOut(BaseModel):
     embedding: list[float]
     support_mse_before: float
     support_mse_after: float
+    online_rows: int | None = Field(
+        None,
+        description="the rows its stored online state learned from (the support's at registration, then each "
+        "stream's that stored it; docs/OPERATIONS.md, 'Online adaptation'); null: none stored",
+    )
 
 
 class EmbeddingOut(BaseModel):
