@@ -158,5 +158,6 @@ def calibrated_window(trained_reptile_bias, tmp_path_factory):
     for ext in (".json", ".safetensors"):
         shutil.copy(str(trained_reptile_bias) + ext, str(stem) + ext)
     others = simulate_dataset(n_users=4, seed=12, trials=(5, 5))
-    update_info(stem, calibration=calibrate(stem, others, draw=Draw(support_trials=2, session_trials=3, later_trials=0)))
+    draw = Draw(support_trials=2, session_trials=3, later_trials=0)
+    update_info(stem, calibration=calibrate(stem, others, draw=draw))
     return stem

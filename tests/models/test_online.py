@@ -14,7 +14,8 @@ def _person(model, data, user, support_trials, stream_trials):
     folded = model.folded()
     eps = np.unique(data.episode[data.user == user])
     phi, support_mse, _ = register(model, data, user, eps[:support_trials], 600)
-    idx = np.flatnonzero((data.user == user) & np.isin(data.episode, eps[support_trials : support_trials + stream_trials]))
+    streamed = eps[support_trials : support_trials + stream_trials]
+    idx = np.flatnonzero((data.user == user) & np.isin(data.episode, streamed))
     bias = folded.bias_for(phi)
     return folded, bias, support_mse, Session(model, folded, data, idx, bias)
 
