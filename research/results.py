@@ -122,6 +122,15 @@ def horizon_device(figures: Path | None) -> str:
     return markdown(DOCS / "horizon" / "cells" / "device")
 
 
+def _online(name: str):
+    def block(figures: Path | None) -> str:
+        from research.online import markdown
+
+        return markdown(_json(f"online/{name}.json"))
+
+    return block
+
+
 GENERATORS = {
     "sim-report": sim_report,
     "table1": table1,
@@ -138,6 +147,10 @@ GENERATORS = {
     "served": served,
     "horizon": horizon,
     "horizon-device": horizon_device,
+    "online-choice": _online("choice"),
+    "online-exact": _online("unseen_exact"),
+    "online-device": _online("unseen_device"),
+    "online-drift": _online("drift"),
 }
 
 

@@ -69,6 +69,7 @@ class CachedUser:
     support_mse: float = float("nan")  # its MSE on its own support set, what live quality is held to
     window: "CachedUser | None" = None  # the same version under the window model, where there is one
     online: dict | None = None  # the stored online state a stream starts from (models/online.py `state`)
+    region: dict | None = None  # /predict's region for this embedding (Runtime.region), made once
 
 
 class Runtime:
@@ -119,8 +120,9 @@ class Runtime:
                 phi = np.asarray(row.vector, np.float32) if ours else None
                 made = row.created_at.timestamp()
                 window = self._window_of(row, made) if ours else None
+                region = _region(self.model, self.folded, row.support_mse_after) if ours else None
                 self._users[row.user_id] = CachedUser(
-                    bias, row.version, row.model_version, made, phi, row.support_mse_after, window
+                    bias, row.version, row.model_version, made, phi, row.support_mse_after, window, region=region
                 )
                 if phi is not None:
                     self._space.put(row.user_id, phi)
@@ -141,6 +143,7 @@ class Runtime:
             phi,
             w["support_mse_after"],
             online=w.get("online"),
+            region=_region(self.window, self.window_folded, w["support_mse_after"]),
         )
 
     def forget(self, user_id: str, up_to_version: int) -> None:
@@ -188,16 +191,8 @@ class Runtime:
 
     # The math ------------------------------------------------------------------------------
     def region(self, user: CachedUser) -> dict | None:
-        """/predict's region for the answering embedding `user`: a disc at the calibration's level
-        whose radius is the calibrated multiple of the person's support RMS (models/online.py);
-        None where that model has no calibration."""
-        ours = user.model_version == self.model.version
-        model, folded = (self.model, self.folded) if ours else (self.window, self.window_folded)
-        c = model.calibration if model is not None else None
-        if c is None:
-            return None
-        radius = c.predict_quantile * support_rms(user.support_mse, folded.human_std)
-        return {"level": c.level, "radius": radius}
+        """/predict's region for the answering embedding `user` (made when it was cached)."""
+        return user.region
 
     def answering(self, user: CachedUser, fed: bool) -> tuple[CachedUser, FoldedPredictor, int]:
         """Who answers a person: the window model's embedding where the client feeds a window and
@@ -243,3 +238,12 @@ class Runtime:
             return folded.predict_joined(user.bias, x), user
         rows = x[None] if recent is None else np.vstack([recent[-(window - 1) :], x])
         return folded.predict_joined(user.bias, join_windows(rows, self.model.dims, window, 1))[0], user
+
+
+def _region(model: Model, folded: FoldedPredictor, support_mse: float) -> dict | None:
+    """/predict's region: a disc at the calibration's level whose radius is the calibrated multiple
+    of the person's support RMS (models/online.py); None where the model has no calibration."""
+    c = model.calibration
+    if c is None:
+        return None
+    return {"level": c.level, "radius": c.predict_quantile * support_rms(support_mse, folded.human_std)}
