@@ -90,7 +90,7 @@ def test_another_persons_rows_enter_drift_and_live_rows_readapt_to_them(tmp_path
     db = f"sqlite:///{tmp_path / 'q.db'}"
     fast = FAST_DRIFT
     with (
-        live_server(database_url=db, stream_max_rate_hz=1e6, **fast) as (url, keys),
+        live_server(database_url=db, stream_max_rate_hz=1e6, online=False, **fast) as (url, keys),
         Client(url, keys["operator"]) as c,
     ):
         _drift_and_readapt(url, keys, c, small_dataset)
