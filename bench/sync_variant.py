@@ -22,7 +22,7 @@ async def predict_sync(request: Request):
     svc = services(request)
     x = svc.contract.row(body.state, body.robot, body.human)
     nxt, user = await run_in_threadpool(svc.runtime.predict_row, body.user_id, x)
-    return answer(nxt, user, svc.runtime.region(user))
+    return answer(nxt, user)
 
 
 app.include_router(router)

@@ -19,7 +19,7 @@ from models.files import SHIPPED
 from models.folded import FoldedPredictor
 from models.metrics import target_mse
 from models.online import Calibration, OnlineHead, OnlineSettings
-from models.window import join_windows, segment_starts, window_rows
+from models.window import segment_starts, window_rows
 
 
 @dataclass
@@ -97,11 +97,10 @@ class Model:
             return None
         folded = self.folded()
         bias = folded.bias_for(phi)
-        x = np.concatenate([np.asarray(v, np.float32) for v in (state, robot, human)], 1)
-        episode = np.zeros(len(x), np.int64) if episode is None else np.asarray(episode)
-        starts = np.flatnonzero(np.append(True, episode[1:] != episode[:-1]))
-        joined = np.concatenate([join_windows(part, self.dims, self.window) for part in np.split(x, starts[1:])])
+        starts = None if episode is None else segment_starts(np.asarray(episode))
+        rows = tuple(np.asarray(v, np.float32) for v in (state, robot, human))
+        joined = np.concatenate(window_rows(rows, starts, self.window), 1)  # what predict_keeping reads
         _, a = folded.predict_keeping(bias, joined)
         head = OnlineHead(folded, bias, support_mse, self.calibration, settings or OnlineSettings())
-        head.learn(a, np.asarray(human, np.float32), np.asarray(next_human, np.float32))
+        head.fit(a, np.asarray(human, np.float32), np.asarray(next_human, np.float32))
         return head.state()

@@ -33,7 +33,6 @@ class OnlineSettings:
     drift: float = 3e-5  # forgetting: the random walk's variance a row, × prior (no diagonal grows past prior)
     reset_rows: float = 200.0  # the rows of the moving error averages the reset compares
     reset_ratio: float = 1.3  # reset Θ and P when the online error is above this × the static one
-    level: float = 0.9  # the region's coverage
     region_rate: float = 0.05  # γ of adaptive conformal inference, on the log of the multiplier
     scale_rows: float = 50.0  # the rows of the moving error average that scales the region
     implausible_factor: float = 100.0  # an outcome this × the support MSE off never updates anything
@@ -83,7 +82,8 @@ class OnlineHead:
         self.support_mse = support_mse
         d = folded.hidden_units + 1
         self.inv_rms = np.float32(1.0 / calibration.feature_rms)
-        self.alpha = 1.0 - settings.level
+        self.level = calibration.level  # the region's coverage
+        self.alpha = 1.0 - calibration.level
         self.theta = np.zeros((d, len(self.std)), np.float32)
         self.p = np.eye(d, dtype=np.float32) * np.float32(settings.prior)
         self.ceiling = np.float32(settings.prior)  # no variance of P's diagonal grows past the prior's
@@ -93,6 +93,7 @@ class OnlineHead:
         self.err_online = self.err_static = 0.0  # moving averages of the normalized squared errors
         self.seen = 0  # outcomes since the last reset
         self.updates = self.resets = self.skipped = 0
+        self.region_tally = [0, 0.0, 0]  # regions that covered their outcome, their radii's sum, outcomes
         if state is not None:
             self._resume(state)
         self._last = None  # (features, static answer, online answer, radius) awaiting its outcome
@@ -111,11 +112,20 @@ class OnlineHead:
         self._last = (phi, static, answer, radius)
         return answer, radius
 
-    def learn(self, a: np.ndarray, human: np.ndarray, next_human: np.ndarray) -> None:
-        """Rows whose outcomes are known (a support set, in time order), as a stream would teach them."""
-        for i in range(len(a)):
-            self.predict(a[i], human[i])
-            self.observe(next_human[i])
+    def fit(self, a: np.ndarray, human: np.ndarray, next_human: np.ndarray) -> None:
+        """Rows whose outcomes are known (a support set) at once, in a millisecond rather than a
+        stream's 30 µs a row: Θ becomes the ridge regression that recursive least squares reaches on
+        them without forgetting, (ΦᵀΦ + I/prior)⁻¹ ΦᵀE; implausible rows are left out, as `observe`
+        leaves them."""
+        z = np.maximum(a + self.bias, 0.0)
+        e = (next_human - self.folded.from_hidden(z, human)) / self.std
+        sq = (e**2).mean(1)
+        ok = np.isfinite(sq) & (sq <= self.s.implausible_factor * max(self.support_mse, 1e-12))
+        phi = np.hstack([z[ok] * self.inv_rms, np.ones((int(ok.sum()), 1))]).astype(np.float64)
+        gram = phi.T @ phi + np.eye(phi.shape[1]) / self.s.prior
+        self.theta = np.linalg.solve(gram, phi.T @ e[ok]).astype(np.float32)  # from the static model
+        self.updates += int(ok.sum())
+        self.skipped += int((~ok).sum())
 
     def forget_last(self) -> None:
         """The row just answered has no outcome to come (the next row starts another episode)."""
@@ -135,6 +145,8 @@ class OnlineHead:
             self.skipped += 1
             return False
         miss = float(np.linalg.norm(position - answer)) > radius
+        tally = self.region_tally
+        tally[0], tally[1], tally[2] = tally[0] + (not miss), tally[1] + radius, tally[2] + 1
         self.log_mult += self.s.region_rate * ((1.0 - self.alpha) if miss else -self.alpha)
         raw_sq = float(np.sum(np.square(position - answer)))
         self.scale_sq += (raw_sq - self.scale_sq) / self.s.scale_rows

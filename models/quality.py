@@ -30,8 +30,9 @@ class QualitySettings:
 
 
 class Span:
-    """Sums of squared errors in `buckets` slices of the last `seconds` (so the span covers 90 to
-    100 % of it): adding and reading cost the same however many rows arrive."""
+    """Sums of squared errors (or of any two numbers per row) in `buckets` slices of the last
+    `seconds` (so the span covers 90 to 100 % of it): adding and reading cost the same however many
+    rows arrive."""
 
     __slots__ = ("n", "width", "start", "sums")  # one per person held: no instance dict
 
@@ -131,7 +132,7 @@ class PersonQuality:
 
     __slots__ = (
         *("version", "support_mse", "s", "span", "scored", "since"),
-        *("helps", "rose", "drift_since", "created", "last"),
+        *("helps", "rose", "drift_since", "created", "last", "region", "region_level"),
     )
 
     def __init__(self, version: int, support_mse: float, settings: QualitySettings, now: float):
@@ -142,6 +143,8 @@ class PersonQuality:
         self.helps, self.rose = ChangeTest(log_ratio, settings), ChangeTest(log_mse, settings)
         self.drift_since: float | None = None  # when the current state began
         self.created = self.last = now  # made, and last scored
+        self.region: Span | None = None  # the stream's regions: covered, radii's sum, outcomes (made at the first)
+        self.region_level: float | None = None
 
     @property
     def in_drift(self) -> bool:
@@ -167,6 +170,21 @@ class PersonQuality:
         if event is not None:
             self.drift_since = now
         return event
+
+    def add_region(self, now: float, level: float, covered: int, radius_sum: float, rows: int) -> None:
+        """A stream's regions since its last report (models/online.py `region_tally`)."""
+        if self.region is None:
+            self.region = Span(self.s.span_s)
+        self.region_level = level
+        self.region.add(now, covered, radius_sum, rows)
+
+    def region_live(self, now: float) -> dict | None:
+        """Over the span: the share of the stream's regions that covered the next position, and
+        their mean radius; None before any."""
+        covered, radii, rows = self.region.totals(now) if self.region is not None else (0, 0, 0)
+        if not rows:
+            return None
+        return {"level": self.region_level, "coverage": covered / rows, "mean_radius": radii / rows, "rows": int(rows)}
 
     def live(self, now: float) -> tuple[float | None, float | None, int]:
         """(live MSE, live φ = 0 MSE, rows) over the span."""

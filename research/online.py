@@ -116,7 +116,7 @@ def person(model, folded, calibration, settings, data, user, seed, draw: Draw) -
     s = Session(model, folded, data, _rows(data, user, session), bias)
     head = OnlineHead(folded, bias, support_mse, calibration, settings)
     warm = Session(model, folded, data, support_idx, bias)
-    head.learn(warm.a, warm.human, warm.truth)  # what registration stores (service/domain/adapting.py)
+    head.fit(warm.a, warm.human, warm.truth)  # what registration stores (models/api.py `online_state`)
     registered = head.state()
     online = stream(head, s)
     sq = {"static": s.sq(s.static), "online": s.sq(online["answers"]), "unadapted": s.sq(s.unadapted)}
@@ -247,7 +247,7 @@ def drift_person(model, folded, calibration, settings, drifting, steady, user, a
     bias = folded.bias_for(phi)
     head = OnlineHead(folded, bias, support_mse, calibration, settings)
     warm = Session(model, folded, drifting, support_idx, bias)
-    head.learn(warm.a, warm.human, warm.truth)
+    head.fit(warm.a, warm.human, warm.truth)
     idx = _rows(drifting, user, np.arange(after - 2, after + 3))
     s = Session(model, folded, drifting, idx, bias)
     online = stream(head, s)

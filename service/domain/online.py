@@ -20,6 +20,7 @@ from models.online import OnlineHead, OnlineSettings
 from service.domain.runtime import CachedUser, Runtime
 from service.store import queries
 from service.store.keys import Caller
+from service.store.orm import utcnow
 
 log = logging.getLogger("fastadapt")
 SETTINGS = OnlineSettings()  # chosen on training people (`fastadapt online --choose`, docs/online/choice.json)
@@ -36,6 +37,7 @@ class ConnectionOnline:
         self.user: CachedUser | None = None  # the answering embedding the head was started from
         self.own_version = 0  # the version this connection stored last: its own state, not a switch
         self.stored_updates = 0  # head.updates when last stored
+        self.reported = [0, 0.0, 0]  # head.region_tally when last taken
         self.last_store = time.monotonic()
 
     def answer(self, user: CachedUser, folded, a: np.ndarray, human: np.ndarray, static: np.ndarray):
@@ -48,7 +50,7 @@ class ConnectionOnline:
         if self.head is None:
             return static, None
         nxt, radius = self.head.predict(a, human)
-        return nxt, {"level": self.head.s.level, "radius": radius}
+        return nxt, {"level": self.head.level, "radius": radius}
 
     def _start(self, user: CachedUser, folded) -> None:
         mine = self.head is not None and user.embedding_version == self.own_version
@@ -65,6 +67,19 @@ class ConnectionOnline:
         self.head = OnlineHead(folded, user.bias, user.support_mse, calibration, settings, user.online)
         self.head_model = user.model_version
         self.stored_updates = self.head.updates
+        self.reported = [0, 0.0, 0]
+
+    def take_region(self) -> tuple | None:
+        """The regions answered since the last call, for live quality: (version, level, covered,
+        radii's sum, outcomes); None when there were none."""
+        if self.head is None:
+            return None
+        now, before = self.head.region_tally, self.reported
+        if now[2] == before[2]:
+            return None
+        self.reported = list(now)
+        delta = (now[0] - before[0], now[1] - before[1], now[2] - before[2])
+        return (self.user.embedding_version, self.head.level, *delta)
 
     def pending(self) -> int:
         """Rows learned since the state was last stored (or started), of a state a version keeps:
@@ -87,17 +102,28 @@ class ConnectionOnline:
 
 
 def store_online(
-    sessions: Callable, user_id: str, base: CachedUser, state: dict, rows: int, caller: Caller, keep_versions: int
+    sessions: Callable,
+    user_id: str,
+    base: CachedUser,
+    state: dict,
+    rows: int,
+    caller: Caller,
+    keep_versions: int,
+    every_s: float,
 ):
     """The person's current version again, with the window model's online state replaced: a new
     version made by `caller` (the stream's key), its audit naming the rows behind it. None when the
-    person moved on meanwhile (deleted or re-adapted) or the store fails: nothing is written then."""
+    person moved on meanwhile (deleted or re-adapted), when their newest version is a stream's made
+    less than `every_s` ago (at most one a person per interval, whatever the connections and
+    processes), or when the store fails: nothing is written then."""
     try:
         with sessions() as s:
             row = queries.embedding_with_support(s, user_id)
             if row is None or row.version != base.embedding_version or not row.window:
                 return None
-            window = {**row.window, "online": state}
+            if "continues" in row.window and (utcnow() - row.created_at).total_seconds() < every_s:
+                return None
+            window = {**row.window, "online": state, "continues": row.version}
             new = queries.NewEmbedding(
                 row.vector,
                 row.model_version,

@@ -88,6 +88,8 @@ class LiveQuality:
             if ended is not None and user.embedding_version <= ended[0]:
                 return  # scored for a version deleted meanwhile
             person = self.people.get(user_id)
+            if person is not None and _goes_on(person.version, user):
+                person.version = user.embedding_version
             if person is None or person.version != user.embedding_version:
                 person = self.people[user_id] = PersonQuality(user.embedding_version, user.support_mse, self.s, now)
                 self.buffers.pop(user_id, None)  # a new version starts the rows over too
@@ -160,7 +162,7 @@ class LiveQuality:
         now, user = self.clock(), self.streamed(user_id)
         with self._lock:
             person, buffer = self.people.get(user_id), self.buffers.get(user_id)
-            if person is not None and person.version != user.embedding_version:
+            if person is not None and person.version != user.embedding_version and not _goes_on(person.version, user):
                 person, buffer = None, None  # scored under an older version: nothing yet for this one
             live, population, rows = person.live(now) if person else (None, None, 0)
             state = person.state(now) if person else "no_data"
@@ -187,7 +189,15 @@ class LiveQuality:
                 "buffered_rows": len(buffer) if buffer else 0,
                 "buffered_by": by_source,
                 "refused_implausible": implausible,
+                "region": person.region_live(now) if person else None,
             }
+
+    def add_region(self, user_id: str, version: int, level: float, covered: int, radius_sum: float, rows: int):
+        """A stream's regions and how many covered (service/domain/online.py `take_region`)."""
+        with self._lock:
+            person = self.people.get(user_id)
+            if person is not None and person.version == version:
+                person.add_region(self.clock(), level, covered, radius_sum, rows)
 
     def _signal(self, test) -> dict:
         learned = test is not None and test.mean is not None
@@ -274,11 +284,17 @@ class StreamScoring:
 
     def add(self, raw: np.ndarray, a: np.ndarray, prediction: np.ndarray, user: CachedUser) -> None:
         """`a`: the answer's W_h h (models/folded.py `predict_keeping`)."""
-        if user.embedding_version != self.version:  # re-registered mid-stream: start over
-            self.scorer.restart()
+        if user.embedding_version != self.version:
+            if not _goes_on(self.version, user):  # re-registered mid-stream: start over
+                self.scorer.restart()
             self.version = user.embedding_version
         if self.scorer.add(raw, a, prediction):
             self.book.score(self.user_id, user, self.episode, self.scorer, self.source)
+
+    def region(self, tally: tuple | None) -> None:
+        """A region tally (version, level, covered, radii's sum, outcomes) for the person's book."""
+        if tally is not None:
+            self.book.add_region(self.user_id, *tally)
 
     def flush(self) -> None:
         try:
@@ -289,10 +305,19 @@ class StreamScoring:
             self.book.score(self.user_id, user, self.episode, self.scorer, self.source)
 
 
+def _goes_on(version: int, user: CachedUser) -> bool:
+    """Whether `user` is a version a stream stored from `version` (the same vectors, a new online
+    state): live quality goes on with it rather than starting the person over."""
+    return user.continues == version
+
+
 class NoScoring:
     """FASTADAPT_LIVE_QUALITY=false: the stream scores nothing."""
 
     def add(self, raw, a, prediction, user) -> None:
+        pass
+
+    def region(self, tally) -> None:
         pass
 
     def flush(self) -> None:

@@ -69,7 +69,10 @@ class CachedUser:
     support_mse: float = float("nan")  # its MSE on its own support set, what live quality is held to
     window: "CachedUser | None" = None  # the same version under the window model, where there is one
     online: dict | None = None  # the stored online state a stream starts from (models/online.py `state`)
-    region: dict | None = None  # /predict's region for this embedding (Runtime.region), made once
+    region: dict | None = None  # /predict's region for this embedding (`_region`), made once when cached
+    # A version a stream stored (service/domain/online.py): the version whose vectors it repeats, whose
+    # live quality it goes on with
+    continues: int | None = None
 
 
 class Runtime:
@@ -143,6 +146,7 @@ class Runtime:
             phi,
             w["support_mse_after"],
             online=w.get("online"),
+            continues=w.get("continues"),
             region=_region(self.window, self.window_folded, w["support_mse_after"]),
         )
 
@@ -190,10 +194,6 @@ class Runtime:
         return time.time() - np.array(made)
 
     # The math ------------------------------------------------------------------------------
-    def region(self, user: CachedUser) -> dict | None:
-        """/predict's region for the answering embedding `user` (made when it was cached)."""
-        return user.region
-
     def answering(self, user: CachedUser, fed: bool) -> tuple[CachedUser, FoldedPredictor, int]:
         """Who answers a person: the window model's embedding where the client feeds a window and
         the person has one, else this server's model's. (embedding, its predictor, its window H)."""

@@ -330,6 +330,15 @@ class DriftOut(BaseModel):
     error_rose: SignalOut = Field(description="the error rose, whatever the cause: the CUSUM of log live MSE")
 
 
+class RegionLiveOut(BaseModel):
+    """The regions the person's streams answered over the span, against the positions that followed."""
+
+    level: float = Field(description="the coverage they were made for")
+    coverage: float = Field(description="the share that held the next position")
+    mean_radius: float = Field(description="their mean radius, raw units")
+    rows: int
+
+
 class QualityOut(BaseModel):
     """A person's live prediction error on the streams this process answers, in the paper's metric
     (normalized position MSE), under their current embedding version."""
@@ -357,6 +366,7 @@ class QualityOut(BaseModel):
         "MSE or more"
     )
     process: dict = Field(description="the process that answered (pid, plane): each process scores its own streams")
+    region: RegionLiveOut | None = Field(None, description="null before a stream answered a region in the span")
 
 
 class QualityPage(BaseModel):

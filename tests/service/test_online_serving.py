@@ -57,7 +57,7 @@ def _stream(url, key, user_id, d, q):
 
 
 def test_predict_and_the_stream_answer_a_region(served, small_dataset):
-    url, keys, _, operator = served
+    url, keys, visitor, operator = served
     d = small_dataset
     q = _register(operator, d, "cell-region", 1)
     model = operator.model()
@@ -65,10 +65,17 @@ def test_predict_and_the_stream_answer_a_region(served, small_dataset):
     bare = operator.predict("cell-region", d.state[q[0]], d.robot[q[0]], d.human[q[0]])
     # The one-step model was not calibrated: its answers say so; the window model's carry a region.
     assert bare.region is None
-    answers = _stream(url, keys["robot"], "cell-region", d, q[:50])
+    # A key that may not supply cell-region: its streams store no version, so live quality's book
+    # stays the one of version 1.
+    answers = _stream(url, visitor, "cell-region", d, q[:50])
     assert all(a.region.level == pytest.approx(0.9) and a.region.radius > 0 for a in answers)
-    with Client(url, keys["robot"]) as robot, robot.stream("cell-region", binary=False) as text:
+    with Client(url, visitor) as robot, robot.stream("cell-region", binary=False) as text:
         assert text.predict(d.state[q[0]], d.robot[q[0]], d.human[q[0]]).region.radius > 0
+    # Live quality shows how the streams' regions did against the positions that followed.
+    with Client(url, keys["dashboard"]) as dashboard:
+        until(lambda: (dashboard.quality("cell-region").get("region") or {}).get("rows") == 49, timeout=120)
+        region = dashboard.quality("cell-region")["region"]
+    assert region["level"] == pytest.approx(0.9) and 0 <= region["coverage"] <= 1 and region["mean_radius"] > 0
 
 
 def test_a_stream_stores_what_it_learned_and_the_next_connection_starts_from_it(served, small_dataset):
@@ -80,13 +87,17 @@ def test_a_stream_stores_what_it_learned_and_the_next_connection_starts_from_it(
     # The cell's robot key may supply cell-* : its connection's state becomes version 2 at close.
     first = _stream(url, keys["robot"], "cell-ann", d, q)
     assert {a.embedding_version for a in first} == {1}
-    until(lambda: operator.user("cell-ann")["current_version"] == 2)
+    until(lambda: operator.user("cell-ann")["current_version"] == 2, timeout=120)
     versions = operator.versions("cell-ann")["embeddings"]
     assert [(v["version"], v["created_by"]) for v in versions] == [(1, "operator"), (2, "robot")]
     made = [e for e in operator.audit()["events"] if e["action"] == "online" and e["target"] == "cell-ann"]
     assert len(made) == 1 and made[0]["actor"] == "robot"
     assert made[0]["detail"]["rows_from"] == "robot" and made[0]["detail"]["online_rows"] == len(q) - 1
     assert made[0]["detail"]["from_version"] == 1
+    # Live quality goes on with the version a stream stored (the same vectors): both streams' rows.
+    with Client(url, keys["dashboard"]) as dashboard:
+        report = dashboard.quality("cell-ann")
+    assert report["embedding_version"] == 2 and report["rows_scored"] == 2 * (len(q) - 1)
     online_rows = [v["window"]["online_rows"] for v in versions]
     assert online_rows[1] == online_rows[0] + len(q) - 1  # the support's rows, then the stream's
     # The next connection reads version 2: it starts from the stored state, not the registration's.

@@ -147,9 +147,16 @@ async function openPerson(userId) {
     $("person-live").textContent = q.rows_scored === 0 ? "No live rows scored yet for this version." :
       q.live_mse === null ? `No rows in the last ${q.span_s} s (${q.rows_scored} scored; ${drift})` :
       `Live MSE ${exp(q.live_mse)} against ${exp(q.support_mse)} on the support (${drift}), ` +
-      `${q.rows_in_span} rows in the last ${q.span_s} s`;
+      `${q.rows_in_span} rows in the last ${q.span_s} s` + regionText(q.region);
     $("person-live").className = q.drift.state === "drift" ? "error" : "";
   } catch (e) { $("person-live").textContent = ""; }
+}
+
+// The streams' regions beside live quality: do they cover what they say? (docs/OPERATIONS.md)
+function regionText(r) {
+  if (!r) return "";
+  return `; its ${(100 * r.level).toFixed(0)} % region covered ${(100 * r.coverage).toFixed(1)} % of ` +
+    `${r.rows} next positions, mean radius ${r.mean_radius.toPrecision(3)}`;
 }
 
 function drawGains(reports) {

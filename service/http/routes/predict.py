@@ -43,7 +43,7 @@ async def predict(request: Request) -> Response:
     contract, runtime = svc.contract, svc.runtime
     x = contract.row(body.state, body.robot, body.human)
     nxt, user = runtime.predict_row(body.user_id, x, contract.recent(body.recent))
-    return answer(nxt, user, runtime.region(user))
+    return answer(nxt, user)
 
 
 @router.post(
@@ -64,7 +64,7 @@ async def predict_batch(request: Request) -> Response:
         nxt, user = runtime.predict_steps(user_id, rows, recent)
     else:
         nxt, user = await run_in_threadpool(runtime.predict_steps, user_id, rows, recent)
-    return answer(nxt, user, runtime.region(user))
+    return answer(nxt, user)
 
 
 @router.post(
@@ -106,11 +106,11 @@ def horizon_answer(pos, vel, user, version: str, single: bool) -> Response:
     return Response(orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY), media_type="application/json")
 
 
-def answer(nxt, user, region: dict | None) -> Response:
+def answer(nxt, user) -> Response:
     body = {
         "next_human": nxt,
         "embedding_version": user.embedding_version,
         "model_version": user.model_version,
-        "region": region,
+        "region": user.region,
     }
     return Response(orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY), media_type="application/json")

@@ -78,12 +78,12 @@ async def _serve(ws: WebSocket, svc: Services, user_id: str, user, caller: Calle
     main = asyncio.current_task()
     key_name = caller.name
     scoring = svc.quality.connection(user_id, user, key_name)  # live quality (service/domain/quality.py)
-    watcher = asyncio.create_task(_watch(ws, runtime, user_id, state, send_timeout, main, scoring))
+    online = ConnectionOnline(runtime, svc.settings.online, svc.settings.online_store_s)
+    watcher = asyncio.create_task(_watch(ws, runtime, user_id, state, send_timeout, main, scoring, online))
     window = runtime.longest_window  # the longest window either model reads
     past: deque[np.ndarray] = deque(maxlen=window)  # this connection's last rows; stacked only for a window
     seq = -1
     pace = Pacer(svc.settings.stream_max_rate_hz)
-    online = ConnectionOnline(runtime, svc.settings.online, svc.settings.online_store_s)
     store = _Storing(svc, user_id, caller, online)
     try:
         while True:
@@ -164,6 +164,7 @@ async def _serve(ws: WebSocket, svc: Services, user_id: str, user, caller: Calle
     finally:
         watcher.cancel()
         scoring.flush()
+        scoring.region(online.take_region())
         store.now()
         metrics.STREAMS_OPEN.dec()
 
@@ -182,19 +183,17 @@ class _Storing:
         svc = self.svc
         if not self.allowed or (self.running is not None and not self.running.done()):
             return
-        if not svc.keys.may_supply(self.caller.name, self.user_id):
-            self.online.snapshot()  # what it learned serves this connection alone
-            return
         taken = self.online.snapshot()
-        if taken is None:
-            return
-        base, state, rows = taken
-        loop = asyncio.get_running_loop()
-        self.running = loop.run_in_executor(None, self._store, base, state, rows)
+        if taken is None or not svc.keys.may_supply(self.caller.name, self.user_id):
+            return  # nothing new, or what it learned serves this connection alone
+        self.running = asyncio.get_running_loop().run_in_executor(None, self._store, *taken)
 
     def _store(self, base, state, rows) -> None:
         svc = self.svc
-        row = store_online(svc.write_sessions, self.user_id, base, state, rows, self.caller, svc.settings.keep_versions)
+        s = svc.settings
+        row = store_online(
+            svc.write_sessions, self.user_id, base, state, rows, self.caller, s.keep_versions, s.online_store_s
+        )
         if row is not None:
             self.online.own_version = row.version
             svc.runtime.remember(row)
@@ -264,7 +263,7 @@ async def _send(ws: WebSocket, state: dict, text: bytes | None = None, data: byt
     state["sending_since"] = None
 
 
-async def _watch(ws: WebSocket, runtime, user_id: str, state: dict, send_timeout: float, main, scoring) -> None:
+async def _watch(ws: WebSocket, runtime, user_id: str, state: dict, send_timeout: float, main, scoring, online) -> None:
     """Close the stream when its person is deleted (or moves to another model) even while the
     client sends nothing, drop a client whose answers have stopped draining, and score the rows
     held (a slow control loop's rows are scored within WATCH_S, not only every batch)."""
@@ -272,6 +271,7 @@ async def _watch(ws: WebSocket, runtime, user_id: str, state: dict, send_timeout
     while True:
         await asyncio.sleep(WATCH_S)
         scoring.flush()
+        scoring.region(online.take_region())
         since = state["sending_since"]
         if since is not None and loop.time() - since > send_timeout:
             state["dropped"] = True  # the send is stuck behind a full buffer: the client stopped reading
