@@ -29,8 +29,8 @@ class OnlineSettings:
     """Chosen on training people by `fastadapt online` (docs/RESULTS.md §14)."""
 
     adapt: bool = True  # False: the region only; the answers stay the static model's
-    prior: float = 10.0  # the gain P starts at prior · I: the ridge of the first rows
-    drift: float = 3e-5  # forgetting: the random walk's variance a row, × prior (no diagonal grows past prior)
+    prior: float = 3.0  # the gain P starts at prior · I: the ridge of the first rows
+    drift: float = 1e-4  # forgetting: the random walk's variance a row, × prior (no diagonal grows past prior)
     reset_rows: float = 200.0  # the rows of the moving error averages the reset compares
     reset_ratio: float = 1.3  # reset Θ and P when the online error is above this × the static one
     region_rate: float = 0.05  # γ of adaptive conformal inference, on the log of the multiplier
@@ -66,7 +66,7 @@ class OnlineHead:
     """One stream connection's copy of a person's adaptable part and region.
 
     `folded` is the FoldedPredictor answering, `bias` the person's bias under it. Stored `state`
-    (a dict from `state()`) resumes an earlier connection's Θ, P and region."""
+    (a dict from `state()`) resumes an earlier connection's Θ (and P, where it was kept) and region."""
 
     def __init__(
         self,
@@ -126,10 +126,6 @@ class OnlineHead:
         self.theta = np.linalg.solve(gram, phi.T @ e[ok]).astype(np.float32)  # from the static model
         self.updates += int(ok.sum())
         self.skipped += int((~ok).sum())
-
-    def forget_last(self) -> None:
-        """The row just answered has no outcome to come (the next row starts another episode)."""
-        self._last = None
 
     def observe(self, position: np.ndarray) -> bool:
         """The position the last answered row's prediction was about; True if it updated."""

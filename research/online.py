@@ -10,8 +10,9 @@ the stream answered before) and the unadapted one (the population's bias) are sc
 same rows. Seed s uses the person's trials from s·(support + session + later) on, so seeds are
 disjoint draws of the same people and every comparison is paired on the same rows.
 
-A second, later session (`later_trials`) asks what storing would buy: the static model, a fresh
-online state, and the state the first session ended with, resumed.
+A second, later session (`later_trials`) asks what storing would buy: the static model against
+the state registration stores, the state the first session ended with (what a stream stores: Θ
+and the region), and that state with its gain P too.
 """
 
 from dataclasses import asdict, dataclass, replace
@@ -19,12 +20,11 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 
 from models.api import Model
-from models.contract import INPUTS
+from models.contract import GROUPS, INPUTS
 from models.online import Calibration, OnlineHead, OnlineSettings, support_rms
 from models.window import join_windows
 
 DT = 0.01  # the simulator's 100 Hz: a row's time in a stream
-GROUPS = ("state", "robot", "human", "next_human")
 
 
 @dataclass(frozen=True)
@@ -300,14 +300,14 @@ CANDIDATES = tuple({"prior": p, "drift": q} for p in (3.0, 10.0, 30.0) for q in 
 
 def choose(checkpoint, data, seeds=(0,), log=print) -> dict:
     """Every candidate setting replayed on (training) people, and the one chosen: the lowest pooled
-    MSE ratio to the static model after 20 s among those whose worst person after 20 s is at most
-    0.95 and whose first 20 s stay at or under the static model's for everyone."""
+    MSE ratio to the static model after 20 s among those under which nobody does worse than the
+    static model, in the first 20 s or after."""
     rows = []
     for c in CANDIDATES:
         doc = replay(checkpoint, data, seeds, settings=OnlineSettings(**c))
         rows.append({"settings": c, "summary": summary(doc)})
         log(f"{c}: {rows[-1]['summary']['after_20s']['pooled']:.3f}")
-    ok = [r for r in rows if r["summary"]["after_20s"]["worst"] <= 0.95 and r["summary"]["first_20s"]["worst"] <= 1.0]
+    ok = [r for r in rows if r["summary"]["after_20s"]["worst"] <= 1.0 and r["summary"]["first_20s"]["worst"] <= 1.0]
     best = min(ok, key=lambda r: r["summary"]["after_20s"]["pooled"], default=None)
     return {"choice": best and best["settings"], "candidates": rows, "data": describe(data), "seeds": list(seeds)}
 

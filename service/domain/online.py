@@ -63,7 +63,11 @@ class ConnectionOnline:
         if calibration is None:
             self.head = None
             return
-        settings = SETTINGS if self.adapt else OnlineSettings(adapt=False)
+        # Adapted online: the window model, the one the settings were chosen on and whose state a
+        # version keeps; any other calibrated model answers with its regions only.
+        window = self.runtime.window
+        adapt = self.adapt and window is not None and user.model_version == window.version
+        settings = SETTINGS if adapt else OnlineSettings(adapt=False)
         self.head = OnlineHead(folded, user.bias, user.support_mse, calibration, settings, user.online)
         self.head_model = user.model_version
         self.stored_updates = self.head.updates

@@ -145,7 +145,7 @@ class Runtime:
             made,
             phi,
             w["support_mse_after"],
-            online=w.get("online"),
+            online=_compact(w.get("online")),
             continues=w.get("continues"),
             region=_region(self.window, self.window_folded, w["support_mse_after"]),
         )
@@ -247,3 +247,9 @@ def _region(model: Model, folded: FoldedPredictor, support_mse: float) -> dict |
     if c is None:
         return None
     return {"level": c.level, "radius": c.predict_quantile * support_rms(support_mse, folded.human_std)}
+
+
+def _compact(online: dict | None) -> dict | None:
+    """A stored online state as the cache keeps it: Θ as float32 (1 KB, where 258 Python floats
+    in a list take 8 KB a person)."""
+    return None if online is None else {**online, "theta": np.asarray(online["theta"], np.float32)}

@@ -90,7 +90,7 @@ def test_another_persons_rows_enter_drift_and_live_rows_readapt_to_them(tmp_path
     db = f"sqlite:///{tmp_path / 'q.db'}"
     fast = FAST_DRIFT
     with (
-        live_server(database_url=db, stream_max_rate_hz=1e6, online=False, **fast) as (url, keys),
+        live_server(database_url=db, stream_max_rate_hz=1e6, **fast) as (url, keys),
         Client(url, keys["operator"]) as c,
     ):
         _drift_and_readapt(url, keys, c, small_dataset)
@@ -141,7 +141,10 @@ def _drift_and_readapt(url, keys, c, small_dataset, other_user=2):
             stream.predict(nxt[0][i], nxt[1][i], nxt[2][i])
     time.sleep(0.3)
     after = _quality(url, keys, "d")
-    assert after["embedding_version"] == 2 and after["live_mse"] < stale_mse
+    # Version 2 came with episodes (live rows), so the window model answers the stream and, the
+    # operator's key supplying everyone, its online state may already be version 3, which goes on
+    # with version 2's live quality (service/domain/online.py).
+    assert after["embedding_version"] in (2, 3) and after["live_mse"] < stale_mse
     # The rows stored as the new version's support: readapt from them (stored) works too.
     again = httpx.post(f"{url}/users/d/readapt", headers={"Authorization": f"Bearer {keys['operator']}"})
     assert again.status_code == 200 and again.json()["n_support"] == new["n_support"]
@@ -185,8 +188,9 @@ def test_auto_readapt_makes_a_new_version_from_the_live_rows_on_drift(tmp_path, 
         c.adapt("auto", s["state"], s["robot"], s["human"], s["next_human"])
         _paced(c, "auto", _episode(small_dataset, 5, 5, 400))  # their own rows: the level is learned
         _paced(c, "auto", _episode(small_dataset, 2, 5), pause=0.001)
-        until(lambda: c.user("auto")["current_version"] == 2)
-        current = c.user("auto")["current"]
+        until(lambda: c.user("auto")["current_version"] >= 2)
+        # Version 2 is the re-adaptation; the stream that goes on may store its online state after it.
+        current = next(v for v in c.versions("auto")["embeddings"] if v["version"] == 2)
         assert current["created_by"] == "live-quality" and current["n_support"] >= 50
         assert any(e["action"] == "readapt_live" and e["target"] == "auto" for e in c.audit()["events"])
 
