@@ -113,8 +113,8 @@ class OnlineHead:
         return answer, radius
 
     def fit(self, a: np.ndarray, human: np.ndarray, next_human: np.ndarray) -> None:
-        """Rows whose outcomes are known (a support set) at once, in a millisecond rather than a
-        stream's 30 µs a row: Θ becomes the ridge regression that recursive least squares reaches on
+        """Rows whose outcomes are known (a support set) at once, rather than row by row as a
+        stream teaches them: Θ becomes the ridge regression that recursive least squares reaches on
         them without forgetting, (ΦᵀΦ + I/prior)⁻¹ ΦᵀE; implausible rows are left out, as `observe`
         leaves them."""
         z = np.maximum(a + self.bias, 0.0)
