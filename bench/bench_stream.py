@@ -59,10 +59,11 @@ class RawWebSocket:
         self.sock.sendall(frame)
         while True:
             if len(self.buf) >= 2:
-                opcode, n, start = self.buf[0] & 0x0F, self.buf[1] & 0x7F, 2
-                if n == 126 and len(self.buf) >= 4:
+                opcode, code, start = self.buf[0] & 0x0F, self.buf[1] & 0x7F, 2
+                n = code
+                if code == 126 and len(self.buf) >= 4:  # a 16-bit length follows (answers of 126 B to 64 KiB)
                     n, start = int.from_bytes(self.buf[2:4], "big"), 4
-                if n < 127 and len(self.buf) >= start + n:
+                if code < 127 and (code < 126 or start == 4) and len(self.buf) >= start + n:
                     payload, self.buf = self.buf[start : start + n], self.buf[start + n :]
                     if opcode == 0x9:  # the server's keep-alive ping: answer it, as any client must
                         self.sock.sendall(bytes([0x8A, 0x80 | len(payload)]) + b"\x00" * 4 + payload)
