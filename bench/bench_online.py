@@ -1,8 +1,9 @@
 """Online adaptation's cost (docs/BENCHMARKS.md, "Online adaptation and regions"): one stream
 message's online work in process (the answer with its region, and the update from the outcome),
-for the shipped window model; the binary stream's round trip with online adaptation on and off,
-in one run, two servers taking turns; and /predict (with `recent`: the window model answers) with
-regions against the same checkpoints without a calibration.
+for the shipped window model; the binary stream's round trip with online adaptation on, off (the
+region alone) and without a calibration, in one run, the servers taking turns; and /predict
+(with `recent`: the window model answers) with regions against the same checkpoints without a
+calibration.
 
     python bench/bench_online.py [--messages 3000] [--rounds 3]
 """
@@ -127,7 +128,7 @@ def main() -> None:
         q = rows[500]
         one = {"user_id": "bench", **{k: getattr(d, k)[q].tolist() for k in ("state", "robot", "human")}}
         one["recent"] = {k: getattr(d, k)[q - 9 : q].tolist() for k in ("state", "robot", "human")}
-        stream = {n: [] for n in ("online on", "online off")}
+        stream = {n: [] for n in servers}
         predict = {n: [] for n in ("online on", "no calibration (no region)")}
         for _ in range(a.rounds):  # the servers take turns, so a slow spell of the machine hits both
             for name in stream:
@@ -135,8 +136,9 @@ def main() -> None:
             for name in predict:
                 predict[name].append(latencies(running[name][1], "/predict", one, a.messages, keys[name]["robot"]))
         print("\n| binary stream, one message's round trip | p50 ms | p99 ms |\n|---|---:|---:|")
+        labels = {"online off": "online off (the region only)", "no calibration (no region)": "no region, no online"}
         for name, runs in stream.items():
-            print(f"| {name} | {pct(np.concatenate(runs))} |")
+            print(f"| {labels.get(name, name)} | {pct(np.concatenate(runs))} |")
         print("\n| /predict with `recent`, one client | p50 ms | p99 ms | requests/s |\n|---|---:|---:|---:|")
         rate = {}
         for name, runs in predict.items():
