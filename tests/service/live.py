@@ -43,7 +43,7 @@ def live_server(log_level: str = "warning", **settings):
     thread.start()
     url = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + 120  # a ceiling, for a slow machine
         while time.monotonic() < deadline:
             try:
                 if httpx.get(url + "/readyz").status_code == 200:

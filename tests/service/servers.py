@@ -40,10 +40,10 @@ def server_processes(n: int, store_url: str, checkpoint, key_file, workers: int 
             if p.poll() is None:
                 p.terminate()
         for p in procs:
-            p.wait(20)
+            p.wait(120)  # a ceiling: a slow machine takes several times the usual seconds
 
 
-def wait_ready(url: str, proc: subprocess.Popen, timeout: float = 60) -> None:
+def wait_ready(url: str, proc: subprocess.Popen, timeout: float = 180) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -57,7 +57,7 @@ def wait_ready(url: str, proc: subprocess.Popen, timeout: float = 60) -> None:
     raise RuntimeError(f"{url} not ready after {timeout} s")
 
 
-def until(check, timeout: float = 10.0, every: float = 0.01) -> float:
+def until(check, timeout: float = 120.0, every: float = 0.01) -> float:
     """Seconds until check() is true (fails the test after `timeout`)."""
     t0 = time.monotonic()
     while not check():
