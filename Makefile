@@ -9,7 +9,7 @@ setup: $(VENV)/.installed
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
 	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e '.[research,dev,ray]'
+	$(BIN)/pip install --quiet -e '.[research,dev,ray,ros]'
 	touch $@
 
 serve: setup

@@ -15,7 +15,7 @@ from service.http import handlers, observe, planes
 from service.http.access import SCHEME
 from service.http.inputs import InputContract
 from service.http.limits import BodyLimit, document_limits
-from service.http.routes import dashboard
+from service.http.routes import dashboard, oip
 from service.settings import Settings
 from service.store.migrate import head_revision
 
@@ -74,6 +74,9 @@ def build_app(settings: Settings, lifespan=None) -> FastAPI:
         "/adapt": settings.max_body_bytes,
         "/predict/batch": settings.max_batch_body_bytes,
         "/predict/horizon": settings.max_horizon_body_bytes,
+        # The Open Inference Protocol's models (a prefix: their infer routes), as the routes they serve.
+        "/v2/models/": settings.max_batch_body_bytes,
+        f"/v2/models/{oip.FORECAST}/": settings.max_horizon_body_bytes,
     }
     app.add_middleware(BodyLimit, limits=limits, default=settings.max_predict_body_bytes)
     if settings.cors_origins:

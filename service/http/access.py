@@ -20,14 +20,14 @@ class _Require:
         request.state.caller = services(request).keys.check(request.scope["headers"], self.roles)
 
 
-def allowed(role: str, openapi_extra: dict | None = None, errors: tuple[int, ...] = ()) -> dict:
+def allowed(role: str, openapi_extra: dict | None = None, errors: tuple[int, ...] = (), protocol: bool = False) -> dict:
     """Route keyword arguments for a route of `role`: the check, and its documentation (with more
     `openapi_extra` and error `responses` of the route's own)."""
     roles = roles_for(role)
     return {
         "dependencies": [Depends(_Require(roles))],
         "openapi_extra": {"x-roles": roles, "security": [{SCHEME: []}], **(openapi_extra or {})},
-        "responses": documented(401, 403, 422, 503, *(errors or ())),
+        "responses": documented(401, 403, 422, 503, *(errors or ()), protocol=protocol),
     }
 
 

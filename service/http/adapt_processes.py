@@ -1,8 +1,8 @@
 """What runs in the adapt processes (FASTADAPT_ADAPT_PROCESSES; behind the seam of
 service/domain/offload.py): /adapt (service/http/adapt_request.py), re-adaptations, and the parsing
-of large /predict/batch bodies. Each process has its own interpreter lock (and, where it adapts,
-its own model and store connection): on the event loop, or even in a thread of the server, that
-work would stall every /predict and stream message meanwhile.
+of large /predict/batch and Open Inference Protocol bodies. Each process has its own interpreter
+lock (and, where it adapts, its own model and store connection): on the event loop, or even in a
+thread of the server, that work would stall every /predict and stream message meanwhile.
 
 The tasks read their context from `_context`: in a process, `initialize` builds it from the
 settings; with no processes, `use_in_this_process` fills it with the server's own objects, and the
@@ -85,6 +85,13 @@ def batch(raw: bytes, content_type: str):
     from service.http.inputs import batch_body
 
     return batch_body(_context.contract, content_type, raw)
+
+
+def infer_body(raw: bytes, content_type: str, header_length: str | None):
+    """An Open Inference Protocol body (service/http/oip.py) → its Inference; errors raised as they are."""
+    from service.http.oip import parse
+
+    return parse(raw, content_type, header_length)
 
 
 def start(settings, adapts: bool, models, contract, sessions, on_restart, on_busy) -> Offload:

@@ -1,5 +1,6 @@
 """Every error answer of the API, in one place: the status of each typed error (service/errors.py),
-the errors of HTTP itself, and the one body they all have: {error, message, ...details}."""
+the errors of HTTP itself, and the one body they all have: {error, message, ...details}; under
+/v2, the Open Inference Protocol's own: {error: the message, code, ...details}."""
 
 from fastapi.encoders import jsonable_encoder
 from fastapi.responses import JSONResponse
@@ -99,6 +100,7 @@ STATUS: dict[type[ServiceError], int] = {
     Busy: 503,
     TooManyStreams: 429,
 }
+PROTOCOL_PREFIX = "/v2"  # the Open Inference Protocol's routes (service/http/routes/oip.py)
 _RETRY = {"Retry-After": str(RETRY_AFTER_S)}
 HEADERS: dict[type[ServiceError], dict[str, str]] = {
     Unauthorized: {"WWW-Authenticate": "Bearer"},
@@ -129,20 +131,33 @@ def error_body(exc: ServiceError) -> dict:
     return {"error": exc.code, "message": exc.message, **exc.detail}
 
 
-def error_response(exc: ServiceError, headers: dict[str, str] | None = None) -> JSONResponse:
+def protocol_body(exc: ServiceError) -> dict:
+    """The Open Inference Protocol's error: `error` is the message (what its clients show)."""
+    return {"error": exc.message, "code": exc.code, **exc.detail}
+
+
+def error_response(exc: ServiceError, headers: dict[str, str] | None = None, path: str = "") -> JSONResponse:
+    """The answer to `exc`, in the form of the protocol whose path it is."""
     extra = next((HEADERS[c] for c in type(exc).__mro__ if c in HEADERS), None)
-    return JSONResponse(error_body(exc), status_code=status_of(exc), headers={**(extra or {}), **(headers or {})})
+    body = protocol_body(exc) if is_protocol(path) else error_body(exc)
+    return JSONResponse(body, status_code=status_of(exc), headers={**(extra or {}), **(headers or {})})
 
 
-async def handle(_request, exc: ServiceError) -> JSONResponse:
-    return error_response(exc)
+def is_protocol(path: str) -> bool:
+    return path == PROTOCOL_PREFIX or path.startswith(PROTOCOL_PREFIX + "/")
 
 
-def documented(*codes: int) -> dict:
-    """`responses` for routes that can answer these error statuses, all in the ErrorOut form."""
-    from service.http.schemas import ErrorOut
+async def handle(request, exc: ServiceError) -> JSONResponse:
+    return error_response(exc, path=request.url.path)
 
-    return {c: {"model": ErrorOut, "description": DESCRIPTIONS[c]} for c in codes}
+
+def documented(*codes: int, protocol: bool = False) -> dict:
+    """`responses` for routes that can answer these error statuses, all in the ErrorOut form (the
+    protocol's, ProtocolErrorOut, under /v2)."""
+    from service.http.schemas import ErrorOut, ProtocolErrorOut
+
+    model = ProtocolErrorOut if protocol else ErrorOut
+    return {c: {"model": model, "description": DESCRIPTIONS[c]} for c in codes}
 
 
 def validation_body(errors: list[dict]) -> dict:

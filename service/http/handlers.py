@@ -35,9 +35,9 @@ async def _http_error(request: Request, exc: HTTPException):
         ]
         allow = ", ".join(methods)
         error = MethodNotAllowed(f"{request.method} is not allowed here: use {allow}")
-        return error_response(error, {**(exc.headers or {}), "Allow": allow})
+        return error_response(error, {**(exc.headers or {}), "Allow": allow}, request.url.path)
     if exc.status_code == 404:
-        return error_response(NotFound(f"no route {request.method} {request.url.path}"), exc.headers)
+        return error_response(NotFound(f"no route {request.method} {request.url.path}"), exc.headers, request.url.path)
     body = {"error": "http_error", "message": str(exc.detail)}  # no route raises others; kept general
     return JSONResponse(body, status_code=exc.status_code, headers=exc.headers)
 
@@ -51,13 +51,13 @@ async def _store_down(request: Request, exc: Exception):
         type(exc).__name__,
         observe.request_id(request),
     )
-    return error_response(StoreUnavailable())
+    return error_response(StoreUnavailable(), path=request.url.path)
 
 
 async def _unexpected(request: Request, exc: Exception):
     rid = observe.request_id(request)
     log.error("unexpected %s on %s, request %s", type(exc).__name__, request.url.path, rid)
-    return error_response(Internal("unexpected server error", request_id=rid))
+    return error_response(Internal("unexpected server error", request_id=rid), path=request.url.path)
 
 
 def install(app: FastAPI) -> None:

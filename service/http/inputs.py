@@ -20,7 +20,7 @@ from models import checkpoint
 from models.contract import GROUPS, INPUTS, width_of
 from service.errors import BadInput
 from service.http.errors import InvalidBody, UnsupportedMediaType
-from service.http.schemas import PredictBatchRequest
+from service.http.schemas import MAX_GAIN, PredictBatchRequest
 
 M = TypeVar("M", bound=BaseModel)
 RANGE_SDS = 1000.0
@@ -155,6 +155,27 @@ class InputContract:
             refs.append(self.rows(where, p.reference, "human", t))
         gains = np.array([[p.gains.stiffness, p.gains.damping, p.gains.force_limit] for p in plans], np.float32)
         return np.stack(refs), gains, body.plan is not None
+
+    def plan_tensors(self, reference: np.ndarray | None, gains: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """Plans sent as arrays (the Open Inference Protocol): references (K, T, dh) and gains (K, 3),
+        held to the bounds of `plans`."""
+        if reference is None or gains is None:
+            raise BadInput("reference" if reference is None else "gains", "a required input of the forecast model")
+        dh = self.dims["human"]
+        if reference.ndim != 3 or reference.shape[2] != dh:
+            raise BadInput("reference", f"expected shape [K, T, {dh}], got {list(reference.shape)}")
+        k, t = reference.shape[:2]
+        if not 1 <= k <= self.max_plans:
+            raise BadInput("reference", f"needs 1 to {self.max_plans} plans, got {k}")
+        if not 1 <= t <= self.max_horizon:
+            raise BadInput("reference", f"needs 1 to {self.max_horizon} steps, got {t}")
+        self.check_range("reference", "human", reference)
+        if gains.shape != (k, 3):
+            got = list(gains.shape)
+            raise BadInput("gains", f"expected shape [{k}, 3] (stiffness, damping, force_limit), got {got}")
+        if not ((gains >= 0) & (gains <= MAX_GAIN)).all():  # NaN fails this too
+            raise BadInput("gains", f"each gain lies within 0 to {MAX_GAIN:g}")
+        return reference.astype(np.float32), gains.astype(np.float32)
 
     def check_support_rows(self, n: int) -> None:
         if not self.min_support <= n <= self.max_support:

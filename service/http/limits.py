@@ -13,7 +13,7 @@ class BodyLimit:
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
-        max_bytes = self.limits.get(scope["path"], self.default)
+        max_bytes = self.limit(scope["path"])
         length = None
         for k, v in scope["headers"]:
             if k == b"content-length":
@@ -21,7 +21,7 @@ class BodyLimit:
                 break
         if length is not None and length.isdigit():
             if int(length) > max_bytes:
-                return await self._reject(send, max_bytes)
+                return await self._reject(send, max_bytes, scope["path"])
             return await self.app(scope, receive, send)  # the server reads no more than Content-Length
         seen = 0
 
@@ -36,14 +36,25 @@ class BodyLimit:
         try:
             await self.app(scope, limited_receive, send)
         except _TooLarge:
-            await self._reject(send, max_bytes)
+            await self._reject(send, max_bytes, scope["path"])
 
-    async def _reject(self, send, max_bytes: int):
-        await error_response(BodyTooLarge(max_bytes))({"type": "http"}, None, send)
+    def limit(self, path: str) -> int:
+        return limit_of(self.limits, self.default, path)
+
+    async def _reject(self, send, max_bytes: int, path: str):
+        await error_response(BodyTooLarge(max_bytes), path=path)({"type": "http"}, None, send)
 
 
 class _TooLarge(Exception):
     pass
+
+
+def limit_of(limits: dict[str, int], default: int, path: str) -> int:
+    """The path's own limit, else that of the longest prefix (a key ending in `/`) it starts with."""
+    if path in limits:
+        return limits[path]
+    prefixes = [p for p in limits if p.endswith("/") and path.startswith(p)]
+    return limits[max(prefixes, key=len)] if prefixes else default
 
 
 def document_limits(spec: dict, limits: dict[str, int], default: int) -> dict:
@@ -51,5 +62,5 @@ def document_limits(spec: dict, limits: dict[str, int], default: int) -> dict:
     for path, operations in spec["paths"].items():
         for operation in operations.values():
             if "requestBody" in operation:
-                operation["x-max-body-bytes"] = limits.get(path, default)
+                operation["x-max-body-bytes"] = limit_of(limits, default, path)
     return spec

@@ -1,8 +1,9 @@
 """Which routes a process serves. A deployment can run the robot-facing routes (the predict plane:
-/predict, /predict/batch, /predict/stream) in processes that never do registration, re-adaptation
-or dashboard work, and the control routes (the control plane: /adapt, users, readapt, audit, the
-dashboard) in others, on one store kept in step by the change feed. Health, /model and /metrics
-are on both; `all` (the default) is one process that serves everything.
+/predict, /predict/batch, /predict/stream, the Open Inference Protocol's /v2) in processes that
+never do registration, re-adaptation or dashboard work, and the control routes (the control plane:
+/adapt, users, readapt, audit, the dashboard) in others, on one store kept in step by the change
+feed. Health, /model and /metrics are on both; `all` (the default) is one process that serves
+everything.
 
 A process answers a route of the other plane with 421 and says where it is served."""
 
@@ -11,11 +12,11 @@ from fastapi.routing import APIWebSocketRoute
 from starlette.routing import Route, WebSocketRoute
 
 from service.http.errors import WrongPlane, error_response
-from service.http.routes import adapt, audit, dashboard, health, predict, quality, stream, users
+from service.http.routes import adapt, audit, dashboard, health, oip, predict, quality, stream, users
 
 PLANES = ("all", "predict", "control")
 # /predict first: routers are matched in order, and every router tried costs the hot path.
-PREDICT: tuple[APIRouter, ...] = (predict.router, stream.router)
+PREDICT: tuple[APIRouter, ...] = (predict.router, stream.router, oip.router)
 CONTROL: tuple[APIRouter, ...] = (adapt.router, dashboard.router, users.router, audit.router)
 BOTH: tuple[APIRouter, ...] = (health.router, quality.router)
 

@@ -114,7 +114,8 @@ class PredictRequest(Body):
     recent: Recent | None = RECENT
 
 
-Gain = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0, le=1e6)]
+MAX_GAIN = 1e6
+Gain = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0, le=MAX_GAIN)]
 
 
 class Gains(Body):
@@ -395,6 +396,15 @@ class ErrorOut(BaseModel):
     model_config = ConfigDict(extra="allow")
     error: str
     message: str
+
+
+class ProtocolErrorOut(BaseModel):
+    """An error of the Open Inference Protocol's routes (/v2): `error` is the message, as the
+    protocol has it; `code` and the other fields are ErrorOut's."""
+
+    model_config = ConfigDict(extra="allow")
+    error: str
+    code: str
 
 
 class MapPoint(BaseModel):

@@ -47,16 +47,18 @@ def test_every_operation_answers_as_its_roles_promise(keyed):
             roles = op["x-roles"]
             for kind in KINDS:
                 r = _request(client, method, path, keys[kind])
+                # The Open Inference Protocol's errors (/v2) carry the message as `error`, the code as `code`.
+                code, message = ("code", "error") if path.startswith("/v2") else ("error", "message")
                 where = f"{method.upper()} {path} with {kind} key: {r.status_code} {r.text[:200]}"
                 if not roles:
                     assert r.status_code not in (401, 403), where
                 elif kind in ("none", "unknown", "revoked"):
                     assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer", where
-                    assert r.json()["error"] == "unauthorized" and (keys[kind] or "@@") not in r.text, where
+                    assert r.json()[code] == "unauthorized" and (keys[kind] or "@@") not in r.text, where
                 elif kind in roles:
                     assert r.status_code not in (401, 403), where
                 else:
-                    assert r.status_code == 403 and kind in r.json()["message"], where
+                    assert r.status_code == 403 and kind in r.json()[message], where
                     assert r.json()["required_roles"] == roles, where
                 checked += 1
     assert checked >= 10 * len(KINDS)

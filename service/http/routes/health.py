@@ -2,10 +2,12 @@ from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 from sqlalchemy import text
 from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.orm import Session
 
 from service.http.access import allowed, open_to_all
 from service.http.deps import RuntimeDep, ServicesDep, SessionDep
 from service.http.schemas import HorizonInfo, ModelInfo, WindowModelInfo
+from service.http.services import Services
 from service.store import queries
 
 router = APIRouter(tags=["health"])
@@ -20,18 +22,26 @@ async def healthz():
 def readyz(svc: ServicesDep, runtime: RuntimeDep, session: SessionDep):
     """Ready when the model is loaded and the database answers with this code's schema. The reason
     for not being ready never carries the driver's message (it may name hosts and users)."""
+    reason = not_ready(svc, session)
+    if reason is not None:
+        return _unready(reason)
+    return {"status": "ready", "model_version": runtime.model.version}
+
+
+def not_ready(svc: Services, session: Session) -> str | None:
+    """Why this server is not ready, or None where it is (also the protocol's /v2/health/ready)."""
     try:
         session.execute(text("SELECT 1"))
     except SQLAlchemyError:
-        return _unready("the database does not answer")
+        return "the database does not answer"
     revision = queries.schema_revision(session)
     if revision != svc.schema_head:
-        return _unready(f"the database schema is at {revision or 'nothing'}, not {svc.schema_head}")
+        return f"the database schema is at {revision or 'nothing'}, not {svc.schema_head}"
     if not svc.feed.healthy:
-        return _unready("the change feed cannot read the database")
+        return "the change feed cannot read the database"
     if svc.offload.restarting:
-        return _unready("adapt processes restarting")
-    return {"status": "ready", "model_version": runtime.model.version}
+        return "adapt processes restarting"
+    return None
 
 
 def _unready(reason: str) -> JSONResponse:
