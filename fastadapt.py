@@ -1,5 +1,6 @@
 """The `fastadapt` console script: one subcommand per job. The service's commands are in
-service/cli.py, the research commands in research/cli.py; this file only wires them."""
+service/cli.py, the research commands in research/cli.py, the ROS 2 node in clients/ros.py; this
+file only wires them."""
 
 import argparse
 import sys
@@ -19,7 +20,21 @@ def build_parser() -> argparse.ArgumentParser:
     else:
         research_cli.add_commands(sub)
     service_cli.add_commands(sub)
+    r = sub.add_parser("ros", help="the ROS 2 node of a robot cell, a client of a running service (docs/ROS2.md)")
+    r.add_argument("ros_args", nargs=argparse.REMAINDER, help="ROS arguments: --ros-args -p user_id:=alice ...")
+    r.set_defaults(run=_ros)
     return p
+
+
+def _ros(args) -> int:
+    try:
+        from clients import ros
+    except ModuleNotFoundError as e:
+        if not (e.name or "").startswith(("rclpy", "rcl_", "geometry_msgs", "nav_msgs", "sensor_msgs", "std_msgs")):
+            raise
+        print("error: `fastadapt ros` needs the ros extra: pip install '.[ros]'", file=sys.stderr)
+        return 2
+    return ros.main(args.ros_args)
 
 
 def main(argv=None) -> int:

@@ -364,7 +364,7 @@ class Stream:
         from websockets.exceptions import InvalidStatus
         from websockets.sync.client import connect
 
-        self.codec = _StreamCodec(binary)
+        self.codec, self.timeout = _StreamCodec(binary), client.timeouts.predict
         try:
             self.ws = connect(
                 _ws_url(client.base_url, user_id),
@@ -388,7 +388,10 @@ class Stream:
 
         try:
             self.ws.send(message)
-            return self.codec.decode_with_forecast(self.ws.recv())
+            return self.codec.decode_with_forecast(self.ws.recv(self.timeout))
+        except TimeoutError:  # no answer within Timeouts.predict: a later one would answer the next row
+            self.ws.close()
+            raise
         except ConnectionClosed as e:
             raise StreamClosed(e.rcvd.code if e.rcvd else 1006, e.rcvd.reason if e.rcvd else "") from None
 

@@ -32,9 +32,10 @@ FAST_DRIFT = {
 
 
 @contextmanager
-def live_server(log_level: str = "warning", **settings):
-    """Yields (url, keys) of a running server; `keys` are the first start's, by role."""
-    port = free_port()
+def live_server(log_level: str = "warning", port: int | None = None, **settings):
+    """Yields (url, keys) of a running server (on `port`, or a free one); `keys` are the first
+    start's, by role."""
+    port = port or free_port()
     s = Settings(port=port, **settings)
     server = uvicorn.Server(
         uvicorn.Config(create_app(s), host="127.0.0.1", port=port, log_level=log_level, log_config=None)
