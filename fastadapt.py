@@ -21,8 +21,8 @@ def build_parser() -> argparse.ArgumentParser:
         research_cli.add_commands(sub)
     service_cli.add_commands(sub)
     r = sub.add_parser("ros", help="the ROS 2 node of a robot cell, a client of a running service (docs/ROS2.md)")
-    r.add_argument("ros_args", nargs=argparse.REMAINDER, help="ROS arguments: --ros-args -p user_id:=alice ...")
     r.set_defaults(run=_ros)
+    r.epilog = "ROS arguments follow it: fastadapt ros --ros-args -p user_id:=alice -p url:=http://..."
     return p
 
 
@@ -40,7 +40,12 @@ def _ros(args) -> int:
 def main(argv=None) -> int:
     from models.contract import ContractError
 
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    if args.command == "ros":  # what follows is ROS's (--ros-args ...)
+        args.ros_args = extra
+    elif extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
     try:
         code = args.run(args)
     except (ContractError, OSError) as e:  # bad data, checkpoint or path: one line

@@ -231,3 +231,35 @@ def test_a_stopped_service_gives_a_status_not_stale_predictions_and_the_node_rec
             break
         assert cell.status("serving")["url"] == there
     assert node.set_parameters([Parameter("url", value=url)])
+
+
+def test_fastadapt_ros_runs_the_node_as_its_own_process(server, ros, planned_dataset):
+    import subprocess
+    import sys
+
+    _, url, keys = server
+    _, cell = ros
+    d = planned_dataset
+    env = {**os.environ, "FASTADAPT_KEY": keys["robot"]}  # LOCALHOST_DDS and the domain: set by `ros`
+    args = ["--ros-args", "-r", "__node:=cell_cli", "-p", f"url:={url}", "-p", "user_id:=p1"]
+    process = subprocess.Popen([sys.executable, "-m", "fastadapt", "ros", *args], env=env)
+    try:
+        ticks = cell.node.create_publisher(JointState, "/cell_cli/tick", TICK_QOS)
+        answers = queue.Queue()
+        cell.node.create_subscription(PoseWithCovarianceStamped, "/cell_cli/prediction", answers.put, ANSWER_QOS)
+        i = _episode(d, 1, 4, 1)[0]
+        with Client(url, keys["robot"]) as robot:
+            want = robot.predict("p1", d.state[i], d.robot[i], d.human[i], recent=([], [], []))
+        _until(lambda: ticks.get_subscription_count())
+        while True:  # a tick the process was not yet subscribed for is not answered: send until one is
+            msg = JointState(name=NAMES, position=[float(v) for v in (*d.state[i], *d.robot[i], *d.human[i])])
+            ticks.publish(msg)
+            try:
+                got = answers.get(timeout=1)
+                break
+            except queue.Empty:
+                assert process.poll() is None, "fastadapt ros ended"
+        np.testing.assert_allclose([got.pose.pose.position.x, got.pose.pose.position.y], want.next_human, rtol=1e-5)
+    finally:
+        process.terminate()
+        process.wait(WAIT_S)
