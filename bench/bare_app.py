@@ -10,7 +10,7 @@ from service.http.raw import RawRoute
 from service.http.schemas import PredictRequest, PredictResponse
 
 app = FastAPI()
-CONSTANT = PredictResponse(next_human=[0.0, 0.0], embedding_version=1, model_version="constant")
+CONSTANT = PredictResponse(next_human=[0.0, 0.0], embedding_version=1, model_version="constant", region=None)
 
 
 @app.post("/predict", response_model=PredictResponse)

@@ -50,6 +50,8 @@ LOCALHOST_DDS = {
     "RMW_IMPLEMENTATION": "rmw_fastrtps_cpp",
 }
 UNKNOWN = 1e9  # the variance of what a prediction does not say (z, rotations): not predicted
+COVARIANCE = np.diag([0.0, 0.0, UNKNOWN, UNKNOWN, UNKNOWN, UNKNOWN]).ravel()  # (x, y, z, rotations), row-major
+PARAMETERS = ("url", "key", "user_id", "frame_id", "binary", "stiffness", "damping", "force_limit")
 RETRY_S = (0.1, 2.0)  # reconnection back-off: first wait, longest wait
 
 
@@ -98,6 +100,8 @@ class FastadaptNode(Node):
         for gain in ("stiffness", "damping", "force_limit"):
             self.declare_parameter(gain, 0.0)
         self.add_on_set_parameters_callback(self._check_parameters)
+        self.add_post_set_parameters_callback(self._take_parameters)
+        self.p = {name: self.get_parameter(name).value for name in PARAMETERS}  # read once a change, not a tick
         self.prediction = self.create_publisher(PoseWithCovarianceStamped, "~/prediction", ANSWER_QOS)
         self.forecast = self.create_publisher(Path, "~/forecast", ANSWER_QOS)
         self.status = self.create_publisher(String, "~/status", STATUS_QOS)
@@ -108,23 +112,23 @@ class FastadaptNode(Node):
         self.layout: Layout | None = None
         self.plan: Path | None = None
         self.retry_at, self.wait_s = 0.0, RETRY_S[0]
-        self.last_status: dict | None = None
+        self.last_status: tuple | None = None
         self._say("starting")
 
-    def _param(self, name):
-        return self.get_parameter(name).value
-
     def _check_parameters(self, params) -> SetParametersResult:
-        """A new person (or service) takes effect at the next tick: the stream is reopened."""
         for p in params:
             if p.name == "user_id" and not re.fullmatch(r"[A-Za-z0-9_.@-]{0,128}", p.value or ""):
                 return SetParametersResult(successful=False, reason="user_id: 1 to 128 of A-Z a-z 0-9 _ . @ -")
             if p.name in ("stiffness", "damping", "force_limit") and not 0 <= float(p.value) <= 1e6:
                 return SetParametersResult(successful=False, reason=f"{p.name}: 0 to 1e6")
+        return SetParametersResult(successful=True)
+
+    def _take_parameters(self, params) -> None:
+        """A new person (or service) takes effect at the next tick: the stream is reopened."""
+        self.p.update({p.name: p.value for p in params if p.name in self.p})
         if any(p.name in ("url", "user_id", "binary") for p in params):
             self._close()
             self.retry_at, self.wait_s = 0.0, RETRY_S[0]
-        return SetParametersResult(successful=True)
 
     def _plan(self, msg: Path) -> None:
         self.plan = msg  # the next tick asks for its forecast
@@ -136,7 +140,7 @@ class FastadaptNode(Node):
             state, robot, human = self.layout.split(msg.position)
         except (ValueError, IndexError) as e:
             return self._say("bad_tick", str(e)[:200])
-        if not self._param("user_id"):
+        if not self.p["user_id"]:
             return self._say("no_person", "set the parameter user_id")
         if self.stream is None and not self._open():
             return
@@ -156,14 +160,14 @@ class FastadaptNode(Node):
 
     def _plan_of(self, plan: Path) -> Plan:
         reference = [[p.pose.position.x, p.pose.position.y] for p in plan.poses]
-        return Plan(reference, self._param("stiffness"), self._param("damping"), self._param("force_limit"))
+        return Plan(reference, self.p["stiffness"], self.p["damping"], self.p["force_limit"])
 
     def _open(self) -> bool:
         if time.monotonic() < self.retry_at:
             return False
         try:
-            self.client = Client(self._param("url"), self._param("key"), Timeouts(connect=1.0, predict=1.0))
-            self.stream = self.client.stream(self._param("user_id"), binary=self._param("binary"))
+            self.client = Client(self.p["url"], self.p["key"], Timeouts(connect=1.0, predict=1.0))
+            self.stream = self.client.stream(self.p["user_id"], binary=self.p["binary"])
         except FastadaptError as e:  # a refused handshake: a bad key, an unknown person
             self._close()
             self._backoff()
@@ -195,15 +199,15 @@ class FastadaptNode(Node):
 
     def _publish(self, header, answer, forecast, plan: Path | None) -> None:
         out = PoseWithCovarianceStamped()
-        out.header.stamp, out.header.frame_id = header.stamp, self._param("frame_id")
+        out.header.stamp, out.header.frame_id = header.stamp, self.p["frame_id"]
         out.pose.pose.position.x, out.pose.pose.position.y = (float(v) for v in answer.next_human[:2])
         out.pose.pose.orientation.w = 1.0
-        cov = np.diag([0.0, 0.0, UNKNOWN, UNKNOWN, UNKNOWN, UNKNOWN])
+        cov = COVARIANCE.copy()  # a float64 array: the message takes it without checking each number
         if answer.region is None:
-            cov[0, 0] = -1.0  # as sensor_msgs has it: the covariance is not known
+            cov[0] = -1.0  # as sensor_msgs has it: the covariance is not known
         else:
-            cov[0, 0] = cov[1, 1] = variance_of(answer.region.radius, answer.region.level)
-        out.pose.covariance = cov.ravel().tolist()
+            cov[0] = cov[7] = variance_of(answer.region.radius, answer.region.level)
+        out.pose.covariance = cov
         self.prediction.publish(out)
         if forecast is None:
             return
@@ -218,12 +222,14 @@ class FastadaptNode(Node):
 
     def _say(self, state: str, detail: str = "", **more) -> None:
         """Publish the status where it changed (not every tick)."""
-        status = {"state": state, "user_id": self._param("user_id"), "url": self._param("url"), **more}
+        key = (state, detail, self.p["user_id"], self.p["url"], *more.values())
+        if key == self.last_status:
+            return
+        self.last_status = key
+        status = {"state": state, "user_id": self.p["user_id"], "url": self.p["url"], **more}
         if detail:
             status["detail"] = detail
-        if status != self.last_status:
-            self.last_status = status
-            self.status.publish(String(data=json.dumps(status)))
+        self.status.publish(String(data=json.dumps(status)))
 
     def destroy_node(self):
         self._close()

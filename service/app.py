@@ -40,6 +40,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     return build_app(prepared.settings, lifespan)
 
 
+def _robots_first(route) -> bool:
+    """The sort key that puts the robots' routes first: /predict's, then the protocol's infer."""
+    path = getattr(route, "path", "")
+    return not (path.startswith("/predict") or (path.startswith("/v2/models/") and path.endswith("/infer")))
+
+
 def build_app(settings: Settings, lifespan=None) -> FastAPI:
     """The app without its start-up (what `fastadapt openapi` documents)."""
     contract = InputContract.of_checkpoint(settings.checkpoint, settings)
@@ -69,7 +75,7 @@ def build_app(settings: Settings, lifespan=None) -> FastAPI:
     for r in routers:
         app.router.routes.extend(r.routes)
     planes.refuse(app, refuses, settings.plane, settings.plane_elsewhere_url)
-    app.router.routes.sort(key=lambda r: not getattr(r, "path", "").startswith("/predict"))
+    app.router.routes.sort(key=_robots_first)
     limits = {
         "/adapt": settings.max_body_bytes,
         "/predict/batch": settings.max_batch_body_bytes,

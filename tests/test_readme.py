@@ -33,5 +33,8 @@ def test_the_readmes_requests_answer_as_it_says(tmp_path, small_dataset):
     assert len(predicted["next_human"]) == 2 and predicted["embedding_version"] == 1
     assert len(forecast["positions"]) == len(forecast["velocities"]) == 3
     assert forecast["positions"][0] == pytest.approx(predicted["next_human"], abs=1e-6)  # step 0 is /predict's
-    assert answers[3]["total"] == 1 and answers[4]["user_id"] == "alice"
+    ready, metadata, inferred = answers[3:6]  # the Open Inference Protocol
+    assert ready == {"ready": True} and metadata["outputs"][0]["name"] == "next_human"
+    assert inferred["outputs"][0]["data"] == pytest.approx(predicted["next_human"], abs=1e-6)
+    assert answers[6]["total"] == 1 and answers[7]["user_id"] == "alice"
     assert "embedding_dim" in answers[-2] and answers[-1]["events"][0]["action"] == "delete"

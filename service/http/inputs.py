@@ -253,22 +253,30 @@ def parse_json(content_type: str, raw: bytes, model: type[M], max_tokens: int = 
         errors = [{**err, "loc": ("body", *err["loc"])} for err in e.errors(include_url=False, include_input=False)]
         raise InvalidBody.of(errors) from None
     # A valid body with no escape and as many strings as its keys and string values holds each
-    # key once (counting quotes runs in C); otherwise the scan finds what is written twice.
-    if b"\\" in raw or quotes != 2 * _strings(body):
+    # key once (counting quotes runs in C); otherwise the scan finds what is written twice. A body
+    # model of the hot path may count its own (`strings_written`), faster than the general walk.
+    written = body.strings_written() if hasattr(body, "strings_written") else _strings(body)
+    if b"\\" in raw or quotes != 2 * written:
         scan_keys(raw, max_tokens)
     return body
 
 
 def _strings(body: BaseModel) -> int:
     """The strings of `body` written with each key once: its keys and string values (the API's
-    arrays hold numbers only)."""
+    arrays hold numbers only; its dicts map names to scalars)."""
     n = 0
     for name in body.model_fields_set:
         value = getattr(body, name)
-        if isinstance(value, list) and value and isinstance(value[0], BaseModel):  # a list of plans
-            n += 1 + sum(_strings(v) for v in value)
-        else:
-            n += 1 + (_strings(value) if isinstance(value, BaseModel) else isinstance(value, str))
+        n += 1
+        if isinstance(value, str):
+            n += 1
+        elif isinstance(value, BaseModel):
+            n += _strings(value)
+        elif isinstance(value, list):
+            if value and isinstance(value[0], BaseModel):  # a list of plans, of tensors
+                n += sum(map(_strings, value))
+        elif isinstance(value, dict):  # parameters: each key once, and string values
+            n += len(value) + sum(isinstance(v, str) for v in value.values())
     return n
 
 

@@ -53,6 +53,19 @@ class InferRequest(Body):
     inputs: list[TensorIn] = Field(min_length=1, max_length=8)
     outputs: list[TensorOut] | None = Field(None, max_length=8)
 
+    def strings_written(self) -> int:
+        """The keys and string values of this request with each key once (inputs.parse_json)."""
+        n = len(self.model_fields_set) + (self.id is not None) + _param_strings(self.parameters)
+        for t in self.inputs:  # name and datatype are strings: 2 values
+            n += len(t.model_fields_set) + 2 + _param_strings(t.parameters)
+        for o in self.outputs or ():
+            n += len(o.model_fields_set) + 1 + _param_strings(o.parameters)
+        return n
+
+
+def _param_strings(params: dict | None) -> int:
+    return 0 if params is None else len(params) + sum(isinstance(v, str) for v in params.values())
+
 
 @dataclass(frozen=True)
 class Inference:
@@ -66,28 +79,70 @@ class Inference:
     binary_all: bool
 
 
+@dataclass(frozen=True)
+class _Layout:
+    """A header whose tensors are all binary, read once: where each tensor lies in the bytes after it."""
+
+    inference: Inference  # its tensors empty
+    tensors: tuple[tuple[str, np.dtype, int, int, tuple[int, ...]], ...]  # name, dtype, count, offset, shape
+    size: int  # the bytes after the header
+
+
+# A control loop sends the same header every tick (its person, shapes and sizes), and only the
+# bytes after it change: a header read before is not parsed and validated again. Bounded: emptied
+# when full.
+_LAYOUTS: dict[bytes, _Layout] = {}
+LAYOUTS_KEPT = 256
+
+
 def parse(raw: bytes, content_type: str, header_length: str | None) -> Inference:
     """A request's body as an Inference, or a BadInput naming what is wrong."""
     if content_type.split(";", 1)[0].strip().lower() not in MEDIA:
         raise UnsupportedMediaType(content_type)
     head, blobs = _split(raw, header_length)
+    known = _LAYOUTS.get(head)
+    if known is not None and known.size == len(blobs):
+        tensors = {n: np.frombuffer(blobs, t, c, o).reshape(s) for n, t, c, o, s in known.tensors}
+        i = known.inference
+        return Inference(i.id, i.user_id, tensors, i.outputs, i.binary_all)
+    inference, layout = _parse(head, blobs)
+    if layout is not None:
+        if len(_LAYOUTS) >= LAYOUTS_KEPT:
+            _LAYOUTS.clear()
+        _LAYOUTS[head] = layout
+    return inference
+
+
+def _parse(head: bytes, blobs: bytes) -> tuple[Inference, _Layout | None]:
+    """The request, and its layout where every tensor came as bytes (None otherwise)."""
     request = parse_json("application/json", head, InferRequest)
     params = request.parameters or {}
     user_id = params.get("user_id")
     if not isinstance(user_id, str) or not is_user_id(user_id):
         raise BadInput("parameters.user_id", f"the person: a request parameter of {USER_ID_RULE}")
     tensors: dict[str, np.ndarray] = {}
+    where: list | None = []
     offset = 0
     for i, t in enumerate(request.inputs):
         if t.name in tensors:
             raise BadInput(f"inputs[{i}].name", f"{t.name!r} is sent twice")
-        tensors[t.name], offset = _tensor(t, f"inputs[{i}]", blobs, offset)
+        a, after = _tensor(t, f"inputs[{i}]", blobs, offset)
+        tensors[t.name] = a
+        if t.data is None and where is not None:
+            where.append((t.name, a.dtype, a.size, offset, a.shape))
+        else:
+            where = None
+        offset = after
     if offset != len(blobs):
         raise BadInput("body", f"{len(blobs) - offset} bytes after the tensors' binary_data_size")
     outputs = None
     if request.outputs is not None:
         outputs = {o.name: (o.parameters or {}).get("binary_data") is True for o in request.outputs}
-    return Inference(request.id, user_id, tensors, outputs, params.get("binary_data_output") is True)
+    binary_all = params.get("binary_data_output") is True
+    inference = Inference(request.id, user_id, tensors, outputs, binary_all)
+    if where is None:
+        return inference, None
+    return inference, _Layout(Inference(request.id, user_id, {}, outputs, binary_all), tuple(where), len(blobs))
 
 
 def _split(raw: bytes, header_length: str | None) -> tuple[bytes, bytes]:

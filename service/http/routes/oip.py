@@ -121,7 +121,10 @@ async def infer(request: Request) -> Response:
     note_user(request, inference.user_id)
     rows, recent = _rows(svc.contract, inference.tensors, svc.contract.max_batch)
     runtime = svc.runtime
-    if len(rows) <= INLINE_ROWS:
+    if len(rows) == 1:  # /predict's path: the same answer, without the batch's window joining
+        nxt, user = runtime.predict_row(inference.user_id, rows[0], recent)
+        nxt = nxt[None]
+    elif len(rows) <= INLINE_ROWS:
         nxt, user = runtime.predict_steps(inference.user_id, rows, recent)
     else:
         nxt, user = await run_in_threadpool(runtime.predict_steps, inference.user_id, rows, recent)
@@ -170,7 +173,7 @@ def _rows(contract: InputContract, tensors: dict, most: int, more: tuple[str, ..
     n = len(tensors["state"]) if tensors["state"].ndim else 0
     if not 1 <= n <= most:
         raise BadInput("inputs.state", f"needs 1 to {most} rows, got {n}")
-    rows = np.concatenate([contract.rows(g, tensors[g], g, n) for g in INPUTS], 1)
+    rows = _joined(contract, [tensors[g] for g in INPUTS], INPUTS, n)
     sent = [r in tensors for r in RECENT]
     if not any(sent):
         return rows, None
@@ -179,5 +182,21 @@ def _rows(contract: InputContract, tensors: dict, most: int, more: tuple[str, ..
     m = len(tensors["recent_state"]) if tensors["recent_state"].ndim else 0
     if m > contract.max_recent:
         raise BadInput("inputs.recent_state", f"at most {contract.max_recent} rows (a model reads its last window - 1)")
-    recent = np.concatenate([contract.rows(r, tensors[r], g, m) for r, g in zip(RECENT, INPUTS, strict=True)], 1)
-    return rows, recent
+    return rows, _joined(contract, [tensors[r] for r in RECENT], RECENT, m)
+
+
+def _joined(contract: InputContract, arrays: list[np.ndarray], names: tuple[str, ...], n: int) -> np.ndarray:
+    """n rows of each group joined, checked against the joined bounds at once (as /predict's row)
+    and, where one is out of range, group by group for the error that names it."""
+    dims = contract.dims
+    if (arrays[0].shape, arrays[1].shape, arrays[2].shape) != (
+        (n, dims["state"]),
+        (n, dims["robot"]),
+        (n, dims["human"]),
+    ):
+        return np.concatenate([contract.rows(r, a, g, n) for r, a, g in zip(names, arrays, INPUTS, strict=True)], 1)
+    rows = np.concatenate(arrays, 1)
+    if not (np.abs(rows) <= contract.joined_bound).all():  # NaN fails this too
+        for r, a, g in zip(names, arrays, INPUTS, strict=True):
+            contract.check_range(r, g, a)
+    return rows.astype(np.float32, copy=False)
