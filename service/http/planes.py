@@ -44,7 +44,7 @@ def refuse(app: FastAPI, routers: tuple[APIRouter, ...], plane: str, elsewhere: 
 
     def http(path: str):
         async def endpoint(request: Request):
-            return error_response(refusal(request.method, path))
+            return error_response(refusal(request.method, path), path=request.url.path)
 
         return endpoint
 

@@ -68,6 +68,8 @@ def test_the_control_plane_registers_the_predict_plane_serves_and_each_refuses_t
     r = control.post("/predict", json={"user_id": "p", **ROW})
     assert r.status_code == 421 and "predict plane" in r.json()["message"]
     assert control.post("/predict/batch", json={"user_id": "p"}).status_code == 421
+    r = control.post("/v2/models/fastadapt/infer", json={})  # the protocol's routes, in its error form
+    assert r.status_code == 421 and r.json()["code"] == "wrong_plane" and "predict plane" in r.json()["error"]
     with pytest.raises(Exception) as e:
         ws_url = str(control.base_url).replace("http", "ws") + "/predict/stream?user_id=p"
         connect(ws_url, additional_headers={"Authorization": f"Bearer {keys['robot']}"})
