@@ -85,11 +85,20 @@ LIVE_RATIO = Histogram(
 )
 DRIFT_EVENTS = Counter("fastadapt_drift_events_total", "People entering or leaving drift", ["event"])
 IN_DRIFT = Gauge("fastadapt_people_in_drift", "People in drift in this process", multiprocess_mode="livesum")
+ADAPT_READY = Gauge(
+    "fastadapt_adapt_pools_ready",
+    "Adapt-process pools ready: active (1 while one takes calls), spare (1 while a warm spare waits)",
+    ["pool"],
+    multiprocess_mode="livemin",
+)
 
 
-def update_gauges(runtime, quality=None) -> None:
+def update_gauges(runtime, quality=None, offload=None) -> None:
     """The gauges of this process, from its cache (the feed thread and each scrape call it)."""
     PEOPLE.set(len(runtime))
+    if offload is not None and offload.processes:
+        ADAPT_READY.labels("active").set(offload.restarting is None)
+        ADAPT_READY.labels("spare").set(offload.spare_ready)
     if quality is not None:
         IN_DRIFT.set(quality.in_drift())
     ages = runtime.embedding_ages()

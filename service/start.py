@@ -34,7 +34,7 @@ from service.http.services import Services
 from service.settings import Settings
 from service.store import queries
 from service.store.db import make_engine, session_factory
-from service.store.keys import ROLES
+from service.store.keys import FIRST_START, ROLES
 from service.store.migrate import head_revision, upgrade_to_head
 
 log = logging.getLogger("fastadapt")
@@ -274,7 +274,7 @@ def stop(services: Services) -> None:
 
 def _first_keys(write_sessions, settings: Settings) -> None:
     with write_sessions() as session:
-        first = queries.create_first_keys(session, ROLES, actor="first-start")
+        first = queries.create_first_keys(session, ROLES, actor=FIRST_START)
     if first:
         path = settings.resolved_key_file()
         write_key_file(path, first)

@@ -7,7 +7,9 @@ A pool that breaks (a child killed: kill -9, the OOM killer, a native crash) or 
 its deadline (a hung child, killed for it) is replaced at once by a warm spare started beside it
 (FASTADAPT_ADAPT_SPARE), and a new spare is made in the background; the calls the broken pool had
 accepted answer `Restarting` (503 with Retry-After) instead of waiting on it, and so does every
-call while no pool can take it (no spare, or a second failure before the new spare is warm).
+call while no pool can take it (no spare, or a second failure before the new spare is warm). The
+keeper also looks at both pools' processes every WATCH_S, so a dead spare, or an active pool that
+died while idle, is replaced before a call needs it.
 Calls beyond `queue_limit` in flight answer `Busy` (503) rather than queueing their bodies in
 memory without bound.
 
@@ -30,13 +32,18 @@ from service.errors import ServiceError
 log = logging.getLogger("fastadapt")
 SUPERVISOR = "FA_SUPERVISOR_PID"  # set by `serve --workers N` for its server processes
 RETRY_AFTER_S = 2
+WATCH_S = 0.25  # how often the keeper looks at the processes of the pool and of its spare
 
 
 class Restarting(ServiceError):
     code = "restarting"
 
-    def __init__(self, why: str):
-        super().__init__(f"the adapt processes are restarting ({why}); nothing was stored: retry shortly")
+    def __init__(self, why: str, started: bool = False):
+        # A call that never reached a process stored nothing; one whose process died or hung under
+        # it may have stored its version first (an /adapt retried with its Idempotency-Key makes
+        # no second one).
+        what = "it may have been stored before" if started else "nothing was stored"
+        super().__init__(f"the adapt processes are restarting ({why}); {what}: retry shortly", stored_unknown=started)
 
 
 class Busy(ServiceError):
@@ -106,10 +113,10 @@ class Offload:
             if not self.processes:  # threads cannot be killed: no deadline there
                 return await asyncio.get_running_loop().run_in_executor(None, fn, *args)
             pool, generation = self._pool, self._generation
-            why = None
+            call = None
             try:
-                future = asyncio.get_running_loop().run_in_executor(pool, fn, *args)
-                return await asyncio.wait_for(future, self.deadline_s)
+                call = pool.submit(fn, *args)
+                return await asyncio.wait_for(asyncio.wrap_future(call), self.deadline_s)
             except BrokenProcessPool:
                 why = "a process died"
             except TimeoutError:
@@ -118,8 +125,15 @@ class Offload:
                 if "shutdown" not in str(e):
                     raise
                 why = "a process died"
+            except asyncio.CancelledError:
+                task = asyncio.current_task()
+                if task is not None and task.cancelling():
+                    raise  # this call itself is cancelled: its client left, or the server stops
+                why = "the pool it waited for was replaced"  # a queued call of a killed pool
             self._replace(generation, why)
-            raise Restarting(why)
+            # A call still queued when it failed was cancelled there and never ran; one handed to a
+            # process may have done its work.
+            raise Restarting(why, started=call is not None and not call.cancelled())
         finally:
             self.in_flight -= 1
 
@@ -139,10 +153,13 @@ class Offload:
         self._wake.set()
 
     def _keep(self) -> None:
-        """Kills the pools replaced, makes a pool when none can take calls, and keeps a spare."""
+        """Kills the pools replaced, makes a pool when none can take calls, keeps a spare, and
+        watches both pools' processes: a dead one is replaced before a call trips over it."""
         while True:
-            self._wake.wait()
+            self._wake.wait(WATCH_S)
             self._wake.clear()
+            if not self._closed:
+                self._watch()
             with self._lock:
                 dead, self._dead = self._dead, []
             for pool in dead:
@@ -168,6 +185,23 @@ class Offload:
                 time.sleep(1.0)
                 self._wake.set()
 
+    def _watch(self) -> None:
+        with self._lock:
+            pool, generation = self._pool, self._generation
+            spare_died = self._spare is not None and not _alive(self._spare)
+            if spare_died:
+                self._dead.append(self._spare)
+                self._spare = None
+        if spare_died:
+            log.error("adapt processes: the spare died; starting a new one")
+            self._on_restart("the spare died")
+        if pool is not None and not _alive(pool):
+            self._replace(generation, "a process died")
+
+    @property
+    def spare_ready(self) -> bool:
+        return self._spare is not None
+
     def pids(self) -> list[int]:
         pool = self._pool
         return sorted(pool._processes) if pool is not None and pool._processes else []
@@ -189,6 +223,10 @@ class Offload:
 
 def _ready() -> bool:
     return True
+
+
+def _alive(pool: ProcessPoolExecutor) -> bool:
+    return all(p.is_alive() for p in list((pool._processes or {}).values()))
 
 
 def _kill(pool: ProcessPoolExecutor) -> None:

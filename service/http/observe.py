@@ -36,7 +36,8 @@ def metrics_router(role: str | None) -> APIRouter:
     @router.get("/metrics", response_class=Response, **access)
     async def metrics(request: Request) -> Response:
         """Prometheus metrics of every worker of this server."""
-        update_gauges(services(request).runtime, services(request).quality)
+        svc = services(request)
+        update_gauges(svc.runtime, svc.quality, svc.offload)
         if os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
             registry = CollectorRegistry()
             multiprocess.MultiProcessCollector(registry)

@@ -7,7 +7,6 @@ that has seen number n has seen every number below it).
 """
 
 import logging
-import re
 from dataclasses import dataclass
 from datetime import timedelta
 
@@ -18,13 +17,12 @@ from sqlalchemy.orm import Session, undefer
 
 from models.contract import GROUPS, INPUTS, width_of
 from service.errors import IdempotencyConflict
-from service.store.keys import AUTOMATIC, Caller, key_hash, new_key, supply_patterns
+from service.store.keys import AUTOMATIC, Caller, check_key_name, key_hash, new_key, supply_patterns
 from service.store.orm import ApiKey, AuditEvent, Change, Embedding, IdempotentAnswer, LiveBook, User, utcnow
 
 log = logging.getLogger("fastadapt.store")
-_WRITE_LOCK = 7_241_001
+_WRITE_LOCK = 7_241_001  # any constant: the advisory lock id of the store's writers
 CHANNEL = "fastadapt_changes"  # PostgreSQL NOTIFY channel of the change feed
-KEY_NAME = re.compile(r"^[A-Za-z0-9_.@-]{1,64}$")  # any constant: the advisory lock id of the store's writers
 
 
 @dataclass
@@ -379,8 +377,7 @@ def active_keys(session: Session) -> dict[str, Caller]:
 
 def create_key(session: Session, name: str, role: str, actor: str, supplies: str = "") -> str:
     """A new key; the secret is returned once and only its hash is stored."""
-    if not KEY_NAME.match(name):
-        raise ValueError(f"a key name is 1 to 64 of A-Z a-z 0-9 _ . @ -, not {name!r}")
+    check_key_name(name)
     supplies = ",".join(supply_patterns(supplies))
     key = new_key()
     with session.begin():

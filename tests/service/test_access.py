@@ -96,6 +96,22 @@ def test_keys_cli_creates_lists_and_revokes(make_client, store_url, capsys):
     assert all(key not in json.dumps(e) for e in trail)
 
 
+def test_key_names_are_matched_whole_the_services_own_are_refused_and_cells_end_at_a_separator():
+    from service.store.keys import Caller, check_key_name, supply_patterns
+
+    for bad in ("cell-3\n", "live-quality", "first-start", "", "a b", "x" * 65):
+        with pytest.raises(ValueError):
+            check_key_name(bad)
+    check_key_name("cell-3")
+    for bad in ("cell1*", "a*b", "**", "cell-*-*"):  # (whitespace around a pattern is trimmed)
+        with pytest.raises(ValueError):
+            supply_patterns(bad)
+    robot = Caller("r", "robot", supply_patterns("cell1-*,bob"))
+    assert robot.may_supply("cell1-7") and robot.may_supply("bob")
+    assert not robot.may_supply("cell10") and not robot.may_supply("cell1x") and not robot.may_supply("bobby")
+    assert Caller("any", "robot", supply_patterns("*")).may_supply("anyone")
+
+
 def test_a_revoked_key_stops_working_in_a_running_server_within_the_feed_interval(make_client, store_url):
     import time
 

@@ -121,3 +121,49 @@ def test_without_processes_the_calls_run_in_threads_of_this_one():
 
     assert asyncio.run(scenario()) == os.getpid() and o.pids() == []
     o.close()
+
+
+@pytest.mark.full  # waits out a deadline
+def test_calls_queued_behind_a_hung_task_answer_restarting_never_an_error():
+    async def scenario():
+        o = Offload(1, deadline_s=2.0, queue_limit=4, spare=False)
+        try:
+            hung = asyncio.create_task(o.run(sleep, 60))
+            await asyncio.sleep(0.05)
+            queued = [asyncio.create_task(o.run(sleep, 0)) for _ in range(3)]
+            outcomes = await asyncio.gather(hung, *queued, return_exceptions=True)
+            assert all(isinstance(e, Restarting) for e in outcomes), outcomes
+            assert outcomes[0].detail["stored_unknown"] is True  # it ran: what it did is not known
+            assert outcomes[-1].detail["stored_unknown"] is False  # still queued: it never ran
+            await until_back(o)
+            assert await o.run(sleep, 0) == 0 and o.in_flight == 0
+        finally:
+            o.close()
+
+    asyncio.run(scenario())
+
+
+def test_a_dead_spare_and_a_pool_that_died_idle_are_replaced_before_a_call_needs_them():
+    async def scenario():
+        o = Offload(1, deadline_s=30.0)
+        try:
+            await until_spare(o)
+            spare = o._spare
+            os.kill(next(iter(spare._processes)), signal.SIGKILL)
+            await until(lambda: o._spare is not None and o._spare is not spare)
+            active = o.pids()
+            os.kill(active[0], signal.SIGKILL)  # while no call runs
+            await until(lambda: o.pids() != active and o.pids() != [])
+            assert o.restarting is None
+            assert await o.run(pid) not in active  # no Restarting: the spare had already taken over
+        finally:
+            o.close()
+
+    asyncio.run(scenario())
+
+
+async def until(condition, timeout: float = 60) -> None:
+    t0 = time.monotonic()
+    while not condition():
+        assert time.monotonic() - t0 < timeout, "it did not happen"
+        await asyncio.sleep(0.02)
