@@ -315,7 +315,7 @@ def _live_quality(settings: Settings, runtime: Runtime, keys, write_sessions, of
         settings,
         readapt=lambda user_id, actor, live: offload().run(adapt_processes.readapt, user_id, actor, live),
     )
-    quality = LiveQuality(runtime, settings.quality(), policy.on_drift, policy.on_scored)
+    quality = LiveQuality(runtime, settings.quality(), policy.on_drift, policy.on_scored, may_supply=keys.may_supply)
     policy.quality = quality
     quality.enabled = settings.live_quality
     runtime.on_forget.append(quality.forget)

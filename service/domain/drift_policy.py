@@ -1,7 +1,7 @@
 """What live quality does when a person's drift test signals (service/domain/quality.py): count it,
 log it, audit it where this process writes (not on the predict plane) and, with
-FASTADAPT_AUTO_READAPT, re-adapt the person from their allowed live rows, at most once per person
-per FASTADAPT_AUTO_READAPT_INTERVAL_S. The re-adaptation itself runs off the serving thread
+FASTADAPT_AUTO_READAPT, re-adapt the person from their allowed live rows: one attempt at a time,
+and at most one version per person per FASTADAPT_AUTO_READAPT_INTERVAL_S. The re-adaptation itself runs off the serving thread
 through `readapt` (start-up passes the offload seam's call)."""
 
 import asyncio
@@ -40,7 +40,8 @@ class DriftPolicy:
         self.quality = None
         self.writes = settings.plane != "predict"
         self.loop = asyncio.get_running_loop()
-        self._last_auto: dict[str, float] = {}
+        self._last_auto: dict[str, float] = {}  # person → when an automatic re-adaptation last made a version
+        self._trying: set[str] = set()  # people whose attempt runs now
 
     def on_scored(self, rows: int, ratio: float | None) -> None:
         metrics.LIVE_ROWS.inc(rows)
@@ -56,12 +57,14 @@ class DriftPolicy:
             return
         self.loop.run_in_executor(None, record_drift, self.write_sessions, user_id, event, report)
         now = time.monotonic()
-        if event == "entered" and self.settings.auto_readapt:
+        if event == "entered" and self.settings.auto_readapt and user_id not in self._trying:
             if now - self._last_auto.get(user_id, -math.inf) >= self.settings.auto_readapt_interval_s:
-                self._last_auto[user_id] = now
+                self._trying.add(user_id)
                 self.loop.create_task(self.auto_readapt(user_id))
 
     async def auto_readapt(self, user_id: str) -> None:
+        """One attempt; only one that made a version spends the person's interval (a refused or
+        failed one leaves the next drift free to try)."""
         try:
             version = self.runtime.cached(user_id).embedding_version
             support, detail = await allowed_live_support(self.quality, self.keys, self.write_sessions, user_id)
@@ -70,6 +73,9 @@ class DriftPolicy:
         except (ServiceError, CannotReadapt, SQLAlchemyError) as e:
             log.warning("could not re-adapt %s from live rows: %s", user_id, e)
             return
+        finally:
+            self._trying.discard(user_id)
         if row is not None:
+            self._last_auto[user_id] = time.monotonic()
             self.runtime.remember(row)
             log.warning("re-adapted %s from %d live rows: version %d", user_id, len(support["state"]), row.version)

@@ -43,11 +43,14 @@ class LiveQuality:
         on_drift: Callable[[str, str, dict], None] = lambda user_id, event, report: None,
         on_scored: Callable[[int, float | None], None] = lambda rows, ratio: None,
         clock: Callable[[], float] = time.monotonic,
+        may_supply: Callable[[str, str], bool] = lambda key_name, user_id: True,
     ):
         """Called on the scoring thread: `on_drift(user_id, "entered" | "left", report)`, and
-        `on_scored(rows, live MSE ÷ support MSE or None)` after each batch (for the metrics)."""
+        `on_scored(rows, live MSE ÷ support MSE or None)` after each batch (for the metrics).
+        `may_supply(key name, person)`: whose rows are the person's own (the key ring's grants); the
+        rows of other keys are scored apart, and no drift, audit or re-adaptation rests on them."""
         self.runtime, self.s, self.clock = runtime, settings, clock
-        self.on_drift, self.on_scored = on_drift, on_scored
+        self.on_drift, self.on_scored, self.may_supply = on_drift, on_scored, may_supply
         self.enabled = True
         # Each model's own: a stream's rows are scored by the model that answered them.
         self.scorings = {runtime.model.version: Scoring.of(runtime.model, runtime.folded)}
@@ -57,6 +60,8 @@ class LiveQuality:
         self.buffers: OrderedDict[str, RowBuffer] = OrderedDict()  # the same order
         self.implausible: dict[str, dict[int, int]] = {}  # person → source → rows refused as implausible
         self.drifting: set[str] = set()
+        # Person → source → the live scores of a key that may not supply them: reported, never tested.
+        self.apart: OrderedDict[str, dict[int, PersonQuality]] = OrderedDict()  # least recently scored first
         self._tombstones: OrderedDict[str, tuple[int, float]] = OrderedDict()  # person → (version, when)
         self._sources: dict[str, int] = {}  # key name → its number in the rings
         self._names: list[str] = []
@@ -83,10 +88,15 @@ class LiveQuality:
             return
         raw, following, adapted, population = scored
         now = self.clock()
+        own = self.may_supply(self._name(source), user_id)
         with self._lock:
             ended = self._tombstones.get(user_id)
             if ended is not None and user.embedding_version <= ended[0]:
                 return  # scored for a version deleted meanwhile
+            if not own:
+                self._score_apart(user_id, user, source, now, adapted, population)
+                self._expire(now)
+                return
             person = self.people.get(user_id)
             if person is not None and _goes_on(person.version, user):
                 person.version = user.embedding_version
@@ -104,6 +114,20 @@ class LiveQuality:
         self.on_scored(len(adapted), ratio)
         if event is not None:
             self.on_drift(user_id, event, self.report(user_id))
+
+    def _name(self, source: int) -> str:
+        return self._names[source] if source < len(self._names) else "anonymous"
+
+    def _score_apart(self, user_id: str, user: CachedUser, source: int, now: float, adapted, population) -> None:
+        """A non-supplying key's rows: their live error, by key, and nothing else (no drift test, no
+        buffered rows, no regions in the person's book)."""
+        by_source = self.apart.setdefault(user_id, {})
+        self.apart.move_to_end(user_id)
+        book = by_source.get(source)
+        if book is None or (book.version != user.embedding_version and not _goes_on(book.version, user)):
+            book = by_source[source] = PersonQuality(user.embedding_version, user.support_mse, self.s, now)
+        book.version = user.embedding_version
+        book.add(now, adapted, population)
 
     def _keep(self, user_id, now, raw, following, population, support_mse, episode, source) -> None:
         """Buffer the rows the served model finds plausible: a row whose population (φ = 0) error
@@ -139,6 +163,8 @@ class LiveQuality:
             self.buffers.pop(user_id, None)
             self.implausible.pop(user_id, None)
             self.drifting.discard(user_id)
+        while self.apart and max(b.last for b in next(iter(self.apart.values())).values()) < old:
+            self.apart.popitem(last=False)
         while self._tombstones and next(iter(self._tombstones.values()))[1] < old:
             self._tombstones.popitem(last=False)
 
@@ -153,6 +179,7 @@ class LiveQuality:
             self.people.pop(user_id, None)
             self.buffers.pop(user_id, None)
             self.implausible.pop(user_id, None)
+            self.apart.pop(user_id, None)
             self.drifting.discard(user_id)
             self._tombstones[user_id] = (up_to_version, self.clock())
             self._tombstones.move_to_end(user_id)
@@ -168,6 +195,11 @@ class LiveQuality:
             state = person.state(now) if person else "no_data"
             by_source = {self._names[k]: n for k, n in buffer.source_counts().items()} if buffer else {}
             implausible = {self._names[k]: n for k, n in self.implausible.get(user_id, {}).items()} if person else {}
+            apart = {}
+            for k, book in self.apart.get(user_id, {}).items():
+                if book.version == user.embedding_version:
+                    mse, mse_population, n = book.live(now)
+                    apart[self._names[k]] = {"live_mse": mse, "live_mse_population": mse_population, "rows_in_span": n}
             return {
                 "user_id": user_id,
                 "embedding_version": user.embedding_version,
@@ -189,11 +221,15 @@ class LiveQuality:
                 "buffered_rows": len(buffer) if buffer else 0,
                 "buffered_by": by_source,
                 "refused_implausible": implausible,
+                "live_apart": apart,
                 "region": person.region_live(now) if person else None,
             }
 
-    def add_region(self, user_id: str, version: int, level: float, covered: int, radius_sum: float, rows: int):
-        """A stream's regions and how many covered (service/domain/online.py `take_region`)."""
+    def add_region(self, user_id, version, level, covered, radius_sum, rows, source: int = 0) -> None:
+        """A stream's regions and how many covered (service/domain/online.py `take_region`); a
+        non-supplying key's stay out of the person's book."""
+        if not self.may_supply(self._name(source), user_id):
+            return
         with self._lock:
             person = self.people.get(user_id)
             if person is not None and person.version == version:
@@ -294,7 +330,7 @@ class StreamScoring:
     def region(self, tally: tuple | None) -> None:
         """A region tally (version, level, covered, radii's sum, outcomes) for the person's book."""
         if tally is not None:
-            self.book.add_region(self.user_id, *tally)
+            self.book.add_region(self.user_id, *tally, source=self.source)
 
     def flush(self) -> None:
         try:

@@ -340,6 +340,14 @@ class RegionLiveOut(BaseModel):
     rows: int
 
 
+class ApartOut(BaseModel):
+    """The live error of a key that may not supply the person, scored apart from their own."""
+
+    live_mse: float | None
+    live_mse_population: float | None
+    rows_in_span: int
+
+
 class QualityOut(BaseModel):
     """A person's live prediction error on the streams this process answers, in the paper's metric
     (normalized position MSE), under their current embedding version."""
@@ -368,6 +376,11 @@ class QualityOut(BaseModel):
     )
     process: dict = Field(description="the process that answered (pid, plane): each process scores its own streams")
     region: RegionLiveOut | None = Field(None, description="null before a stream answered a region in the span")
+    live_apart: dict[str, ApartOut] = Field(
+        default_factory=dict,
+        description="by key name, the streams of keys that may not supply the person (keys supplies): scored apart, "
+        "never in live_mse, the drift test, the buffered rows or the region",
+    )
 
 
 class QualityPage(BaseModel):

@@ -1,6 +1,7 @@
 """Live quality over a real server: stream rows are scored against the position that the next row
 of the same connection reports; drift; re-adaptation from the live rows; deletes clear them."""
 
+import threading
 import time
 
 import httpx
@@ -200,46 +201,69 @@ def _audit_of(c, action):
 
 
 @pytest.mark.full
-def test_a_robot_key_not_allowed_to_supply_cannot_rewrite_a_persons_support(tmp_path, small_dataset):
-    """The attack: a robot key streams another person's recording, then wild rows, under a victim's
-    id with auto re-adaptation on. No version is made, the operator's live readapt stores none of
-    those rows, and the refusal is audited under the robot key's name."""
+def test_a_key_that_may_not_supply_a_person_neither_enters_nor_hides_their_drift(tmp_path, small_dataset):
+    """The two attacks of a robot key that may not supply `victim`, with auto re-adaptation on: it
+    streams another person's recording, then wild rows, under the victim's id (which, counted, would
+    put them in drift); and it runs a closed loop on the id (each row's hand the answer it just got:
+    a perfect fit, which, counted, would hide a real change) while the operator streams another
+    person's rows. Its rows are scored apart: no drift, no audit, no version from them, and the real
+    change is found."""
     db = f"sqlite:///{tmp_path / 'attack.db'}"
-    fast = FAST_DRIFT
     with (
-        live_server(database_url=db, stream_max_rate_hz=1e6, auto_readapt=True, **fast) as (url, keys),
+        live_server(database_url=db, stream_max_rate_hz=1e6, auto_readapt=True, **FAST_DRIFT) as (url, keys),
         Client(url, keys["operator"]) as c,
         Client(url, keys["robot"]) as robot,
     ):
         s = support_of(small_dataset, 5, n=1000)
         c.adapt("victim", s["state"], s["robot"], s["human"], s["next_human"])
         _paced(c, "victim", _episode(small_dataset, 5, 5, 400))  # the victim's own rows, by the operator
+        until(lambda: _quality(url, keys, "victim")["drift"]["readapt_helps"]["level"] is not None)
         other = _episode(small_dataset, 2, 5)
         order = np.random.default_rng(0).permutation(len(other[0]))[:200]
         wild = [a[order] for a in other]  # in range, but each row anywhere on the table
+        sent = 0
         with robot.stream("victim") as stream:
             for rows in (other, wild):
                 for i in range(len(rows[0])):
                     stream.predict(rows[0][i], rows[1][i], rows[2][i])
-                    time.sleep(0.001)
-        # Drift began during the recording: the automatic re-adaptation was refused.
-        until(lambda: any(e["actor"] == "robot" and e["target"] == "victim" for e in _audit_of(c, "live_support")))
+                    sent += 1
+        # Every row the robot sent has been scored (apart) once its count is in the report.
+        until(lambda: _quality(url, keys, "victim")["live_apart"].get("robot", {}).get("rows_in_span", 0) >= sent - 50)
         q = _quality(url, keys, "victim")
-        assert q["buffered_by"]["robot"] > 0 and q["refused_implausible"]["robot"] > 0
-        r = httpx.post(
-            f"{url}/users/victim/readapt",
-            json={"source": "live"},
-            headers={"Authorization": f"Bearer {keys['operator']}"},
-        )
-        assert r.status_code == 422 and "not allowed" in r.json()["message"]
-        refusals = [e for e in _audit_of(c, "live_support") if e["target"] == "victim"]
-        assert len(refusals) >= 2 and {e["actor"] for e in refusals} == {"robot"}
-        assert all(e["outcome"] == "refused" and e["detail"]["why"] == "not_allowed" for e in refusals)
-        assert refusals[0]["detail"]["rows"] > 0 and refusals[0]["detail"]["implausible_rows"] > 0
-        time.sleep(0.5)
-        user = c.user("victim")
-        assert user["current_version"] == 1 and user["current"]["created_by"] == "operator"
-        assert not _audit_of(c, "readapt_live")
+        assert q["drift"]["state"] == "ok" and "robot" not in q["buffered_by"], q
+        assert q["live_apart"]["robot"]["live_mse"] > 3 * q["live_mse"]  # reported, apart from the person's own
+        assert not _audit_of(c, "drift") and not _audit_of(c, "live_support") and not _audit_of(c, "readapt_live")
+        assert c.user("victim")["current_version"] == 1
+
+        # The closed loop beside a real change streamed by the operator.
+        stop, answered = threading.Event(), [0]
+
+        def closed_loop():
+            own = _episode(small_dataset, 5, 4)
+            with robot.stream("victim") as loop:
+                hand = own[2][0]
+                while not stop.is_set():
+                    i = answered[0] % len(own[0])
+                    hand = np.asarray(loop.predict(own[0][i], own[1][i], hand).next_human)
+                    answered[0] += 1
+                    time.sleep(0.001)
+
+        looping = threading.Thread(target=closed_loop)
+        looping.start()
+        try:
+            until(lambda: answered[0] > 100)
+            time.sleep(1.0)  # the span empties of the victim's own rows
+            with c.stream("victim") as stream:
+                for i in range(len(other[0])):
+                    stream.predict(other[0][i], other[1][i], other[2][i])
+                    time.sleep(0.001)
+            # Found: entered and audited (auto re-adaptation then starts the person over at once).
+            until(lambda: any(e["target"] == "victim" and e["outcome"] == "entered" for e in _audit_of(c, "drift")))
+        finally:
+            stop.set()
+            looping.join()
+        made = _audit_of(c, "readapt_live")
+        assert made and set(made[0]["detail"]["live_rows"]) == {"operator"}  # from the operator's rows alone
 
 
 @pytest.mark.full  # a live server or a store upgrade: seconds, in the full suite
