@@ -1,8 +1,8 @@
 """What live quality does when a person's drift test signals (service/domain/quality.py): count it,
 log it, audit it where this process writes (not on the predict plane) and, with
 FASTADAPT_AUTO_READAPT, re-adapt the person from their allowed live rows: one attempt at a time,
-and at most one version per person per FASTADAPT_AUTO_READAPT_INTERVAL_S. The re-adaptation itself runs off the serving thread
-through `readapt` (start-up passes the offload seam's call)."""
+and at most one version per person per FASTADAPT_AUTO_READAPT_INTERVAL_S. The re-adaptation itself
+runs off the serving thread through `readapt` (start-up passes the offload seam's call)."""
 
 import asyncio
 import logging
