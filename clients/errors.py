@@ -102,7 +102,8 @@ class NoForecasts(FastadaptError):
 
 
 class StreamClosed(Exception):
-    """The server closed a stream: `code` and `reason` (4404 deleted, 4409 other model, 4408 not reading)."""
+    """The server closed a stream: `code` and `reason` (4404 deleted, 4409 other model, 4408 not
+    reading, 4401 key revoked)."""
 
     def __init__(self, code: int, reason: str):
         self.code, self.reason = code, reason

@@ -36,6 +36,10 @@ class KeyRing:
         self._snapshot = (by_hash, {})
         self._by_name = {c.name: c for c in by_hash.values()}
 
+    def active(self, key_name: str) -> bool:
+        """Whether a key of this name is active now (always, with auth off)."""
+        return not self.enabled or key_name in self._by_name
+
     def may_supply(self, key_name: str, user_id: str) -> bool:
         """Whether the active key of this name may supply `user_id`'s stored support now (its
         grant as the store has it; a revoked key supplies nobody). Everyone, with auth off."""

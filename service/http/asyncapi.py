@@ -122,6 +122,7 @@ def asyncapi(contract: InputContract) -> dict:
         str(stream.CLOSE_DELETED): "the person was deleted",
         str(stream.CLOSE_STALE): "the person's newest embedding is of another model",
         str(stream.CLOSE_NOT_READING): "answers stopped draining for stream_send_timeout_s: the client is not reading",
+        str(stream.CLOSE_REVOKED): "the stream's key was revoked (within the change feed's bound plus 0.1 s)",
         "1009": "a message over the protocol limit (1 MiB)",
         "1001": "the server is shutting down",
     }

@@ -19,9 +19,14 @@ from tests.service.servers import until
 
 
 @pytest.fixture(scope="module")
-def live(trained, tmp_path_factory):
+def stream_db(tmp_path_factory):
+    return f"sqlite:///{tmp_path_factory.mktemp('stream') / 's.db'}"
+
+
+@pytest.fixture(scope="module")
+def live(trained, stream_db):
     """One server for the module (each test has its own people)."""
-    db = f"sqlite:///{tmp_path_factory.mktemp('stream') / 's.db'}"
+    db = stream_db
     with live_server(checkpoint=trained, database_url=db, sync_interval_s=0.05, stream_send_timeout_s=1) as (url, keys):
         yield url, keys
 
@@ -265,4 +270,36 @@ def _opens(c) -> bool:
         c.stream("c").close()
         return True
     except TooManyStreams:
+        return False
+
+
+def test_a_revoked_keys_open_stream_is_closed_with_its_code(live, stream_db, operator, small_dataset):
+    from service.store import queries
+    from service.store.db import make_engine, session_factory
+
+    url, _ = live
+    s = support_of(small_dataset, 3)
+    operator.adapt("revoked", s["state"], s["robot"], s["human"], s["next_human"])
+    state, robot, human = _rows(small_dataset, 3, 1)
+    sessions = session_factory(make_engine(stream_db), write=True)
+    with sessions() as session:
+        key = queries.create_key(session, "leaving", "robot", "test")
+    with Client(url, key) as leaving:
+        until(lambda: _opens_with(leaving, "revoked"))  # the key ring has it (the change feed)
+        stream = leaving.stream("revoked")
+        stream.predict(state[0], robot[0], human[0])
+        with sessions() as session:
+            queries.revoke_key(session, "leaving", "test")
+        with pytest.raises(StreamClosed) as e:
+            while True:  # answered until the revocation reaches the stream, then closed
+                stream.predict(state[0], robot[0], human[0])
+                time.sleep(0.01)
+        assert e.value.code == 4401 and "leaving" in e.value.reason
+
+
+def _opens_with(client, user_id: str) -> bool:
+    try:
+        client.stream(user_id).close()
+        return True
+    except NotAuthorized:
         return False

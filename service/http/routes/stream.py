@@ -33,7 +33,7 @@ MAX_MESSAGE_BYTES = 64 * 1024  # larger messages get an error answer; the stream
 ANSWER_HEADER = struct.Struct("<IIB3x8s")  # seq, embedding version, flags (1: switched), model version
 SWITCHED, REGION = 1, 2  # flags: the embedding changed; a region follows the position
 REGION_TAIL = struct.Struct("<ff")  # the region: radius, level
-CLOSE_DELETED, CLOSE_STALE, CLOSE_NOT_READING = 4404, 4409, 4408
+CLOSE_DELETED, CLOSE_STALE, CLOSE_NOT_READING, CLOSE_REVOKED = 4404, 4409, 4408, 4401
 WATCH_S = 0.1  # how often a stream checks that its person is still served
 
 
@@ -79,7 +79,7 @@ async def _serve(ws: WebSocket, svc: Services, user_id: str, user, caller: Calle
     key_name = caller.name
     scoring = svc.quality.connection(user_id, user, key_name)  # live quality (service/domain/quality.py)
     online = ConnectionOnline(runtime, svc.settings.online, svc.settings.online_store_s)
-    watcher = asyncio.create_task(_watch(ws, runtime, user_id, state, send_timeout, main, scoring, online))
+    watcher = asyncio.create_task(_watch(ws, svc, user_id, caller, state, send_timeout, main, scoring, online))
     window = runtime.longest_window  # the longest window either model reads
     past: deque[np.ndarray] = deque(maxlen=window)  # this connection's last rows; stacked only for a window
     seq = -1
@@ -263,11 +263,14 @@ async def _send(ws: WebSocket, state: dict, text: bytes | None = None, data: byt
     state["sending_since"] = None
 
 
-async def _watch(ws: WebSocket, runtime, user_id: str, state: dict, send_timeout: float, main, scoring, online) -> None:
-    """Close the stream when its person is deleted (or moves to another model) even while the
-    client sends nothing, drop a client whose answers have stopped draining, and score the rows
-    held (a slow control loop's rows are scored within WATCH_S, not only every batch)."""
-    loop = asyncio.get_running_loop()
+async def _watch(
+    ws: WebSocket, svc: Services, user_id: str, caller: Caller, state: dict, send_timeout: float, main, scoring, online
+) -> None:
+    """Close the stream when its person is deleted (or moves to another model) or its key is
+    revoked, even while the client sends nothing, drop a client whose answers have stopped
+    draining, and score the rows held (a slow control loop's rows are scored within WATCH_S, not
+    only every batch)."""
+    loop, runtime = asyncio.get_running_loop(), svc.runtime
     while True:
         await asyncio.sleep(WATCH_S)
         scoring.flush()
@@ -276,6 +279,9 @@ async def _watch(ws: WebSocket, runtime, user_id: str, state: dict, send_timeout
         if since is not None and loop.time() - since > send_timeout:
             state["dropped"] = True  # the send is stuck behind a full buffer: the client stopped reading
             main.cancel()
+            return
+        if not svc.keys.active(caller.name):  # revoked: the key ring reloaded without it (the change feed)
+            await ws.close(CLOSE_REVOKED, f"key {caller.name[:64]!r} was revoked")
             return
         try:
             runtime.cached(user_id)
