@@ -52,7 +52,12 @@ class RawWebSocket:
     def frame(payload: bytes, binary: bool) -> bytes:
         mask = b"\x00\x00\x00\x00"  # a zero mask leaves the payload as it is (still a masked frame)
         n = len(payload)
-        size = bytes([0x80 | n]) if n < 126 else bytes([0x80 | 126]) + n.to_bytes(2, "big")
+        if n < 126:
+            size = bytes([0x80 | n])
+        elif n < 1 << 16:
+            size = bytes([0x80 | 126]) + n.to_bytes(2, "big")
+        else:  # a forecast's frame of many plans
+            size = bytes([0x80 | 127]) + n.to_bytes(8, "big")
         return bytes([0x82 if binary else 0x81]) + size + mask + payload
 
     def ask(self, frame: bytes) -> bytes:
@@ -63,7 +68,9 @@ class RawWebSocket:
                 n = code
                 if code == 126 and len(self.buf) >= 4:  # a 16-bit length follows (answers of 126 B to 64 KiB)
                     n, start = int.from_bytes(self.buf[2:4], "big"), 4
-                if code < 127 and (code < 126 or start == 4) and len(self.buf) >= start + n:
+                if code == 127 and len(self.buf) >= 10:  # a 64-bit length (a forecast of many plans)
+                    n, start = int.from_bytes(self.buf[2:10], "big"), 10
+                if (code < 126 or start > 2) and len(self.buf) >= start + n:
                     payload, self.buf = self.buf[start : start + n], self.buf[start + n :]
                     if opcode == 0x9:  # the server's keep-alive ping: answer it, as any client must
                         self.sock.sendall(bytes([0x8A, 0x80 | len(payload)]) + b"\x00" * 4 + payload)

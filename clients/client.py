@@ -29,6 +29,8 @@ ANSWER_HEADER = struct.Struct("<IIB3x8s")  # the binary stream answer's header (
 REGION = 2  # its flag: the answer ends with a region (float32 radius, float32 level)
 SUPPORT_HEADER = struct.Struct("<4sIHHHBB")  # the binary support's header (docs/OPERATIONS.md, "Binary support")
 SUPPORT_MEDIA = "application/vnd.fastadapt.support"
+# A stream's error answers, as the HTTP status the same error has on the routes (bad input: 422).
+STREAM_ERROR_STATUS = {"no_forecasts": 501, "restarting": 503, "busy": 503}
 
 
 @dataclass(frozen=True)
@@ -345,7 +347,7 @@ class _StreamCodec:
             return Prediction(values, version, model.hex(), bool(flags & 1), seq, region), None
         body = json.loads(message)
         if "error" in body:
-            raise error_for(501 if body["error"] == "no_forecasts" else 422, body)
+            raise error_for(STREAM_ERROR_STATUS.get(body["error"], 422), body)
         p = Prediction(
             body["next_human"],
             body["embedding_version"],

@@ -79,10 +79,10 @@ def build_app(settings: Settings, lifespan=None) -> FastAPI:
     limits = {
         "/adapt": settings.max_body_bytes,
         "/predict/batch": settings.max_batch_body_bytes,
-        "/predict/horizon": settings.max_horizon_body_bytes,
+        "/predict/horizon": settings.max_horizon_body_bytes or contract.horizon_body_bytes,
         # The Open Inference Protocol's models (a prefix: their infer routes), as the routes they serve.
         "/v2/models/": settings.max_batch_body_bytes,
-        f"/v2/models/{oip.FORECAST}/": settings.max_horizon_body_bytes,
+        f"/v2/models/{oip.FORECAST}/": settings.max_horizon_body_bytes or contract.horizon_body_bytes,
     }
     app.add_middleware(BodyLimit, limits=limits, default=settings.max_predict_body_bytes)
     if settings.cors_origins:

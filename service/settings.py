@@ -81,7 +81,12 @@ class Settings(BaseSettings):
         100, ge=1, le=1000, description="most steps T of a plan on /predict/horizon and the stream"
     )
     max_plans: int = Field(32, ge=1, le=1024, description="most plans K of one /predict/horizon or stream message")
-    max_horizon_body_bytes: int = Field(1024 * 1024, ge=1024, description="/predict/horizon bodies over this get 413")
+    max_horizon_body_bytes: int | None = Field(
+        None,
+        ge=1024,
+        description="/predict/horizon bodies over this get 413; unset: derived from the most plans, steps and "
+        "recent rows (the largest valid body with room; openapi.json states it)",
+    )
     database_url: str = Field("sqlite:///fastadapt.db", description="any SQLAlchemy URL")
     plane: Literal["all", "predict", "control"] = Field(
         "all",
@@ -114,6 +119,13 @@ class Settings(BaseSettings):
     torch_threads: int = Field(1, ge=1, le=64, description="torch threads for /adapt (the server has its own)")
     adapt_processes: int = Field(
         1, ge=0, le=16, description="processes that run /adapt, off the serving interpreter (0: the server's threads)"
+    )
+    forecast_processes: int = Field(
+        1,
+        ge=0,
+        le=16,
+        description="processes that roll forecasts out, off the serving interpreter (0: the server's threads, where "
+        "their numpy steps share its lock with the robots' requests)",
     )
     adapt_nice: int = Field(10, ge=0, le=19, description="scheduling niceness of the adapt processes")
     adapt_spare: bool = Field(
@@ -179,6 +191,12 @@ class Settings(BaseSettings):
     )
     stream_max_rate_hz: float = Field(
         2000, gt=0, le=1e6, description="messages a second one stream connection is answered, at most (faster waits)"
+    )
+    stream_max_bytes_per_s: float = Field(
+        4 * 1024 * 1024,
+        gt=0,
+        description="bytes a second one stream connection is read, at most (faster waits): a 1 kHz loop of rows "
+        "sends 64 KB a second, ten forecasts of the most plans 2.7 MB",
     )
     change_retention_s: float = Field(
         3600,

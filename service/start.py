@@ -20,6 +20,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from models.api import Model
 from models.contract import ContractError
 from service import metrics
+from service.domain import forecasting
 from service.domain.access import KeyRing
 from service.domain.drift_policy import DriftPolicy
 from service.domain.embedding_space import SpaceCache
@@ -240,6 +241,7 @@ def start(app: FastAPI, prepared: Prepared) -> Services:
             on_busy=metrics.ADAPT_BUSY.inc,
         )
     )
+    rollouts = forecasting.start(runtime, settings, os.getpid())
     services = Services(
         settings=settings,
         contract=contract,
@@ -255,6 +257,7 @@ def start(app: FastAPI, prepared: Prepared) -> Services:
         feed=feed,
         embedding_space=space,
         offload=offload[0],
+        rollouts=rollouts,
     )
     app.state.services = services
     sys.setswitchinterval(SWITCH_INTERVAL_S)
@@ -268,6 +271,7 @@ def start(app: FastAPI, prepared: Prepared) -> Services:
 
 def stop(services: Services) -> None:
     services.offload.close()
+    services.rollouts.close()
     services.feed.stop()
     services.engine.dispose()
 

@@ -13,11 +13,11 @@ from threadpoolctl import threadpool_limits
 
 from models.api import Model
 from models.folded import FoldedPredictor
-from models.horizon import Kinematics, forecast
+from models.horizon import Kinematics
 from models.online import support_rms
 from models.window import join_windows
 from service.domain.embedding_space import ServedSpace
-from service.errors import BadInput, NoForecasts, StaleEmbedding, UnknownUser
+from service.errors import NoForecasts, StaleEmbedding, UnknownUser
 from service.store.orm import Embedding
 
 
@@ -95,7 +95,9 @@ class Runtime:
         )
         self.kinematics = Kinematics.from_dict(kin) if kin is not None else None
         d = self.model.dims
-        self._kin_mats = self.kinematics.matrices(d["state"], d["human"]) if self.kinematics is not None else None
+        self.kinematics_matrices = (
+            self.kinematics.matrices(d["state"], d["human"]) if self.kinematics is not None else None
+        )
         self._users: dict[str, CachedUser] = {}
         self._space = ServedSpace(self.model.embedding_dim)  # the served embeddings, for the dashboard
         # The last version of each deleted user: an embedding at or below it is never served again,
@@ -201,20 +203,16 @@ class Runtime:
             return user.window, self.window_folded, self.window.window
         return user, self.folded, self.model.window
 
-    def forecast(self, user: CachedUser, fed: bool, x: np.ndarray, recent: np.ndarray | None, reference, gains):
-        """Positions and velocities (K, T, dh) of a person's hand under K plans (models/horizon.py),
-        and the version of the model that forecast: the horizon model where the person's answering
-        model is its base (it reads their vector), else the answering model rolled out."""
+    def forecaster(self, user: CachedUser, fed: bool) -> tuple[str, np.ndarray, CachedUser]:
+        """Who forecasts a person (service/domain/forecasting.py rolls it out): the version of the
+        model, the bias it reads and the embedding that answers them. The horizon model where the
+        person's answering model is its base (it reads their vector), else the answering model."""
         if self.kinematics is None:
             raise NoForecasts()
         user, folded, _ = self.answering(user, fed)
-        bias, version = user.bias, user.model_version
         if self.horizon is not None and user.model_version == self.horizon_base:
-            folded, bias, version = self.horizon_folded, self.horizon_folded.bias_for(user.phi), self.horizon.version
-        pos, vel = forecast(folded, bias, self.kinematics, self._kin_mats, x, reference, gains, recent)
-        if not (np.isfinite(pos).all() and np.isfinite(vel).all()):  # a plan far outside anything trained on
-            raise BadInput("plan", "the forecast left the range of float32: the plan is far outside the model's data")
-        return pos, vel, user, version
+            return self.horizon.version, self.horizon_folded.bias_for(user.phi), user
+        return user.model_version, user.bias, user
 
     def predict_steps(
         self, user_id: str, rows: np.ndarray, recent: np.ndarray | None = None

@@ -1,8 +1,9 @@
 """What runs in the adapt processes (FASTADAPT_ADAPT_PROCESSES; behind the seam of
 service/domain/offload.py): /adapt (service/http/adapt_request.py), re-adaptations, and the parsing
-of large /predict/batch and Open Inference Protocol bodies. Each process has its own interpreter
-lock (and, where it adapts, its own model and store connection): on the event loop, or even in a
-thread of the server, that work would stall every /predict and stream message meanwhile.
+of large bodies (/predict/batch, /predict/horizon, a stream's forecast messages, the Open Inference
+Protocol's). Each process has its own interpreter lock (and, where it adapts, its own model and
+store connection): on the event loop, or even in a thread of the server, that work would stall
+every /predict and stream message meanwhile.
 
 The tasks read their context from `_context`: in a process, `initialize` builds it from the
 settings; with no processes, `use_in_this_process` fills it with the server's own objects, and the
@@ -85,6 +86,20 @@ def batch(raw: bytes, content_type: str):
     from service.http.inputs import batch_body
 
     return batch_body(_context.contract, content_type, raw)
+
+
+def horizon(raw: bytes, content_type: str):
+    """A /predict/horizon body → inputs.horizon_body's tuple; its errors are raised as they are."""
+    from service.http.inputs import horizon_body
+
+    return horizon_body(_context.contract, content_type, raw)
+
+
+def stream_text(raw: bytes):
+    """A large text message of the stream (a forecast's) → its row and plans (inputs.stream_text)."""
+    from service.http.inputs import stream_text as parse
+
+    return parse(_context.contract, raw)
 
 
 def infer_body(raw: bytes, content_type: str, header_length: str | None):

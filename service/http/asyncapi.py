@@ -104,14 +104,15 @@ def asyncapi(contract: InputContract) -> dict:
         },
         "error": {
             "contentType": "application/json",
-            "summary": "a bad frame's answer (text, whichever the frame was), or a forecast this server cannot "
-            "make (no_forecasts); the stream stays open",
+            "summary": "a bad frame's answer (text, whichever the frame was), a forecast this server cannot "
+            "make (no_forecasts), or a forecast message over 64 KiB while the adapt processes that parse it are "
+            "restarting or full (restarting, busy: send it again shortly); the stream stays open",
             "payload": {
                 "type": "object",
                 "required": ["seq", "error", "message"],
                 "properties": {
                     "seq": {"type": "integer"},
-                    "error": {"enum": ["bad_input", "no_forecasts"]},
+                    "error": {"enum": ["bad_input", "no_forecasts", "restarting", "busy"]},
                     "field": {"type": "string"},
                     "message": {"type": "string"},
                 },

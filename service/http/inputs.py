@@ -20,7 +20,7 @@ from models import checkpoint
 from models.contract import GROUPS, INPUTS, width_of
 from service.errors import BadInput
 from service.http.errors import InvalidBody, UnsupportedMediaType
-from service.http.schemas import MAX_GAIN, PredictBatchRequest
+from service.http.schemas import MAX_GAIN, PredictBatchRequest, PredictHorizonRequest, StreamRow
 
 M = TypeVar("M", bound=BaseModel)
 RANGE_SDS = 1000.0
@@ -125,6 +125,13 @@ class InputContract:
         if not 1 <= n <= self.max_batch:
             raise BadInput("state", f"needs 1 to {self.max_batch} rows, got {n}")
         return self.joined("", body, n), self.recent(body.recent)
+
+    @property
+    def horizon_body_bytes(self) -> int:
+        """The largest /predict/horizon body these limits admit, with room: every number in 32
+        bytes (orjson writes a float32 in under 16), and 64 KiB for the row, the keys and spaces."""
+        numbers = self.max_plans * self.max_horizon * self.dims["human"] + self.max_recent * sum(self.dims.values())
+        return 64 * 1024 + 32 * numbers
 
     @property
     def horizon_tokens(self) -> int:
@@ -321,6 +328,27 @@ def batch_body(contract: InputContract, content_type: str, raw: bytes):
     """A /predict/batch body → (user id, rows, recent rows or None), checked."""
     body = parse_json(content_type, raw, PredictBatchRequest)
     return (body.user_id, *contract.batch(body))
+
+
+def horizon_body(contract: InputContract, content_type: str, raw: bytes):
+    """A /predict/horizon body → (user id, row, recent rows or None, references, gains, whether one
+    plan was sent), checked."""
+    body = parse_json(content_type, raw, PredictHorizonRequest, contract.horizon_tokens)
+    x = contract.row(body.state, body.robot, body.human)
+    recent = contract.recent(body.recent)
+    plans = contract.plans(body)
+    if plans is None:
+        raise BadInput("plan", "send a plan (or `plans`, a list of them)")
+    return (body.user_id, x, recent, *plans)
+
+
+def stream_text(contract: InputContract, raw: bytes):
+    """A stream's text message → (its checked row, its plans as contract.plans gives them or None)."""
+    try:  # the API's own strict parsing: no duplicate keys, no coercion
+        row = parse_json("application/json", raw, StreamRow, contract.horizon_tokens)
+    except InvalidBody as e:
+        raise BadInput(e.detail["field"], e.message.split(": ", 1)[-1]) from None
+    return contract.row(row.state, row.robot, row.human), contract.plans(row)
 
 
 async def parse_body(request: Request, model: type[M]) -> M:

@@ -115,6 +115,9 @@ class PredictRequest(Body):
 
 
 MAX_GAIN = 1e6
+# The most any setting admits (FASTADAPT_MAX_HORIZON, FASTADAPT_MAX_PLANS): a longer list stops at its
+# bound before its items are read; the served limits, lower, are checked after (inputs.py).
+MOST_STEPS, MOST_PLANS = 1000, 1024
 Gain = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0, le=MAX_GAIN)]
 
 
@@ -131,6 +134,7 @@ class Plan(Body):
     """The guidance the robot plans from now on: where it will pull the hand at each step."""
 
     reference: Rows = Field(
+        max_length=MOST_STEPS,
         description="T rows of the human width: the reference at this step and each of the next T - 1; the force "
         "at step k >= 1 of the forecast is recomputed from it and the forecast hand (step 0 reads `robot`)"
     )
@@ -141,7 +145,7 @@ class PredictHorizonRequest(PredictRequest):
     """Where the hand will be over the next T steps under a plan, or under each of K plans."""
 
     plan: Plan | None = Field(None, description="one plan; answered as T rows (send this or `plans`)")
-    plans: Annotated[list[Plan], Field(fail_fast=True)] | None = Field(
+    plans: Annotated[list[Plan], Field(fail_fast=True, max_length=MOST_PLANS)] | None = Field(
         None, description="K plans of one length T from the same present; answered as K lists of T rows"
     )
 
@@ -164,7 +168,7 @@ class StreamRow(Body):
     robot: Row
     human: Row
     plan: Plan | None = None
-    plans: Annotated[list[Plan], Field(fail_fast=True)] | None = None
+    plans: Annotated[list[Plan], Field(fail_fast=True, max_length=MOST_PLANS)] | None = None
 
 
 class Region(BaseModel):

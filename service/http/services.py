@@ -35,6 +35,7 @@ class Services:
     feed: ChangeFeed
     embedding_space: SpaceCache  # the dashboard's snapshot
     offload: Offload  # work off the serving thread: the adapt processes (or a thread)
+    rollouts: Offload  # forecasts' rollouts: their own processes (or threads), service/domain/forecasting.py
     streams_by_key: dict[str, int] = field(default_factory=dict)  # key name → streams open
 
 

@@ -21,6 +21,7 @@ from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
 from models.contract import INPUTS
+from service.domain.forecasting import forecast_for
 from service.errors import BadInput
 from service.http import adapt_processes, oip
 from service.http.access import allowed, open_to_all
@@ -111,13 +112,13 @@ async def infer(request: Request) -> Response:
     name, _ = _model(request, svc)
     raw = await request.body()
     media, header = request.headers.get("content-type", ""), request.headers.get(oip.HEADER_LENGTH)
-    if name == FORECAST:  # in a thread, as /predict/horizon
-        return await run_in_threadpool(_forecast, request, svc, oip.parse(raw, media, header))
     head = int(header) if header is not None and header.isdigit() else len(raw)
     if head <= INLINE_BYTES:
         inference = oip.parse(raw, media, header)
     else:  # a large JSON body is parsed in an adapt process, as /predict/batch's
         inference = await svc.offload.run(adapt_processes.infer_body, raw, media, header)
+    if name == FORECAST:
+        return await _forecast(request, svc, inference)
     note_user(request, inference.user_id)
     rows, recent = _rows(svc.contract, inference.tensors, svc.contract.max_batch)
     runtime = svc.runtime
@@ -131,15 +132,19 @@ async def infer(request: Request) -> Response:
     return oip.answer(inference, NEXT, user.model_version, {"next_human": nxt}, _parameters(user))
 
 
-def _forecast(request: Request, svc: Services, inference: oip.Inference) -> Response:
+async def _forecast(request: Request, svc: Services, inference: oip.Inference) -> Response:
+    """As /predict/horizon: the rollout in its own process, the answer written in a thread."""
     note_user(request, inference.user_id)
     contract, runtime, tensors = svc.contract, svc.runtime, inference.tensors
     x, recent = _rows(contract, tensors, 1, ("reference", "gains"))
     reference, gains = contract.plan_tensors(tensors.get("reference"), tensors.get("gains"))
     person = runtime.cached(inference.user_id)
-    pos, vel, user, version = runtime.forecast(person, recent is not None, x[0], recent, reference, gains)
-    outputs = {"positions": pos, "velocities": vel}
-    return oip.answer(inference, FORECAST, version, outputs, {"embedding_version": user.embedding_version})
+    rolled, user, version = await forecast_for(
+        runtime, svc.rollouts, person, recent is not None, x[0], recent, reference, gains
+    )
+    outputs = {"positions": rolled.positions, "velocities": rolled.velocities}
+    parameters = {"embedding_version": user.embedding_version}
+    return await run_in_threadpool(oip.answer, inference, FORECAST, version, outputs, parameters)
 
 
 def _parameters(user) -> dict:

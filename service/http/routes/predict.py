@@ -2,11 +2,11 @@ import orjson
 from fastapi import APIRouter, Request, Response
 from starlette.concurrency import run_in_threadpool
 
+from service.domain.forecasting import forecast_for
 from service.domain.runtime import Runtime
-from service.errors import BadInput
 from service.http import adapt_processes
 from service.http.access import allowed
-from service.http.inputs import batch_body, documented_body, parse_body, parse_json
+from service.http.inputs import batch_body, documented_body, horizon_body, parse_body
 from service.http.observe import note_user
 from service.http.raw import RawRoute
 from service.http.schemas import (
@@ -70,40 +70,28 @@ async def predict_batch(request: Request) -> Response:
 @router.post(
     "/predict/horizon",
     response_model=PredictHorizonResponse,
-    **allowed("robot", documented_body(PredictHorizonRequest), (*ERRORS, 501)),
+    **allowed("robot", documented_body(PredictHorizonRequest), (*BATCH_ERRORS, 501)),
 )
 async def predict_horizon(request: Request) -> Response:
     """Where the person's hand will be over the next T steps under the robot's plan (or under each
     of K plans): the one-step model rolled out, the guidance force recomputed at every step from
     the plan and the forecast hand (docs/OPERATIONS.md, "Forecasts over a horizon")."""
-    raw = await request.body()
-    # In the thread pool, unlike /predict: parsing up to 32 plans and the rollout's small numpy steps
-    # take milliseconds, which on the event loop every robot's /predict would wait out; in a thread
-    # the loop takes the interpreter back every switch interval (docs/BENCHMARKS.md, "Forecasts").
-    return await run_in_threadpool(_forecast, request, services(request), raw)
-
-
-def _forecast(request: Request, svc, raw: bytes) -> Response:
-    contract, runtime = svc.contract, svc.runtime
-    body = parse_json(request.headers.get("content-type", ""), raw, PredictHorizonRequest, contract.horizon_tokens)
-    note_user(request, body.user_id)
-    x = contract.row(body.state, body.robot, body.human)
-    recent = contract.recent(body.recent)
-    plans = contract.plans(body)
-    if plans is None:
-        raise BadInput("plan", "send a plan (or `plans`, a list of them)")
-    reference, gains, single = plans
-    pos, vel, user, version = runtime.forecast(
-        runtime.cached(body.user_id), recent is not None, x, recent, reference, gains
+    raw, content_type, svc = await request.body(), request.headers.get("content-type", ""), services(request)
+    # Off the event loop, unlike /predict: a large body is parsed in an adapt process (one pydantic
+    # call on 180 KB holds the interpreter lock for milliseconds, in any thread of this one), the
+    # rollout runs, and its K × T rows are written as JSON, in a process of its own
+    # (service/domain/forecasting.py; docs/BENCHMARKS.md, "Does a forecast make a robot wait?").
+    if len(raw) <= INLINE_BYTES:
+        user_id, x, recent, reference, gains, single = horizon_body(svc.contract, content_type, raw)
+    else:
+        user_id, x, recent, reference, gains, single = await svc.offload.run(adapt_processes.horizon, raw, content_type)
+    note_user(request, user_id)
+    person, fed = svc.runtime.cached(user_id), recent is not None
+    rolled, user, version = await forecast_for(
+        svc.runtime, svc.rollouts, person, fed, x, recent, reference, gains, single
     )
-    return horizon_answer(pos, vel, user, version, single)
-
-
-def horizon_answer(pos, vel, user, version: str, single: bool) -> Response:
-    if single:
-        pos, vel = pos[0], vel[0]
-    body = {"positions": pos, "velocities": vel, "embedding_version": user.embedding_version, "model_version": version}
-    return Response(orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY), media_type="application/json")
+    head = orjson.dumps({"embedding_version": user.embedding_version, "model_version": version})
+    return Response(head[:-1] + b"," + rolled.json_members + b"}", media_type="application/json")
 
 
 def answer(nxt, user) -> Response:

@@ -12,18 +12,21 @@ from collections import deque
 import numpy as np
 import orjson
 from fastapi import APIRouter, WebSocket
-from starlette.concurrency import run_in_threadpool
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from models.contract import INPUTS
 from models.window import join_windows
 from service import metrics
 from service.domain.access import roles_for
+from service.domain.forecasting import forecast_for
+from service.domain.offload import Busy, Restarting
 from service.domain.online import ConnectionOnline, store_online
 from service.errors import BadInput, NoForecasts, ServiceError, StaleEmbedding, UnknownUser
-from service.http.errors import ForeignOrigin, InvalidBody, TooManyStreams, error_response
-from service.http.inputs import parse_json
-from service.http.schemas import USER_ID_RULE, StreamRow, is_user_id
+from service.http import adapt_processes
+from service.http.errors import ForeignOrigin, TooManyStreams, error_response
+from service.http.inputs import stream_text
+from service.http.routes.predict import INLINE_BYTES
+from service.http.schemas import USER_ID_RULE, is_user_id
 from service.http.services import Services, services
 from service.store.keys import Caller
 
@@ -83,7 +86,7 @@ async def _serve(ws: WebSocket, svc: Services, user_id: str, user, caller: Calle
     window = runtime.longest_window  # the longest window either model reads
     past: deque[np.ndarray] = deque(maxlen=window)  # this connection's last rows; stacked only for a window
     seq = -1
-    pace = Pacer(svc.settings.stream_max_rate_hz)
+    pace = Pacer(svc.settings.stream_max_rate_hz, svc.settings.stream_max_bytes_per_s, max_message_bytes(contract))
     store = _Storing(svc, user_id, caller, online)
     try:
         while True:
@@ -91,15 +94,22 @@ async def _serve(ws: WebSocket, svc: Services, user_id: str, user, caller: Calle
             message = await ws.receive()
             if message["type"] == "websocket.disconnect":
                 return
+            await pace.charge(len(message.get("bytes") or message.get("text") or ""))
             seq += 1
             binary = message.get("bytes") is not None
             try:
-                x, plans = _row_of(message, binary, width, contract)
+                text = message.get("text") or ""
+                if not binary and INLINE_BYTES < len(text) <= max_message_bytes(contract):
+                    # A forecast's message of many plans: parsed in an adapt process, as a large
+                    # /predict/horizon body is (one pydantic call holds the interpreter for ms).
+                    x, plans = await svc.offload.run(adapt_processes.stream_text, text.encode())
+                else:
+                    x, plans = _row_of(message, binary, width, contract)
                 person = user = runtime.cached(user_id)
             except (UnknownUser, StaleEmbedding) as e:
                 code = CLOSE_DELETED if isinstance(e, UnknownUser) else CLOSE_STALE
                 return await ws.close(code, e.message[:120])
-            except BadInput as e:
+            except (BadInput, Restarting, Busy) as e:  # the row is answered with the error; the stream goes on
                 await _send(
                     ws, state, text=orjson.dumps({"seq": seq, "error": e.code, **e.detail, "message": e.message})
                 )
@@ -110,9 +120,9 @@ async def _serve(ws: WebSocket, svc: Services, user_id: str, user, caller: Calle
             if plans is not None:  # a forecast message: the rows before this one are its `recent`
                 try:
                     before = np.stack(list(past)[:-1]) if len(past) > 1 else None
-                    # In the thread pool, as /predict/horizon: the other streams' rows need the loop.
-                    forecast = await run_in_threadpool(runtime.forecast, person, True, raw, before, plans[0], plans[1])
-                except (NoForecasts, BadInput) as e:  # the row stays in the window: it was a good row
+                    # In its own process, as /predict/horizon's: the other streams' rows need the loop.
+                    forecast = await forecast_for(runtime, svc.rollouts, person, True, raw, before, *plans)
+                except (NoForecasts, BadInput, Restarting, Busy) as e:  # the row stays in the window: a good row
                     error = {"seq": seq, "error": e.code, **e.detail, "message": e.message}
                     await _send(ws, state, text=orjson.dumps(error))
                     continue
@@ -139,11 +149,11 @@ async def _serve(ws: WebSocket, svc: Services, user_id: str, user, caller: Calle
                     "region": region,
                 }
                 if forecast is not None:
-                    pos, vel, _, version = forecast
-                    one = plans[2]
-                    answer.update(positions=pos[0] if one else pos, velocities=vel[0] if one else vel)
-                    answer["forecast_model_version"] = version
-                await _send(ws, state, text=orjson.dumps(answer, option=orjson.OPT_SERIALIZE_NUMPY))
+                    rolled, _, answer["forecast_model_version"] = forecast
+                text = orjson.dumps(answer, option=orjson.OPT_SERIALIZE_NUMPY)
+                if forecast is not None:  # its K × T rows were written as JSON where they were rolled out
+                    text = text[:-1] + b"," + rolled.json_members + b"}"
+                await _send(ws, state, text=text)
             scoring.add(raw, a, nxt, user)  # after the answer is out: its bookkeeping never delays it
             if online.due():
                 store.now()
@@ -202,13 +212,25 @@ class _Storing:
 class Pacer:
     """Each connection's turn: one message per turn of the event loop, so frames that arrived
     together are not answered back to back while other clients wait, and at most `rate` messages
-    a second (a token bucket holding 10 ms of them, so a control loop's jitter never waits). A
-    client that sends faster waits; meanwhile its frames queue and the server stops reading its
-    socket, so its backlog stays in its own buffers."""
+    a second (a token bucket holding 10 ms of them, so a control loop's jitter never waits) and
+    `bytes_per_s` bytes (`charge`: a bucket that holds the largest message). A client that sends
+    faster waits; meanwhile its frames queue and the server stops reading its socket, so its
+    backlog stays in its own buffers."""
 
-    def __init__(self, rate: float):
+    def __init__(self, rate: float, bytes_per_s: float = float("inf"), largest: int = 0):
         self.rate, self.capacity = rate, max(1.0, rate / 100)
         self.tokens, self.last = self.capacity, time.monotonic()
+        # Bytes too: a bucket that holds the largest message, refilled at `bytes_per_s`.
+        self.bytes_per_s, self.byte_capacity = bytes_per_s, max(largest, bytes_per_s / 100)
+        self.byte_tokens, self.byte_last = self.byte_capacity, self.last
+
+    async def charge(self, n: int) -> None:
+        """A message of n bytes was read: past the byte rate, it waits its turn."""
+        now = time.monotonic()
+        self.byte_tokens = min(self.byte_capacity, self.byte_tokens + (now - self.byte_last) * self.bytes_per_s) - n
+        self.byte_last = now
+        if self.byte_tokens < 0:
+            await asyncio.sleep(-self.byte_tokens / self.bytes_per_s)
 
     async def __call__(self) -> None:
         await asyncio.sleep(0)
@@ -241,11 +263,7 @@ def _row_of(message: dict, binary: bool, width: int, contract):
     limit = max_message_bytes(contract)
     if len(text) > limit:
         raise BadInput("frame", f"over {limit} bytes")
-    try:  # the API's own strict parsing: no duplicate keys, no coercion
-        row = parse_json("application/json", text.encode(), StreamRow, contract.horizon_tokens)
-    except InvalidBody as e:
-        raise BadInput(e.detail["field"], e.message.split(": ", 1)[-1]) from None
-    return contract.row(row.state, row.robot, row.human), contract.plans(row)
+    return stream_text(contract, text.encode())
 
 
 def max_message_bytes(contract) -> int:

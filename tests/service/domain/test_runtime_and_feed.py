@@ -2,12 +2,15 @@
 SQLite store, a person registered and deleted through the domain's use cases, each runtime
 learning of it only through its own feed."""
 
+import asyncio
+import os
 from datetime import UTC, datetime
 
 import numpy as np
 import pytest
 
 from models.api import Model
+from service.domain import forecasting
 from service.domain.access import KeyRing
 from service.domain.feed import ChangeFeed
 from service.domain.people import delete, register
@@ -89,6 +92,9 @@ def test_the_runtime_forecasts_by_rolling_the_answering_model_out(trained, small
     x = np.concatenate([d.state[5], d.robot[5], d.human[5]]).astype(np.float32)
     reference = np.repeat(d.human[5][None, None], 10, 1).astype(np.float32)
     gains = np.array([[200.0, 4.0, 6.0]], np.float32)
-    pos, vel, user, version = runtime.forecast(runtime.cached("di"), False, x, None, reference, gains)
+    rollouts = forecasting.start(runtime, Settings(forecast_processes=0), os.getpid())  # in this process's threads
+    forecast = forecasting.forecast_for(runtime, rollouts, runtime.cached("di"), False, x, None, reference, gains)
+    rolled, user, version = asyncio.run(forecast)
+    pos, vel = rolled.positions, rolled.velocities
     assert pos.shape == vel.shape == (1, 10, 2) and version == model.version and user.embedding_version == 1
     np.testing.assert_allclose(pos[0, 0], runtime.predict_row("di", x)[0], atol=1e-6)
