@@ -75,6 +75,7 @@ class Snapshot:
     index: dict[str, int]
     map: EmbeddingMap
     map_json: bytes  # GET /dashboard/map's answer, encoded once
+    made_at: float = 0.0  # time.monotonic() when it was read from the cache
 
 
 class SpaceCache:
@@ -93,9 +94,10 @@ class SpaceCache:
 
     def _build(self) -> Snapshot:
         gen = self.runtime.generation  # read first: a change during the build makes the next one
+        made = time.monotonic()
         ids, phi, index = self.runtime.embeddings()
         m = pca_map(ids, phi, gen)
-        return Snapshot(ids, phi, np.einsum("ij,ij->i", phi, phi), index, m, self.encode(m))
+        return Snapshot(ids, phi, np.einsum("ij,ij->i", phi, phi), index, m, self.encode(m), made)
 
     def get(self) -> Snapshot:
         snap = self._snap
@@ -115,22 +117,26 @@ class SpaceCache:
             self._building = False
 
 
-def nearest(snap: Snapshot, user_id: str, k: int) -> list[tuple[str, float]] | None:
-    """The k people closest to `user_id` (Euclidean distance in embedding space), closest first;
-    None for a person not served. Candidates come from one matrix product and a partition (linear
-    in n, and numpy lets go of the interpreter lock for both); their distances are then computed
-    exactly, so rounding in the product cannot reorder close people."""
+def nearest(snap: Snapshot, user_id: str, k: int, phi: np.ndarray | None = None) -> list[tuple[str, float]] | None:
+    """The k people closest to `user_id` (Euclidean distance in embedding space), closest first,
+    among the snapshot's people; a person the snapshot does not hold yet is looked for by `phi`
+    (their embedding as served now); None for neither. Candidates come from one matrix product and
+    a partition (linear in n, and numpy lets go of the interpreter lock for both); their distances
+    are then computed exactly, so rounding in the product cannot reorder close people."""
     i = snap.index.get(user_id)
-    if i is None:
+    if i is None and phi is None:
         return None
-    n, k = len(snap.user_ids), min(k, len(snap.user_ids) - 1)
+    query = snap.phi[i] if i is not None else np.asarray(phi, np.float32)
+    others = len(snap.user_ids) - (i is not None)
+    k = min(k, others)
     if k <= 0:
         return []
-    d2 = snap.sq - 2 * (snap.phi @ snap.phi[i])
-    d2[i] = np.inf
-    m = min(n - 1, k + CANDIDATE_MARGIN)
-    cand = np.argpartition(d2, m - 1)[:m] if m < n - 1 else np.flatnonzero(np.isfinite(d2))
-    d = np.linalg.norm(snap.phi[cand].astype(np.float64) - snap.phi[i], axis=1)
+    d2 = snap.sq - 2 * (snap.phi @ query)
+    if i is not None:
+        d2[i] = np.inf
+    m = min(others, k + CANDIDATE_MARGIN)
+    cand = np.argpartition(d2, m - 1)[:m] if m < others else np.flatnonzero(np.isfinite(d2))
+    d = np.linalg.norm(snap.phi[cand].astype(np.float64) - query, axis=1)
     order = np.lexsort((cand, d))[:k]  # ties: the earlier id first
     return [(snap.user_ids[cand[j]], float(d[j])) for j in order]
 

@@ -136,7 +136,7 @@ class Plan(Body):
     reference: Rows = Field(
         max_length=MOST_STEPS,
         description="T rows of the human width: the reference at this step and each of the next T - 1; the force "
-        "at step k >= 1 of the forecast is recomputed from it and the forecast hand (step 0 reads `robot`)"
+        "at step k >= 1 of the forecast is recomputed from it and the forecast hand (step 0 reads `robot`)",
     )
     gains: Gains
 
@@ -448,6 +448,10 @@ class Neighbour(BaseModel):
 class SimilarOut(BaseModel):
     user_id: str
     similar: list[Neighbour]
+    snapshot_age_s: float = Field(
+        description="the age of the embedding-space snapshot the neighbours come from (FASTADAPT_SNAPSHOT_INTERVAL_S): "
+        "people registered since are not among them yet; the person asked about is found by their vector as served"
+    )
 
 
 class AdaptationReport(BaseModel):

@@ -61,14 +61,16 @@ def test_the_page_is_plain_files_from_this_server(client):
     assert "https://" not in r.text and "http://" not in r.text
 
 
-def test_the_previous_snapshot_is_served_until_the_interval_has_passed(make_client, small_dataset):
+def test_the_previous_snapshot_is_served_until_the_interval_has_passed_and_says_its_age(make_client, small_dataset):
     client = make_client(snapshot_interval_s=1.5)
     _adapt(client, small_dataset, "a", 0)
     t0 = time.monotonic()
     seen = client.get("/dashboard/map").json()["people"]  # built at start-up, with nobody
     if time.monotonic() - t0 < 1.0:
         assert seen == 0
-    assert client.get("/users/a/similar").status_code == 404  # not in the snapshot yet
+    early = client.get("/users/a/similar")  # not in the snapshot yet: found by their vector, its age said
+    assert early.status_code == 200 and early.json()["similar"] == [] and early.json()["snapshot_age_s"] >= 0
+    assert client.get("/users/nobody/similar").status_code == 404
     assert until(lambda: client.get("/dashboard/map").json()["people"] == 1, timeout=10) >= 0
     assert client.get("/users/a/similar").json()["similar"] == []
 

@@ -2,6 +2,7 @@
 summary; and the page itself (plain HTML, CSS and JavaScript in service/http/dashboard/, no build step,
 nothing from the internet)."""
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +12,7 @@ from fastapi.responses import FileResponse, Response
 from starlette.concurrency import run_in_threadpool
 
 from service.domain.embedding_space import nearest
-from service.errors import UnknownUser
+from service.errors import StaleEmbedding, UnknownUser
 from service.http.access import allowed, open_to_all
 from service.http.deps import RuntimeDep, ServicesDep, SessionDep
 from service.http.schemas import (
@@ -96,14 +97,19 @@ async def embedding_map(svc: ServicesDep):
 @router.get("/users/{user_id}/similar", response_model=SimilarOut, **allowed("dashboard", errors=(404,)))
 async def similar(svc: ServicesDep, user_id: UserIdPath, k: int = Query(5, ge=1, le=100)):
     """The k people whose embeddings are closest to this person's (this server's model)."""
+    try:  # served now, whatever the snapshot says (one registered after it is found by their vector)
+        phi = svc.runtime.cached(user_id).phi
+    except (UnknownUser, StaleEmbedding):
+        raise UnknownUser(user_id) from None
     snap = svc.embedding_space.get()
     if len(snap.user_ids) > NEAREST_ON_LOOP:
-        found = await run_in_threadpool(nearest, snap, user_id, k)
+        found = await run_in_threadpool(nearest, snap, user_id, k, phi)
     else:
-        found = nearest(snap, user_id, k)
+        found = nearest(snap, user_id, k, phi)
     if found is None:
         raise UnknownUser(user_id)
-    return SimilarOut(user_id=user_id, similar=[Neighbour(user_id=u, distance=d) for u, d in found])
+    neighbours = [Neighbour(user_id=u, distance=d) for u, d in found]
+    return SimilarOut(user_id=user_id, similar=neighbours, snapshot_age_s=time.monotonic() - snap.made_at)
 
 
 @router.get("/users/{user_id}/reports", response_model=ReportsOut, **allowed("dashboard", errors=(404,)))
