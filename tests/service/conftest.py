@@ -23,6 +23,7 @@ def make_client(trained, tmp_path, store_url):
             "database_url": store_url,
             "key_file": tmp_path / "store.keys.json",
             "adapt_processes": 0,  # adapts in the app's threads: a process pool per test would cost seconds;
+            "forecast_processes": 0,  # forecasts too (tests/service/test_horizon_serving.py runs the process)
             **overrides,  # the pool runs in every test of real server processes and live servers
         }
         settings = Settings(**options)

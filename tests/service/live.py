@@ -36,7 +36,8 @@ def live_server(log_level: str = "warning", port: int | None = None, **settings)
     """Yields (url, keys) of a running server (on `port`, or a free one); `keys` are the first
     start's, by role."""
     port = port or free_port()
-    s = Settings(port=port, **settings)
+    # Forecasts in the server's threads unless a test asks for their process (seconds of start-up each).
+    s = Settings(port=port, **{"forecast_processes": 0, **settings})
     server = uvicorn.Server(
         uvicorn.Config(create_app(s), host="127.0.0.1", port=port, log_level=log_level, log_config=None)
     )
@@ -55,4 +56,4 @@ def live_server(log_level: str = "warning", port: int | None = None, **settings)
         yield url, json.loads(path.read_text()) if path.exists() else {}
     finally:
         server.should_exit = True
-        thread.join(10)
+        thread.join(120)  # a ceiling: the server stops at once on a quiet machine

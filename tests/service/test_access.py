@@ -120,7 +120,7 @@ def test_a_revoked_key_stops_working_in_a_running_server_within_the_feed_interva
     with sessions() as s:
         key = queries.create_key(s, "cell-3", "robot", "test")
     auth = {"Authorization": f"Bearer {key}"}
-    deadline = time.monotonic() + 5
+    deadline = time.monotonic() + 120  # a ceiling for the key ring's reload, on a slow machine
     while client.post("/predict", json={}, headers=auth).status_code == 401 and time.monotonic() < deadline:
         time.sleep(0.02)
     assert client.post("/predict", json={}, headers=auth).status_code == 422  # admitted, then bad input

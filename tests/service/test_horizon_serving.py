@@ -30,6 +30,7 @@ def served(trained, trained_reptile_bias, trained_horizon, tmp_path_factory):
         horizon_checkpoint=str(trained_horizon),
         database_url=db,
         max_horizon=30,
+        forecast_processes=1,  # the default: the rollouts in a process of their own
         max_plans=MAX_PLANS,
         max_horizon_body_bytes=64 * 1024,
     )

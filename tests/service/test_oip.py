@@ -27,6 +27,7 @@ def served(trained, calibrated_window, trained_horizon, planned_dataset, tmp_pat
         horizon_checkpoint=str(trained_horizon),
         database_url=db,
         max_horizon=30,
+        forecast_processes=1,  # the default: the rollouts in a process of their own
         max_plans=4,
     )
     with live_server(**settings) as (url, keys), Client(url, keys["operator"]) as operator:

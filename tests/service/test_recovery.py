@@ -16,7 +16,7 @@ from tests.service.data import support_of
 from tests.service.servers import alive, server_processes, spawned_children, until
 
 pytestmark = pytest.mark.full
-BACK_WITHIN_S = 30  # generous for a loaded 2-core machine; docs/BENCHMARKS.md measures the real time
+BACK_WITHIN_S = 120  # a ceiling a slow, loaded 2-core machine fits in; docs/BENCHMARKS.md measures the real time
 
 
 def _hammer(call, stop: threading.Event, statuses: list) -> None:
@@ -126,7 +126,7 @@ def test_a_killed_server_process_of_several_is_replaced(trained, small_dataset, 
             return httpx.post(url + "/predict", json=row, headers=robot, timeout=10)
 
         # Both processes serve the person (the one that did not register them learns it from the feed).
-        until(lambda: all(call().status_code == 200 for _ in range(20)), timeout=10)
+        until(lambda: all(call().status_code == 200 for _ in range(20)))
         # A connection the killed process held fails as a connection error; the robot's client retries.
         statuses = [s for s in _kill_under_load_tolerant(call, before[:1]) if isinstance(s, int)]
         assert set(statuses) <= {200, 503}

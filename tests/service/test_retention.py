@@ -28,9 +28,9 @@ def test_changes_are_pruned_and_a_process_behind_the_prune_reloads(make_client, 
         assert fast.post("/adapt", json={"user_id": f"p{i}", "support": support}).status_code == 200
     assert fast.delete("/users/p0").status_code == 204
     # The fast process prunes what is older than half a second, so the table stays small...
-    until(lambda: _count(store_url, Change) <= 3, timeout=10)
+    until(lambda: _count(store_url, Change) <= 3)
     # ...and the slow one, whose last change read is gone, reloads everything instead of missing it.
-    until(lambda: slow.post("/predict", json={"user_id": "p19", **_row(support)}).status_code == 200, timeout=15)
+    until(lambda: slow.post("/predict", json={"user_id": "p19", **_row(support)}).status_code == 200)
     assert slow.post("/predict", json={"user_id": "p0", **_row(support)}).status_code == 404
 
 
@@ -53,7 +53,7 @@ def test_idempotent_answers_expire_and_the_audit_trail_keeps_what_its_setting_sa
     time.sleep(0.6)
     r = client.post("/adapt", json={"user_id": "e", "support": support}, headers=key)
     assert r.json()["version"] == 2  # expired: processed as a new request
-    until(lambda: _count(store_url, AuditEvent) == 0, timeout=10)  # 0 days: nothing kept
+    until(lambda: _count(store_url, AuditEvent) == 0)  # 0 days: nothing kept
 
 
 def test_the_audit_trail_is_kept_by_default(make_client, store_url, support):

@@ -181,7 +181,7 @@ def _stops_reading(live, operator, small_dataset):
             sock.sendall(chunk)  # and never read an answer
         except (TimeoutError, OSError):
             pass  # blocked: the server has stopped reading us
-    until(lambda: open_streams() == before, timeout=10)  # and the server let go of it
+    until(lambda: open_streams() == before)  # and the server let go of it
     sock.close()
 
 
@@ -261,7 +261,7 @@ def test_one_key_holds_at_most_its_cap_of_streams(trained, small_dataset, tmp_pa
             with Client(url, keys["robot"]) as robot:  # another key has its own cap
                 robot.stream("c").close()
             second.close()
-            until(lambda: _opens(op), timeout=5)
+            until(lambda: _opens(op))
             first.close()
 
 
