@@ -2,15 +2,15 @@
 keep-alive client, a 1 kHz control loop) alone, beside 4 clients looping the worst valid /predict/horizon request (K =
 max_plans plans of T = max_horizon steps, `recent` at its most rows), and beside 4 streams sending
 the largest forecast frames (the same plans on the stream). Each disturbing client is a process of
-its own; one server as shipped (bench/sync_variant.py), with the forecasts' rollouts in a process
+its own at niceness 10 (bench_isolation.py); one server as shipped (bench/sync_variant.py), with the forecasts' rollouts in a process
 of their own (FASTADAPT_FORECAST_PROCESSES=1, the default), then in the server's threads (0).
 
     python bench/bench_forecast_isolation.py [--requests 3000]
 """
 
 import argparse
+import functools
 import json
-import multiprocessing
 import os
 import platform
 import sys
@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_isolation import disturbing  # noqa: E402
+from bench_population import under_load  # noqa: E402
 from bench_service import RawClient, binary_support, start  # noqa: E402
 from bench_stream import RawWebSocket, wait_until  # noqa: E402
 
@@ -50,23 +50,6 @@ def robot(url: str, key: str, body: dict, n: int, hz: float = 1000) -> np.ndarra
     finally:
         client.close()
     return out * 1e3
-
-
-def beside(url: str, key: str, body: dict, n: int, loads: list) -> tuple[np.ndarray, float]:
-    """The robot's latencies while each of `loads` runs in a process of its own (niceness 10, as load
-    from other machines would be: bench_isolation.py), and the loads' requests a second meanwhile."""
-    stop, count = multiprocessing.Event(), multiprocessing.Value("i", 0)
-    procs = [multiprocessing.Process(target=disturbing, args=(*load, stop, count)) for load in loads]
-    for p in procs:
-        p.start()
-    time.sleep(2)
-    t0, c0 = time.perf_counter(), count.value
-    ms = robot(url, key, body, n)
-    rate = (count.value - c0) / (time.perf_counter() - t0)
-    stop.set()
-    for p in procs:
-        p.join(60)
-    return ms, rate
 
 
 def busy_loop(stop, count) -> None:
@@ -136,7 +119,8 @@ def main() -> None:
                 ("beside 4 clients looping the worst /predict/horizon", (horizon_loop, url, key, worst)),
                 ("beside 4 streams of the largest forecast frames", (stream_loop, url, key, frame)),
             ):
-                results[(where, name)] = beside(url, key, robot_row, a.requests, [load] * 4)
+                loop = functools.partial(robot, url, key, robot_row, a.requests)  # the 1 kHz robot
+                results[(where, name)] = under_load(url, key, robot_row, a.requests, [load] * 4, loop)
         finally:
             proc.terminate()
             proc.wait(30)

@@ -157,16 +157,17 @@ def recovery(url: str, proc, keys: dict, support: dict, one: dict, processes: in
     return back - killed, float(np.percentile(during, 99)), float(np.percentile(before, 99))
 
 
-def under_load(url: str, key: str, one: dict, requests: int, loads: list) -> tuple[list, float]:
-    """The robot's /predict latencies while each of `loads` (a disturbing client's target and
-    arguments) runs in a process of its own; (latencies, disturbing requests a second)."""
+def under_load(url: str, key: str, one: dict, requests: int, loads: list, measure=None) -> tuple[list, float]:
+    """The robot's /predict latencies (or what `measure()` returns) while each of `loads` (a
+    disturbing client's target and arguments) runs in a process of its own; (latencies,
+    disturbing requests a second)."""
     stop, count = multiprocessing.Event(), multiprocessing.Value("i", 0)
     procs = [multiprocessing.Process(target=disturbing, args=(*load, stop, count)) for load in loads]
     for p in procs:
         p.start()
     time.sleep(2)
     t0, c0 = time.perf_counter(), count.value
-    ms = latencies(url, "/predict", one, requests, key)
+    ms = measure() if measure is not None else latencies(url, "/predict", one, requests, key)
     rate = (count.value - c0) / (time.perf_counter() - t0)
     stop.set()
     for p in procs:
