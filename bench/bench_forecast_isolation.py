@@ -1,11 +1,13 @@
 """Does a planner's forecast make a robot wait? The robot's /predict (9 `recent` rows, one raw
-keep-alive client, a 1 kHz control loop) alone, beside 4 clients looping the worst valid /predict/horizon request (K =
-max_plans plans of T = max_horizon steps, `recent` at its most rows), and beside 4 streams sending
-the largest forecast frames (the same plans on the stream). Each disturbing client is a process of
-its own at niceness 10 (bench_isolation.py); one server as shipped (bench/sync_variant.py), with the forecasts' rollouts in a process
-of their own (FASTADAPT_FORECAST_PROCESSES=1, the default), then in the server's threads (0).
+keep-alive client, a 1 kHz control loop) alone, beside 4 busy loops that ask the server nothing
+(the control), beside 4 clients looping the worst valid /predict/horizon request (K = max_plans
+plans of T = max_horizon steps, `recent` at its most rows), and beside 4 streams sending the
+largest forecast frames (the same plans on the stream). Each disturbing client is a process of its
+own at niceness 10 (bench_isolation.py); one server as shipped (bench/sync_variant.py), with the
+forecasts' rollouts in a process of their own (FASTADAPT_FORECAST_PROCESSES=1, the default),
+then in the server's threads (0).
 
-    python bench/bench_forecast_isolation.py [--requests 3000]
+    python bench/bench_forecast_isolation.py [--requests 5000]
 """
 
 import argparse
