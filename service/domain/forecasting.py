@@ -90,6 +90,7 @@ def start(runtime: "Runtime", settings, parent: int) -> Offload:
         settings.adapt_deadline_s,
         settings.adapt_queue_limit,
         spare=False,
+        name="forecast processes",
     )
 
 

@@ -38,19 +38,19 @@ WATCH_S = 0.25  # how often the keeper looks at the processes of the pool and of
 class Restarting(ServiceError):
     code = "restarting"
 
-    def __init__(self, why: str, started: bool = False):
+    def __init__(self, why: str, started: bool = False, name: str = "adapt processes"):
         # A call that never reached a process stored nothing; one whose process died or hung under
         # it may have stored its version first (an /adapt retried with its Idempotency-Key makes
         # no second one).
         what = "it may have been stored before" if started else "nothing was stored"
-        super().__init__(f"the adapt processes are restarting ({why}); {what}: retry shortly", stored_unknown=started)
+        super().__init__(f"the {name} are restarting ({why}); {what}: retry shortly", stored_unknown=started)
 
 
 class Busy(ServiceError):
     code = "busy"
 
-    def __init__(self, limit: int):
-        super().__init__(f"{limit} requests already wait for the adapt processes; nothing was stored: retry shortly")
+    def __init__(self, limit: int, name: str = "adapt processes"):
+        super().__init__(f"{limit} requests already wait for the {name}; nothing was stored: retry shortly")
 
 
 class Offload:
@@ -64,8 +64,9 @@ class Offload:
         on_restart: Callable[[str], None] = lambda why: None,
         on_busy: Callable[[], None] = lambda: None,
         spare: bool = True,
+        name: str = "adapt processes",  # what they are, in errors and logs
     ):
-        self.processes, self.deadline_s, self.queue_limit = processes, deadline_s, queue_limit
+        self.processes, self.deadline_s, self.queue_limit, self.name = processes, deadline_s, queue_limit, name
         self._initializer, self._initargs = initializer, initargs
         self._on_restart, self._on_busy, self._keep_spare = on_restart, on_busy, spare
         self._pool: ProcessPoolExecutor | None = None
@@ -104,10 +105,10 @@ class Offload:
     async def run(self, fn: Callable, *args):
         """fn(*args) off the serving thread; its exceptions are raised here as they were raised."""
         if self.restarting:
-            raise Restarting(self.restarting)
+            raise Restarting(self.restarting, name=self.name)
         if self.in_flight >= self.queue_limit:
             self._on_busy()
-            raise Busy(self.queue_limit)
+            raise Busy(self.queue_limit, self.name)
         self.in_flight += 1
         try:
             if not self.processes:  # threads cannot be killed: no deadline there
@@ -133,7 +134,7 @@ class Offload:
             self._replace(generation, why)
             # A call still queued when it failed was cancelled there and never ran; one handed to a
             # process may have done its work.
-            raise Restarting(why, started=call is not None and not call.cancelled())
+            raise Restarting(why, started=call is not None and not call.cancelled(), name=self.name)
         finally:
             self.in_flight -= 1
 
@@ -148,7 +149,7 @@ class Offload:
             self._pool, self._spare = self._spare, None
             if self._pool is None:
                 self.restarting = why
-        log.error("adapt processes: %s; %s", why, "the spare took over" if self._pool else "starting new ones")
+        log.error("%s: %s; %s", self.name, why, "the spare took over" if self._pool else "starting new ones")
         self._on_restart(why)
         self._wake.set()
 
@@ -172,7 +173,7 @@ class Offload:
                     pool = self._new_pool()
                     with self._lock:
                         self._pool, self.restarting = pool, None
-                    log.warning("adapt processes back after %.2f s", time.perf_counter() - t0)
+                    log.warning("%s back after %.2f s", self.name, time.perf_counter() - t0)
                 if self._spare is None and self._keep_spare:
                     spare = self._new_pool()
                     with self._lock:
@@ -181,7 +182,7 @@ class Offload:
                         else:
                             self._spare = spare
             except Exception as e:  # a process that cannot start (yet): try again rather than stay broken
-                log.error("adapt processes could not start (%s); retrying", e)
+                log.error("%s could not start (%s); retrying", self.name, e)
                 time.sleep(1.0)
                 self._wake.set()
 
@@ -193,7 +194,7 @@ class Offload:
                 self._dead.append(self._spare)
                 self._spare = None
         if spare_died:
-            log.error("adapt processes: the spare died; starting a new one")
+            log.error("%s: the spare died; starting a new one", self.name)
             self._on_restart("the spare died")
         if pool is not None and not _alive(pool):
             self._replace(generation, "a process died")
