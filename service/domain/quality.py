@@ -197,9 +197,14 @@ class LiveQuality:
             implausible = {self._names[k]: n for k, n in self.implausible.get(user_id, {}).items()} if person else {}
             apart = {}
             for k, book in self.apart.get(user_id, {}).items():
-                if book.version == user.embedding_version:
+                if book.version == user.embedding_version or _goes_on(book.version, user):
                     mse, mse_population, n = book.live(now)
-                    apart[self._names[k]] = {"live_mse": mse, "live_mse_population": mse_population, "rows_in_span": n}
+                    apart[self._names[k]] = {
+                        "live_mse": mse,
+                        "live_mse_population": mse_population,
+                        "rows_in_span": n,
+                        "rows_scored": book.scored,
+                    }
             return {
                 "user_id": user_id,
                 "embedding_version": user.embedding_version,

@@ -350,6 +350,7 @@ class ApartOut(BaseModel):
     live_mse: float | None
     live_mse_population: float | None
     rows_in_span: int
+    rows_scored: int = Field(description="rows of this key scored under this version in this process")
 
 
 class QualityOut(BaseModel):

@@ -65,16 +65,18 @@ def test_predict_and_the_stream_answer_a_region(served, small_dataset):
     bare = operator.predict("cell-region", d.state[q[0]], d.robot[q[0]], d.human[q[0]])
     # The one-step model was not calibrated: its answers say so; the window model's carry a region.
     assert bare.region is None
-    # A key that may not supply cell-region: its streams store no version, so live quality's book
-    # stays the one of version 1.
+    # A key that may not supply cell-region: its answers carry regions too, and it is scored apart.
     answers = _stream(url, visitor, "cell-region", d, q[:50])
     assert all(a.region.level == pytest.approx(0.9) and a.region.radius > 0 for a in answers)
     with Client(url, visitor) as robot, robot.stream("cell-region", binary=False) as text:
         assert text.predict(d.state[q[0]], d.robot[q[0]], d.human[q[0]]).region.radius > 0
-    # Live quality shows how the streams' regions did against the positions that followed.
+    # Live quality shows how the regions of the person's own streams (the cell's robot key may supply
+    # cell-*) did against the positions that followed.
+    _stream(url, keys["robot"], "cell-region", d, q[:50])
     with Client(url, keys["dashboard"]) as dashboard:
-        until(lambda: (dashboard.quality("cell-region").get("region") or {}).get("rows") == 49, timeout=120)
+        until(lambda: (dashboard.quality("cell-region").get("region") or {}).get("rows") == 49)
         region = dashboard.quality("cell-region")["region"]
+        assert dashboard.quality("cell-region")["live_apart"]["visitor"]["rows_scored"] == 49
     assert region["level"] == pytest.approx(0.9) and 0 <= region["coverage"] <= 1 and region["mean_radius"] > 0
 
 
@@ -94,10 +96,12 @@ def test_a_stream_stores_what_it_learned_and_the_next_connection_starts_from_it(
     assert len(made) == 1 and made[0]["actor"] == "robot"
     assert made[0]["detail"]["rows_from"] == "robot" and made[0]["detail"]["online_rows"] == len(q) - 1
     assert made[0]["detail"]["from_version"] == 1
-    # Live quality goes on with the version a stream stored (the same vectors): both streams' rows.
+    # Live quality goes on with the version a stream stored (the same vectors); the visitor's rows
+    # are scored apart.
     with Client(url, keys["dashboard"]) as dashboard:
         report = dashboard.quality("cell-ann")
-    assert report["embedding_version"] == 2 and report["rows_scored"] == 2 * (len(q) - 1)
+    assert report["embedding_version"] == 2 and report["rows_scored"] == len(q) - 1
+    assert report["live_apart"]["visitor"]["rows_scored"] == len(q) - 1
     online_rows = [v["window"]["online_rows"] for v in versions]
     assert online_rows[1] == online_rows[0] + len(q) - 1  # the support's rows, then the stream's
     # The next connection reads version 2: it starts from the stored state, not the registration's.

@@ -89,7 +89,9 @@ def test_a_stream_on_the_predict_plane_shows_on_the_control_planes_quality_route
     row = {"user_id": "seen", **{k: support[k][0] for k in ("state", "robot", "human")}}
     assert until(lambda: predict.post("/predict", json=row).status_code == 200) < BOUND_S
     rows = np.flatnonzero((small_dataset.user == 5) & (small_dataset.episode == 3))[:120]
-    with Client(str(predict.base_url), keys["robot"]) as robot, robot.stream("seen") as stream:
+    # An operator's key (it supplies everyone): its rows are the person's own (a robot key without a
+    # grant is scored apart, tests/service/test_quality.py).
+    with Client(str(predict.base_url), keys["operator"]) as robot, robot.stream("seen") as stream:
         for i in rows:
             stream.predict(small_dataset.state[i], small_dataset.robot[i], small_dataset.human[i])
     dash = {"Authorization": f"Bearer {keys['dashboard']}"}
@@ -101,7 +103,7 @@ def test_a_stream_on_the_predict_plane_shows_on_the_control_planes_quality_route
     # The documented bound: the publish interval, the feed's sync, the connection's last batch.
     assert until(scored_there, timeout=10) < PUBLISH_S + 0.1 + BOUND_S
     q = control.get("/users/seen/quality", headers=dash).json()
-    assert q["books"] == 1 and q["buffered_by"] == {"robot": len(rows) - 1}
+    assert q["books"] == 1 and q["buffered_by"] == {"operator": len(rows) - 1}
     page = control.get("/dashboard/quality", headers=dash).json()
     assert page["total"] == 1 and [r["user_id"] for r in page["people"]] == ["seen"]
     assert page["people"][0]["process"]["plane"] == "predict"
