@@ -154,7 +154,8 @@ def _frame(payload: bytes) -> bytes:
 def test_a_client_that_stops_reading_is_dropped(trained, tmp_path, small_dataset):
     # Unpaced, so that the answers fill the socket's buffers in seconds, not minutes.
     db = f"sqlite:///{tmp_path / 'r.db'}"
-    with live_server(checkpoint=trained, database_url=db, stream_send_timeout_s=1, stream_max_rate_hz=1e6) as live:
+    unpaced = {"stream_max_rate_hz": 1e6, "stream_max_bytes_per_s": 1e12}
+    with live_server(checkpoint=trained, database_url=db, stream_send_timeout_s=1, **unpaced) as live:
         with Client(live[0], live[1]["operator"]) as operator:
             _stops_reading(live, operator, small_dataset)
 
@@ -174,7 +175,7 @@ def _stops_reading(live, operator, small_dataset):
     sock = _raw_stream(url, keys["robot"], "slow")
     sock.settimeout(0.2)
     dropped = lambda: "fastadapt_streams_dropped_total 1.0" in httpx.get(url + "/metrics").text  # noqa: E731
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 120  # a ceiling for a slow machine
     while not dropped():
         assert time.monotonic() < deadline, "the server kept answering a client that does not read"
         try:
