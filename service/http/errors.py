@@ -118,8 +118,9 @@ DESCRIPTIONS = {
     422: "bad input; `field` names it",
     501: "this server cannot forecast: no model it serves says how its state follows the hand (no_forecasts)",
     429: "this key holds as many open streams as it may (FASTADAPT_STREAMS_PER_KEY)",
-    503: "nothing was stored: the database cannot be reached (store_unavailable), or the adapt processes are "
-    "restarting (restarting) or full (busy), with Retry-After",
+    503: "the database cannot be reached (store_unavailable: nothing was stored), or the adapt or forecast processes "
+    "are restarting (restarting: `stored_unknown` says whether the call may have run) or full (busy), with "
+    "Retry-After",
 }
 
 
