@@ -9,6 +9,8 @@ class BodyLimit:
 
     def __init__(self, app, limits: dict[str, int], default: int):
         self.app, self.limits, self.default = app, limits, default
+        # The prefixes (keys ending in `/`), longest first, found once: every request looks them up.
+        self.prefixes = sorted((p for p in limits if p.endswith("/")), key=len, reverse=True)
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -39,7 +41,9 @@ class BodyLimit:
             await self._reject(send, max_bytes, scope["path"])
 
     def limit(self, path: str) -> int:
-        return limit_of(self.limits, self.default, path)
+        if path in self.limits:
+            return self.limits[path]
+        return next((self.limits[p] for p in self.prefixes if path.startswith(p)), self.default)
 
     async def _reject(self, send, max_bytes: int, path: str):
         await error_response(BodyTooLarge(max_bytes), path=path)({"type": "http"}, None, send)
@@ -49,18 +53,11 @@ class _TooLarge(Exception):
     pass
 
 
-def limit_of(limits: dict[str, int], default: int, path: str) -> int:
-    """The path's own limit, else that of the longest prefix (a key ending in `/`) it starts with."""
-    if path in limits:
-        return limits[path]
-    prefixes = [p for p in limits if p.endswith("/") and path.startswith(p)]
-    return limits[max(prefixes, key=len)] if prefixes else default
-
-
 def document_limits(spec: dict, limits: dict[str, int], default: int) -> dict:
     """Each operation with a body states its limit (`x-max-body-bytes`; over it, 413)."""
+    lookup = BodyLimit(None, limits, default)
     for path, operations in spec["paths"].items():
         for operation in operations.values():
             if "requestBody" in operation:
-                operation["x-max-body-bytes"] = limit_of(limits, default, path)
+                operation["x-max-body-bytes"] = lookup.limit(path)
     return spec
