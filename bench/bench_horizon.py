@@ -10,7 +10,8 @@ same rows and K = 1 or K = 16 plans of T = 50 steps. Prints the p50 and p99 of e
 all rounds and the server's CPU time a request; then the robot's /predict alone and beside a planner
 (a process of its own at niceness 10, bench_population.py's `under_load`) that loops
 /predict/horizon at the default limits, K = 32 plans of T = 100; then, in this process, what
-`forecast` alone costs (models/horizon.py, one BLAS thread as the server runs it) up to those limits.
+a forecast alone costs (the plan forecaster, models/planned.py, and the window model rolled out,
+models/horizon.py; one BLAS thread as the server runs them) up to those limits.
 """
 
 import argparse
@@ -28,9 +29,10 @@ from bench_population import under_load  # noqa: E402
 from bench_service import RawClient, binary_support, cpu_seconds, latencies, start  # noqa: E402
 
 from airhockey import Plans  # noqa: E402
+from models import planned  # noqa: E402
 from models.api import Model  # noqa: E402
-from models.files import SHIPPED_HORIZON  # noqa: E402
-from models.horizon import Kinematics, forecast  # noqa: E402
+from models.files import SHIPPED_HORIZON, SHIPPED_WINDOW  # noqa: E402
+from models.horizon import forecast  # noqa: E402
 from research.simulated import simulate_dataset  # noqa: E402
 
 GROUPS = ("state", "robot", "human", "next_human")
@@ -97,20 +99,32 @@ def plan_loop(url: str, key: str, body: bytes, stop, count) -> None:
 
 
 def in_process(row: np.ndarray, gains: np.ndarray, repeats: int = 50) -> None:
+    """The plan forecaster beside the served window model rolled out (the path of a person the
+    forecaster does not read), one BLAS thread as the server runs them."""
     threadpool_limits(1, user_api="blas")
-    m = Model(SHIPPED_HORIZON)
-    folded, kin = m.folded(), Kinematics.from_dict(m.info["kinematics"])
+    f = planned.load(SHIPPED_HORIZON)
+    m = Model(SHIPPED_WINDOW)
+    folded, kin = m.folded(), f.kinematics
     bias, mats = folded.bias_for(m.zero_embedding()), kin.matrices(m.dims["state"], m.dims["human"])
-    print("\n| forecast in process, K plans of T steps | ms, median of 50 |\n|---|---:|")
+    window = np.repeat(row[None], f.config.window, 0)
+    delta = m.zero_embedding()
+    ways = {
+        "plan forecaster": lambda ref, g: f.forecast(window, ref, g, delta),
+        "window model rolled out": lambda ref, g: forecast(folded, bias, kin, mats, row, ref, g),
+    }
+    print(f"\n| forecast in process, K plans of T steps | {' | '.join(ways)} |\n|---|---:|---:|")
     for k, steps in ((1, 50), (16, 50), (32, 100)):
         reference = np.repeat(row[None, None, -2:], steps, 1).repeat(k, 0)
         g = np.repeat(gains[None].astype(np.float32), k, 0)
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            forecast(folded, bias, kin, mats, row, reference, g)
-            times.append(time.perf_counter() - t0)
-        print(f"| K = {k}, T = {steps} | {np.median(times) * 1e3:.2f} |")
+        cells = []
+        for way in ways.values():
+            times = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                way(reference, g)
+                times.append(time.perf_counter() - t0)
+            cells.append(f"{np.median(times) * 1e3:.2f}")
+        print(f"| K = {k}, T = {steps} | {' | '.join(cells)} |")
 
 
 if __name__ == "__main__":

@@ -86,6 +86,9 @@ class Forecast:
     velocities: list
     embedding_version: int
     model_version: str  # the model that forecast
+    # How sure it is: {"level": p, "radius": [T radii]}: the hand at step k lies within radius[k] of
+    # positions[k] with probability p; None where the model that forecast is not calibrated.
+    region: dict | None = None
 
 
 def _plans_body(plan, plans) -> dict:
@@ -96,7 +99,8 @@ def _plans_body(plan, plans) -> dict:
 
 def _forecast(body: dict) -> Forecast:
     version = body.get("forecast_model_version", body["model_version"])
-    return Forecast(body["positions"], body["velocities"], body["embedding_version"], version)
+    region = body.get("forecast_region", body.get("region"))
+    return Forecast(body["positions"], body["velocities"], body["embedding_version"], version, region)
 
 
 def _rows(a) -> list:

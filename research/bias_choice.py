@@ -33,10 +33,13 @@ def choose(data: str, work: Path, steps: int = 2000) -> dict:
     torch.set_num_threads(1)
     d = load_npz(data)
     stem = work / "reptile_window"
-    if stem.with_suffix(".json").exists():
-        net, norm, _, _ = checkpoint.load(stem)
+    if stem.with_suffix(".json").exists():  # its own count of meta-updates, not the one it would train
+        net, norm, _, info = checkpoint.load(stem)
+        steps = info.get("training", {}).get("steps", steps)
     else:
-        net, norm, _, _ = train(d.of_users(TRAIN), make("reptile_window"), steps, seed=0, progress=False, out=stem)
+        users = d.of_users(TRAIN)
+        net, norm, _, version = train(users, make("reptile_window"), steps, seed=0, progress=False, out=stem)
+        info = {"model_version": version}
     batches = UserBatches(d.of_users(VAL), norm, net.config.window)
 
     def score(method) -> dict:
@@ -50,6 +53,7 @@ def choose(data: str, work: Path, steps: int = 2000) -> dict:
     ]
     return {
         "train_users": "0-16", "val_users": VAL, "meta_updates": steps, "data": data,
+        "checkpoint": str(stem), "model_version": info.get("model_version"),
         "bias": rows, "every_weight": score(make("reptile_window")),
     }  # fmt: skip
 

@@ -16,7 +16,17 @@ class UsageError(SystemExit):
 
 def add_commands(sub) -> None:
     adders = (_add_simulate, _add_import_csv, _add_sim_report, _add_train, _add_assess, _add_evaluate, _add_export)
-    for add in (*adders, _add_curves, _add_results, _add_drift, _add_calibrate, _add_online, _add_horizon, _add_demo):
+    for add in (
+        *adders,
+        _add_curves,
+        _add_results,
+        _add_drift,
+        _add_calibrate,
+        _add_online,
+        _add_horizon,
+        _add_plan_forecaster,
+        _add_demo,
+    ):
         add(sub)
 
 
@@ -426,6 +436,7 @@ def _add_drift(sub) -> None:
     s.add_argument("--users", type=int, default=20)
     s.add_argument("--seed", type=int, default=21)
     s.add_argument("--out", required=True, help="a JSON file of every person's numbers")
+    s.add_argument("--summarize", action="store_true", help="only replay the tests over --out's batches again")
     s.set_defaults(run=_drift)
 
 
@@ -433,10 +444,13 @@ def _drift(a):
     import torch
 
     from models.files import SHIPPED_WINDOW
-    from research.drift import markdown, run
+    from research.drift import markdown, run, summarized
 
     torch.set_num_threads(1)
-    doc = run(a.checkpoint or SHIPPED_WINDOW, a.users, a.seed)
+    if a.summarize:
+        doc = summarized(json.loads(Path(a.out).read_text()))
+    else:
+        doc = run(a.checkpoint or SHIPPED_WINDOW, a.users, a.seed)
     Path(a.out).write_text(json.dumps(doc, separators=(",", ":")) + "\n")  # every batch's sums: kept compact
     print(markdown(doc))
 
@@ -525,6 +539,62 @@ def _horizon(a):
         if not Path(p).exists():
             raise UsageError(f"{p}: no such file")
     run(a.data, a.test, a.pairs, a.seeds, a.runs, a.cells, a.steps, a.direct_steps, log=lambda m: print(m, flush=True))
+
+
+def _add_plan_forecaster(sub) -> None:
+    s = sub.add_parser("plan-forecaster", help="train, calibrate and evaluate the plan forecaster (RESULTS §13)")
+    s.add_argument("--data", required=True, help="training people, --plans segments")
+    s.add_argument("--pairs", required=True, help="the same people, --plans pairs")
+    s.add_argument("--calibration", required=True, help="people of their own, --plans segments (the regions)")
+    s.add_argument("--test", required=True, help="unseen people, --plans segments")
+    s.add_argument("--test-pairs", required=True, help="the same unseen people, --plans pairs")
+    s.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    s.add_argument("--steps", type=int, default=6000)
+    s.add_argument("--weight-decay", type=float, default=0.0)
+    s.add_argument("--contrast-weight", type=float, default=1.0)
+    s.add_argument("--runs", required=True, help="folder of the trained forecasters")
+    s.add_argument("--cells", help="folder of the per-seed cells (committed)")
+    s.add_argument(
+        "--choose",
+        metavar="OUT",
+        help="instead: choose the updates and weight decay on the --calibration "
+        "people and their --calibration-pairs, writing OUT (committed)",
+    )
+    s.add_argument("--calibration-pairs", help="with --choose: the calibration people, --plans pairs")
+    s.set_defaults(run=_plan_forecaster)
+
+
+def _plan_forecaster(a):
+    import torch
+
+    from research.horizon.planned_study import choose, run
+
+    torch.set_num_threads(1)
+    for p in (a.data, a.pairs, a.calibration, a.test, a.test_pairs, a.calibration_pairs or a.data):
+        if not Path(p).exists():
+            raise UsageError(f"{p}: no such file")
+    if a.choose:
+        if not a.calibration_pairs:
+            raise UsageError("--choose needs --calibration-pairs")
+        return choose(
+            a.data, a.pairs, a.calibration, a.calibration_pairs, a.runs, a.choose, log=lambda m: print(m, flush=True)
+        )
+    if not a.cells:
+        raise UsageError("--cells is required (or --choose)")
+    run(
+        a.data,
+        a.pairs,
+        a.calibration,
+        a.test,
+        a.test_pairs,
+        a.seeds,
+        a.runs,
+        a.cells,
+        a.steps,
+        log=lambda m: print(m, flush=True),
+        weight_decay=a.weight_decay,
+        contrast_weight=a.contrast_weight,
+    )
 
 
 def _add_demo(sub) -> None:

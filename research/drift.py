@@ -195,27 +195,43 @@ def fixable(q: dict) -> bool:
 
 
 def outcomes(doc: dict, settings: QualitySettings) -> dict:
-    """Per test: detection delays of the fixable people (None: not within the three trials), and the
-    false alarms and minutes of the steady streams."""
-    out = {name: {"delays": [], "alarms": 0, "minutes": 0.0, "rose_delays": []} for name in ("helps", "rose", "old")}
+    """Per test: detection delays of the fixable people, of the people whose MSE rose ≥ 50 % and of
+    every drifting person (None: not within the three trials), and the false alarms and minutes of
+    the steady streams. Each experiment streams the same people steady, so a steady person counts
+    once: the alarms are distinct events."""
+    names = ("helps", "rose", "old")
+    out = {n: {"delays": [], "alarms": 0, "minutes": 0.0, "rose_delays": [], "all_delays": []} for n in names}
+    steady_seen = set()
     for r in doc["results"]:
         for q in r["people"]:
             live = replay(q["batches"], settings, q["support_mse"])
-            calm = replay(q["steady_batches"], settings, q["support_mse"])
+            calm = replay(q["steady_batches"], settings, q["support_mse"]) if q["user"] not in steady_seen else None
+            steady_seen.add(q["user"])
             for name in out:
                 after = [t - q["change_s"] for t, _ in live[name] if t > q["change_s"]]
+                first = after[0] if after else None
                 if fixable(q):
-                    out[name]["delays"].append(after[0] if after else None)
+                    out[name]["delays"].append(first)
                 if q["stale"] >= 1.5 * q["before_on_old_trials"]:
-                    out[name]["rose_delays"].append(after[0] if after else None)
-                out[name]["alarms"] += len(calm[name])
-                out[name]["minutes"] += q["steady_s"] / 60
+                    out[name]["rose_delays"].append(first)
+                out[name]["all_delays"].append(first)
+                if calm is not None:
+                    out[name]["alarms"] += len(calm[name])
+                    out[name]["minutes"] += q["steady_s"] / 60
     return out
 
 
 def _rate(delays, within: float) -> str:
     hit = sum(d is not None and d <= within for d in delays)
     return f"{hit} of {len(delays)} ({100 * hit / max(1, len(delays)):.0f} %)"
+
+
+def _poisson_interval(count: int, level: float = 0.95) -> tuple[float, float]:
+    """The exact (Garwood) interval of a Poisson mean from one count."""
+    from scipy.stats import chi2
+
+    a = (1 - level) / 2
+    return (0.0 if count == 0 else chi2.ppf(a, 2 * count) / 2), chi2.ppf(1 - a, 2 * count + 2) / 2
 
 
 def _quantiles(delays) -> str:
@@ -240,15 +256,19 @@ def markdown(doc: dict) -> str:
         f"Defaults: slices of {s.slice_s:g} s, the in-control level learned over the first {s.learn_s:g} s, "
         f"k = {s.cusum_k:g}, h = {s.cusum_h:g}.",
         "",
-        "| test | fixable people flagged within 10 s | detection delay s, 25 / 50 / 90 % "
-        "| people whose MSE rose ≥ 50 %: within 10 s | false alarms | per 10 min of steady streaming |",
-        "|---|---:|---:|---:|---:|---:|",
+        "| test | drifting people flagged within 10 s | fixable people: within 10 s "
+        "| detection delay s, 25 / 50 / 90 % "
+        "| people whose MSE rose ≥ 50 %: within 10 s | false alarms (distinct steady people) "
+        "| per 10 min of steady streaming (95 % interval) |",
+        "|---|---:|---:|---:|---:|---:|---:|",
     ]
     for name, o in base.items():
-        per10 = 10 * o["alarms"] / o["minutes"]
+        lo, hi = _poisson_interval(o["alarms"])
+        per10 = 10 / o["minutes"]
         lines.append(
-            f"| {NAMES[name]} | {_rate(o['delays'], 10)} | {_quantiles(o['delays'])} | "
-            f"{_rate(o['rose_delays'], 10)} | {o['alarms']} in {o['minutes']:.0f} min | {per10:.2f} |"
+            f"| {NAMES[name]} | {_rate(o['all_delays'], 10)} | {_rate(o['delays'], 10)} | {_quantiles(o['delays'])} | "
+            f"{_rate(o['rose_delays'], 10)} | {o['alarms']} in {o['minutes']:.0f} min | "
+            f"{per10 * o['alarms']:.2f} ({per10 * lo:.2f}–{per10 * hi:.2f}) |"
         )
     lines += ["", "The CUSUM's settings (both kinds of change; the drift state's test):", ""]
     lines += ["| k | h | fixable flagged within 10 s | false alarms per 10 min |", "|---:|---:|---:|---:|"]

@@ -122,6 +122,21 @@ def horizon_device(figures: Path | None) -> str:
     return markdown(DOCS / "horizon" / "cells" / "device")
 
 
+def planned_choice(figures: Path | None) -> str:
+    from research.horizon.planned_report import choice_markdown
+
+    return choice_markdown(DOCS / "horizon" / "planned_choice.json")
+
+
+def _planned(sensors: str):
+    def block(figures: Path | None) -> str:
+        from research.horizon.planned_report import markdown
+
+        return markdown(DOCS / "horizon" / "cells" / f"planned_{sensors}", DOCS / "horizon" / "cells" / sensors)
+
+    return block
+
+
 def _online(name: str):
     def block(figures: Path | None) -> str:
         from research.online import markdown
@@ -147,6 +162,9 @@ GENERATORS = {
     "served": served,
     "horizon": horizon,
     "horizon-device": horizon_device,
+    "planned-choice": planned_choice,
+    "planned": _planned("exact"),
+    "planned-device": _planned("device"),
     "online-choice": _online("choice"),
     "online-exact": _online("unseen_exact"),
     "online-device": _online("unseen_device"),

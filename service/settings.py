@@ -73,12 +73,16 @@ class Settings(BaseSettings):
     )
     horizon_checkpoint: str = Field(
         "auto",
-        description="a model tuned to forecast over a horizon (docs/RESULTS.md §13), answering POST /predict/horizon "
-        "for the people whose answering model is the one it was tuned from (it reads their vectors): a checkpoint "
-        "stem, none (every forecast rolls the answering model out), or auto (the shipped one where its base is served)",
+        description="the plan forecaster (models/planned.py, docs/RESULTS.md §13), answering POST /predict/horizon for "
+        "the people whose answering model is the one whose vectors it reads: a checkpoint stem, none (every forecast "
+        "rolls the answering model out), or auto (the shipped one where the model it reads is served)",
     )
     max_horizon: int = Field(
-        100, ge=1, le=1000, description="most steps T of a plan on /predict/horizon and the stream"
+        100,
+        ge=1,
+        le=1000,
+        description="most steps T of a plan on /predict/horizon and the stream (at most the plan forecaster's "
+        "calibrated steps)",
     )
     max_plans: int = Field(32, ge=1, le=1024, description="most plans K of one /predict/horizon or stream message")
     max_horizon_body_bytes: int | None = Field(

@@ -17,8 +17,10 @@ from pydantic import ValidationError
 from sqlalchemy import Engine, text
 from sqlalchemy.exc import SQLAlchemyError
 
+from models import planned
 from models.api import Model
 from models.contract import ContractError
+from models.planned import PlanForecaster
 from service import metrics
 from service.domain import forecasting
 from service.domain.access import KeyRing
@@ -94,28 +96,34 @@ def load_models(settings: Settings) -> Models:
     return Models(model, window, _horizon_model(settings, model, window))
 
 
-def _horizon_model(settings: Settings, model: Model, window: Model | None) -> Model | None:
-    """The horizon model (FASTADAPT_HORIZON_CHECKPOINT), served only beside the model it was tuned
-    from: it reads that model's vectors. `auto` leaves it out where its base is not served."""
+def _horizon_model(settings: Settings, model: Model, window: Model | None) -> PlanForecaster | None:
+    """The plan forecaster (FASTADAPT_HORIZON_CHECKPOINT), served only beside the model whose
+    person vectors it reads. `auto` leaves it out where that model is not served."""
     stem = settings.resolved_horizon_checkpoint()
     if stem is None:
         return None
-    horizon = _load(stem, "FASTADAPT_HORIZON_CHECKPOINT")
-    base = horizon.info.get("horizon", {}).get("base_model_version")
+    try:
+        forecaster = planned.load(stem)
+    except (ContractError, OSError) as e:  # a CheckpointError names the file
+        if settings.horizon_checkpoint == "auto":
+            log.info("no plan forecaster: %s", e)
+            return None
+        raise StartupError(f"FASTADAPT_HORIZON_CHECKPOINT: {e}") from None
+    base = forecaster.base_version
     served = {m.version: m for m in (model, window) if m is not None}
     why = None
-    if base is None or "kinematics" not in horizon.info:
-        why = f"{stem} is not a horizon model (no horizon.base_model_version and kinematics in its JSON)"
-    elif base not in served:
+    if base not in served:
         why = f"{stem} reads the vectors of model {base}, which this server does not serve ({', '.join(served)})"
-    elif served[base].window != horizon.window or served[base].personal != horizon.personal:
-        why = f"{stem} reads another window or person's vector than its base model {base}"
+    elif served[base].personal != "bias" or served[base].embedding_dim != forecaster.config.person_dim:
+        why = f"{stem} reads a person's bias offset of {forecaster.config.person_dim} numbers, which {base} has not"
+    elif served[base].dims != model.dims:
+        why = f"{stem} reads rows of other widths than this server's"
     if why and settings.horizon_checkpoint == "auto":
-        log.info("no horizon model: %s", why)
+        log.info("no plan forecaster: %s", why)
         return None
     if why:
         raise StartupError(f"FASTADAPT_HORIZON_CHECKPOINT: {why}")
-    return horizon
+    return forecaster
 
 
 def _load(stem, variable: str) -> Model:
@@ -241,7 +249,7 @@ def start(app: FastAPI, prepared: Prepared) -> Services:
             on_busy=metrics.ADAPT_BUSY.inc,
         )
     )
-    rollouts = forecasting.start(runtime, settings, os.getpid())
+    rollouts = forecasting.start(runtime, settings, os.getpid(), contract.bounds["human"])
     services = Services(
         settings=settings,
         contract=contract,

@@ -93,12 +93,15 @@ def trained_reptile_bias(small_dataset, tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
-def trained_horizon(trained_reptile_bias, planned_dataset, tmp_path_factory):
-    """trained_reptile_bias tuned for a few updates on rollouts: a horizon model beside its base."""
-    from research.horizon.training import rollout_tune
+def trained_horizon(trained_reptile_bias, planned_dataset, paired_dataset, tmp_path_factory):
+    """A plan forecaster trained for a few updates beside trained_reptile_bias (it reads that model's
+    vectors), its regions calibrated on the same people (a test: no people of their own)."""
+    from research.horizon.planned import calibrate, train_planned
 
     stem = tmp_path_factory.mktemp("ckpt_horizon") / "horizon"
-    rollout_tune(trained_reptile_bias, planned_dataset, 10, 0, stem, per_user=4, log=lambda m: None)
+    quiet = lambda m: None  # noqa: E731
+    train_planned(trained_reptile_bias, planned_dataset, paired_dataset, 20, 0, stem, batch=32, pair_batch=8, log=quiet)
+    calibrate(stem, trained_reptile_bias, planned_dataset, 0)
     return stem
 
 

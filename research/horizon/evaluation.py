@@ -11,6 +11,7 @@ import numpy as np
 
 from models.api import Model
 from models.horizon import Kinematics, folded_step, rollout
+from models.planned import load as load_planned
 from research.data import Dataset
 from research.horizon.problems import Problems, ProblemSource, start_rows, support_split
 from research.horizon.training import Direct
@@ -135,3 +136,27 @@ def cells(forecasters: dict, plans: Dataset, pairs: Dataset, seed: int, human_st
             cell["problems"], cell["pairs"] = len(pr), len(a_rows)
             out[name][str(int(u))] = cell
     return out
+
+
+class Planned:
+    """A plan forecaster (models/planned.py): the person is the served window model's vector,
+    adapted from the support as `POST /adapt` adapts it; `population`: δ = 0 for everyone."""
+
+    def __init__(self, stem, vectors_from, population: bool = False):
+        self.model = load_planned(stem)
+        self.adapter, self.population = Model(vectors_from), population
+
+    def person(self, d: Dataset, rows: np.ndarray):
+        return self.person_and_scale(d, rows)[0]
+
+    def person_and_scale(self, d: Dataset, rows: np.ndarray) -> tuple[np.ndarray, float]:
+        """δ and the region's scale: the RMS of the served model's error on the support (what the
+        service stores as the version's support MSE)."""
+        phi, report = self.adapter.adapt(
+            d.state[rows], d.robot[rows], d.human[rows], d.next_human[rows], episode=d.episode[rows]
+        )
+        return (np.zeros_like(phi) if self.population else phi), float(np.sqrt(report.support_mse_after))
+
+    def forecast(self, pr: Problems, delta) -> np.ndarray:
+        row = np.concatenate([pr.state, pr.robot, pr.human], 1)[:, None]
+        return self.model.forecast_each(np.concatenate([pr.past, row], 1), pr.reference, pr.gains, delta)[0]

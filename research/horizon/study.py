@@ -63,7 +63,17 @@ def run(data, test, pairs, seeds, runs, cells_dir, steps: int, direct_steps: int
         out = cells_dir / f"s{seed}.json"
         if not out.exists():
             log(f"seed {seed}: evaluating")
-            c = ev.cells(forecasters(kin, runs, seed, base), t, p, seed, human_std)
-            doc = {"seed": seed, "data": str(data), "test": str(test), "pairs": str(pairs), "steps": steps, "cells": c}
+            fs = forecasters(kin, runs, seed, base)
+            c = ev.cells(fs, t, p, seed, human_std)
+            versions = {name: f.model.version for name, f in fs.items() if isinstance(f, ev.Rolled)}
+            doc = {
+                "seed": seed,
+                "data": str(data),
+                "test": str(test),
+                "pairs": str(pairs),
+                "steps": steps,
+                "model_versions": versions,
+                "cells": c,
+            }
             out.write_text(json.dumps(doc, indent=1) + "\n")
             log(f"wrote {out}")

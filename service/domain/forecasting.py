@@ -16,7 +16,8 @@ import numpy as np
 import orjson
 
 from models.folded import FoldedPredictor
-from models.horizon import Kinematics, forecast
+from models.horizon import Kinematics, forecast, window_of
+from models.planned import PlanForecaster
 from service.domain.offload import Offload, die_with
 from service.errors import BadInput
 
@@ -26,38 +27,52 @@ if TYPE_CHECKING:  # the rollout's processes import what they run, not the runti
 
 @dataclass(frozen=True)
 class Forecaster:
-    """What a rollout needs: every forecasting model's folded predictor, by version, and how the
-    state follows the hand."""
+    """What a forecast needs: the plan forecaster, every other model's folded predictor by version
+    (rolled out for the people the plan forecaster does not read), how the state follows the hand,
+    and the bound of the hand's values that a forecast must keep (the server's own input bound)."""
 
+    planned: PlanForecaster | None
     folded: dict[str, FoldedPredictor]
     kinematics: Kinematics
     matrices: tuple
+    hand_bound: float
 
     @classmethod
-    def of(cls, runtime: "Runtime") -> "Forecaster | None":
+    def of(cls, runtime: "Runtime", hand_bound: float) -> "Forecaster | None":
         if runtime.kinematics is None:
             return None
         models = [(runtime.model, runtime.folded), (runtime.window, runtime.window_folded)]
-        models.append((runtime.horizon, runtime.horizon_folded))
         folded = {m.version: f for m, f in models if m is not None}
-        return cls(folded, runtime.kinematics, runtime.kinematics_matrices)
+        return cls(runtime.horizon, folded, runtime.kinematics, runtime.kinematics_matrices, hand_bound)
 
-    def roll(self, version: str, bias, x, recent, reference, gains, single: bool) -> "Rolled":
-        pos, vel = forecast(self.folded[version], bias, self.kinematics, self.matrices, x, reference, gains, recent)
-        if not (np.isfinite(pos).all() and np.isfinite(vel).all()):  # a plan far outside anything trained on
-            raise BadInput("plan", "the forecast left the range of float32: the plan is far outside the model's data")
+    def roll(self, version: str, person, scale: float, x, recent, reference, gains, single: bool) -> "Rolled":
+        region = None
+        if self.planned is not None and version == self.planned.version:
+            f = self.planned
+            before = window_of(None if recent is None else recent[None], x[None], f.config.window)[0]
+            window = np.concatenate([before, x[None]])
+            pos, vel = f.forecast(window, reference, gains, person)
+            region = f.region(reference.shape[1], scale)
+        else:
+            folded = self.folded[version]
+            pos, vel = forecast(folded, person, self.kinematics, self.matrices, x, reference, gains, recent)
+        if not (np.isfinite(pos).all() and np.isfinite(vel).all() and (np.abs(pos) <= self.hand_bound).all()):
+            why = f"the forecast leaves the hand's range (±{self.hand_bound:.6g}): the plan is far outside the data"
+            raise BadInput("plan", why)
         shown = {"positions": pos[0], "velocities": vel[0]} if single else {"positions": pos, "velocities": vel}
-        return Rolled(pos, vel, orjson.dumps(shown, option=orjson.OPT_SERIALIZE_NUMPY)[1:-1])
+        return Rolled(pos, vel, region, orjson.dumps(shown, option=orjson.OPT_SERIALIZE_NUMPY)[1:-1])
 
 
 @dataclass(frozen=True)
 class Rolled:
-    """A rollout: positions and velocities (K, T, dh), and the two as JSON members (`"positions":
-    …,"velocities": …`, one plan's rows where one was sent), written where the rollout ran: K × T
-    rows of JSON take a millisecond, which on the serving interpreter a robot would wait out."""
+    """A forecast: positions and velocities (K, T, dh), the region of each step (or None), and
+    the two as JSON members (`"positions": …,"velocities": …`, one plan's rows where one was
+    sent), written where the forecast ran: K × T rows of JSON take a millisecond, which on the
+    serving interpreter a robot would wait out."""
 
     positions: np.ndarray
     velocities: np.ndarray
+    region: dict | None
     json_members: bytes
 
 
@@ -71,14 +86,14 @@ def initialize(forecaster: Forecaster, parent: int, nice: int) -> None:
     _forecaster = forecaster
 
 
-def roll(version: str, bias, x, recent, reference, gains, single: bool) -> Rolled:
-    return _forecaster.roll(version, bias, x, recent, reference, gains, single)
+def roll(version: str, person, scale: float, x, recent, reference, gains, single: bool) -> Rolled:
+    return _forecaster.roll(version, person, scale, x, recent, reference, gains, single)
 
 
-def start(runtime: "Runtime", settings, parent: int) -> Offload:
-    """The rollout's seam: FASTADAPT_FORECAST_PROCESSES of its own (0: this process's threads)."""
+def start(runtime: "Runtime", settings, parent: int, hand_bound: float) -> Offload:
+    """The forecast's seam: FASTADAPT_FORECAST_PROCESSES of its own (0: this process's threads)."""
     global _forecaster
-    forecaster = Forecaster.of(runtime)
+    forecaster = Forecaster.of(runtime, hand_bound)
     if not settings.forecast_processes or forecaster is None:
         _forecaster = forecaster
         return Offload(0)
@@ -99,5 +114,5 @@ async def forecast_for(
 ) -> tuple[Rolled, "CachedUser", str]:
     """A person's hand under K plans (Rolled), the embedding that answered and the version of the
     model that forecast (Runtime.forecaster says which)."""
-    version, bias, user = runtime.forecaster(person, fed)
-    return await rollouts.run(roll, version, bias, x, recent, reference, gains, single), user, version
+    version, reads, scale, user = runtime.forecaster(person, fed)
+    return await rollouts.run(roll, version, reads, scale, x, recent, reference, gains, single), user, version

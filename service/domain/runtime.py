@@ -15,6 +15,7 @@ from models.api import Model
 from models.folded import FoldedPredictor
 from models.horizon import Kinematics
 from models.online import support_rms
+from models.planned import PlanForecaster
 from models.window import join_windows
 from service.domain.embedding_space import ServedSpace
 from service.errors import NoForecasts, StaleEmbedding, UnknownUser
@@ -29,9 +30,9 @@ class Models:
 
     model: Model
     window: Model | None = None
-    # A model tuned to forecast over a horizon (models/horizon.py), reading the vectors of the
-    # served model it was tuned from (its `horizon.base_model_version`).
-    horizon: Model | None = None
+    # The plan forecaster (models/planned.py), reading the person vectors of the served model
+    # it was trained beside (its `base_version`).
+    horizon: PlanForecaster | None = None
 
 
 class NewVersion(NamedTuple):
@@ -87,8 +88,7 @@ class Runtime:
         self.window_folded = self.window.folded() if self.window is not None else None
         self.longest_window = max(self.model.window, self.window.window if self.window is not None else 1)
         self.horizon = models.horizon
-        self.horizon_folded = self.horizon.folded() if self.horizon is not None else None
-        self.horizon_base = self.horizon.info["horizon"]["base_model_version"] if self.horizon is not None else None
+        self.horizon_base = self.horizon.base_version if self.horizon is not None else None
         kin = next(
             (m.info["kinematics"] for m in (self.horizon, self.model, self.window) if m and "kinematics" in m.info),
             None,
@@ -203,16 +203,17 @@ class Runtime:
             return user.window, self.window_folded, self.window.window
         return user, self.folded, self.model.window
 
-    def forecaster(self, user: CachedUser, fed: bool) -> tuple[str, np.ndarray, CachedUser]:
-        """Who forecasts a person (service/domain/forecasting.py rolls it out): the version of the
-        model, the bias it reads and the embedding that answers them. The horizon model where the
-        person's answering model is its base (it reads their vector), else the answering model."""
+    def forecaster(self, user: CachedUser, fed: bool) -> tuple[str, np.ndarray, float, CachedUser]:
+        """Who forecasts a person (service/domain/forecasting.py): the version of the model, what
+        it reads of the person, the scale of their regions (their RMS support error) and the
+        embedding that answers. The plan forecaster where the person's answering model is its
+        base (it reads their vector δ), else the answering model rolled out (its bias)."""
         if self.kinematics is None:
             raise NoForecasts()
-        user, folded, _ = self.answering(user, fed)
+        user, _, _ = self.answering(user, fed)
         if self.horizon is not None and user.model_version == self.horizon_base:
-            return self.horizon.version, self.horizon_folded.bias_for(user.phi), user
-        return user.model_version, user.bias, user
+            return self.horizon.version, user.phi, float(np.sqrt(user.support_mse)), user
+        return user.model_version, user.bias, float("nan"), user
 
     def predict_steps(
         self, user_id: str, rows: np.ndarray, recent: np.ndarray | None = None

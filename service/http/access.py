@@ -20,10 +20,12 @@ class _Require:
         request.state.caller = services(request).keys.check(request.scope["headers"], self.roles)
 
 
-def allowed(role: str, openapi_extra: dict | None = None, errors: tuple[int, ...] = (), protocol: bool = False) -> dict:
-    """Route keyword arguments for a route of `role`: the check, and its documentation (with more
-    `openapi_extra` and error `responses` of the route's own)."""
-    roles = roles_for(role)
+def allowed(
+    role: str | tuple[str, ...], openapi_extra: dict | None = None, errors: tuple[int, ...] = (), protocol: bool = False
+) -> dict:
+    """Route keyword arguments for a route of `role` (or of each of several): the check, and its
+    documentation (with more `openapi_extra` and error `responses` of the route's own)."""
+    roles = list(dict.fromkeys(r for one in ((role,) if isinstance(role, str) else role) for r in roles_for(one)))
     return {
         "dependencies": [Depends(_Require(roles))],
         "openapi_extra": {"x-roles": roles, "security": [{SCHEME: []}], **(openapi_extra or {})},

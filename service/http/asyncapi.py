@@ -90,6 +90,26 @@ def asyncapi(contract: InputContract) -> dict:
                     "positions": {**trajectory, "description": "a forecast message's hand at t+1 … t+T"},
                     "velocities": {**trajectory, "description": "its velocity over each step"},
                     "forecast_model_version": {"type": "string", "description": "the model that forecast"},
+                    "forecast_region": {
+                        "description": "a forecast message's region at each step: the hand at step k lies within "
+                        "`radius[k]` (raw units) of positions[k] with probability `level`, under every plan; null "
+                        "where the model that forecast has no calibration (a one-step model rolled out)",
+                        "oneOf": [
+                            {
+                                "type": "object",
+                                "required": ["level", "radius"],
+                                "properties": {
+                                    "level": {"type": "number"},
+                                    "radius": {
+                                        "type": "array",
+                                        "items": {"type": "number"},
+                                        "maxItems": contract.max_horizon,
+                                    },
+                                },
+                            },
+                            {"type": "null"},
+                        ],
+                    },
                 },
             },
         },

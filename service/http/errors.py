@@ -51,8 +51,8 @@ class UnsupportedMediaType(ServiceError):
 class BodyTooLarge(ServiceError):
     code = "body_too_large"
 
-    def __init__(self, max_bytes: int):
-        super().__init__(f"request body over {max_bytes} bytes: send fewer rows")
+    def __init__(self, max_bytes: int, fewer: str = "rows"):
+        super().__init__(f"request body over {max_bytes} bytes: send fewer {fewer}")
 
 
 class WrongPlane(ServiceError):

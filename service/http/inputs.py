@@ -16,8 +16,8 @@ import numpy as np
 from fastapi import Request
 from pydantic import BaseModel, ValidationError
 
-from models import checkpoint
-from models.contract import GROUPS, INPUTS, width_of
+from models import checkpoint, planned
+from models.contract import GROUPS, INPUTS, ContractError, width_of
 from service.errors import BadInput
 from service.http.errors import InvalidBody, UnsupportedMediaType
 from service.http.schemas import MAX_GAIN, PredictBatchRequest, PredictHorizonRequest, StreamRow
@@ -45,12 +45,15 @@ class InputContract:
     joined_bound: np.ndarray  # the bound of each column of /predict's joined row
     max_horizon: int = 100
     max_plans: int = 32
+    # The highest stiffness, damping and force limit a plan may have: those the plan forecaster was
+    # trained on (a forecast past them is an extrapolation no data backs), else the schema's.
+    max_gains: tuple[float, float, float] = (MAX_GAIN, MAX_GAIN, MAX_GAIN)
 
     def __post_init__(self):  # the same bounds as Python floats, for /predict's row check
         object.__setattr__(self, "_joined_bounds", tuple(self.joined_bound.tolist()))
 
     @classmethod
-    def of(cls, normalization: dict, dims: dict[str, int], settings) -> "InputContract":
+    def of(cls, normalization: dict, dims: dict[str, int], settings, forecaster: dict | None = None) -> "InputContract":
         mean, sd = normalization["mean"], normalization["std"]
         bound = {g: float(np.max(np.abs(mean[g]) + RANGE_SDS * np.asarray(sd[g]))) for g in INPUTS}
         bound["next_human"] = bound["human"]
@@ -63,8 +66,9 @@ class InputContract:
             settings.max_batch,
             settings.max_recent,
             joined,
-            settings.max_horizon,
+            min(settings.max_horizon, forecaster["max_steps"]) if forecaster else settings.max_horizon,
             settings.max_plans,
+            tuple(forecaster["max_gains"]) if forecaster else (MAX_GAIN,) * 3,
         )
 
     @classmethod
@@ -73,7 +77,7 @@ class InputContract:
         doc = checkpoint.describe(stem)
         n = doc["net"]
         dims = {"state": n["state_dim"], "robot": n["robot_dim"], "human": n["human_dim"]}
-        return cls.of(doc["normalization"], dims, settings)
+        return cls.of(doc["normalization"], dims, settings, _forecaster_limits(settings, doc))
 
     def rows(self, field: str, values: list, group: str, n_rows: int) -> np.ndarray:
         """A JSON array as n_rows float32 rows of the model's width for `group`, or a 422 naming the field."""
@@ -161,6 +165,7 @@ class InputContract:
                 )
             refs.append(self.rows(where, p.reference, "human", t))
         gains = np.array([[p.gains.stiffness, p.gains.damping, p.gains.force_limit] for p in plans], np.float32)
+        self.check_gains(name if body.plan is not None else f"{name}[{{}}]", gains)
         return np.stack(refs), gains, body.plan is not None
 
     def plan_tensors(self, reference: np.ndarray | None, gains: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
@@ -180,9 +185,19 @@ class InputContract:
         if gains.shape != (k, 3):
             got = list(gains.shape)
             raise BadInput("gains", f"expected shape [{k}, 3] (stiffness, damping, force_limit), got {got}")
-        if not ((gains >= 0) & (gains <= MAX_GAIN)).all():  # NaN fails this too
-            raise BadInput("gains", f"each gain lies within 0 to {MAX_GAIN:g}")
+        self.check_gains("", gains)
         return reference.astype(np.float32), gains.astype(np.float32)
+
+    def check_gains(self, plan: str, gains: np.ndarray) -> None:
+        """Gains (K, 3) within 0 and `max_gains`; else a 422 naming the first bad plan's gains
+        (`plan` the field of a plan, `{}` where its index goes; empty: the tensor `gains`)."""
+        ok = ((gains >= 0) & (gains <= np.asarray(self.max_gains))).all(1)  # NaN fails this too
+        if not ok.all():
+            most = ", ".join(f"{g:.6g}" for g in self.max_gains)
+            field = f"{plan.format(int(np.argmin(ok)))}.gains" if plan else "gains"
+            raise BadInput(
+                field, f"stiffness, damping and force_limit lie within 0 and {most} (the forecaster's training)"
+            )
 
     def check_support_rows(self, n: int) -> None:
         if not self.min_support <= n <= self.max_support:
@@ -328,6 +343,23 @@ def batch_body(contract: InputContract, content_type: str, raw: bytes):
     """A /predict/batch body → (user id, rows, recent rows or None), checked."""
     body = parse_json(content_type, raw, PredictBatchRequest)
     return (body.user_id, *contract.batch(body))
+
+
+def _forecaster_limits(settings, served: dict) -> dict | None:
+    """The plan forecaster's limits (its trained gains, its calibrated steps) where it will be served
+    beside `served`'s checkpoint or its window model (start.py checks the same), else None."""
+    stem = settings.resolved_horizon_checkpoint()
+    if stem is None:
+        return None
+    try:
+        doc = checkpoint.describe(stem)
+        window = settings.resolved_window_checkpoint(served["net"].get("window", 1))
+        versions = {served["model_version"]} | ({checkpoint.describe(window)["model_version"]} if window else set())
+        if doc.get("method") != planned.METHOD or doc["training"]["base_model_version"] not in versions:
+            return None
+        return {"max_gains": doc["stats"]["gains_max"] or (MAX_GAIN,) * 3, "max_steps": planned.steps_of(doc)}
+    except (ContractError, KeyError, TypeError, StopIteration):  # start.py names what is wrong
+        return None
 
 
 def horizon_body(contract: InputContract, content_type: str, raw: bytes):

@@ -46,7 +46,8 @@ class BodyLimit:
         return next((self.limits[p] for p in self.prefixes if path.startswith(p)), self.default)
 
     async def _reject(self, send, max_bytes: int, path: str):
-        await error_response(BodyTooLarge(max_bytes), path=path)({"type": "http"}, None, send)
+        fewer = "plans, steps or recent rows" if "horizon" in path or "forecast" in path else "rows"
+        await error_response(BodyTooLarge(max_bytes, fewer), path=path)({"type": "http"}, None, send)
 
 
 class _TooLarge(Exception):

@@ -135,8 +135,9 @@ class Plan(Body):
 
     reference: Rows = Field(
         max_length=MOST_STEPS,
-        description="T rows of the human width: the reference at this step and each of the next T - 1; the force "
-        "at step k >= 1 of the forecast is recomputed from it and the forecast hand (step 0 reads `robot`)",
+        description="T rows of the human width, in its units: the reference at this step and each of the next T - 1. "
+        "The plan forecaster reads every row, `reference[0]` included; a one-step model rolled out reads `robot` "
+        "for step 0 and recomputes the force of each later step from the plan and its forecast hand",
     )
     gains: Gains
 
@@ -152,13 +153,30 @@ class PredictHorizonRequest(PredictRequest):
 
 class PredictHorizonResponse(BaseModel):
     positions: list[list[float]] | list[list[list[float]]] = Field(
-        description="the hand at t+1 … t+T: T rows for `plan`, K lists of T rows for `plans`"
+        description="the hand at t+1 … t+T in the units of `human` (handle metres for the shipped models), inside "
+        "the walls of the forecaster's training: T rows for `plan`, K lists of T rows for `plans`"
     )
     velocities: list[list[float]] | list[list[list[float]]] = Field(
         description="its velocity over each step ((position − previous position) / dt), shaped like positions"
     )
+    region: "ForecastRegion | None" = Field(
+        description="how sure the forecast is at each step; null where the model that forecast is not calibrated "
+        "(a one-step model rolled out)"
+    )
     embedding_version: int
-    model_version: str = Field(description="the model that forecast: the horizon model, or the one rolled out")
+    model_version: str = Field(
+        description="the model that forecast: the plan forecaster (GET /model `horizon.model`), or the person's "
+        "answering model rolled out"
+    )
+
+
+class ForecastRegion(BaseModel):
+    """The hand at step k lies within `radius[k]` of `positions[k]` (a disc, the units of `human`) with
+    probability `level`, under every plan: calibrated on people the forecaster was not trained on
+    (docs/RESULTS.md §13), scaled by the person's own one-step error at registration."""
+
+    level: float
+    radius: list[float] = Field(description="T radii, one a step")
 
 
 class StreamRow(Body):
@@ -306,14 +324,29 @@ class ModelInfo(BaseModel):
 
 
 class HorizonInfo(BaseModel):
-    max_horizon: int = Field(description="most steps T of a plan (FASTADAPT_MAX_HORIZON)")
+    max_horizon: int = Field(description="most steps T of a plan (FASTADAPT_MAX_HORIZON, at most the forecaster's)")
     max_plans: int = Field(description="most plans K of one request (FASTADAPT_MAX_PLANS)")
+    max_gains: list[float] = Field(
+        description="the highest stiffness, damping and force_limit a plan may have (the plan forecaster's training)"
+    )
     dt: float = Field(description="seconds a step")
-    model: WindowModelInfo | None = Field(
-        description="the model tuned to forecast (FASTADAPT_HORIZON_CHECKPOINT), answering the people whose answering "
+    model: "ForecasterInfo | None" = Field(
+        description="the plan forecaster (FASTADAPT_HORIZON_CHECKPOINT), answering the people whose answering "
         "model is `base_model_version`; null where every forecast rolls the answering model out"
     )
     base_model_version: str | None
+
+
+class ForecasterInfo(BaseModel):
+    model_version: str
+    method: str
+    window: int = Field(description="rows up to now it reads (the row and `recent`)")
+    horizon: int = Field(description="steps it answers at once; a longer plan goes on from its own forecast")
+    walls: list[list[float]] = Field(
+        description="the lowest and highest hand of its training, per column: a forecast stays inside (the walls)"
+    )
+    regions: dict | None = Field(description="its calibration: the quantiles of each step and where they come from")
+    training: dict
 
 
 class SignalOut(BaseModel):

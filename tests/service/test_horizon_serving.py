@@ -1,6 +1,6 @@
 """POST /predict/horizon and the stream's forecast messages over a real server: a one-step model,
-the window model beside it and a horizon model tuned from the window model, through the client
-library (sync and async) and raw HTTP for the limits."""
+the window model beside it and a plan forecaster reading the window model's vectors, through the
+client library (sync and async) and raw HTTP for the limits."""
 
 import asyncio
 import json
@@ -12,8 +12,9 @@ import pytest
 
 from clients.client import AsyncClient, Client, Plan
 from clients.errors import BadInput, BodyTooLarge, Forbidden, NoForecasts, UnknownUser
+from models import planned
 from models.api import Model
-from models.horizon import Kinematics, forecast
+from models.horizon import window_of
 from tests.service.live import live_server
 
 pytestmark = pytest.mark.full  # a live server and three checkpoints: in the full suite
@@ -67,24 +68,21 @@ def test_k_plans_give_k_trajectories_of_length_t(served, person, trained_horizon
     assert np.shape(one.positions) == np.shape(one.velocities) == (T, 2)
     assert np.shape(many.positions) == np.shape(many.velocities) == (3, T, 2)
     np.testing.assert_allclose(many.positions[0], one.positions, atol=1e-6)
-    # The horizon model answers with the person's window-model vector: the model's own forecast.
-    horizon = Model(trained_horizon)
-    assert one.model_version == horizon.version and one.embedding_version == stored["version"]
-    folded = horizon.folded()
-    kin = Kinematics.from_dict(horizon.info["kinematics"])
+    # The plan forecaster answers with the person's window-model vector: its own forecast, and
+    # its region scaled by their support error.
+    f = planned.load(trained_horizon)
+    assert one.model_version == f.version and one.embedding_version == stored["version"]
     row = np.concatenate([np.asarray(v, np.float32) for v in now])
+    before = np.concatenate([np.asarray(r, np.float32) for r in recent], 1)
+    window = np.concatenate([window_of(before[None], row[None], f.config.window)[0], row[None]])
     gains = np.array([[plan.stiffness, plan.damping, plan.force_limit]], np.float32)
-    want, _ = forecast(
-        folded,
-        folded.bias_for(np.asarray(stored["window"]["embedding"])),
-        kin,
-        kin.matrices(12, 2),
-        row,
-        np.asarray(plan.reference, np.float32)[None],
-        gains,
-        recent=np.concatenate([np.asarray(r, np.float32) for r in recent], 1),
-    )
+    delta = np.asarray(stored["window"]["embedding"], np.float32)
+    want, _ = f.forecast(window, np.asarray(plan.reference, np.float32)[None], gains, delta)
     np.testing.assert_allclose(one.positions, want[0], atol=1e-5)
+    region = f.region(T, np.sqrt(stored["window"]["support_mse_after"]))
+    assert one.region["level"] == many.region["level"] == 0.9
+    np.testing.assert_allclose(one.region["radius"], region["radius"], rtol=1e-6)
+    assert len(many.region["radius"]) == T and min(many.region["radius"]) > 0
 
 
 def test_two_plans_give_two_trajectories_and_one_plan_one(served, person):
@@ -94,14 +92,13 @@ def test_two_plans_give_two_trajectories_and_one_plan_one(served, person):
     p = np.asarray(f.positions)
     np.testing.assert_array_equal(p[0], p[1])
     assert np.linalg.norm(p[2, -1] - p[0, -1]) > 1e-4
-    np.testing.assert_allclose(p[2, 0], p[0, 0], atol=1e-7)  # step 0 reads the force measured now
 
 
 def test_without_recent_rows_the_one_step_model_is_rolled_out(served, person, trained):
     client, _, _ = served
     _, now, _, plan = person
     f = client.predict_horizon("h1", *now, plan=plan)
-    assert f.model_version == Model(trained).version
+    assert f.model_version == Model(trained).version and f.region is None  # a rolled-out model has no regions
     nxt = client.predict("h1", *now)
     np.testing.assert_allclose(f.positions[0], nxt.next_human, atol=1e-6)  # its first step is /predict's answer
 
@@ -114,7 +111,8 @@ def _body(now, plan: Plan, **extra):
 def test_limits_and_bad_plans_get_their_4xx(served, person):
     client, url, keys = served
     _, now, _, plan = person
-    long = Plan(np.repeat(np.asarray(plan.reference)[:1], 31, 0), plan.stiffness, plan.damping, plan.force_limit)
+    # The forecaster's calibrated steps (T) bound the plan below FASTADAPT_MAX_HORIZON (30).
+    long = Plan(np.repeat(np.asarray(plan.reference)[:1], T + 1, 0), plan.stiffness, plan.damping, plan.force_limit)
     cases = {
         "plan.reference": _body(now, long),
         "plans": {**{k: v for k, v in _body(now, plan).items() if k != "plan"}, "plans": [plan.body()] * 5},
@@ -125,6 +123,9 @@ def test_limits_and_bad_plans_get_their_4xx(served, person):
     uneven["plans"] = [plan.body(), Plan(np.asarray(plan.reference)[:5], 1, 1, 1).body()]
     neither = {k: v for k, v in _body(now, plan).items() if k != "plan"}
     negative = _body(now, Plan(plan.reference, -1.0, plan.damping, plan.force_limit))
+    most = client.model()["horizon"]["max_gains"]
+    stiff = _body(now, Plan(plan.reference, most[0] * 2, plan.damping, plan.force_limit))
+    strong = _body(now, Plan(plan.reference, plan.stiffness, plan.damping, most[2] + 1))
     far = _body(now, Plan(np.full((T, 2), 1e9), plan.stiffness, plan.damping, plan.force_limit))
     wide = _body(now, Plan(np.zeros((T, 3)), plan.stiffness, plan.damping, plan.force_limit))
     headers = {"Authorization": f"Bearer {keys['robot']}"}
@@ -135,6 +136,8 @@ def test_limits_and_bad_plans_get_their_4xx(served, person):
         (uneven, "plans[1].reference"),
         (neither, "plan"),
         (negative, "plan.gains.stiffness"),
+        (stiff, "plan.gains"),
+        (strong, "plan.gains"),
         (far, "plan.reference"),
         (wide, "plan.reference"),
     ]:
@@ -155,8 +158,10 @@ def test_limits_and_bad_plans_get_their_4xx(served, person):
     spec = httpx.get(url + "/openapi.json", headers=headers).json()
     props = spec["paths"]["/predict/horizon"]["post"]["requestBody"]["content"]["application/json"]["schema"]
     assert props["properties"]["plans"]["anyOf"][0]["maxItems"] == MAX_PLANS
-    assert props["properties"]["plan"]["anyOf"][0]["properties"]["reference"]["maxItems"] == 30
+    assert props["properties"]["plan"]["anyOf"][0]["properties"]["reference"]["maxItems"] == T
     assert client.model()["horizon"]["max_plans"] == MAX_PLANS
+    with Client(url, keys["robot"]) as robot:  # a robot reads the limits it must respect
+        assert robot.model()["horizon"]["max_horizon"] == T
 
 
 def test_the_stream_forecasts_from_its_own_rows(served, person, planned_dataset):
@@ -171,6 +176,7 @@ def test_the_stream_forecasts_from_its_own_rows(served, person, planned_dataset)
                 s.forecast(*now, plan=Plan(plan.reference, -1, 1, 1))
             prediction, f = s.forecast(*now, plans=[plan, _moved(plan, 0.005)])
             np.testing.assert_allclose(f.positions, over_http.positions, atol=1e-5)
+            np.testing.assert_allclose(f.region["radius"], over_http.region["radius"], rtol=1e-6)
             assert f.model_version == over_http.model_version
             assert len(prediction.next_human) == 2
             assert s.predict(*now).next_human  # the stream goes on

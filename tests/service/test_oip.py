@@ -72,7 +72,7 @@ def test_health_and_metadata_speak_the_protocol(served):
     version = meta["versions"][0]
     assert tc.get_model_metadata("fastadapt", version, headers=robot)["name"] == "fastadapt"
     forecast = tc.get_model_metadata("fastadapt-forecast", headers=robot)
-    assert {t["name"] for t in forecast["outputs"]} == {"positions", "velocities"}
+    assert {t["name"] for t in forecast["outputs"]} == {"positions", "velocities", "region_radius"}
 
 
 @pytest.mark.parametrize("binary", [True, False])
@@ -124,6 +124,8 @@ def test_the_forecast_model_equals_predict_horizon(served, planned_dataset):
     want = operator.predict_horizon("p1", d.state[start], d.robot[start], d.human[start], plans=plans, recent=recent)
     np.testing.assert_allclose(got.as_numpy("positions"), want.positions, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(got.as_numpy("velocities"), want.velocities, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(got.as_numpy("region_radius"), want.region["radius"], rtol=1e-6)
+    assert got.get_response()["parameters"]["region_level"] == want.region["level"]
     assert got.get_response()["model_version"] == want.model_version
 
 

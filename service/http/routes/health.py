@@ -6,7 +6,7 @@ from sqlalchemy.orm import Session
 
 from service.http.access import allowed, open_to_all
 from service.http.deps import RuntimeDep, ServicesDep, SessionDep
-from service.http.schemas import HorizonInfo, ModelInfo, WindowModelInfo
+from service.http.schemas import ForecasterInfo, HorizonInfo, ModelInfo, WindowModelInfo
 from service.http.services import Services
 from service.store import queries
 
@@ -48,7 +48,8 @@ def _unready(reason: str) -> JSONResponse:
     return JSONResponse({"status": "unavailable", "reason": reason}, status_code=503)
 
 
-@router.get("/model", response_model=ModelInfo, **allowed("dashboard"))
+# A robot reads it too: the limits, the window and the input bounds its requests must respect.
+@router.get("/model", response_model=ModelInfo, **allowed(("robot", "dashboard")))
 async def model_info(svc: ServicesDep, runtime: RuntimeDep):
     m, w = runtime.model, runtime.window
     return ModelInfo(
@@ -70,8 +71,9 @@ async def model_info(svc: ServicesDep, runtime: RuntimeDep):
         else HorizonInfo(
             max_horizon=svc.contract.max_horizon,
             max_plans=svc.contract.max_plans,
+            max_gains=list(svc.contract.max_gains),
             dt=runtime.kinematics.dt,
-            model=_info(runtime.horizon),
+            model=_forecaster_info(runtime.horizon),
             base_model_version=runtime.horizon_base,
         ),
     )
@@ -91,7 +93,21 @@ def _info(m) -> WindowModelInfo | None:
     )
 
 
+def _forecaster_info(f) -> ForecasterInfo | None:
+    if f is None:
+        return None
+    return ForecasterInfo(
+        model_version=f.version,
+        method=f.info["method"],
+        window=f.config.window,
+        horizon=f.config.horizon,
+        walls=f.stats.walls.tolist(),
+        regions=f.regions,
+        training={k: v for k, v in f.info.get("training", {}).items() if k != "log"},
+    )
+
+
 def _training(m) -> dict:
-    """How it was trained (a horizon model: how it was tuned from its base), without the logs."""
-    record = m.info.get("training") or m.info.get("horizon", {})
+    """How it was trained, without the logs."""
+    record = m.info.get("training") or {}
     return {k: v for k, v in record.items() if k not in ("validation_log", "log")}

@@ -8,7 +8,8 @@ Inference Protocol") documents the models:
   before them: `recent`); output `next_human` [N, dh].
 - `fastadapt-forecast` (where the server forecasts), as /predict/horizon: `state`, `robot`, `human`
   [1, ·], `reference` [K, T, dh], `gains` [K, 3] (stiffness, damping, force limit), optionally the
-  `recent_*` rows; outputs `positions` and `velocities` [K, T, dh].
+  `recent_*` rows; outputs `positions` and `velocities` [K, T, dh] and, where the plan forecaster
+  answers, `region_radius` [T] (the region of each step, at the parameter `region_level`).
 
 The person is the request parameter `user_id`. The answer's parameters carry `embedding_version`
 and, where the answering model has a calibration, the region (`region_level`, `region_radius`).
@@ -85,6 +86,7 @@ async def model_metadata(request: Request) -> Response:
         plans = [oip.tensor_meta("reference", [-1, -1, dims["human"]]), oip.tensor_meta("gains", [-1, 3])]
         inputs = [oip.tensor_meta(g, [1, dims[g]]) for g in INPUTS] + plans
         outputs = [oip.tensor_meta(o, [-1, -1, dims["human"]]) for o in ("positions", "velocities")]
+        outputs.append(oip.tensor_meta("region_radius", [-1]))
     for tensor in recent:
         tensor["optional"] = True
     body = {"name": name, "versions": versions, "platform": "fastadapt", "inputs": inputs + recent, "outputs": outputs}
@@ -144,6 +146,9 @@ async def _forecast(request: Request, svc: Services, inference: oip.Inference) -
     )
     outputs = {"positions": rolled.positions, "velocities": rolled.velocities}
     parameters = {"embedding_version": user.embedding_version}
+    if rolled.region is not None:
+        outputs["region_radius"] = rolled.region["radius"]
+        parameters["region_level"] = rolled.region["level"]
     return await run_in_threadpool(oip.answer, inference, FORECAST, version, outputs, parameters)
 
 

@@ -74,8 +74,10 @@ async def predict_batch(request: Request) -> Response:
 )
 async def predict_horizon(request: Request) -> Response:
     """Where the person's hand will be over the next T steps under the robot's plan (or under each
-    of K plans): the one-step model rolled out, the guidance force recomputed at every step from
-    the plan and the forecast hand (docs/OPERATIONS.md, "Forecasts over a horizon")."""
+    of K plans), with a region at each step: the plan forecaster (trained on what a planner asks:
+    segments and counterfactual pairs of plans; it reads `reference[0]` too), or for a person it does
+    not read, their answering model rolled out. Positions in the units of `human`; they stay inside
+    the walls of the forecaster's training (docs/OPERATIONS.md, "Forecasts over a horizon")."""
     raw, content_type, svc = await request.body(), request.headers.get("content-type", ""), services(request)
     # Off the event loop, unlike /predict: a large body is parsed in an adapt process (one pydantic
     # call on 180 KB holds the interpreter lock for milliseconds, in any thread of this one), the
@@ -90,7 +92,10 @@ async def predict_horizon(request: Request) -> Response:
     rolled, user, version = await forecast_for(
         svc.runtime, svc.rollouts, person, fed, x, recent, reference, gains, single
     )
-    head = orjson.dumps({"embedding_version": user.embedding_version, "model_version": version})
+    head = orjson.dumps(
+        {"embedding_version": user.embedding_version, "model_version": version, "region": rolled.region},
+        option=orjson.OPT_SERIALIZE_NUMPY,
+    )
     return Response(head[:-1] + b"," + rolled.json_members + b"}", media_type="application/json")
 
 

@@ -150,6 +150,7 @@ async def _serve(ws: WebSocket, svc: Services, user_id: str, user, caller: Calle
                 }
                 if forecast is not None:
                     rolled, _, answer["forecast_model_version"] = forecast
+                    answer["forecast_region"] = rolled.region
                 text = orjson.dumps(answer, option=orjson.OPT_SERIALIZE_NUMPY)
                 if forecast is not None:  # its K × T rows were written as JSON where they were rolled out
                     text = text[:-1] + b"," + rolled.json_members + b"}"

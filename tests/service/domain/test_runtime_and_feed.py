@@ -92,7 +92,8 @@ def test_the_runtime_forecasts_by_rolling_the_answering_model_out(trained, small
     x = np.concatenate([d.state[5], d.robot[5], d.human[5]]).astype(np.float32)
     reference = np.repeat(d.human[5][None, None], 10, 1).astype(np.float32)
     gains = np.array([[200.0, 4.0, 6.0]], np.float32)
-    rollouts = forecasting.start(runtime, Settings(forecast_processes=0), os.getpid())  # in this process's threads
+    # In this process's threads; a hand bound the test's rows keep.
+    rollouts = forecasting.start(runtime, Settings(forecast_processes=0), os.getpid(), hand_bound=10.0)
     forecast = forecasting.forecast_for(runtime, rollouts, runtime.cached("di"), False, x, None, reference, gains)
     rolled, user, version = asyncio.run(forecast)
     pos, vel = rolled.positions, rolled.velocities
