@@ -6,8 +6,9 @@ One server as shipped (uvicorn, one worker, SQLite file; bench/sync_variant.py, 
 route this script does not call): the one-step model, the window model and the horizon model.
 A person registered with episodes; one client on a raw keep-alive socket (bench/bench_service.py)
 sends, in turn for `rounds` rounds, /predict with 9 `recent` rows and /predict/horizon with the
-same rows and K = 1 or K = 16 plans of T = 50 steps. Prints the p50 and p99 of each request over
-all rounds and the server's CPU time a request; then the robot's /predict alone and beside a planner
+same rows and K = 1 or K = 16 plans of T = 50 steps, or K = 32 of T = 100 (the default limits).
+Prints the p50 and p99 of each request over all rounds and the server's CPU time a request (its
+own and its adapt and forecast processes'); then the robot's /predict alone and beside a planner
 (a process of its own at niceness 10, bench_population.py's `under_load`) that loops
 /predict/horizon at the default limits, K = 32 plans of T = 100; then, in this process, what
 a forecast alone costs (the plan forecaster, models/planned.py, and the window model rolled out,
@@ -26,7 +27,7 @@ from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_population import under_load  # noqa: E402
-from bench_service import RawClient, binary_support, cpu_seconds, latencies, start  # noqa: E402
+from bench_service import RawClient, binary_support, latencies, start, tree_cpu_seconds  # noqa: E402
 
 from airhockey import Plans  # noqa: E402
 from models import planned  # noqa: E402
@@ -42,6 +43,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--requests", type=int, default=1000)
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--forecast-processes", type=int, default=1, help="FASTADAPT_FORECAST_PROCESSES (0: threads)")
     a = ap.parse_args()
 
     d = simulate_dataset(n_users=1, seed=123, trials=(8, 8), plans=Plans())
@@ -57,12 +59,14 @@ def main() -> None:
     longest = [{**plan, "reference": (d.reference[t : t + 100] + 0.001 * i).tolist()} for i in range(32)]
 
     tmp = tempfile.mkdtemp()
-    proc, url = start("sync_variant:app", {"FASTADAPT_DATABASE_URL": f"sqlite:///{tmp}/s.db"})
+    env = {"FASTADAPT_DATABASE_URL": f"sqlite:///{tmp}/s.db", "FASTADAPT_FORECAST_PROCESSES": str(a.forecast_processes)}
+    proc, url = start("sync_variant:app", env)
     key = json.loads(Path(f"{tmp}/s.keys.json").read_text())["operator"]
     cases = {
         "/predict with 9 `recent` rows": ("/predict", now),
         "/predict/horizon, K = 1 plan of T = 50": ("/predict/horizon", {**now, "plan": plan}),
         "/predict/horizon, K = 16 plans of T = 50": ("/predict/horizon", {**now, "plans": shifted}),
+        "/predict/horizon, K = 32 plans of T = 100": ("/predict/horizon", {**now, "plans": longest}),
     }
     lat = {c: [] for c in cases}
     cpu = {c: [] for c in cases}
@@ -70,9 +74,9 @@ def main() -> None:
         latencies(url, "/adapt", binary_support("eps", support), 3, key)
         for _ in range(a.rounds):
             for c, (path, body) in cases.items():
-                before = cpu_seconds(proc.pid)
+                before = tree_cpu_seconds(proc.pid)
                 lat[c].append(latencies(url, path, body, a.requests, key))
-                cpu[c].append((cpu_seconds(proc.pid) - before) / (a.requests + min(200, a.requests)) * 1e3)
+                cpu[c].append((tree_cpu_seconds(proc.pid) - before) / (a.requests + min(200, a.requests)) * 1e3)
         beside = {"alone": latencies(url, "/predict", now, a.requests, key)}
         planner = (plan_loop, url, key, json.dumps({**now, "plans": longest}).encode())
         beside["beside a planner looping K = 32, T = 100"] = under_load(url, key, now, a.requests, [planner])[0]

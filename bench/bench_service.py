@@ -183,6 +183,24 @@ def cpu_seconds(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
 
 
+def tree_cpu_seconds(pid: int) -> float:
+    """cpu_seconds of a process and of every process below it (a server's adapt and forecast
+    processes work for its requests too)."""
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:  # gone meanwhile
+            continue
+        children.setdefault(int(fields[1]), []).append(int(stat.parent.name))
+    total, todo = 0.0, [pid]
+    while todo:
+        p = todo.pop()
+        total += cpu_seconds(p) or 0.0
+        todo += children.get(p, [])
+    return total
+
+
 def wrk(url: str, script: str, seconds: float, pid: int, cpu: int | None = None) -> tuple[float, float | None]:
     """Requests/s with 8 connections, and the server's CPU microseconds per request; with `cpu`,
     wrk runs on that core only."""

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import orjson
+from threadpoolctl import threadpool_limits
 
 from models.folded import FoldedPredictor
 from models.horizon import Kinematics, forecast, window_of
@@ -79,10 +80,13 @@ class Rolled:
 _forecaster: Forecaster | None = None  # this process's (set by `initialize` or `start`)
 
 
-def initialize(forecaster: Forecaster, parent: int, nice: int) -> None:
+def initialize(forecaster: Forecaster, parent: int, nice: int, blas_threads: int) -> None:
     global _forecaster
     die_with(parent)
     os.nice(nice)  # beside a control loop's predictions, the scheduler should favour the serving process
+    # A spawned process starts with a BLAS thread a core, which spin between a forecast's products
+    # on the cores the serving process needs; the serving process's own count, as it runs them.
+    threadpool_limits(blas_threads, user_api="blas")
     _forecaster = forecaster
 
 
@@ -101,7 +105,7 @@ def start(runtime: "Runtime", settings, parent: int, hand_bound: float) -> Offlo
     return Offload(
         settings.forecast_processes,
         initialize,
-        (forecaster, parent, settings.adapt_nice),
+        (forecaster, parent, settings.adapt_nice, settings.blas_threads),
         settings.adapt_deadline_s,
         settings.adapt_queue_limit,
         spare=False,

@@ -156,17 +156,17 @@ class InputContract:
         t = len(plans[0].reference)
         if not 1 <= t <= self.max_horizon:
             raise BadInput(f"{name}.reference", f"needs 1 to {self.max_horizon} steps, got {t}")
-        refs = []
-        for i, p in enumerate(plans):
-            where = f"{name}.reference" if body.plan is not None else f"{name}[{i}].reference"
-            if len(p.reference) != t:
-                raise BadInput(
-                    where, f"every plan has the same T steps: the first has {t}, this one {len(p.reference)}"
-                )
-            refs.append(self.rows(where, p.reference, "human", t))
+        refs = _stacked([p.reference for p in plans], (len(plans), t, self.dims["human"]), self.bounds["human"])
+        if refs is None:  # some plan is wrong: found plan by plan, for the error that names it
+            for i, p in enumerate(plans):
+                where = f"{name}.reference" if body.plan is not None else f"{name}[{i}].reference"
+                if len(p.reference) != t:
+                    why = f"every plan has the same T steps: the first has {t}, this one {len(p.reference)}"
+                    raise BadInput(where, why)
+                self.rows(where, p.reference, "human", t)
         gains = np.array([[p.gains.stiffness, p.gains.damping, p.gains.force_limit] for p in plans], np.float32)
         self.check_gains(name if body.plan is not None else f"{name}[{{}}]", gains)
-        return np.stack(refs), gains, body.plan is not None
+        return refs.astype(np.float32), gains, body.plan is not None
 
     def plan_tensors(self, reference: np.ndarray | None, gains: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """Plans sent as arrays (the Open Inference Protocol): references (K, T, dh) and gains (K, 3),
@@ -343,6 +343,16 @@ def batch_body(contract: InputContract, content_type: str, raw: bytes):
     """A /predict/batch body → (user id, rows, recent rows or None), checked."""
     body = parse_json(content_type, raw, PredictBatchRequest)
     return (body.user_id, *contract.batch(body))
+
+
+def _stacked(rows: list, shape: tuple[int, ...], bound: float) -> np.ndarray | None:
+    """K plans' references as one array in one conversion (K conversions of T rows cost a K = 16
+    forecast a quarter of a millisecond), or None where any is not of `shape` or within ±bound."""
+    try:
+        a = np.asarray(rows, dtype=np.float64)
+    except (ValueError, TypeError):
+        return None
+    return a if a.shape == shape and (np.abs(a) <= bound).all() else None  # NaN fails this too
 
 
 def _forecaster_limits(settings, served: dict) -> dict | None:
