@@ -27,14 +27,7 @@ def digest(path: Path) -> str:
 
 def save(stem, net: FastAdaptNet, norm: Normalizer, adapt: AdaptConfig, method: str, info: dict) -> str:
     """Write both files; returns the model version."""
-    weights, meta = paths(stem)
-    weights.parent.mkdir(parents=True, exist_ok=True)
-    save_file({k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}, str(weights))
-    sha = digest(weights)
     doc = {
-        "format": FORMAT,
-        "model_version": sha[:16],
-        "weights_sha256": sha,
         "method": method,
         "net": net.config.to_dict(),
         "uses_embedding": net.predictor.embedding_dim > 0,
@@ -43,6 +36,17 @@ def save(stem, net: FastAdaptNet, norm: Normalizer, adapt: AdaptConfig, method: 
         "normalization": norm.to_dict(),
         **info,
     }
+    return write(stem, net.state_dict(), doc)
+
+
+def write(stem, tensors: dict, doc: dict) -> str:
+    """Any model's two files: its tensors, then its JSON headed by the format, the version and the
+    weights' digest. Returns the model version."""
+    weights, meta = paths(stem)
+    weights.parent.mkdir(parents=True, exist_ok=True)
+    save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(weights))
+    sha = digest(weights)
+    doc = {"format": FORMAT, "model_version": sha[:16], "weights_sha256": sha, **doc}
     meta.write_text(json.dumps(doc, indent=2))
     return doc["model_version"]
 

@@ -20,15 +20,14 @@ One `PlanNet` is trained (torch) and served as numpy arrays (`PlanForecaster`): 
 products for K plans, with no loop over the steps.
 """
 
-import json
 from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 from torch import nn
 
-from models.checkpoint import FORMAT, CheckpointError, describe, digest
+from models.checkpoint import CheckpointError, describe, digest, write
 from models.files import paths
 from models.horizon import Kinematics, guidance_force
 
@@ -233,14 +232,7 @@ def steps_of(doc: dict) -> int:
 
 def save(stem, net: PlanNet, stats: PlanStats, kin: Kinematics, training: dict, regions: dict | None = None) -> str:
     """NAME.safetensors + NAME.json (the checkpoint contract); returns the model version."""
-    weights, meta = paths(stem)
-    weights.parent.mkdir(parents=True, exist_ok=True)
-    save_file({k: v.detach().contiguous() for k, v in net.state_dict().items()}, str(weights))
-    sha = digest(weights)
     doc = {
-        "format": FORMAT,
-        "model_version": sha[:16],
-        "weights_sha256": sha,
         "method": METHOD,
         "plan_net": asdict(net.config),
         "stats": stats.to_dict(),
@@ -248,8 +240,7 @@ def save(stem, net: PlanNet, stats: PlanStats, kin: Kinematics, training: dict, 
         "training": training,
         "regions": regions,
     }
-    meta.write_text(json.dumps(doc, indent=1))
-    return doc["model_version"]
+    return write(stem, net.state_dict(), doc)
 
 
 def load(stem) -> PlanForecaster:

@@ -9,13 +9,12 @@ from pathlib import Path
 
 import numpy as np
 
-from models import checkpoint
 from models.files import SHIPPED_WINDOW
 from models.horizon import Kinematics
-from research.data import Dataset, load_npz
+from research.data import Dataset
 from research.horizon import evaluation as ev
 from research.horizon.planned import calibrate, train_planned
-from research.horizon.problems import ProblemSource, start_rows, support_split
+from research.horizon.problems import ProblemSource, dataset, human_std, start_rows, support_split
 
 COVERAGE_STEPS = (5, 10, 20, 50)
 
@@ -45,13 +44,9 @@ def run(data, pairs, calibration, test, test_pairs, seeds, runs, cells_dir, step
     runs, cells_dir = Path(runs), Path(cells_dir)
     runs.mkdir(parents=True, exist_ok=True)
     cells_dir.mkdir(parents=True, exist_ok=True)
-    d, p = load_npz(data), load_npz(pairs)
-    d.meta["path"], p.meta["path"] = str(data), str(pairs)
-    cal = load_npz(calibration)
-    cal.meta["path"] = str(calibration)
-    t, tp = load_npz(test), load_npz(test_pairs)
+    d, p, cal, t, tp = (dataset(f) for f in (data, pairs, calibration, test, test_pairs))
     kin = Kinematics.from_dict(d.meta["kinematics"])
-    human_std = np.asarray(checkpoint.describe(SHIPPED_WINDOW)["normalization"]["std"]["human"])
+    unit = human_std(SHIPPED_WINDOW)
     for seed in seeds:
         stem = runs / f"planned_s{seed}"
         if not stem.with_suffix(".json").exists():
@@ -69,7 +64,7 @@ def run(data, pairs, calibration, test, test_pairs, seeds, runs, cells_dir, step
             "planned": ev.Planned(stem, SHIPPED_WINDOW),
             "planned_population": ev.Planned(stem, SHIPPED_WINDOW, population=True),
         }
-        cells = ev.cells(forecasters, t, tp, seed, human_std)
+        cells = ev.cells(forecasters, t, tp, seed, unit)
         regions = region_cells(forecasters["planned"], t, seed)
         version = json.loads(stem.with_suffix(".json").read_text())["model_version"]
         doc = {
@@ -109,11 +104,9 @@ def choose(data, pairs, validation, validation_pairs, runs, out, log=print) -> d
     the unseen people of the table): the mean of contrast at 50 steps over the outcome gap and of
     FDE at 20 steps over constant velocity's, pooled over people. Writes `out` (committed)."""
     runs = Path(runs)
-    d, p = load_npz(data), load_npz(pairs)
-    d.meta["path"], p.meta["path"] = str(data), str(pairs)
-    v, vp = load_npz(validation), load_npz(validation_pairs)
+    d, p, v, vp = (dataset(f) for f in (data, pairs, validation, validation_pairs))
     kin = Kinematics.from_dict(d.meta["kinematics"])
-    human_std = np.asarray(checkpoint.describe(SHIPPED_WINDOW)["normalization"]["std"]["human"])
+    unit = human_std(SHIPPED_WINDOW)
     rows = []
     for c in CANDIDATES:
         stem = runs / _name(c)
@@ -133,7 +126,7 @@ def choose(data, pairs, validation, validation_pairs, runs, out, log=print) -> d
             "constant_velocity": ev.Kinematic(1, kin, len(kin.hand_position)),
             "planned": ev.Planned(stem, SHIPPED_WINDOW),
         }
-        cells = ev.cells(f, v, vp, 0, human_std)
+        cells = ev.cells(f, v, vp, 0, unit)
         mean = {
             k: float(np.mean([x[k] for x in cells["planned"].values()]))
             for k in ("fde5_mm", "fde20_mm", "contrast50_mm", "outcome_gap50_mm")

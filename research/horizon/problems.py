@@ -8,8 +8,21 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from models import checkpoint
 from models.window import segment_starts
-from research.data import Dataset
+from research.data import Dataset, load_npz
+
+
+def dataset(path) -> Dataset:
+    """A dataset file, its path in its metadata (a checkpoint trained on it records it)."""
+    d = load_npz(path)
+    d.meta["path"] = str(path)
+    return d
+
+
+def human_std(stem) -> np.ndarray:
+    """The paper's unit of the hand: the SD of its position over a model's training people."""
+    return np.asarray(checkpoint.describe(stem)["normalization"]["std"]["human"])
 
 
 def joined(d: Dataset) -> np.ndarray:

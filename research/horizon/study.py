@@ -5,13 +5,10 @@ exists), then writes that seed's cells (skipped likewise): one JSON per seed, co
 import json
 from pathlib import Path
 
-import numpy as np
-
-from models import checkpoint
 from models.files import SHIPPED, SHIPPED_OURS_WINDOW, SHIPPED_WINDOW
 from models.horizon import Kinematics
-from research.data import load_npz
 from research.horizon import evaluation as ev
+from research.horizon.problems import dataset, human_std
 from research.horizon.training import rollout_tune, train_direct
 
 # The rows of the table, in order: (name, what it is).
@@ -47,11 +44,9 @@ def run(data, test, pairs, seeds, runs, cells_dir, steps: int, direct_steps: int
     runs, cells_dir = Path(runs), Path(cells_dir)
     runs.mkdir(parents=True, exist_ok=True)
     cells_dir.mkdir(parents=True, exist_ok=True)
-    d = load_npz(data)
-    d.meta["path"] = str(data)
-    t, p = load_npz(test), load_npz(pairs)
+    d, t, p = dataset(data), dataset(test), dataset(pairs)
     kin = Kinematics.from_dict(d.meta["kinematics"])
-    human_std = np.asarray(checkpoint.describe(base)["normalization"]["std"]["human"])
+    unit = human_std(base)
     for seed in seeds:
         for name, hold in (("horizon", False), ("plan_blind", True)):
             if not (runs / f"{name}_s{seed}.json").exists():
@@ -64,7 +59,7 @@ def run(data, test, pairs, seeds, runs, cells_dir, steps: int, direct_steps: int
         if not out.exists():
             log(f"seed {seed}: evaluating")
             fs = forecasters(kin, runs, seed, base)
-            c = ev.cells(fs, t, p, seed, human_std)
+            c = ev.cells(fs, t, p, seed, unit)
             versions = {name: f.model.version for name, f in fs.items() if isinstance(f, ev.Rolled)}
             doc = {
                 "seed": seed,
