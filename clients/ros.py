@@ -6,7 +6,8 @@ Each tick (`sensor_msgs/JointState`, one named entry per number of the data cont
 `robot.0` …, `human.0` …) is one stream message; its prediction goes out stamped with the tick's
 time as a `geometry_msgs/PoseWithCovarianceStamped`, the region as the covariance. A plan
 (`nav_msgs/Path`, the reference of the next T steps; the gains are parameters) makes the next
-tick a forecast message, and the forecast goes out as a `nav_msgs/Path`. While the service is
+tick a forecast message, and the forecast goes out as a `nav_msgs/Path`, each step's region as a
+variance (`std_msgs/Float64MultiArray`). While the service is
 away the node publishes no prediction, says so on its status topic and reconnects.
 """
 
@@ -25,7 +26,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
-from std_msgs.msg import String
+from std_msgs.msg import Float64MultiArray, String
 
 from clients.client import Client, Plan, Timeouts
 from clients.errors import FastadaptError, StreamClosed
@@ -105,6 +106,7 @@ class FastadaptNode(Node):
         self.p = {name: self.get_parameter(name).value for name in PARAMETERS}  # read once a change, not a tick
         self.prediction = self.create_publisher(PoseWithCovarianceStamped, "~/prediction", ANSWER_QOS)
         self.forecast = self.create_publisher(Path, "~/forecast", ANSWER_QOS)
+        self.forecast_variance = self.create_publisher(Float64MultiArray, "~/forecast_variance", ANSWER_QOS)
         self.status = self.create_publisher(String, "~/status", STATUS_QOS)
         self.create_subscription(JointState, "~/tick", self._tick, TICK_QOS)
         self.create_subscription(Path, "~/plan", self._plan, TICK_QOS)
@@ -220,6 +222,12 @@ class FastadaptNode(Node):
             pose.pose.position.x, pose.pose.position.y, pose.pose.orientation.w = float(x), float(y), 1.0
             path.poses.append(pose)
         self.forecast.publish(path)
+        # Each step's region as the variance of x and of y, as the prediction's covariance has it
+        # (−1 where the model that forecast has none). Published after the path it belongs to.
+        region = forecast.region
+        unknown = [-1.0] * len(path.poses)
+        variances = [variance_of(r, region["level"]) for r in region["radius"]] if region else unknown
+        self.forecast_variance.publish(Float64MultiArray(data=variances))
 
     def _say(self, state: str, detail: str = "", **more) -> None:
         """Publish the status where it changed (not every tick)."""

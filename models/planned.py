@@ -112,7 +112,8 @@ def plan_features(s: PlanStats, kin: Kinematics, window, reference, gains, xp=np
 
 
 def positions_from(s: PlanStats, out, hand, cv, xp=np):
-    """Positions and velocities (B, T, dh) from the network's normalized deviations, inside the walls."""
+    """Positions (B, T, dh) from the network's normalized deviations, inside the walls, and the
+    position before each (the hand now before the first), from which a step's velocity follows."""
     pos = cv + out * s.step_std
     pos = xp.minimum(xp.maximum(pos, s.walls[0]), s.walls[1])
     prev = xp.concatenate([hand[:, None], pos[:, :-1]], 1)
@@ -256,6 +257,10 @@ def load(stem) -> PlanForecaster:
         net.load_state_dict(load_file(str(weights)))
         stats = PlanStats.from_dict(doc["stats"])
         kin = Kinematics.from_dict(doc["kinematics"])
+        if doc.get("regions"):  # what `region` reads, checked once here rather than on a request
+            r = doc["regions"]
+            np.asarray(r["quantiles"][f"{r['default_level']:g}"], np.float64)
+            float(r["population_scale"])
     except (KeyError, TypeError, RuntimeError, ValueError) as e:
         raise CheckpointError(f"{stem}: {e}") from e
     net.eval()

@@ -23,7 +23,7 @@ from nav_msgs.msg import Path  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
-from std_msgs.msg import String  # noqa: E402
+from std_msgs.msg import Float64MultiArray, String  # noqa: E402
 
 from clients.ros import ANSWER_QOS, LOCALHOST_DDS, STATUS_QOS, TICK_QOS, FastadaptNode, variance_of  # noqa: E402
 
@@ -62,6 +62,8 @@ class Cell:
         self.predictions, self.forecasts, self.statuses = queue.Queue(), queue.Queue(), queue.Queue()
         node.create_subscription(PoseWithCovarianceStamped, "/fastadapt/prediction", self.predictions.put, ANSWER_QOS)
         node.create_subscription(Path, "/fastadapt/forecast", self.forecasts.put, ANSWER_QOS)
+        self.variances = queue.Queue()
+        node.create_subscription(Float64MultiArray, "/fastadapt/forecast_variance", self.variances.put, ANSWER_QOS)
         node.create_subscription(
             String, "/fastadapt/status", lambda m: self.statuses.put(json.loads(m.data)), STATUS_QOS
         )
@@ -184,6 +186,10 @@ def test_a_plan_gets_the_forecast_of_predict_horizon(server, ros, planned_datase
         )
     np.testing.assert_allclose(got, want.positions, rtol=1e-5, atol=1e-5)
     assert [p.header.stamp.sec for p in forecast.poses] == list(range(300, 312))
+    # The region of each step, as the variance the prediction's covariance holds.
+    variances = cell.variances.get(timeout=WAIT_S).data
+    level = want.region["level"]
+    np.testing.assert_allclose(variances, [variance_of(r, level) for r in want.region["radius"]], rtol=1e-5)
 
 
 def test_the_person_is_a_parameter_changed_while_it_runs(server, ros, planned_dataset):
