@@ -100,7 +100,8 @@ def trained_horizon(trained_reptile_bias, planned_dataset, paired_dataset, tmp_p
 
     stem = tmp_path_factory.mktemp("ckpt_horizon") / "horizon"
     quiet = lambda m: None  # noqa: E731
-    train_planned(trained_reptile_bias, planned_dataset, paired_dataset, 20, 0, stem, batch=32, pair_batch=8, log=quiet)
+    small = dict(batch=32, pair_batch=8, width=64)
+    train_planned(trained_reptile_bias, planned_dataset, paired_dataset, 20, 0, stem, log=quiet, **small)
     calibrate(stem, trained_reptile_bias, planned_dataset, 0)
     return stem
 

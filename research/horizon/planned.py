@@ -105,6 +105,7 @@ def train_planned(
     pair_batch: int = 128,
     lr: float = 1e-3,
     weight_decay: float = 0.0,
+    width: int = 512,
     log=print,
 ) -> PlanForecaster:
     """Train a PlanNet on `plans` (segments) and `pairs` (counterfactual pairs) of the same people;
@@ -122,6 +123,7 @@ def train_planned(
         base.window,
         horizon,
         deltas.shape[1],
+        width=width,
     )
     source, pair_source = Rows(plans, c.window, horizon), Rows(pairs, c.window, horizon)
     stats = fit_stats(plans, kin, c, source, deltas, rng)

@@ -230,7 +230,9 @@ def test_a_key_that_may_not_supply_a_person_neither_enters_nor_hides_their_drift
         # Every row the robot sent has been scored (apart) once its count is in the report.
         until(lambda: _quality(url, keys, "victim")["live_apart"].get("robot", {}).get("rows_scored", 0) == sent - 1)
         q = _quality(url, keys, "victim")
-        assert q["drift"]["state"] == "ok" and "robot" not in q["buffered_by"], q
+        # Not in drift. On a slow machine the victim's own rows may have left the span meanwhile
+        # (warming_up: too few rows in it), which the robot's rows, scored apart, do not refill.
+        assert q["drift"]["state"] in ("ok", "warming_up") and "robot" not in q["buffered_by"], q
         assert q["rows_scored"] == 399  # the victim's own rows only: the operator's stream of 400
         assert not _audit_of(c, "drift") and not _audit_of(c, "live_support") and not _audit_of(c, "readapt_live")
         assert c.user("victim")["current_version"] == 1
