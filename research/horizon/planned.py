@@ -21,6 +21,7 @@ from models.api import Model
 from models.files import paths
 from models.horizon import Kinematics
 from models.planned import PlanConfig, PlanForecaster, PlanNet, PlanStats, plan_features, save
+from models.window import segment_starts
 from research.data import Dataset
 from research.horizon.evaluation import Planned, pair_starts
 from research.horizon.problems import ProblemSource, joined, segment_length, start_rows, support_split
@@ -37,8 +38,7 @@ class Rows:
     def __init__(self, d: Dataset, window: int, horizon: int):
         self.d, self.window, self.horizon = d, window, horizon
         self.rows = joined(d)
-        starts = np.r_[0, np.flatnonzero((np.diff(d.user) != 0) | (np.diff(d.episode) != 0)) + 1]
-        self.episode_start = np.repeat(starts, np.diff(np.r_[starts, len(d)]))
+        self.episode_start = segment_starts(d.user, d.episode)
 
     def at(self, t: np.ndarray):
         d, t = self.d, np.asarray(t)
