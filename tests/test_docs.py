@@ -55,3 +55,14 @@ def test_every_relative_link_of_a_doc_resolves():
 def test_every_path_a_docstring_or_comment_names_exists():
     gone = {f"{src.relative_to(ROOT)}: {p}" for src in _sources() for p in _missing(src.read_text())}
     assert not gone, sorted(gone)
+
+
+def test_the_architecture_page_names_every_module_of_the_service_layers():
+    """Each layer's row of docs/ARCHITECTURE.md names every module of its folder (a new module
+    without its line in the map fails here)."""
+    lines = (ROOT / "docs" / "ARCHITECTURE.md").read_text().splitlines()
+    rows = {line.split("|")[2].strip(" `"): line for line in lines if line.startswith("| ") and line.count("|") >= 4}
+    for folder in ("service/domain/", "service/store/"):
+        named = set(re.findall(r"`([\w/]+\.py)`", rows[folder]))
+        modules = {p.name for p in (ROOT / folder).glob("*.py") if p.name != "__init__.py"}
+        assert modules <= {Path(n).name for n in named}, f"{folder}: {sorted(modules - named)} not on the page"
