@@ -132,7 +132,12 @@ class PlanForecaster:
         # The region of every step (docs/RESULTS.md §13): a radius `quantile[k] · scale`, scale the
         # person's RMS one-step support error, calibrated on people the model was not trained on.
         self.regions = self.info.get("regions")
-        self._powers = None
+        # How the state moves while a plan longer than the horizon goes on from its own rows:
+        # M^j, the state's columns away from the hand after j steps, and the hand's columns.
+        m, self._hand, self._origin = kin.matrices(net.config.row_dim - 2 * net.config.human_dim, net.config.human_dim)
+        self._powers = np.stack(
+            [np.linalg.matrix_power(m.astype(np.float64), j) for j in range(net.config.horizon + 1)]
+        )
 
     def forecast(self, window: np.ndarray, reference: np.ndarray, gains: np.ndarray, delta: np.ndarray):
         """One present, K plans: window (H, Σd), reference (K, T, dh), gains (K, 3), delta (P,) →
@@ -160,11 +165,8 @@ class PlanForecaster:
         """The last H rows of a forecast horizon as a window holds them: row (B, Σd) at its start;
         the hand's columns from the forecast, the rest moved by the kinematics (models/horizon.py);
         the force of each row from its step of the plan (`reference` from the first of these rows)."""
-        kin, c = self.kinematics, self.config
+        c = self.config
         h, n = c.window, pos.shape[1]
-        if self._powers is None:  # M^j: the state's columns away from the hand after j steps
-            m, self._hand, self._origin = kin.matrices(c.row_dim - 2 * c.human_dim, c.human_dim)
-            self._powers = np.stack([np.linalg.matrix_power(m.astype(np.float64), j) for j in range(n + 1)])
         ds = c.row_dim - 2 * c.human_dim
         steps = np.arange(n - h + 1, n + 1)  # rows at t+j: the hand forecast at step j − 1
         u = np.concatenate([pos[:, steps - 1], vel[:, steps - 1]], -1)
