@@ -38,8 +38,8 @@ from service.domain.runtime import Models  # noqa: E402
 from service.http.observe import Observe  # noqa: E402
 from service.store import queries  # noqa: E402
 from service.store.db import make_engine, session_factory  # noqa: E402
-from service.store.keys import Caller  # noqa: E402
 from service.store.migrate import upgrade_to_head  # noqa: E402
+from service.values import Caller, NewEmbedding  # noqa: E402
 
 PG = os.environ.get("FASTADAPT_BENCH_PG", "postgresql://postgres@127.0.0.1:5432/test")
 
@@ -48,7 +48,7 @@ def readapt_seconds(url: str, model: Model, support: dict, people: int) -> tuple
     engine = make_engine(url)
     upgrade_to_head(engine)
     sessions = session_factory(engine, write=True)
-    old = queries.NewEmbedding(np.zeros(32), "an-older-model", 1.0, 1.0, support)
+    old = NewEmbedding(np.zeros(32), "an-older-model", 1.0, 1.0, support)
     for i in range(people):
         with sessions() as s:
             queries.add_embedding(s, f"p{i:05d}", old, Caller("bench", "operator"), 100)

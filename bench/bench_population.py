@@ -46,7 +46,7 @@ def populate(url: str, people: int, support: dict) -> None:
     from models.api import Model
     from models.contract import GROUPS
     from service.settings import Settings
-    from service.start import open_store
+    from service.start.prepare import open_store
     from service.store.orm import Embedding, User
 
     model = Model()

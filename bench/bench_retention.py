@@ -26,8 +26,8 @@ from bench_service import binary_support, latencies  # noqa: E402
 from research.simulated import simulate_dataset  # noqa: E402
 from service.store import queries  # noqa: E402
 from service.store.db import make_engine, session_factory  # noqa: E402
-from service.store.keys import Caller  # noqa: E402
 from service.store.orm import Change  # noqa: E402
+from service.values import Caller, NewEmbedding  # noqa: E402
 
 
 def writer(url: str, first: int, n: int, retention: float, done) -> None:
@@ -38,7 +38,7 @@ def writer(url: str, first: int, n: int, retention: float, done) -> None:
                (("state", 12), ("robot", 2), ("human", 2), ("next_human", 2))}  # fmt: skip
     caller, last = Caller("bench", "operator"), time.monotonic()
     for i in range(first, first + n):
-        new = queries.NewEmbedding(rng.normal(size=32), "bench", 1.0, 0.5, support)
+        new = NewEmbedding(rng.normal(size=32), "bench", 1.0, 0.5, support)
         with sessions() as s:
             queries.add_embedding(s, f"u{i % 5000}", new, caller, 3)
         if time.monotonic() - last > 1:

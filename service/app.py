@@ -1,8 +1,9 @@
-"""The FastAPI application: `create_app` (the factory every server starts from) prepares the model
-and the store (service/start.py), then `build_app` puts the routes of its plane, the error handlers
-and the middleware together."""
+"""The FastAPI application: `create_app` (the factory every server starts from) prepares the models
+and the store (service/start/prepare.py), `build_app` puts the routes of its plane, the error
+handlers and the middleware together, and its lifespan builds the services (service/start/server.py)."""
 
-from contextlib import asynccontextmanager
+from collections.abc import AsyncIterator, Callable
+from contextlib import AbstractAsyncContextManager, asynccontextmanager
 
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
@@ -10,15 +11,15 @@ from fastapi.middleware.trustedhost import TrustedHostMiddleware
 from fastapi.openapi.utils import get_openapi
 from fastapi.staticfiles import StaticFiles
 
-from service import start
 from service.http import handlers, observe, planes
 from service.http.access import SCHEME
 from service.http.inputs import InputContract
 from service.http.limits import BodyLimit, document_limits
 from service.http.routes import dashboard, oip
 from service.settings import Settings
-from service.store.migrate import head_revision
+from service.start import prepare, server
 
+Lifespan = Callable[[FastAPI], AbstractAsyncContextManager[None]]
 BODIES = {
     "/adapt": "adapt",
     "/predict": "row",
@@ -29,15 +30,15 @@ BODIES = {
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     """A server's app; a setting, checkpoint or store it cannot use ends it here with one line."""
-    prepared = start.prepare(settings)
+    prepared = prepare.prepare(settings)
 
     @asynccontextmanager
-    async def lifespan(app: FastAPI):
-        services = start.start(app, prepared)
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        app.state.services = services = server.build(prepared)
         yield
-        start.stop(services)
+        server.stop(services)
 
-    return build_app(prepared.settings, lifespan)
+    return build_app(prepared.settings, prepared.contract, lifespan)
 
 
 def _robots_first(route) -> bool:
@@ -46,9 +47,8 @@ def _robots_first(route) -> bool:
     return not (path.startswith("/predict") or (path.startswith("/v2/models/") and path.endswith("/infer")))
 
 
-def build_app(settings: Settings, lifespan=None) -> FastAPI:
+def build_app(settings: Settings, contract: InputContract, lifespan: Lifespan | None = None) -> FastAPI:
     """The app without its start-up (what `fastadapt openapi` documents)."""
-    contract = InputContract.of_checkpoint(settings.checkpoint, settings)
     app = FastAPI(
         title="fastadapt",
         version="0.1.0",
@@ -62,8 +62,6 @@ def build_app(settings: Settings, lifespan=None) -> FastAPI:
         telemetry={"tracing": False, "metrics": False, "logs": False, "operation_spans": False},
     )
     observe.withhold_queries()
-    app.state.settings, app.state.contract, app.state.schema_head = settings, contract, head_revision()
-    app.state.stream_origins = frozenset(settings.stream_origins) | frozenset(settings.cors_origins)
     serves, refuses = planes.served(settings.plane)
     if dashboard.router in serves:
         static = dashboard.WithPageHeaders(StaticFiles(directory=dashboard.PAGE))

@@ -8,7 +8,7 @@ import sys
 from contextlib import contextmanager
 from pathlib import Path
 
-from service.start import StartupError, load_models, load_settings, open_store, preflight
+from service.start.prepare import StartupError, load_models, load_settings, open_store, preflight
 
 
 def add_commands(sub) -> None:
@@ -91,7 +91,8 @@ def _openapi(a) -> None:
     from service.app import build_app
     from service.settings import Settings
 
-    spec = json.dumps(build_app(Settings.model_construct()).openapi(), indent=2) + "\n"
+    settings = Settings.model_construct()
+    spec = json.dumps(build_app(settings, _contract(settings)).openapi(), indent=2) + "\n"
     if a.out == "-":
         sys.stdout.write(spec)
     else:
@@ -107,13 +108,18 @@ def _add_asyncapi(sub) -> None:
 
 def _asyncapi(a) -> None:
     from service.http.asyncapi import asyncapi
-    from service.http.inputs import InputContract
     from service.settings import Settings
 
-    settings = Settings.model_construct()
-    spec = json.dumps(asyncapi(InputContract.of_checkpoint(settings.checkpoint, settings)), indent=2) + "\n"
+    spec = json.dumps(asyncapi(_contract(Settings.model_construct())), indent=2) + "\n"
     Path(a.out).write_text(spec)
     print(f"wrote {a.out}")
+
+
+def _contract(settings):
+    """What the served models let a body hold, as a server with these settings documents it."""
+    from service.http.inputs import InputContract
+
+    return InputContract.of(load_models(settings), settings)
 
 
 @contextmanager
@@ -141,7 +147,7 @@ def _readapt(a) -> int:
     import torch
 
     from service.domain.readapt import ProgressBar, readapt_all
-    from service.store.keys import Caller
+    from service.values import Caller
 
     settings = load_settings(_given(database_url=a.database_url, checkpoint=a.checkpoint))
     torch.set_num_threads(a.threads)

@@ -6,7 +6,8 @@ process reloads its key ring from the store whenever the change feed reports a k
 """
 
 from service.errors import Forbidden, Unauthorized
-from service.store.keys import ROLES, Caller, key_hash
+from service.store.keys import ROLES, key_hash
+from service.values import Caller
 
 ANONYMOUS = Caller("anonymous", "operator")  # every caller when auth is off (loopback only)
 

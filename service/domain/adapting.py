@@ -10,7 +10,7 @@ from models.api import Model
 from models.contract import GROUPS
 from service.domain.runtime import Models
 from service.errors import BadInput
-from service.store import queries
+from service.values import NewEmbedding
 
 log = logging.getLogger("fastadapt")
 
@@ -24,7 +24,7 @@ def usable(phi: np.ndarray, report) -> bool:
     return bool(np.isfinite(phi).all() and np.isfinite([report.support_mse_before, report.support_mse_after]).all())
 
 
-def new_embedding(models: Models, support: dict[str, np.ndarray]) -> queries.NewEmbedding | None:
+def new_embedding(models: Models, support: dict[str, np.ndarray]) -> NewEmbedding | None:
     """A support set's embedding under the served model, ready to store (None if not usable), and
     under the window model beside it where the support came with episodes: only then are its rows
     known to be steps in time order, which a window reads."""
@@ -49,10 +49,10 @@ def new_embedding(models: Models, support: dict[str, np.ndarray]) -> queries.New
         else:  # the served model's embedding still serves every client
             log.warning("the window model gave non-finite numbers for a support set; stored without its embedding")
     m = models.model
-    return queries.NewEmbedding(phi, m.version, report.support_mse_before, report.support_mse_after, support, window)
+    return NewEmbedding(phi, m.version, report.support_mse_before, report.support_mse_after, support, window)
 
 
-def adapted(models: Models, support: dict[str, np.ndarray]) -> tuple[queries.NewEmbedding, float]:
+def adapted(models: Models, support: dict[str, np.ndarray]) -> tuple[NewEmbedding, float]:
     """The embedding of a support set, ready to store, and the seconds the adaptation took."""
     t0 = time.perf_counter()
     new = new_embedding(models, support)

@@ -1,43 +1,34 @@
 """What live quality does when a person's drift test signals (service/domain/quality.py): count it,
 log it, audit it where this process writes (not on the predict plane) and, with
-FASTADAPT_AUTO_READAPT, re-adapt the person from their allowed live rows: one attempt at a time,
-and at most one version per person per FASTADAPT_AUTO_READAPT_INTERVAL_S. The re-adaptation itself
-runs off the serving thread through `readapt` (start-up passes the offload seam's call)."""
+FASTADAPT_AUTO_READAPT, re-adapt the person from their allowed live rows (service/domain/people.py
+`Readapting`, the route's use case): one attempt at a time, and at most one version per person per
+FASTADAPT_AUTO_READAPT_INTERVAL_S."""
 
 import asyncio
 import logging
 import math
 import time
-from collections.abc import Awaitable, Callable
 
 from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.orm import Session, sessionmaker
 
 from service import metrics
-from service.domain.quality import allowed_live_support, record_drift
-from service.domain.readapt import CannotReadapt, Live
+from service.domain.people import Readapting
+from service.domain.quality import LiveQuality, record_drift
 from service.errors import ServiceError
 from service.settings import Settings
-from service.store.keys import AUTOMATIC, Caller
+from service.store.keys import AUTOMATIC
+from service.values import Caller
 
 log = logging.getLogger("fastadapt")
 AUTO_READAPT = Caller(AUTOMATIC, "operator")  # who the audit trail says made an automatic re-adaptation
 
 
 class DriftPolicy:
-    """The callbacks live quality is built with (`on_drift`, `on_scored`); `quality` is set once it
-    exists, since it is built with them."""
+    """The callbacks live quality is built with (`on_drift`, `on_scored`)."""
 
-    def __init__(
-        self,
-        runtime,
-        keys,
-        write_sessions,
-        settings: Settings,
-        readapt: Callable[[str, tuple[str, str], Live], Awaitable],
-    ):
-        self.runtime, self.keys, self.write_sessions, self.settings = runtime, keys, write_sessions, settings
-        self.readapt = readapt
-        self.quality = None
+    def __init__(self, readapting: Readapting, write_sessions: sessionmaker[Session], settings: Settings):
+        self.readapting, self.write_sessions, self.settings = readapting, write_sessions, settings
         self.writes = settings.plane != "predict"
         self.loop = asyncio.get_running_loop()
         self._last_auto: dict[str, float] = {}  # person → when an automatic re-adaptation last made a version
@@ -48,7 +39,8 @@ class DriftPolicy:
         if ratio is not None:
             metrics.LIVE_RATIO.observe(ratio)
 
-    def on_drift(self, user_id: str, event: str, report: dict) -> None:
+    def on_drift(self, books: LiveQuality, user_id: str, event: str, report: dict) -> None:
+        """`books`: the live quality that saw the drift, whose rows a re-adaptation takes."""
         metrics.DRIFT_EVENTS.labels(event).inc()
         log.warning(
             "%s %s drift: live MSE %.3g, support MSE %.3g", user_id, event, report["live_mse"], report["support_mse"]
@@ -60,22 +52,17 @@ class DriftPolicy:
         if event == "entered" and self.settings.auto_readapt and user_id not in self._trying:
             if now - self._last_auto.get(user_id, -math.inf) >= self.settings.auto_readapt_interval_s:
                 self._trying.add(user_id)
-                self.loop.create_task(self.auto_readapt(user_id))
+                self.loop.create_task(self.auto_readapt(books, user_id))
 
-    async def auto_readapt(self, user_id: str) -> None:
+    async def auto_readapt(self, books: LiveQuality, user_id: str) -> None:
         """One attempt; only one that made a version spends the person's interval (a refused or
         failed one leaves the next drift free to try)."""
         try:
-            version = self.runtime.cached(user_id).embedding_version
-            support, detail = await allowed_live_support(self.quality, self.keys, self.write_sessions, user_id)
-            live = Live(support, version, self.settings.min_support, detail)
-            row, _ = await self.readapt(user_id, (AUTO_READAPT.name, AUTO_READAPT.role), live)
-        except (ServiceError, CannotReadapt, SQLAlchemyError) as e:
+            new = await self.readapting(user_id, AUTO_READAPT, live_from=books)
+        except (ServiceError, SQLAlchemyError) as e:
             log.warning("could not re-adapt %s from live rows: %s", user_id, e)
             return
         finally:
             self._trying.discard(user_id)
-        if row is not None:
-            self._last_auto[user_id] = time.monotonic()
-            self.runtime.remember(row)
-            log.warning("re-adapted %s from %d live rows: version %d", user_id, len(support["state"]), row.version)
+        self._last_auto[user_id] = time.monotonic()
+        log.warning("re-adapted %s from %d live rows: version %d", user_id, new.n_support, new.version)

@@ -4,8 +4,12 @@ and the nearest people of a person. Both read the runtime's cache, so they cost 
 import threading
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from service.domain.runtime import Runtime
 
 
 @dataclass(frozen=True)
@@ -74,7 +78,7 @@ class Snapshot:
     sq: np.ndarray  # (n,) squared norms of phi, for distances by one matrix product
     index: dict[str, int]
     map: EmbeddingMap
-    map_json: bytes  # GET /dashboard/map's answer, encoded once
+    shown: np.ndarray  # the rows of `map` a dashboard draws: at most the cache's max_points, evenly spaced
     made_at: float = 0.0  # time.monotonic() when it was read from the cache
 
 
@@ -83,10 +87,11 @@ class SpaceCache:
     once and, when the served embeddings changed since it was made, starts a rebuild in a thread
     (one at a time, at most once per `interval_s`), so a dashboard that polls while people are
     registered never makes a robot wait for a sort, a PCA and an encoding of every person. The
-    first snapshot is built at start-up."""
+    first snapshot is built at start-up. A map shows at most `max_points` people, evenly spaced over
+    the served table when there are more (a scatter of more is unreadable)."""
 
-    def __init__(self, runtime, encode, interval_s: float = 2.0):
-        self.runtime, self.encode, self.interval_s = runtime, encode, interval_s
+    def __init__(self, runtime: "Runtime", max_points: int, interval_s: float = 2.0):
+        self.runtime, self.max_points, self.interval_s = runtime, max_points, interval_s
         self._lock = threading.Lock()
         self._building = False
         self._started = time.monotonic()
@@ -96,8 +101,9 @@ class SpaceCache:
         gen = self.runtime.generation  # read first: a change during the build makes the next one
         made = time.monotonic()
         ids, phi, index = self.runtime.embeddings()
-        m = pca_map(ids, phi, gen)
-        return Snapshot(ids, phi, np.einsum("ij,ij->i", phi, phi), index, m, self.encode(m), made)
+        m, n = pca_map(ids, phi, gen), len(ids)
+        shown = np.linspace(0, n - 1, self.max_points).round().astype(int) if n > self.max_points else np.arange(n)
+        return Snapshot(ids, phi, np.einsum("ij,ij->i", phi, phi), index, m, shown, made)
 
     def get(self) -> Snapshot:
         snap = self._snap

@@ -9,6 +9,7 @@ and within milliseconds on PostgreSQL (docs/BENCHMARKS.md measures both).
 
 import logging
 import threading
+from collections.abc import Callable
 
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
@@ -45,11 +46,13 @@ class ChangeFeed:
         keys: KeyRing,
         interval_s: float,
         listen_url: str | None = None,
-        on_sync=None,
-        on_error=None,
+        on_sync: Callable[[], None] = lambda: None,
+        on_error: Callable[[], None] = lambda: None,
+        on_forget: Callable[[str, int], None] = lambda user_id, version: None,
     ):
         """`listen_url`: a libpq URL to LISTEN on (PostgreSQL); None polls only. `on_sync()` runs
-        after every successful read of the feed, `on_error()` after a failed one."""
+        after every successful read of the feed, `on_error()` after a failed one, `on_forget(user
+        id, version)` after the cache forgot a person deleted (live quality's books forget them too)."""
         self.engine, self.sessions, self.runtime, self.keys, self.interval_s = (
             engine,
             sessions,
@@ -59,7 +62,7 @@ class ChangeFeed:
         )
         self._conn = None  # the connection the polls use, opened on the first one
         self._last = 0
-        self.listen_url, self.on_sync, self.on_error = listen_url, on_sync, on_error
+        self.listen_url, self.on_sync, self.on_error, self.on_forget = listen_url, on_sync, on_error, on_forget
         self.seq = 0
         self.healthy = True  # False while the store cannot be read
         self._wake = threading.Event()
@@ -75,7 +78,10 @@ class ChangeFeed:
             rows = queries.serving_rows(s, self.runtime.model.version)
             for row in rows:
                 self.runtime.remember(row)
-            self.runtime.keep_only({row.user_id for row in rows})  # a reload also forgets the deleted
+            for user_id, version in self.runtime.keep_only(
+                {row.user_id for row in rows}
+            ):  # a reload forgets the deleted
+                self.on_forget(user_id, version)
             self.keys.replace(queries.active_keys(s))
 
     def catch_up(self) -> int:
@@ -99,6 +105,7 @@ class ChangeFeed:
             for kind, subject, version in changes:
                 if kind == "delete":
                     self.runtime.forget(subject, version)
+                    self.on_forget(subject, version)
             if len(behind) > _MANY:
                 with self.sessions() as s:
                     for row in queries.serving_rows(s, self.runtime.model.version):
@@ -184,13 +191,11 @@ class ChangeFeed:
         if not self.healthy:
             log.warning("change feed: the store answers again")
         self.healthy = True
-        if self.on_sync:
-            self.on_sync()
+        self.on_sync()
         return True
 
     def _unhealthy(self, e: Exception) -> None:
-        if self.on_error:
-            self.on_error()
+        self.on_error()
         if self.healthy:
             log.warning("change feed: cannot read the store (%s); retrying", type(e).__name__)
         self.healthy = False

@@ -77,46 +77,32 @@ class Rolled:
     json_members: bytes
 
 
-_forecaster: Forecaster | None = None  # this process's (set by `initialize` or `start`)
-
-
-def initialize(forecaster: Forecaster, parent: int, nice: int, blas_threads: int) -> None:
-    global _forecaster
+def in_process(forecaster: Forecaster, parent: int, nice: int, blas_threads: int) -> Forecaster:
+    """A forecast process's context: the server's forecaster, pickled once as the process starts."""
     die_with(parent)
     os.nice(nice)  # beside a control loop's predictions, the scheduler should favour the serving process
     # A spawned process starts with a BLAS thread a core, which spin between a forecast's products
     # on the cores the serving process needs; the serving process's own count, as it runs them.
     threadpool_limits(blas_threads, user_api="blas")
-    _forecaster = forecaster
-
-
-def roll(version: str, person, scale: float, x, recent, reference, gains, single: bool) -> Rolled:
-    return _forecaster.roll(version, person, scale, x, recent, reference, gains, single)
-
-
-def start(runtime: "Runtime", settings, parent: int, hand_bound: float) -> Offload:
-    """The forecast's seam: FASTADAPT_FORECAST_PROCESSES of its own (0: this process's threads)."""
-    global _forecaster
-    forecaster = Forecaster.of(runtime, hand_bound)
-    if not settings.forecast_processes or forecaster is None:
-        _forecaster = forecaster
-        return Offload(0)
-    # No spare: a forecast is answered again from nothing stored, and the pool restarts in a second.
-    return Offload(
-        settings.forecast_processes,
-        initialize,
-        (forecaster, parent, settings.adapt_nice, settings.blas_threads),
-        settings.adapt_deadline_s,
-        settings.adapt_queue_limit,
-        spare=False,
-        name="forecast processes",
-    )
+    return forecaster
 
 
 async def forecast_for(
-    runtime: "Runtime", rollouts: Offload, person: "CachedUser", fed: bool, x, recent, reference, gains, single=False
+    runtime: "Runtime",
+    rollouts: Offload[Forecaster | None],
+    person: "CachedUser",
+    fed: bool,
+    x,
+    recent,
+    reference,
+    gains,
+    single=False,
 ) -> tuple[Rolled, "CachedUser", str]:
     """A person's hand under K plans (Rolled), the embedding that answered and the version of the
     model that forecast (Runtime.forecaster says which)."""
     version, reads, scale, user = runtime.forecaster(person, fed)
-    return await rollouts.run(roll, version, reads, scale, x, recent, reference, gains, single), user, version
+    return (
+        await rollouts.run(Forecaster.roll, version, reads, scale, x, recent, reference, gains, single),
+        user,
+        version,
+    )

@@ -1,7 +1,8 @@
-"""The one seam for work that leaves the serving thread: `await offload.run(fn, *args)`, then
-`close()`. Behind it, a pool of spawned processes (each with its own interpreter lock, model and
-store connection) or, with no processes configured, threads of this one. Nothing else branches on
-which.
+"""The one seam for work that leaves the serving thread: `await offload.run(task, *args)` runs
+`task(context, *args)`, then `close()`. Behind it, a pool of spawned processes, each with its own
+interpreter lock and its own context (`make_context(*args)` run once as it starts: its model and
+store connection), or, with no processes configured, threads of this one that share the context
+given. Nothing else branches on which.
 
 A pool that breaks (a child killed: kill -9, the OOM killer, a native crash) or whose task runs past
 its deadline (a hung child, killed for it) is replaced at once by a warm spare started beside it
@@ -26,39 +27,24 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
+from typing import Any, Generic, TypeVar
 
-from service.errors import ServiceError
+from service.errors import Busy, Restarting
 
 log = logging.getLogger("fastadapt")
 SUPERVISOR = "FA_SUPERVISOR_PID"  # set by `serve --workers N` for its server processes
-RETRY_AFTER_S = 2
 WATCH_S = 0.25  # how often the keeper looks at the processes of the pool and of its spare
+C = TypeVar("C")  # what the tasks work with
+_context: Any = None  # a process's, made by its `make_context` as the process starts
 
 
-class Restarting(ServiceError):
-    code = "restarting"
-
-    def __init__(self, why: str, started: bool = False, name: str = "adapt processes"):
-        # A call that never reached a process stored nothing; one whose process died or hung under
-        # it may have stored its version first (an /adapt retried with its Idempotency-Key makes
-        # no second one).
-        what = "it may have been stored before" if started else "nothing was stored"
-        super().__init__(f"the {name} are restarting ({why}); {what}: retry shortly", stored_unknown=started)
-
-
-class Busy(ServiceError):
-    code = "busy"
-
-    def __init__(self, limit: int, name: str = "adapt processes"):
-        super().__init__(f"{limit} requests already wait for the {name}; nothing was stored: retry shortly")
-
-
-class Offload:
+class Offload(Generic[C]):
     def __init__(
         self,
         processes: int,
-        initializer: Callable | None = None,
-        initargs: tuple = (),
+        make_context: Callable[..., C] | None = None,
+        context_args: tuple = (),
+        context: C | None = None,  # the threads' (no processes)
         deadline_s: float = 120.0,
         queue_limit: int = 64,
         on_restart: Callable[[str], None] = lambda why: None,
@@ -67,7 +53,7 @@ class Offload:
         name: str = "adapt processes",  # what they are, in errors and logs
     ):
         self.processes, self.deadline_s, self.queue_limit, self.name = processes, deadline_s, queue_limit, name
-        self._initializer, self._initargs = initializer, initargs
+        self._make_context, self._context_args, self._context = make_context, context_args, context
         self._on_restart, self._on_busy, self._keep_spare = on_restart, on_busy, spare
         self._pool: ProcessPoolExecutor | None = None
         self._spare: ProcessPoolExecutor | None = None
@@ -91,8 +77,8 @@ class Offload:
         pool = ProcessPoolExecutor(
             self.processes,
             mp_context=multiprocessing.get_context("spawn"),
-            initializer=self._initializer,
-            initargs=self._initargs,
+            initializer=_install,
+            initargs=(self._make_context, self._context_args),
         )
         try:
             for f in [pool.submit(_ready) for _ in range(self.processes)]:
@@ -102,8 +88,8 @@ class Offload:
             raise
         return pool
 
-    async def run(self, fn: Callable, *args):
-        """fn(*args) off the serving thread; its exceptions are raised here as they were raised."""
+    async def run(self, task: Callable[..., Any], *args: Any) -> Any:
+        """task(context, *args) off the serving thread; its exceptions are raised here as they were raised."""
         if self.restarting:
             raise Restarting(self.restarting, name=self.name)
         if self.in_flight >= self.queue_limit:
@@ -112,11 +98,11 @@ class Offload:
         self.in_flight += 1
         try:
             if not self.processes:  # threads cannot be killed: no deadline there
-                return await asyncio.get_running_loop().run_in_executor(None, fn, *args)
+                return await asyncio.get_running_loop().run_in_executor(None, task, self._context, *args)
             pool, generation = self._pool, self._generation
             call = None
             try:
-                call = pool.submit(fn, *args)
+                call = pool.submit(_call, task, args)
                 return await asyncio.wait_for(asyncio.wrap_future(call), self.deadline_s)
             except BrokenProcessPool:
                 why = "a process died"
@@ -220,6 +206,15 @@ class Offload:
         self._keeper.join(130)
         if pool is not None:
             pool.shutdown(wait=True)
+
+
+def _install(make_context: Callable | None, args: tuple) -> None:
+    global _context
+    _context = make_context(*args) if make_context is not None else None
+
+
+def _call(task: Callable, args: tuple):
+    return task(_context, *args)
 
 
 def _ready() -> bool:

@@ -19,8 +19,8 @@ from sqlalchemy.exc import SQLAlchemyError
 from models.online import OnlineHead, OnlineSettings
 from service.domain.runtime import CachedUser, Runtime
 from service.store import queries
-from service.store.keys import Caller
 from service.store.orm import utcnow
+from service.values import Caller, NewEmbedding
 
 log = logging.getLogger("fastadapt")
 SETTINGS = OnlineSettings()  # chosen on training people (`fastadapt online --choose`, docs/online/choice.json)
@@ -128,7 +128,7 @@ def store_online(
             if "continues" in row.window and (utcnow() - row.created_at).total_seconds() < every_s:
                 return None
             window = {**row.window, "online": state, "continues": row.version}
-            new = queries.NewEmbedding(
+            new = NewEmbedding(
                 row.vector,
                 row.model_version,
                 row.support_mse_before,

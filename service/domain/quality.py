@@ -20,9 +20,8 @@ from sqlalchemy.exc import SQLAlchemyError
 
 from models.contract import INPUTS
 from models.quality import EpisodeScorer, PersonQuality, QualitySettings, RowBuffer, Scoring
-from service.domain.readapt import CannotReadapt
 from service.domain.runtime import CachedUser, Runtime
-from service.errors import ServiceError
+from service.errors import CannotReadapt, ServiceError
 from service.store import queries
 
 log = logging.getLogger("fastadapt.quality")
@@ -40,12 +39,12 @@ class LiveQuality:
         self,
         runtime: Runtime,
         settings: QualitySettings,
-        on_drift: Callable[[str, str, dict], None] = lambda user_id, event, report: None,
+        on_drift: Callable[["LiveQuality", str, str, dict], None] = lambda books, user_id, event, report: None,
         on_scored: Callable[[int, float | None], None] = lambda rows, ratio: None,
         clock: Callable[[], float] = time.monotonic,
         may_supply: Callable[[str, str], bool] = lambda key_name, user_id: True,
     ):
-        """Called on the scoring thread: `on_drift(user_id, "entered" | "left", report)`, and
+        """Called on the scoring thread: `on_drift(these books, user_id, "entered" | "left", report)`, and
         `on_scored(rows, live MSE ÷ support MSE or None)` after each batch (for the metrics).
         `may_supply(key name, person)`: whose rows are the person's own (the key ring's grants); the
         rows of other keys are scored apart, and no drift, audit or re-adaptation rests on them."""
@@ -113,7 +112,7 @@ class LiveQuality:
         ratio = live / user.support_mse if rows >= self.s.min_rows and user.support_mse > 0 else None
         self.on_scored(len(adapted), ratio)
         if event is not None:
-            self.on_drift(user_id, event, self.report(user_id))
+            self.on_drift(self, user_id, event, self.report(user_id))
 
     def _name(self, source: int) -> str:
         return self._names[source] if source < len(self._names) else "anonymous"
@@ -377,11 +376,14 @@ async def allowed_live_support(quality: LiveQuality, keys, sessions, user_id: st
     foreign = sorted(k for k, why in found.refused.items() if why["rows"])
     if foreign:  # the rows this support would come from are mixed with, or caused by, another key's
         raise CannotReadapt(
+            user_id,
             f"live rows of {user_id!r} came from keys not allowed to supply them ({', '.join(foreign)}): none become "
-            "their support; an operator allows a key with `fastadapt keys supplies`"
+            "their support; an operator allows a key with `fastadapt keys supplies`",
         )
     if not found.arrays and found.refused:
-        raise CannotReadapt(f"every live row of {user_id!r} was implausible for the served model: none were kept")
+        raise CannotReadapt(
+            user_id, f"every live row of {user_id!r} was implausible for the served model: none were kept"
+        )
     return found.arrays, {"live_rows": found.used}
 
 

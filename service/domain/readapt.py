@@ -1,6 +1,7 @@
-"""Re-adaptation from the stored support sets: after a new checkpoint, every person gets an
-embedding of the new model as a new version of theirs, while servers of the old model keep serving
-the old ones (each server serves the newest embedding of its own model)."""
+"""Re-adaptation's core, wherever it runs: a person's new version from their stored support or from
+live rows (`readapt`; the server's use case around it is service/domain/people.py `Readapting`),
+and everyone's after a new checkpoint (`readapt_all`, the CLI's), while servers of the old model
+keep serving the old ones (each server serves the newest embedding of its own model)."""
 
 import sys
 import time
@@ -11,13 +12,10 @@ from sqlalchemy.orm import Session, sessionmaker
 from models.contract import INPUTS
 from service.domain.adapting import new_embedding
 from service.domain.runtime import Models
+from service.errors import CannotReadapt
 from service.store import queries
-from service.store.keys import Caller
 from service.store.orm import Embedding
-
-
-class CannotReadapt(Exception):
-    """A stored support set this model cannot take; the message says why."""
+from service.values import Caller, NewEmbedding
 
 
 @dataclass
@@ -27,14 +25,14 @@ class ReadaptReport:
     changed: list[str] = field(default_factory=list)  # re-adapted or deleted meanwhile: run again
 
 
-def readapt_row(models: Models, row: Embedding) -> queries.NewEmbedding:
+def readapt_row(models: Models, row: Embedding) -> NewEmbedding:
     """The new model's embedding of a stored version's support set."""
     dims = models.model.dims
     if {k: row.support_dims.get(k) for k in INPUTS} != dims:
-        raise CannotReadapt(f"its support has widths {row.support_dims}, the model takes {dims}")
+        raise CannotReadapt(row.user_id, f"its support has widths {row.support_dims}, the model takes {dims}")
     new = new_embedding(models, queries.unpack_support(row))
     if new is None:
-        raise CannotReadapt("adaptation gave non-finite numbers for its support")
+        raise CannotReadapt(row.user_id, "adaptation gave non-finite numbers for its support")
     return new
 
 
@@ -73,11 +71,11 @@ def readapt(
         n = len(source.support.get("state", ()))
         if n < source.min_rows:
             raise CannotReadapt(
-                f"{n} live rows in this process, {source.min_rows} needed: stream the person's rows first"
+                user_id, f"{n} live rows in this process, {source.min_rows} needed: stream the person's rows first"
             )
         new = new_embedding(models, source.support)
         if new is None:
-            raise CannotReadapt("adaptation gave non-finite numbers for the live rows")
+            raise CannotReadapt(user_id, "adaptation gave non-finite numbers for the live rows")
         version, action, detail = source.version, "readapt_live", source.detail
     with sessions() as s:
         row, _ = queries.add_embedding(
@@ -99,7 +97,7 @@ def readapt_all(sessions, models: Models, caller: Caller, keep_versions: int, pr
             row = readapt(sessions, models, user_id, caller, keep_versions)
             (report.done if row is not None else report.changed).append(user_id)
         except CannotReadapt as e:
-            report.failed[user_id] = str(e)
+            report.failed[user_id] = e.reason
         if progress:
             progress(i + 1, len(todo))
     return report

@@ -36,8 +36,8 @@ class Models:
 
 
 class NewVersion(NamedTuple):
-    """What the cache needs of a stored embedding, as an adapt process sends it back: building an
-    ORM `Embedding` for it cost the serving thread ~0.4 ms an /adapt."""
+    """A stored version, as an adapt process sends it back: what the cache needs and what the
+    answer shows (building an ORM `Embedding` for it cost the serving thread ~0.4 ms an /adapt)."""
 
     user_id: str
     version: int
@@ -45,7 +45,10 @@ class NewVersion(NamedTuple):
     vector: list[float]
     created_at: datetime
     support_mse_after: float
-    window: dict | None = None  # the window model's embedding of the same support (queries.NewEmbedding)
+    window: dict | None = None  # the window model's embedding of the same support (values.NewEmbedding)
+    support_mse_before: float = float("nan")
+    n_support: int = 0
+    created_by: str | None = None
 
     @classmethod
     def of(cls, row: Embedding) -> "NewVersion":
@@ -57,6 +60,9 @@ class NewVersion(NamedTuple):
             row.created_at,
             row.support_mse_after,
             row.window,
+            row.support_mse_before,
+            row.n_support,
+            row.created_by,
         )
 
 
@@ -105,7 +111,6 @@ class Runtime:
         self._deleted: dict[str, int] = {}
         self._lock = threading.Lock()
         self.generation = 0  # counts changes of the served embeddings (the dashboard's map cache)
-        self.on_forget: list = []  # called with (user id, version) after it is forgotten (live quality's books)
 
     # The cache -----------------------------------------------------------------------------
     def remember(self, row: Embedding | NewVersion) -> None:
@@ -160,14 +165,13 @@ class Runtime:
                 del self._users[user_id]
                 self._space.remove(user_id)
                 self.generation += 1
-        for hook in self.on_forget:
-            hook(user_id, up_to_version)
 
-    def keep_only(self, user_ids: set[str]) -> None:
-        """Forget everyone not in `user_ids` (a reload of the whole store)."""
-        for user_id, cached in list(self._users.items()):
-            if user_id not in user_ids:
-                self.forget(user_id, cached.embedding_version)
+    def keep_only(self, user_ids: set[str]) -> list[tuple[str, int]]:
+        """Forget everyone not in `user_ids` (a reload of the whole store); returns who, at which version."""
+        gone = [(u, c.embedding_version) for u, c in list(self._users.items()) if u not in user_ids]
+        for user_id, version in gone:
+            self.forget(user_id, version)
+        return gone
 
     def cached(self, user_id: str) -> CachedUser:
         user = self._users.get(user_id)

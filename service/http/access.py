@@ -7,7 +7,7 @@ from fastapi import Depends, Request
 from service.domain.access import roles_for
 from service.http.errors import documented
 from service.http.services import services
-from service.store.keys import Caller
+from service.values import Caller
 
 SCHEME = "ApiKey"  # the name of the security scheme in the OpenAPI document
 

@@ -10,7 +10,7 @@ from service.domain.runtime import Runtime
 from service.http.access import get_caller
 from service.http.services import Services, services
 from service.settings import Settings
-from service.store.keys import Caller
+from service.values import Caller
 
 
 # async although they do no I/O: FastAPI runs a sync dependency in the thread pool, and that hop

@@ -5,78 +5,30 @@ the errors of HTTP itself, and the one body they all have: {error, message, ...d
 from fastapi.encoders import jsonable_encoder
 from fastapi.responses import JSONResponse
 
-from service.domain.offload import RETRY_AFTER_S, Busy, Restarting
 from service.errors import (
+    RETRY_AFTER_S,
     BadInput,
+    BodyTooLarge,
+    Busy,
     Conflict,
     Forbidden,
+    ForeignOrigin,
     IdempotencyConflict,
+    Internal,
+    InvalidBody,
+    MethodNotAllowed,
     NoForecasts,
+    NotFound,
+    Restarting,
     ServiceError,
     StaleEmbedding,
     StoreUnavailable,
+    TooManyStreams,
     Unauthorized,
     UnknownUser,
+    UnsupportedMediaType,
+    WrongPlane,
 )
-
-
-class InvalidBody(ServiceError):
-    """A body that fails its schema, in the form of FastAPI's 422 (`validation_body`), and one
-    that can travel out of an adapt process."""
-
-    code = "bad_input"
-
-    @classmethod
-    def of(cls, errors: list[dict]) -> "InvalidBody":
-        body = validation_body(errors)
-        return cls(body["message"], field=body["field"], errors=body["errors"])
-
-
-class ForeignOrigin(ServiceError):
-    code = "forbidden_origin"
-
-    def __init__(self, origin: str):
-        super().__init__(
-            f"a page of {origin[:100]!r} may not open this stream: add the origin to FASTADAPT_STREAM_ORIGINS"
-        )
-
-
-class UnsupportedMediaType(ServiceError):
-    code = "unsupported_media_type"
-
-    def __init__(self, got: str):
-        super().__init__(f"the body must be JSON: send content-type application/json (got {got or 'none'!r})")
-
-
-class BodyTooLarge(ServiceError):
-    code = "body_too_large"
-
-    def __init__(self, max_bytes: int, fewer: str = "rows"):
-        super().__init__(f"request body over {max_bytes} bytes: send fewer {fewer}")
-
-
-class WrongPlane(ServiceError):
-    code = "wrong_plane"
-
-
-class NotFound(ServiceError):
-    code = "not_found"
-
-
-class MethodNotAllowed(ServiceError):
-    code = "method_not_allowed"
-
-
-class TooManyStreams(ServiceError):
-    code = "too_many_streams"
-
-    def __init__(self, key_name: str, limit: int):
-        super().__init__(f"key {key_name!r} already holds {limit} open streams: close one first", limit=limit)
-
-
-class Internal(ServiceError):
-    code = "internal"
-
 
 STATUS: dict[type[ServiceError], int] = {
     BadInput: 422,
@@ -159,6 +111,11 @@ def documented(*codes: int, protocol: bool = False) -> dict:
 
     model = ProtocolErrorOut if protocol else ErrorOut
     return {c: {"model": model, "description": DESCRIPTIONS[c]} for c in codes}
+
+
+def invalid_body(errors: list[dict]) -> InvalidBody:
+    body = validation_body(errors)
+    return InvalidBody(body["message"], field=body["field"], errors=body["errors"])
 
 
 def validation_body(errors: list[dict]) -> dict:

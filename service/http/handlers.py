@@ -12,9 +12,9 @@ from starlette.exceptions import HTTPException
 from starlette.routing import Match
 
 from service import metrics
-from service.errors import ServiceError, StoreUnavailable
+from service.errors import Internal, MethodNotAllowed, NotFound, ServiceError, StoreUnavailable
 from service.http import observe
-from service.http.errors import Internal, MethodNotAllowed, NotFound, error_response, handle, validation_body
+from service.http.errors import error_response, handle, validation_body
 
 log = logging.getLogger("fastadapt")
 STORE_DOWN = (OperationalError, InterfaceError, DisconnectionError, PoolTimeout)

@@ -16,11 +16,12 @@ import numpy as np
 from fastapi import Request
 from pydantic import BaseModel, ValidationError
 
-from models import checkpoint, planned
-from models.contract import GROUPS, INPUTS, ContractError, width_of
-from service.errors import BadInput
-from service.http.errors import InvalidBody, UnsupportedMediaType
+from models.contract import GROUPS, INPUTS, width_of
+from service.domain.runtime import Models
+from service.errors import BadInput, InvalidBody, UnsupportedMediaType
+from service.http.errors import invalid_body
 from service.http.schemas import MAX_GAIN, PredictBatchRequest, PredictHorizonRequest, StreamRow
+from service.settings import Settings
 
 M = TypeVar("M", bound=BaseModel)
 RANGE_SDS = 1000.0
@@ -53,11 +54,16 @@ class InputContract:
         object.__setattr__(self, "_joined_bounds", tuple(self.joined_bound.tolist()))
 
     @classmethod
-    def of(cls, normalization: dict, dims: dict[str, int], settings, forecaster: dict | None = None) -> "InputContract":
-        mean, sd = normalization["mean"], normalization["std"]
+    def of(cls, models: Models, settings: Settings) -> "InputContract":
+        """The served model's ranges (its training statistics), and the plan forecaster's limits
+        where one is served: the gains it was trained on, the steps its regions are calibrated for."""
+        model, forecaster = models.model, models.horizon
+        mean, sd = model.info["normalization"]["mean"], model.info["normalization"]["std"]
         bound = {g: float(np.max(np.abs(mean[g]) + RANGE_SDS * np.asarray(sd[g]))) for g in INPUTS}
         bound["next_human"] = bound["human"]
+        dims = model.dims
         joined = np.concatenate([np.full(dims[g], bound[g]) for g in INPUTS])
+        gains = forecaster.info["stats"]["gains_max"] if forecaster is not None else None
         return cls(
             dict(dims),
             bound,
@@ -66,18 +72,10 @@ class InputContract:
             settings.max_batch,
             settings.max_recent,
             joined,
-            min(settings.max_horizon, forecaster["max_steps"]) if forecaster else settings.max_horizon,
+            min(settings.max_horizon, forecaster.max_steps) if forecaster else settings.max_horizon,
             settings.max_plans,
-            tuple(forecaster["max_gains"]) if forecaster else (MAX_GAIN,) * 3,
+            tuple(gains) if gains else (MAX_GAIN,) * 3,
         )
-
-    @classmethod
-    def of_checkpoint(cls, stem, settings) -> "InputContract":
-        """From the checkpoint's JSON alone (dims and normalization; the weights are not read)."""
-        doc = checkpoint.describe(stem)
-        n = doc["net"]
-        dims = {"state": n["state_dim"], "robot": n["robot_dim"], "human": n["human_dim"]}
-        return cls.of(doc["normalization"], dims, settings, _forecaster_limits(settings, doc))
 
     def rows(self, field: str, values: list, group: str, n_rows: int) -> np.ndarray:
         """A JSON array as n_rows float32 rows of the model's width for `group`, or a 422 naming the field."""
@@ -273,7 +271,7 @@ def parse_json(content_type: str, raw: bytes, model: type[M], max_tokens: int = 
         body = model.model_validate_json(raw)
     except ValidationError as e:
         errors = [{**err, "loc": ("body", *err["loc"])} for err in e.errors(include_url=False, include_input=False)]
-        raise InvalidBody.of(errors) from None
+        raise invalid_body(errors) from None
     # A valid body with no escape and as many strings as its keys and string values holds each
     # key once (counting quotes runs in C); otherwise the scan finds what is written twice. A body
     # model of the hot path may count its own (`strings_written`), faster than the general walk.
@@ -353,23 +351,6 @@ def _stacked(rows: list, shape: tuple[int, ...], bound: float) -> np.ndarray | N
     except (ValueError, TypeError):
         return None
     return a if a.shape == shape and (np.abs(a) <= bound).all() else None  # NaN fails this too
-
-
-def _forecaster_limits(settings, served: dict) -> dict | None:
-    """The plan forecaster's limits (its trained gains, its calibrated steps) where it will be served
-    beside `served`'s checkpoint or its window model (start.py checks the same), else None."""
-    stem = settings.resolved_horizon_checkpoint()
-    if stem is None:
-        return None
-    try:
-        doc = checkpoint.describe(stem)
-        window = settings.resolved_window_checkpoint(served["net"].get("window", 1))
-        versions = {served["model_version"]} | ({checkpoint.describe(window)["model_version"]} if window else set())
-        if doc.get("method") != planned.METHOD or doc["training"]["base_model_version"] not in versions:
-            return None
-        return {"max_gains": doc["stats"]["gains_max"] or (MAX_GAIN,) * 3, "max_steps": planned.steps_of(doc)}
-    except (ContractError, KeyError, TypeError, StopIteration):  # start.py names what is wrong
-        return None
 
 
 def horizon_body(contract: InputContract, content_type: str, raw: bytes):

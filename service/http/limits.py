@@ -1,6 +1,7 @@
 """Each route's body limit: over it, 413 before the body is read (or as a chunked one streams in)."""
 
-from service.http.errors import BodyTooLarge, error_response
+from service.errors import BodyTooLarge
+from service.http.errors import error_response
 
 
 class BodyLimit:

@@ -17,8 +17,7 @@ import orjson
 from fastapi import Response
 from pydantic import Field, StrictBool, StrictFloat, StrictInt, StrictStr
 
-from service.errors import BadInput
-from service.http.errors import UnsupportedMediaType
+from service.errors import BadInput, UnsupportedMediaType
 from service.http.inputs import parse_json
 from service.http.schemas import USER_ID_RULE, Body, Num, Rows, is_user_id
 

@@ -11,7 +11,8 @@ from fastapi import APIRouter, FastAPI, Request, WebSocket
 from fastapi.routing import APIWebSocketRoute
 from starlette.routing import Route, WebSocketRoute
 
-from service.http.errors import WrongPlane, error_response
+from service.errors import WrongPlane
+from service.http.errors import error_response
 from service.http.routes import adapt, audit, dashboard, health, oip, predict, quality, stream, users
 
 PLANES = ("all", "predict", "control")

@@ -1,10 +1,9 @@
 """API keys as the store keeps them: hashed, each with a role and the people whose live rows it
-may supply as a stored support; and who a write is recorded as."""
+may supply as a stored support; and the names the service itself writes under."""
 
 import hashlib
 import re
 import secrets
-from dataclasses import dataclass
 
 ROLES = ("robot", "dashboard", "operator")
 KEY_PREFIX = "fa_"
@@ -14,20 +13,6 @@ RESERVED_NAMES = (AUTOMATIC, FIRST_START)  # actors of the service itself: no ke
 KEY_NAME = re.compile(r"[A-Za-z0-9_.@-]{1,64}")  # matched whole (`$` would pass a final newline)
 # An id, a cell (a prefix that ends at a separator, then `*`: `cell1-*` never reaches `cell10`), or `*`.
 SUPPLY_PATTERN = re.compile(r"[A-Za-z0-9_.:@-]{1,128}|[A-Za-z0-9_.:@-]{0,127}[-_.:@]\*|\*")
-
-
-@dataclass(frozen=True)
-class Caller:
-    name: str  # the key's name, as the audit trail records it
-    role: str
-    supplies: tuple[str, ...] = ()  # ids and `prefix*` cells (service/store/orm.py ApiKey.supplies)
-
-    def may_supply(self, user_id: str) -> bool:
-        """Whether rows this key streamed for `user_id` may become that person's stored support: an
-        operator's always (it may write any support), another key's where an operator allowed it."""
-        if self.role == "operator":
-            return True
-        return any(user_id.startswith(p[:-1]) if p.endswith("*") else user_id == p for p in self.supplies)
 
 
 def supply_patterns(text: str) -> tuple[str, ...]:

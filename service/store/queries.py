@@ -7,7 +7,6 @@ that has seen number n has seen every number below it).
 """
 
 import logging
-from dataclasses import dataclass
 from datetime import timedelta
 
 import numpy as np
@@ -17,29 +16,13 @@ from sqlalchemy.orm import Session, undefer
 
 from models.contract import GROUPS, INPUTS, width_of
 from service.errors import IdempotencyConflict
-from service.store.keys import AUTOMATIC, Caller, check_key_name, key_hash, new_key, supply_patterns
+from service.store.keys import AUTOMATIC, check_key_name, key_hash, new_key, supply_patterns
 from service.store.orm import ApiKey, AuditEvent, Change, Embedding, IdempotentAnswer, LiveBook, User, utcnow
+from service.values import Caller, Idempotency, NewEmbedding
 
 log = logging.getLogger("fastadapt.store")
 _WRITE_LOCK = 7_241_001  # any constant: the advisory lock id of the store's writers
 CHANNEL = "fastadapt_changes"  # PostgreSQL NOTIFY channel of the change feed
-
-
-@dataclass
-class NewEmbedding:
-    vector: np.ndarray
-    model_version: str
-    support_mse_before: float
-    support_mse_after: float
-    support: dict[str, np.ndarray]  # state, robot, human, next_human in raw units; episode ids if given
-    window: dict | None = None  # the window model's embedding (orm.Embedding.window), where there is one
-
-
-@dataclass
-class Idempotency:
-    key: str
-    request_sha256: str
-    ttl_s: float = 86400.0  # FASTADAPT_IDEMPOTENCY_TTL_S
 
 
 def _serialize(session: Session) -> None:

@@ -97,7 +97,8 @@ def test_keys_cli_creates_lists_and_revokes(make_client, store_url, capsys):
 
 
 def test_key_names_are_matched_whole_the_services_own_are_refused_and_cells_end_at_a_separator():
-    from service.store.keys import Caller, check_key_name, supply_patterns
+    from service.store.keys import check_key_name, supply_patterns
+    from service.values import Caller
 
     for bad in ("cell-3\n", "live-quality", "first-start", "", "a b", "x" * 65):
         with pytest.raises(ValueError):

@@ -9,7 +9,8 @@ from websockets.sync.client import connect
 
 from service.domain.access import KeyRing
 from service.errors import Unauthorized
-from service.store.keys import Caller, key_hash
+from service.store.keys import key_hash
+from service.values import Caller
 from tests.service.live import live_server
 from tests.service.servers import alive, descendants, server_processes, until
 

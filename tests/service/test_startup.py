@@ -111,7 +111,7 @@ def test_every_way_to_start_fails_with_the_same_one_line():
 )
 def test_a_setting_or_checkpoint_it_cannot_use_stops_the_factory_with_its_line(setting, value, line, trained, tmp_path):
     from service.app import create_app
-    from service.start import StartupError, load_settings
+    from service.start.prepare import StartupError, load_settings
 
     value = {"CORRUPTED": lambda: str(_corrupted(trained, tmp_path)), "ONE_STEP": lambda: str(trained)}.get(
         value, lambda: value
@@ -133,7 +133,7 @@ def test_the_predict_plane_reads_the_schema_and_never_writes_it(trained, tmp_pat
 
     from service.app import create_app
     from service.settings import Settings
-    from service.start import StartupError, open_store, prepare
+    from service.start.prepare import StartupError, open_store, prepare
 
     db = tmp_path / "s.db"
     open_store(Settings(checkpoint=trained, database_url=f"sqlite:///{db}")).dispose()  # as a control plane does

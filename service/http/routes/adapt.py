@@ -1,10 +1,11 @@
 from fastapi import APIRouter, Request
-from fastapi.responses import Response
+from fastapi.responses import JSONResponse
 
 from service import metrics
-from service.http import adapt_processes, binary
+from service.http import binary, tasks
 from service.http.access import allowed
 from service.http.adapt_request import IDEMPOTENCY_KEY
+from service.http.convert import embedding_json
 from service.http.deps import CallerDep, RuntimeDep, ServicesDep
 from service.http.inputs import documented_body
 from service.http.observe import note_user
@@ -38,16 +39,18 @@ IDEMPOTENCY_HEADER = {
 )
 async def adapt(request: Request, svc: ServicesDep, runtime: RuntimeDep, caller: CallerDep):
     """Adapt the model to a user from a support batch and store the embedding as a new version."""
-    # Decoding, checks, adaptation and the write run in an adapt process (service/http/adapt_request.py):
+    # Decoding, checks, adaptation and the write run in an adapt process (service/http/tasks.py):
     # on the event loop, or even in a thread of this process, they would stall every /predict.
     raw, headers = await request.body(), request.headers
-    args = (raw, headers.get("content-type", ""), headers.get("idempotency-key"), (caller.name, caller.role))
-    outcome = await svc.offload.run(adapt_processes.adapt, *args)
+    args = (raw, headers.get("content-type", ""), headers.get("idempotency-key"), caller)
+    outcome = await svc.offload.run(tasks.adapt, *args)
     if outcome.user_id:
         note_user(request, outcome.user_id)
     if outcome.adapt_seconds is not None:
         metrics.ADAPT.observe(outcome.adapt_seconds)
         metrics.SUPPORT_ROWS.observe(outcome.rows)
-    if outcome.stored:
-        runtime.remember(outcome.stored)
-    return Response(outcome.content, outcome.status, outcome.headers, media_type="application/json")
+    if outcome.error is not None:
+        raise outcome.error
+    if outcome.new:
+        runtime.remember(outcome.version)
+    return JSONResponse(embedding_json(outcome.version))

@@ -11,7 +11,7 @@ from fastapi import APIRouter, Query
 from fastapi.responses import FileResponse, Response
 from starlette.concurrency import run_in_threadpool
 
-from service.domain.embedding_space import nearest
+from service.domain.embedding_space import Snapshot, nearest
 from service.errors import StaleEmbedding, UnknownUser
 from service.http.access import allowed, open_to_all
 from service.http.deps import RuntimeDep, ServicesDep, SessionDep
@@ -67,20 +67,20 @@ async def page():
     return FileResponse(PAGE / "index.html", media_type="text/html", headers=PAGE_HEADERS)
 
 
-def map_json(model_version: str, max_points: int):
-    """The encoder of GET /dashboard/map's answer, which the space cache runs once per change: at
-    most `max_points` points, evenly spaced over the served table when there are more people (a
-    scatter of more is unreadable, and each point costs the encoding interpreter time)."""
+_encoded: dict[tuple[int, float], bytes] = {}  # GET /dashboard/map's answer, by the snapshot it encodes
 
-    def encode(m) -> bytes:
-        n = len(m.user_ids)
-        keep = np.linspace(0, n - 1, max_points).round().astype(int) if n > max_points else np.arange(n)
-        xy = m.xy[keep].tolist()
-        points = [{"user_id": m.user_ids[i], "x": x, "y": y} for i, (x, y) in zip(keep.tolist(), xy, strict=True)]
-        body = {"model_version": model_version, "people": n, "explained_variance": m.explained_variance}
-        return orjson.dumps({**body, "points": points})
 
-    return encode
+def map_json(snap: Snapshot, model_version: str) -> bytes:
+    """The map's answer, encoded once per snapshot (the space cache makes one per change)."""
+    key = (snap.map.generation, snap.made_at)
+    if key not in _encoded:
+        m, keep = snap.map, snap.shown.tolist()
+        xy = m.xy[snap.shown].tolist()
+        points = [{"user_id": m.user_ids[i], "x": x, "y": y} for i, (x, y) in zip(keep, xy, strict=True)]
+        body = {"model_version": model_version, "people": len(m.user_ids), "explained_variance": m.explained_variance}
+        _encoded.clear()  # the snapshot before is answered no more
+        _encoded[key] = orjson.dumps({**body, "points": points})
+    return _encoded[key]
 
 
 # The two below answer from the space cache, on the event loop for a small population: in the
@@ -91,7 +91,7 @@ def map_json(model_version: str, max_points: int):
 async def embedding_map(svc: ServicesDep):
     """Every served person on the first two principal components of the served embeddings;
     recomputed when they change."""
-    return Response(svc.embedding_space.get().map_json, media_type="application/json")
+    return Response(map_json(svc.embedding_space.get(), svc.runtime.model.version), media_type="application/json")
 
 
 @router.get("/users/{user_id}/similar", response_model=SimilarOut, **allowed("dashboard", errors=(404,)))

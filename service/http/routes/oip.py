@@ -23,10 +23,9 @@ from starlette.concurrency import run_in_threadpool
 
 from models.contract import INPUTS
 from service.domain.forecasting import forecast_for
-from service.errors import BadInput
-from service.http import adapt_processes, oip
+from service.errors import BadInput, NotFound
+from service.http import oip, tasks
 from service.http.access import allowed, open_to_all
-from service.http.errors import NotFound
 from service.http.inputs import InputContract, documented_body
 from service.http.observe import note_user
 from service.http.raw import RawRoute
@@ -118,7 +117,7 @@ async def infer(request: Request) -> Response:
     if head <= INLINE_BYTES:
         inference = oip.parse(raw, media, header)
     else:  # a large JSON body is parsed in an adapt process, as /predict/batch's
-        inference = await svc.offload.run(adapt_processes.infer_body, raw, media, header)
+        inference = await svc.offload.run(tasks.infer_body, raw, media, header)
     if name == FORECAST:
         return await _forecast(request, svc, inference)
     note_user(request, inference.user_id)

@@ -4,7 +4,7 @@ from starlette.concurrency import run_in_threadpool
 
 from service.domain.forecasting import forecast_for
 from service.domain.runtime import Runtime
-from service.http import adapt_processes
+from service.http import tasks
 from service.http.access import allowed
 from service.http.inputs import batch_body, documented_body, horizon_body, parse_body
 from service.http.observe import note_user
@@ -57,7 +57,7 @@ async def predict_batch(request: Request) -> Response:
     if len(raw) <= INLINE_BYTES:
         user_id, rows, recent = batch_body(svc.contract, content_type, raw)
     else:
-        user_id, rows, recent = await svc.offload.run(adapt_processes.batch, raw, content_type)
+        user_id, rows, recent = await svc.offload.run(tasks.batch, raw, content_type)
     note_user(request, user_id)
     runtime: Runtime = svc.runtime
     if len(rows) <= INLINE_ROWS:
@@ -86,7 +86,7 @@ async def predict_horizon(request: Request) -> Response:
     if len(raw) <= INLINE_BYTES:
         user_id, x, recent, reference, gains, single = horizon_body(svc.contract, content_type, raw)
     else:
-        user_id, x, recent, reference, gains, single = await svc.offload.run(adapt_processes.horizon, raw, content_type)
+        user_id, x, recent, reference, gains, single = await svc.offload.run(tasks.horizon, raw, content_type)
     note_user(request, user_id)
     person, fed = svc.runtime.cached(user_id), recent is not None
     rolled, user, version = await forecast_for(

@@ -19,16 +19,25 @@ from models.window import join_windows
 from service import metrics
 from service.domain.access import roles_for
 from service.domain.forecasting import forecast_for
-from service.domain.offload import Busy, Restarting
 from service.domain.online import ConnectionOnline, store_online
-from service.errors import BadInput, NoForecasts, ServiceError, StaleEmbedding, UnknownUser
-from service.http import adapt_processes
-from service.http.errors import ForeignOrigin, TooManyStreams, error_response
+from service.errors import (
+    BadInput,
+    Busy,
+    ForeignOrigin,
+    NoForecasts,
+    Restarting,
+    ServiceError,
+    StaleEmbedding,
+    TooManyStreams,
+    UnknownUser,
+)
+from service.http import tasks
+from service.http.errors import error_response
 from service.http.inputs import stream_text
 from service.http.routes.predict import INLINE_BYTES
 from service.http.schemas import USER_ID_RULE, is_user_id
 from service.http.services import Services, services
-from service.store.keys import Caller
+from service.values import Caller
 
 router = APIRouter()
 ROLES = roles_for("robot")
@@ -102,7 +111,7 @@ async def _serve(ws: WebSocket, svc: Services, user_id: str, user, caller: Calle
                 if not binary and INLINE_BYTES < len(text) <= max_message_bytes(contract):
                     # A forecast's message of many plans: parsed in an adapt process, as a large
                     # /predict/horizon body is (one pydantic call holds the interpreter for ms).
-                    x, plans = await svc.offload.run(adapt_processes.stream_text, text.encode())
+                    x, plans = await svc.offload.run(tasks.stream_text, text.encode())
                 else:
                     x, plans = _row_of(message, binary, width, contract)
                 person = user = runtime.cached(user_id)

@@ -2,12 +2,9 @@ from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import JSONResponse
 
 from service.domain.people import delete
-from service.domain.quality import allowed_live_support
-from service.domain.readapt import CannotReadapt, Live
-from service.errors import BadInput, Conflict, UnknownUser
-from service.http import adapt_processes
+from service.errors import UnknownUser
 from service.http.access import allowed
-from service.http.convert import embedding_out, user_summary
+from service.http.convert import embedding_json, embedding_out, user_summary
 from service.http.deps import CallerDep, RuntimeDep, ServicesDep, SessionDep
 from service.http.inputs import documented_body, parse_json
 from service.http.schemas import EmbeddingOut, ReadaptRequest, UserDetail, UserIdPath, UserPage, Versions
@@ -59,36 +56,22 @@ def _optional_body() -> dict:
 @router.post(
     "/{user_id}/readapt", response_model=EmbeddingOut, **allowed("operator", _optional_body(), (404, 409, 415))
 )
-async def readapt_user(user_id: UserIdPath, request: Request, svc: ServicesDep, runtime: RuntimeDep, caller: CallerDep):
+async def readapt_user(user_id: UserIdPath, request: Request, svc: ServicesDep, caller: CallerDep):
     """Re-adapt the person to this server's model, stored as a new version: from the support set of
     their newest version (`source` stored, the default), or from the rows this process's streams
     buffered for them (`live`; they become the new version's support set). 422 names why it
     cannot be done (other widths, too few live rows, rows only of keys not allowed to supply the
-    person: service/store/keys.py `may_supply`)."""
+    person: service/values.py `Caller.may_supply`)."""
     raw = await request.body()
     # The strict parser of every body (one key once, no unknown keys), not the framework's.
     body = parse_json(request.headers.get("content-type", ""), raw, ReadaptRequest) if raw.strip() else None
-    live = None
-    try:
-        if body is not None and body.source == "live":  # rows only of keys allowed to supply the person
-            version = runtime.cached(user_id).embedding_version
-            support, detail = await allowed_live_support(svc.quality, svc.keys, svc.write_sessions, user_id)
-            live = Live(support, version, svc.settings.min_support, detail)
-        row, answer = await svc.offload.run(adapt_processes.readapt, user_id, (caller.name, caller.role), live)
-    except CannotReadapt as e:
-        raise BadInput("support", f"cannot re-adapt {user_id!r}: {e}") from None
-    if row is None:
-        with svc.read_sessions() as s:
-            if queries.get_user(s, user_id) is None:
-                raise UnknownUser(user_id)
-        raise Conflict(f"user {user_id!r} changed while re-adapting: try again")
-    runtime.remember(row)
-    return JSONResponse(answer)
+    live = svc.quality if body is not None and body.source == "live" else None
+    return JSONResponse(embedding_json(await svc.readapting(user_id, caller, live_from=live)))
 
 
 @router.delete("/{user_id}", status_code=204, **allowed("operator", errors=(404,)))
 def delete_user(user_id: UserIdPath, svc: ServicesDep, runtime: RuntimeDep, caller: CallerDep):
     """Remove the user, every embedding version and support set."""
-    if not delete(svc.write_sessions, runtime, user_id, caller):
+    if not delete(svc.write_sessions, runtime, svc.quality, user_id, caller):
         raise UnknownUser(user_id)
     return Response(status_code=204)

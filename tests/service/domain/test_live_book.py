@@ -31,7 +31,6 @@ def book(model):
     clock = Clock()
     settings = QualitySettings(buffer_rows=50, batch_rows=8, retention_s=60, process_rows=200)
     live = LiveQuality(runtime, settings, clock=clock)
-    runtime.on_forget.append(live.forget)
     return runtime, live, clock
 
 
@@ -89,7 +88,8 @@ def test_a_delete_during_a_send_leaves_no_rows(book):
         x = np.full((1, width), 1e-3 * i, np.float32)
         nxt, a = runtime.folded.predict_keeping(user.bias, x)
         scoring.add(x[0], a[0], nxt[0], user)
-    runtime.forget("p", 1)  # the delete lands between the send and its scoring
+    runtime.forget("p", 1)  # the delete lands between the send and its scoring (the feed tells both)
+    live.forget("p", 1)
     live.score("p", user, scoring.episode, scoring.scorer, scoring.source)  # the batch still in flight
     assert "p" not in live.people and "p" not in live.buffers
     _register(runtime, "p", 2)  # registered again: a new version starts clean, and is scored

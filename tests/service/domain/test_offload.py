@@ -8,20 +8,29 @@ import time
 
 import pytest
 
-from service.domain.offload import Busy, Offload, Restarting
+from service.domain.offload import Offload
+from service.errors import Busy, Restarting
 
 
-def pid() -> int:
+def pid(context) -> int:
     return os.getpid()
 
 
-def die() -> None:
+def die(context) -> None:
     os.kill(os.getpid(), signal.SIGKILL)  # as the OOM killer would
 
 
-def sleep(seconds: float) -> float:
+def sleep(context, seconds: float) -> float:
     time.sleep(seconds)
     return seconds
+
+
+def made_in(tag: str) -> tuple[str, int]:
+    return tag, os.getpid()
+
+
+def context_of(context):
+    return context
 
 
 async def until_back(offload: Offload, timeout: float = 60) -> float:
@@ -114,13 +123,27 @@ def test_calls_beyond_the_queue_limit_answer_busy_and_change_nothing():
 
 
 def test_without_processes_the_calls_run_in_threads_of_this_one():
-    o = Offload(0)
+    o = Offload(0, context="threads")
 
     async def scenario():
-        return await o.run(pid)
+        return await o.run(pid), await o.run(context_of)
 
-    assert asyncio.run(scenario()) == os.getpid() and o.pids() == []
+    assert asyncio.run(scenario()) == (os.getpid(), "threads") and o.pids() == []
     o.close()
+
+
+def test_each_process_makes_its_context_once_and_every_task_gets_it():
+    o = Offload(2, made_in, ("adapt",), spare=False)
+
+    async def scenario():
+        return [await o.run(context_of) for _ in range(6)]
+
+    try:
+        contexts = asyncio.run(scenario())
+        assert {tag for tag, _ in contexts} == {"adapt"}
+        assert {made for _, made in contexts} <= set(o.pids())  # made in the pool's processes, not here
+    finally:
+        o.close()
 
 
 @pytest.mark.full  # waits out a deadline

@@ -3,7 +3,6 @@ SQLite store, a person registered and deleted through the domain's use cases, ea
 learning of it only through its own feed."""
 
 import asyncio
-import os
 from datetime import UTC, datetime
 
 import numpy as np
@@ -13,13 +12,15 @@ from models.api import Model
 from service.domain import forecasting
 from service.domain.access import KeyRing
 from service.domain.feed import ChangeFeed
-from service.domain.people import delete, register
+from service.domain.offload import Offload
+from service.domain.people import Worker, delete, register
+from service.domain.quality import LiveQuality
 from service.domain.runtime import Models, NewVersion, Runtime
 from service.errors import StaleEmbedding, UnknownUser
 from service.settings import Settings
-from service.start import open_store
+from service.start.prepare import open_store
 from service.store.db import session_factory
-from service.store.keys import Caller
+from service.values import Caller
 from tests.service.data import support_of
 
 OPERATOR = Caller("op", "operator")
@@ -47,7 +48,8 @@ def test_a_registration_and_a_delete_reach_another_runtime_through_the_feed(trai
     models = Models(Model(trained))
     here, there = Runtime(models, 1, 1), Runtime(models, 1, 1)
     feed = _feed(engine, reads, there)
-    row, new, _ = register(writes, models, "ann", _support(small_dataset, 1), OPERATOR, keep_versions=5)
+    worker = Worker(Settings(keep_versions=5), models, writes)
+    row, new, _ = register(worker, "ann", _support(small_dataset, 1), OPERATOR)
     assert new and row.version == 1
     here.remember(row)
     with pytest.raises(UnknownUser):
@@ -57,7 +59,7 @@ def test_a_registration_and_a_delete_reach_another_runtime_through_the_feed(trai
     np.testing.assert_allclose(there.cached("ann").phi, here.cached("ann").phi)
     x = np.concatenate([small_dataset.state[0], small_dataset.robot[0], small_dataset.human[0]]).astype(np.float32)
     np.testing.assert_array_equal(there.predict_row("ann", x)[0], here.predict_row("ann", x)[0])
-    assert delete(writes, here, "ann", OPERATOR)
+    assert delete(writes, here, LiveQuality(here, Settings().quality()), "ann", OPERATOR)
     with pytest.raises(UnknownUser):
         here.cached("ann")
     feed.catch_up()
@@ -93,7 +95,7 @@ def test_the_runtime_forecasts_by_rolling_the_answering_model_out(trained, small
     reference = np.repeat(d.human[5][None, None], 10, 1).astype(np.float32)
     gains = np.array([[200.0, 4.0, 6.0]], np.float32)
     # In this process's threads; a hand bound the test's rows keep.
-    rollouts = forecasting.start(runtime, Settings(forecast_processes=0), os.getpid(), hand_bound=10.0)
+    rollouts = Offload(0, context=forecasting.Forecaster.of(runtime, hand_bound=10.0))
     forecast = forecasting.forecast_for(runtime, rollouts, runtime.cached("di"), False, x, None, reference, gains)
     rolled, user, version = asyncio.run(forecast)
     pos, vel = rolled.positions, rolled.velocities

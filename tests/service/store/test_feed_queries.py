@@ -4,8 +4,8 @@ import numpy as np
 
 from service.store import queries
 from service.store.db import make_engine, session_factory
-from service.store.keys import Caller
 from service.store.migrate import upgrade_to_head
+from service.values import Caller, NewEmbedding
 
 SUPPORT = {k: np.zeros((10, w), np.float32) for k, w in (("state", 12), ("robot", 2), ("human", 2), ("next_human", 2))}
 
@@ -16,7 +16,7 @@ def test_serving_of_matches_serving_rows(store_url):
     sessions, caller = session_factory(engine, write=True), Caller("t", "operator")
 
     def add(user, model):
-        new = queries.NewEmbedding(np.random.rand(32), model, 1, 0.5, SUPPORT)
+        new = NewEmbedding(np.random.rand(32), model, 1, 0.5, SUPPORT)
         with sessions() as s:
             queries.add_embedding(s, user, new, caller, 10)
 
@@ -50,7 +50,7 @@ def test_automatic_versions_never_push_out_the_newest_an_operator_made(store_url
 
     def add(who):
         with sessions() as s:
-            queries.add_embedding(s, "p", queries.NewEmbedding(np.zeros(32), "A", 1, 0.5, SUPPORT), who, 2)
+            queries.add_embedding(s, "p", NewEmbedding(np.zeros(32), "A", 1, 0.5, SUPPORT), who, 2)
 
     def kept():
         with sessions() as s:

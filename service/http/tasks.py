@@ -1,0 +1,70 @@
+"""The tasks of the adapt processes (FASTADAPT_ADAPT_PROCESSES; behind the seam of
+service/domain/offload.py): /adapt (service/http/adapt_request.py) and the parsing of large bodies
+(/predict/batch, /predict/horizon, a stream's forecast messages, the Open Inference Protocol's).
+Re-adaptation's task is the domain's own (service/domain/people.py `new_version`). Each process has
+its own interpreter lock (and, where it adapts, its own model and store connection): on the event
+loop, or even in a thread of the server, that work would stall every /predict and stream message
+meanwhile.
+
+Each task takes the process's `Context` (service/start/worker.py makes it as the process starts;
+with no processes, the server's own objects, and the tasks run in its threads). None of them
+encodes an answer: the route does."""
+
+import hashlib
+from dataclasses import dataclass
+
+from service.domain.people import Worker, refuse_registration, register
+from service.errors import BadInput, IdempotencyConflict, ServiceError
+from service.http import binary
+from service.http.adapt_request import IDEMPOTENCY_KEY, Outcome, checked_support, is_binary, read_support
+from service.http.inputs import InputContract, batch_body, horizon_body
+from service.http.inputs import stream_text as parse_stream_text
+from service.http.oip import Inference, parse
+from service.values import Caller, Idempotency
+
+
+@dataclass(frozen=True)
+class Context(Worker):
+    """A Worker, and the input contract the parsers check bodies against."""
+
+    contract: InputContract
+
+
+def adapt(c: Context, raw: bytes, content_type: str, idem_key: str | None, caller: Caller) -> Outcome:
+    """An /adapt body → the domain's registration; a refusal is audited (a reused key's conflict
+    excepted: nothing was tried)."""
+    user_id = binary.user_id_of(raw) if is_binary(content_type) else ""  # audited even if the rest is refused
+    try:
+        if idem_key is not None and not IDEMPOTENCY_KEY.match(idem_key):
+            raise BadInput("Idempotency-Key", "must be 1 to 128 printable ASCII characters without spaces")
+        user_id, support = read_support(c.contract, content_type, raw)
+        support = checked_support(c.contract, support)
+        idem = None
+        if idem_key:
+            idem = Idempotency(idem_key, hashlib.sha256(raw).hexdigest(), c.settings.idempotency_ttl_s)
+        version, new, seconds = register(c, user_id, support, caller, idem)
+    except ServiceError as e:
+        if not isinstance(e, IdempotencyConflict):
+            refuse_registration(c, caller, user_id, e.code)
+        return Outcome(user_id, error=e)
+    return Outcome(user_id, version, new, seconds, len(support["state"]))
+
+
+def batch(c: Context, raw: bytes, content_type: str):
+    """A /predict/batch body → (user id, rows, recent rows); its errors are raised as they are."""
+    return batch_body(c.contract, content_type, raw)
+
+
+def horizon(c: Context, raw: bytes, content_type: str):
+    """A /predict/horizon body → inputs.horizon_body's tuple; its errors are raised as they are."""
+    return horizon_body(c.contract, content_type, raw)
+
+
+def stream_text(c: Context, raw: bytes):
+    """A large text message of the stream (a forecast's) → its row and plans (inputs.stream_text)."""
+    return parse_stream_text(c.contract, raw)
+
+
+def infer_body(c: Context, raw: bytes, content_type: str, header_length: str | None) -> Inference:
+    """An Open Inference Protocol body (service/http/oip.py) → its Inference; errors raised as they are."""
+    return parse(raw, content_type, header_length)
