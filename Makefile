@@ -22,6 +22,7 @@ serve: setup
 test: setup
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
+	$(BIN)/mypy
 	$(BIN)/python -m pytest -n auto --maxprocesses 4 --dist loadfile
 
 # The edit-test loop: no server processes, no PostgreSQL, no browser (the tests marked `full`). In one
@@ -29,6 +30,7 @@ test: setup
 test-fast: setup
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
+	$(BIN)/mypy
 	$(BIN)/python -m pytest -q -m "not full"
 
 lint: setup

@@ -265,17 +265,16 @@ def _made_from_api(cls):
     """Give a client class one method per call of _API, sync or async as its `_send` is."""
     for name in CALLS:
         spec = getattr(_API, name)
-        if inspect.iscoroutinefunction(cls._send):
 
-            async def method(self, *args, _spec=spec, **kwargs):
-                call = _spec(self._api, *args, **kwargs)
-                return call.read(await self._send(call))
-        else:
+        async def awaited(self, *args, _spec=spec, **kwargs):
+            call = _spec(self._api, *args, **kwargs)
+            return call.read(await self._send(call))
 
-            def method(self, *args, _spec=spec, **kwargs):
-                call = _spec(self._api, *args, **kwargs)
-                return call.read(self._send(call))
+        def blocking(self, *args, _spec=spec, **kwargs):
+            call = _spec(self._api, *args, **kwargs)
+            return call.read(self._send(call))
 
+        method = awaited if inspect.iscoroutinefunction(cls._send) else blocking
         setattr(cls, name, functools.wraps(spec)(method))
     return cls
 
@@ -387,7 +386,7 @@ class Stream:
     def forecast(self, state, robot, human, plan: Plan | None = None, plans=None) -> tuple[Prediction, Forecast]:
         """Send a row with a plan (or plans): its next position and the forecast under the plan,
         the rows sent before on this stream being the forecast's recent ones."""
-        return self._exchange(self.codec.encode(state, robot, human, _plans_body(plan, plans)))
+        return _with_forecast(self._exchange(self.codec.encode(state, robot, human, _plans_body(plan, plans))))
 
     def _exchange(self, message) -> tuple[Prediction, Forecast | None]:
         from websockets.exceptions import ConnectionClosed
@@ -471,7 +470,7 @@ class AsyncStream:
 
     async def forecast(self, state, robot, human, plan: Plan | None = None, plans=None) -> tuple[Prediction, Forecast]:
         """Stream.forecast, awaited."""
-        return await self._exchange(self.codec.encode(state, robot, human, _plans_body(plan, plans)))
+        return _with_forecast(await self._exchange(self.codec.encode(state, robot, human, _plans_body(plan, plans))))
 
     async def _exchange(self, message) -> tuple[Prediction, Forecast | None]:
         from websockets.exceptions import ConnectionClosed
@@ -484,3 +483,11 @@ class AsyncStream:
 
     async def close(self) -> None:
         await self.ws.close()
+
+
+def _with_forecast(answer: tuple[Prediction, Forecast | None]) -> tuple[Prediction, Forecast]:
+    """A message with plans is answered with its forecast: one without is the protocol broken."""
+    prediction, forecast = answer
+    if forecast is None:
+        raise StreamClosed(1002, "the service answered a message with plans without a forecast")
+    return prediction, forecast

@@ -28,7 +28,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 
-from clients.client import Client, Plan, Timeouts
+from clients.client import Client, Forecast, Plan, Stream, Timeouts
 from clients.errors import FastadaptError, StreamClosed
 
 GROUPS = ("state", "robot", "human")
@@ -111,7 +111,7 @@ class FastadaptNode(Node):
         self.create_subscription(JointState, "~/tick", self._tick, TICK_QOS)
         self.create_subscription(Path, "~/plan", self._plan, TICK_QOS)
         self.client: Client | None = None
-        self.stream = None
+        self.stream: Stream | None = None
         self.layout: Layout | None = None
         self.plan: Path | None = None
         self.retry_at, self.wait_s = 0.0, RETRY_S[0]
@@ -147,12 +147,14 @@ class FastadaptNode(Node):
             return self._say("no_person", "set the parameter user_id")
         if self.stream is None and not self._open():
             return
-        plan, self.plan = self.plan, None
+        stream, plan, self.plan = self.stream, self.plan, None
+        assert stream is not None  # opened above
         try:
+            forecast: Forecast | None = None
             if plan is None:
-                answer, forecast = self.stream.predict(state, robot, human), None
+                answer = stream.predict(state, robot, human)
             else:
-                answer, forecast = self.stream.forecast(state, robot, human, plan=self._plan_of(plan))
+                answer, forecast = stream.forecast(state, robot, human, plan=self._plan_of(plan))
         except FastadaptError as e:  # the service refused this row (or its plan): the stream stays open
             return self._say("refused", e.message or e.code)
         except (StreamClosed, OSError, TimeoutError) as e:
@@ -212,7 +214,7 @@ class FastadaptNode(Node):
             cov[0] = cov[7] = variance_of(answer.region.radius, answer.region.level)
         out.pose.covariance = cov
         self.prediction.publish(out)
-        if forecast is None:
+        if forecast is None or plan is None:
             return
         path = Path()
         path.header.stamp, path.header.frame_id = header.stamp, out.header.frame_id

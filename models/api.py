@@ -8,6 +8,7 @@ per person either way. A zero vector gives the population prediction.
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -35,7 +36,7 @@ class Model:
         p = self.net.predictor
         self.version: str = self.info["model_version"]
         self.dims = dict(zip(INPUTS, (p.config.state_dim, p.config.robot_dim, p.config.human_dim), strict=True))
-        self.personal = "embedding" if p.embedding_dim else "bias"
+        self.personal: Literal["embedding", "bias"] = "embedding" if p.embedding_dim else "bias"
         self.embedding_dim = p.embedding_dim or p.config.hidden  # floats of a person's stored vector
         self.window = p.config.window  # rows of each input block one prediction reads
         self._scale = self.norm.target_to_position_scale()

@@ -78,7 +78,7 @@ def describe(stem) -> dict:
 def _renamed(doc: dict) -> dict:
     """A checkpoint written before the window was called so (`history` H, methods named
     NAME_history), read with today's names. Kept for one release."""
-    training = doc.get("training") if isinstance(doc.get("training"), dict) else {}
+    training: dict = doc["training"] if isinstance(doc.get("training"), dict) else {}
     for block in (doc.get("net"), training.get("method_config", {}).get("widths")):
         if isinstance(block, dict) and "history" in block:
             block["window"] = block.pop("history")

@@ -31,7 +31,7 @@ class NetConfig:
 
 
 def mlp(sizes: list[int], last_bias: bool = True, last_activation: bool = True) -> nn.Sequential:
-    layers = []
+    layers: list[nn.Module] = []
     for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
         last = i == len(sizes) - 2
         layers.append(nn.Linear(a, b, bias=last_bias or not last))

@@ -96,7 +96,8 @@ class OnlineHead:
         self.region_tally = [0, 0.0, 0]  # regions that covered their outcome, their radii's sum, outcomes
         if state is not None:
             self._resume(state)
-        self._last = None  # (features, static answer, online answer, radius) awaiting its outcome
+        # (features, static answer, online answer, radius) awaiting its outcome
+        self._last: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None
 
     # Answers -------------------------------------------------------------------------------
     def predict(self, a: np.ndarray, human: np.ndarray) -> tuple[np.ndarray, float]:

@@ -62,9 +62,9 @@ class PlanStats:
 
     @classmethod
     def from_dict(cls, d: dict) -> "PlanStats":
-        return cls(
-            **{k: (float(v) if k == "person_std" else np.asarray(v, np.float32)) for k, v in d.items() if v is not None}
-        )
+        given = {k: v for k, v in d.items() if v is not None}
+        fields: dict = {k: (float(v) if k == "person_std" else np.asarray(v, np.float32)) for k, v in given.items()}
+        return cls(**fields)
 
 
 class PlanNet(nn.Module):

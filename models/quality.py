@@ -73,11 +73,12 @@ class ChangeTest:
     def __init__(self, statistic, settings: QualitySettings):
         self.statistic, self.s = statistic, settings
         self.learning: list[float] = []
-        self.mean = self.sd = None
+        self.mean: float | None = None  # learned from the first slices, with the SD
+        self.sd = 1.0
         self.sum, self.alarm = 0.0, False
         self.left_zero: float | None = None  # the end of the last slice at which the sum was 0
         self._start: float | None = None  # the current slice's
-        self._first: float | None = None
+        self._first = 0.0  # when the first slice started
         self._acc = [0.0, 0.0, 0]
 
     def add(self, now: float, adapted: float, population: float, rows: int) -> str | None:
@@ -206,13 +207,14 @@ class RowBuffer:
 
     def __init__(self, rows: int):
         self.max_rows, self.n, self.end = rows, 0, 0  # rows held; where the next one goes
-        self.x = self.y = None
+        self.x: np.ndarray | None = None  # made on the first rows, when their widths are known
+        self.y: np.ndarray | None = None
         self.t = np.zeros(rows)
         self.episode = np.zeros(rows, np.int64)
         self.source = np.zeros(rows, np.int32)
 
     def extend(self, now: float, raw: np.ndarray, following: np.ndarray, episode: int, source: int = 0) -> None:
-        if self.x is None:
+        if self.x is None or self.y is None:
             self.x = np.zeros((self.max_rows, raw.shape[1]), np.float32)
             self.y = np.zeros((self.max_rows, following.shape[1]), np.float32)
         raw, following = raw[-self.max_rows :], following[-self.max_rows :]
@@ -232,7 +234,7 @@ class RowBuffer:
 
     def rows(self, since: float = -np.inf) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """`arrays` and each row's source."""
-        if self.x is None:
+        if self.x is None or self.y is None:
             return np.zeros((0, 0), np.float32), np.zeros((0, 0), np.float32), np.zeros(0, np.int64), np.zeros(0)
         at = self._order()
         at = at[self.t[at] >= since]
@@ -251,7 +253,7 @@ class RowBuffer:
 
     @property
     def nbytes(self) -> int:
-        held = 0 if self.x is None else self.x.nbytes + self.y.nbytes
+        held = 0 if self.x is None or self.y is None else self.x.nbytes + self.y.nbytes
         return held + self.t.nbytes + self.episode.nbytes + self.source.nbytes
 
     def __len__(self) -> int:

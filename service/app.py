@@ -105,5 +105,5 @@ def build_app(settings: Settings, contract: InputContract, lifespan: Lifespan | 
             app.openapi_schema = document_limits(spec, limits, settings.max_predict_body_bytes)
         return app.openapi_schema
 
-    app.openapi = openapi
+    app.openapi = openapi  # type: ignore[method-assign]  # FastAPI's documented way to extend its document
     return app

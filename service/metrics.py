@@ -22,7 +22,7 @@ class RequestLatencies:
     (PROMETHEUS_MULTIPROC_DIR) the library's own Histogram is used: only it writes the files that
     the multiprocess collector merges."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self._bounds = [*LATENCY_BUCKETS, float("inf")]
         self._series: dict[tuple, list] = {}  # labels → [count per bucket..., sum]
 

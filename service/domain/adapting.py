@@ -17,7 +17,8 @@ log = logging.getLogger("fastadapt")
 
 def adapt_support(model: Model, support: dict[str, np.ndarray]):
     """φ and its report from a checked support set (episode ids, if any, mark where windows restart)."""
-    return model.adapt(*(support[k] for k in GROUPS), episode=support.get("episode"))
+    state, robot, human, next_human = (support[k] for k in GROUPS)
+    return model.adapt(state, robot, human, next_human, episode=support.get("episode"))
 
 
 def usable(phi: np.ndarray, report) -> bool:
@@ -42,8 +43,9 @@ def new_embedding(models: Models, support: dict[str, np.ndarray]) -> NewEmbeddin
                 "support_mse_after": w_report.support_mse_after,
             }
             # What the person's streams start from: the support taught to the online state (models/online.py)
-            online = models.window.online_state(w_phi, w_report.support_mse_after, *(support[k] for k in GROUPS),
-                                                episode=support["episode"])  # fmt: skip
+            state, robot, human, next_human = (support[k] for k in GROUPS)
+            mse = w_report.support_mse_after
+            online = models.window.online_state(w_phi, mse, state, robot, human, next_human, episode=support["episode"])
             if online is not None:
                 window["online"] = online
         else:  # the served model's embedding still serves every client

@@ -11,7 +11,7 @@ import logging
 import threading
 from collections.abc import Callable
 
-from sqlalchemy import Engine
+from sqlalchemy import Connection, Engine
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.domain.access import KeyRing
@@ -60,7 +60,7 @@ class ChangeFeed:
             keys,
             interval_s,
         )
-        self._conn = None  # the connection the polls use, opened on the first one
+        self._conn: Connection | None = None  # the connection the polls use, opened on the first one
         self._last = 0
         self.listen_url, self.on_sync, self.on_error, self.on_forget = listen_url, on_sync, on_error, on_forget
         self.seq = 0
@@ -134,11 +134,12 @@ class ChangeFeed:
             raise
         return rows
 
-    def _changes_after(self, seq: int) -> list[tuple[str, str, int | None]]:
+    def _changes_after(self, seq: int) -> list[tuple[str, str, int]]:
+        """(kind, subject, version: 0 for a change of no version, a key's)."""
         rows = self._read(queries.changes_after, seq)
         if rows:
             self._last = rows[-1][0]
-        return [(kind, subject, version) for _, kind, subject, version in rows]
+        return [(kind, subject, version or 0) for _, kind, subject, version in rows]
 
     # The background thread -----------------------------------------------------------------
     def start(self) -> None:
@@ -155,7 +156,7 @@ class ChangeFeed:
 
     def _run(self) -> None:
         if self.listen_url:
-            self._listen()
+            self._listen(self.listen_url)
         else:
             self._poll()
 
@@ -167,14 +168,14 @@ class ChangeFeed:
             if not self._stop.is_set():
                 backoff = self.interval_s if self._safe_catch_up() else min(max(2 * backoff, 0.5), 5.0)
 
-    def _listen(self) -> None:
+    def _listen(self, url: str) -> None:
         """Read the feed at each notification, and every interval in any case. A dropped
         connection is opened again (with back-off), followed by a catch-up: nothing is missed,
         because the feed, not the notification, says what changed."""
         backoff = self.interval_s
         while not self._stop.is_set():
             try:
-                for _ in notifications(self.listen_url, self.interval_s, self._stop):
+                for _ in notifications(url, self.interval_s, self._stop):
                     backoff = self.interval_s
                     self._safe_catch_up()
             except NotificationsLost as e:

@@ -40,10 +40,10 @@ class Forecaster:
 
     @classmethod
     def of(cls, runtime: "Runtime", hand_bound: float) -> "Forecaster | None":
-        if runtime.kinematics is None:
+        if runtime.kinematics is None or runtime.kinematics_matrices is None:
             return None
         models = [(runtime.model, runtime.folded), (runtime.window, runtime.window_folded)]
-        folded = {m.version: f for m, f in models if m is not None}
+        folded = {m.version: f for m, f in models if m is not None and f is not None}
         return cls(runtime.horizon, folded, runtime.kinematics, runtime.kinematics_matrices, hand_bound)
 
     def roll(self, version: str, person, scale: float, x, recent, reference, gains, single: bool) -> "Rolled":

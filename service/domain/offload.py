@@ -100,6 +100,8 @@ class Offload(Generic[C]):
             if not self.processes:  # threads cannot be killed: no deadline there
                 return await asyncio.get_running_loop().run_in_executor(None, task, self._context, *args)
             pool, generation = self._pool, self._generation
+            if pool is None:  # replaced by the keeper's watch since the check above
+                raise Restarting(self.restarting or "a process died", name=self.name)
             call = None
             try:
                 call = pool.submit(_call, task, args)
@@ -113,8 +115,8 @@ class Offload(Generic[C]):
                     raise
                 why = "a process died"
             except asyncio.CancelledError:
-                task = asyncio.current_task()
-                if task is not None and task.cancelling():
+                current = asyncio.current_task()
+                if current is not None and current.cancelling():
                     raise  # this call itself is cancelled: its client left, or the server stops
                 why = "the pool it waited for was replaced"  # a queued call of a killed pool
             self._replace(generation, why)
@@ -131,7 +133,8 @@ class Offload(Generic[C]):
             if generation != self._generation or self._closed:
                 return
             self._generation += 1
-            self._dead.append(self._pool)
+            if self._pool is not None:
+                self._dead.append(self._pool)
             self._pool, self._spare = self._spare, None
             if self._pool is None:
                 self.restarting = why
@@ -175,9 +178,10 @@ class Offload(Generic[C]):
     def _watch(self) -> None:
         with self._lock:
             pool, generation = self._pool, self._generation
-            spare_died = self._spare is not None and not _alive(self._spare)
-            if spare_died:
-                self._dead.append(self._spare)
+            spare = self._spare
+            spare_died = spare is not None and not _alive(spare)
+            if spare is not None and spare_died:
+                self._dead.append(spare)
                 self._spare = None
         if spare_died:
             log.error("%s: the spare died; starting a new one", self.name)

@@ -53,14 +53,14 @@ class ConnectionOnline:
         return nxt, {"level": self.head.level, "radius": radius}
 
     def _start(self, user: CachedUser, folded) -> None:
-        mine = self.head is not None and user.embedding_version == self.own_version
-        self.user = user
-        if mine and user.model_version == self.head_model:
-            self.head.bias = user.bias
+        head, self.user = self.head, user
+        same = user.embedding_version == self.own_version and user.model_version == self.head_model
+        if head is not None and user.bias is not None and same:
+            head.bias = user.bias
             return  # the version this connection stored: keep learning where it is
         model = self.runtime.window if user.model_version != self.runtime.model.version else self.runtime.model
         calibration = model.calibration if model is not None else None
-        if calibration is None:
+        if calibration is None or user.bias is None:
             self.head = None
             return
         # Adapted online: the window model, the one the settings were chosen on and whose state a
@@ -76,7 +76,7 @@ class ConnectionOnline:
     def take_region(self) -> tuple | None:
         """The regions answered since the last call, for live quality: (version, level, covered,
         radii's sum, outcomes); None when there were none."""
-        if self.head is None:
+        if self.head is None or self.user is None:
             return None
         now, before = self.head.region_tally, self.reported
         if now[2] == before[2]:
@@ -98,9 +98,9 @@ class ConnectionOnline:
 
     def snapshot(self) -> tuple[CachedUser, dict, int] | None:
         """What to store now: the embedding it started from, the state, and the rows it learned."""
-        if self.pending() == 0 or self.user is None:
-            return None
         rows = self.pending()
+        if rows == 0 or self.user is None or self.head is None:
+            return None
         self.stored_updates, self.last_store = self.head.updates, time.monotonic()
         return self.user, self.head.state(), rows
 
@@ -129,19 +129,19 @@ def store_online(
                 return None
             window = {**row.window, "online": state, "continues": row.version}
             new = NewEmbedding(
-                row.vector,
+                np.asarray(row.vector),
                 row.model_version,
                 row.support_mse_before,
                 row.support_mse_after,
                 queries.unpack_support(row),
                 window,
             )
-            detail = {"from_version": row.version, "online_rows": rows, "rows_from": caller.name}
+            version = row.version
+            detail = {"from_version": version, "online_rows": rows, "rows_from": caller.name}
         with sessions() as s:  # a transaction of its own: only if the person is still at that version
             stored, _ = queries.add_embedding(
-                s, user_id, new, caller, keep_versions, action="online", only_if_version=detail["from_version"],
-                detail=detail,
-            )  # fmt: skip
+                s, user_id, new, caller, keep_versions, action="online", only_if_version=version, detail=detail
+            )
         return stored
     except SQLAlchemyError as e:
         log.warning("could not store %s's online state (%s)", user_id, type(e).__name__)

@@ -67,7 +67,7 @@ class LiveQuality:
         self._episodes = itertools.count(1)
         self._lock = threading.Lock()  # the loop scores; the feed's thread forgets and expires
 
-    def connection(self, user_id: str, user: CachedUser, key_name: str = "anonymous") -> "StreamScoring":
+    def connection(self, user_id: str, user: CachedUser, key_name: str = "anonymous") -> "StreamScoring | NoScoring":
         """A new stream connection: its own episode, never paired with another's rows; its rows
         carry the key's name."""
         if not self.enabled:
@@ -109,7 +109,9 @@ class LiveQuality:
             (self.drifting.add if person.in_drift else self.drifting.discard)(user_id)
             live, _, rows = person.live(now)
             self._expire(now)
-        ratio = live / user.support_mse if rows >= self.s.min_rows and user.support_mse > 0 else None
+        ratio = (
+            live / user.support_mse if live is not None and rows >= self.s.min_rows and user.support_mse > 0 else None
+        )
         self.on_scored(len(adapted), ratio)
         if event is not None:
             self.on_drift(self, user_id, event, self.report(user_id))
@@ -210,7 +212,7 @@ class LiveQuality:
                 "support_mse": user.support_mse,
                 "live_mse": live,
                 "live_mse_population": population,
-                "live_gain": None if not population else 1 - live / population,
+                "live_gain": None if not population or live is None else 1 - live / population,
                 "rows_in_span": rows,
                 "rows_scored": person.scored if person else 0,
                 "scored_for_s": None if person is None or person.since is None else now - person.since,
@@ -280,7 +282,7 @@ class LiveQuality:
         with self._lock:
             buffer, person = self.buffers.get(user_id), self.people.get(user_id)
             since = person.onset if person is not None and person.in_drift and person.onset is not None else -np.inf
-            x, following, episode, source = buffer.rows(since) if buffer else (None, None, None, np.zeros(0))
+            x, following, episode, source = (buffer or RowBuffer(0)).rows(since)
             names = list(self._names)
             implausible = {names[k]: n for k, n in self.implausible.get(user_id, {}).items()}
         allowed = {k: may_supply(names[k]) for k in np.unique(source).tolist()}
@@ -334,7 +336,8 @@ class StreamScoring:
     def region(self, tally: tuple | None) -> None:
         """A region tally (version, level, covered, radii's sum, outcomes) for the person's book."""
         if tally is not None:
-            self.book.add_region(self.user_id, *tally, source=self.source)
+            version, level, covered, radius_sum, rows = tally
+            self.book.add_region(self.user_id, version, level, covered, radius_sum, rows, self.source)
 
     def flush(self) -> None:
         try:

@@ -73,10 +73,10 @@ def readapt(
             raise CannotReadapt(
                 user_id, f"{n} live rows in this process, {source.min_rows} needed: stream the person's rows first"
             )
-        new = new_embedding(models, source.support)
-        if new is None:
+        made = new_embedding(models, source.support)
+        if made is None:
             raise CannotReadapt(user_id, "adaptation gave non-finite numbers for the live rows")
-        version, action, detail = source.version, "readapt_live", source.detail
+        new, version, action, detail = made, source.version, "readapt_live", source.detail
     with sessions() as s:
         row, _ = queries.add_embedding(
             s, user_id, new, caller, keep_versions, action=action, only_if_version=version, detail=detail

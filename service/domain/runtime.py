@@ -142,7 +142,7 @@ class Runtime:
 
     def _window_of(self, row, made: float) -> CachedUser | None:
         w = row.window
-        if self.window is None or w is None or w["model_version"] != self.window.version:
+        if self.window is None or self.window_folded is None or w is None or w["model_version"] != self.window.version:
             return None
         phi = np.asarray(w["vector"], np.float32)
         return CachedUser(
@@ -203,11 +203,11 @@ class Runtime:
     def answering(self, user: CachedUser, fed: bool) -> tuple[CachedUser, FoldedPredictor, int]:
         """Who answers a person: the window model's embedding where the client feeds a window and
         the person has one, else this server's model's. (embedding, its predictor, its window H)."""
-        if fed and user.window is not None:
+        if fed and user.window is not None and self.window is not None and self.window_folded is not None:
             return user.window, self.window_folded, self.window.window
         return user, self.folded, self.model.window
 
-    def forecaster(self, user: CachedUser, fed: bool) -> tuple[str, np.ndarray, float, CachedUser]:
+    def forecaster(self, user: CachedUser, fed: bool) -> tuple[str, np.ndarray | None, float, CachedUser]:
         """Who forecasts a person (service/domain/forecasting.py): the version of the model, what
         it reads of the person, the scale of their regions (their RMS support error) and the
         embedding that answers. The plan forecaster where the person's answering model is its
@@ -226,6 +226,7 @@ class Runtime:
         the client sent them (`recent`; then the window model may answer). With a window model
         each row reads its window from the rows before it."""
         user, folded, window = self.answering(self.cached(user_id), recent is not None)
+        assert user.bias is not None  # `cached` answers only people this model serves
         n = len(rows)
         if window > 1 and recent is not None:
             rows = np.vstack([recent[-(window - 1) :], rows])
@@ -237,6 +238,7 @@ class Runtime:
         """/predict's path: one joined, checked float32 row [state, robot, human], and the joined
         rows before it if the client sent them."""
         user, folded, window = self.answering(self.cached(user_id), recent is not None)
+        assert user.bias is not None  # `cached` answers only people this model serves
         if window == 1:
             return folded.predict_joined(user.bias, x), user
         rows = x[None] if recent is None else np.vstack([recent[-(window - 1) :], x])

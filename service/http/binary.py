@@ -71,7 +71,9 @@ def decode_support(raw: bytes, dims: dict[str, int], max_rows: int) -> tuple[str
         raise BadInput("body", f"{n} rows with these widths make a body of {want} bytes, got {len(raw)}")
     rows = np.frombuffer(raw, "<f4", floats, start).reshape(n, sum(widths))
     edges = np.cumsum([0, *widths])
-    support = {g: rows[:, edges[i] : edges[i + 1]].astype(np.float32) for i, g in enumerate(GROUPS)}
+    support: dict[str, np.ndarray] = {
+        g: rows[:, edges[i] : edges[i + 1]].astype(np.float32) for i, g in enumerate(GROUPS)
+    }
     if flags & EPISODES:
         episode = np.frombuffer(raw, "<i4", n, start + 4 * floats).astype(np.int64)
         if not (np.abs(episode) <= EPISODE_BOUND).all():

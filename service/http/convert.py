@@ -2,11 +2,12 @@
 
 from fastapi.encoders import jsonable_encoder
 
+from service.domain.runtime import NewVersion
 from service.http.schemas import AuditEventOut, EmbeddingOut, UserSummary, WindowEmbeddingOut
 from service.store.orm import AuditEvent, Embedding, User
 
 
-def embedding_out(row: Embedding) -> EmbeddingOut:
+def embedding_out(row: Embedding | NewVersion) -> EmbeddingOut:
     return EmbeddingOut(
         user_id=row.user_id,
         embedding=row.vector,
@@ -33,7 +34,7 @@ def _window_out(w: dict | None) -> WindowEmbeddingOut | None:
     )
 
 
-def embedding_json(row: Embedding) -> dict:
+def embedding_json(row: Embedding | NewVersion) -> dict:
     """The /adapt answer as plain JSON, as an Idempotency-Key stores it."""
     return jsonable_encoder(embedding_out(row))
 

@@ -2,8 +2,11 @@
 the errors of HTTP itself, and the one body they all have: {error, message, ...details}; under
 /v2, the Open Inference Protocol's own: {error: the message, code, ...details}."""
 
+from collections.abc import Mapping
+
+from fastapi import Request
 from fastapi.encoders import jsonable_encoder
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 
 from service.errors import (
     RETRY_AFTER_S,
@@ -89,7 +92,7 @@ def protocol_body(exc: ServiceError) -> dict:
     return {"error": exc.message, "code": exc.code, **exc.detail}
 
 
-def error_response(exc: ServiceError, headers: dict[str, str] | None = None, path: str = "") -> JSONResponse:
+def error_response(exc: ServiceError, headers: Mapping[str, str] | None = None, path: str = "") -> JSONResponse:
     """The answer to `exc`, in the form of the protocol whose path it is."""
     extra = next((HEADERS[c] for c in type(exc).__mro__ if c in HEADERS), None)
     body = protocol_body(exc) if is_protocol(path) else error_body(exc)
@@ -100,7 +103,8 @@ def is_protocol(path: str) -> bool:
     return path == PROTOCOL_PREFIX or path.startswith(PROTOCOL_PREFIX + "/")
 
 
-async def handle(request, exc: ServiceError) -> JSONResponse:
+async def handle(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, ServiceError)  # installed for ServiceError (service/http/handlers.py)
     return error_response(exc, path=request.url.path)
 
 

@@ -5,7 +5,7 @@ import logging
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from sqlalchemy.exc import DisconnectionError, InterfaceError, OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.exceptions import HTTPException
@@ -21,13 +21,15 @@ STORE_DOWN = (OperationalError, InterfaceError, DisconnectionError, PoolTimeout)
 METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
 
 
-async def _validation_error(_request, exc: RequestValidationError):
-    return JSONResponse(validation_body(exc.errors()), status_code=422)
+async def _validation_error(_request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, RequestValidationError)
+    return JSONResponse(validation_body(list(exc.errors())), status_code=422)
 
 
-async def _http_error(request: Request, exc: HTTPException):
+async def _http_error(request: Request, exc: Exception) -> Response:
     """The router's own 404 and 405; a 405's Allow header lists the methods of every route on the
     path, not only of the first one matched."""
+    assert isinstance(exc, HTTPException)
     if exc.status_code == 405:
         routes = request.app.router.routes
         methods = [
@@ -42,7 +44,7 @@ async def _http_error(request: Request, exc: HTTPException):
     return JSONResponse(body, status_code=exc.status_code, headers=exc.headers)
 
 
-async def _store_down(request: Request, exc: Exception):
+async def _store_down(request: Request, exc: Exception) -> Response:
     metrics.STORE_ERRORS.labels("request").inc()
     log.warning(
         "store unavailable on %s %s (%s), request %s",
@@ -54,7 +56,7 @@ async def _store_down(request: Request, exc: Exception):
     return error_response(StoreUnavailable(), path=request.url.path)
 
 
-async def _unexpected(request: Request, exc: Exception):
+async def _unexpected(request: Request, exc: Exception) -> Response:
     rid = observe.request_id(request)
     log.error("unexpected %s on %s, request %s", type(exc).__name__, request.url.path, rid)
     return error_response(Internal("unexpected server error", request_id=rid), path=request.url.path)

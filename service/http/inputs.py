@@ -9,7 +9,7 @@ The OpenAPI document states all of it (`document`).
 
 import json
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TypeVar
 
 import numpy as np
@@ -50,7 +50,9 @@ class InputContract:
     # trained on (a forecast past them is an extrapolation no data backs), else the schema's.
     max_gains: tuple[float, float, float] = (MAX_GAIN, MAX_GAIN, MAX_GAIN)
 
-    def __post_init__(self):  # the same bounds as Python floats, for /predict's row check
+    _joined_bounds: tuple[float, ...] = field(init=False, repr=False)  # joined_bound as Python floats
+
+    def __post_init__(self) -> None:  # the same bounds as Python floats, for /predict's row check
         object.__setattr__(self, "_joined_bounds", tuple(self.joined_bound.tolist()))
 
     @classmethod
@@ -77,7 +79,7 @@ class InputContract:
             tuple(gains) if gains else (MAX_GAIN,) * 3,
         )
 
-    def rows(self, field: str, values: list, group: str, n_rows: int) -> np.ndarray:
+    def rows(self, field: str, values: list | np.ndarray, group: str, n_rows: int) -> np.ndarray:
         """A JSON array as n_rows float32 rows of the model's width for `group`, or a 422 naming the field."""
         width = width_of(group, self.dims)
         try:
@@ -162,6 +164,7 @@ class InputContract:
                     why = f"every plan has the same T steps: the first has {t}, this one {len(p.reference)}"
                     raise BadInput(where, why)
                 self.rows(where, p.reference, "human", t)
+            raise BadInput(name, "the references are not numbers within the hand's range")  # a plan above said which
         gains = np.array([[p.gains.stiffness, p.gains.damping, p.gains.force_limit] for p in plans], np.float32)
         self.check_gains(name if body.plan is not None else f"{name}[{{}}]", gains)
         return refs.astype(np.float32), gains, body.plan is not None

@@ -1,19 +1,34 @@
 """Each route's body limit: over it, 413 before the body is read (or as a chunked one streams in)."""
 
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
 from service.errors import BodyTooLarge
 from service.http.errors import error_response
+
+
+class RouteLimits:
+    """The body limit of each path: its own, else its longest prefix's (keys ending in `/`), else
+    the default."""
+
+    def __init__(self, limits: dict[str, int], default: int):
+        self.limits, self.default = limits, default
+        # The prefixes, longest first, found once: every request looks them up.
+        self.prefixes = sorted((p for p in limits if p.endswith("/")), key=len, reverse=True)
+
+    def limit(self, path: str) -> int:
+        if path in self.limits:
+            return self.limits[path]
+        return next((self.limits[p] for p in self.prefixes if path.startswith(p)), self.default)
 
 
 class BodyLimit:
     """Answer 413 to a body over its route's limit, by its Content-Length or, for a chunked body,
     as it streams in."""
 
-    def __init__(self, app, limits: dict[str, int], default: int):
-        self.app, self.limits, self.default = app, limits, default
-        # The prefixes (keys ending in `/`), longest first, found once: every request looks them up.
-        self.prefixes = sorted((p for p in limits if p.endswith("/")), key=len, reverse=True)
+    def __init__(self, app: ASGIApp, limits: dict[str, int], default: int):
+        self.app, self.limit = app, RouteLimits(limits, default).limit
 
-    async def __call__(self, scope, receive, send):
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         max_bytes = self.limit(scope["path"])
@@ -28,7 +43,7 @@ class BodyLimit:
             return await self.app(scope, receive, send)  # the server reads no more than Content-Length
         seen = 0
 
-        async def limited_receive():
+        async def limited_receive() -> Message:
             nonlocal seen
             message = await receive()
             seen += len(message.get("body", b""))
@@ -41,14 +56,13 @@ class BodyLimit:
         except _TooLarge:
             await self._reject(send, max_bytes, scope["path"])
 
-    def limit(self, path: str) -> int:
-        if path in self.limits:
-            return self.limits[path]
-        return next((self.limits[p] for p in self.prefixes if path.startswith(p)), self.default)
-
-    async def _reject(self, send, max_bytes: int, path: str):
+    async def _reject(self, send: Send, max_bytes: int, path: str) -> None:
         fewer = "plans, steps or recent rows" if "horizon" in path or "forecast" in path else "rows"
-        await error_response(BodyTooLarge(max_bytes, fewer), path=path)({"type": "http"}, None, send)
+        await error_response(BodyTooLarge(max_bytes, fewer), path=path)({"type": "http"}, _nothing, send)
+
+
+async def _nothing() -> Message:  # a refusal answers without reading the body
+    return {"type": "http.disconnect"}
 
 
 class _TooLarge(Exception):
@@ -57,7 +71,7 @@ class _TooLarge(Exception):
 
 def document_limits(spec: dict, limits: dict[str, int], default: int) -> dict:
     """Each operation with a body states its limit (`x-max-body-bytes`; over it, 413)."""
-    lookup = BodyLimit(None, limits, default)
+    lookup = RouteLimits(limits, default)
     for path, operations in spec["paths"].items():
         for operation in operations.values():
             if "requestBody" in operation:

@@ -10,9 +10,11 @@ import re
 import secrets
 import sys
 import time
+from collections.abc import Callable
 
 from fastapi import APIRouter, Request, Response
 from prometheus_client import CONTENT_TYPE_LATEST, REGISTRY, CollectorRegistry, generate_latest, multiprocess
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.http.access import allowed, open_to_all
 from service.http.services import services
@@ -58,9 +60,9 @@ class Observe:
     answer, always; with `metrics` the latency histogram, with `json_log` one JSON line per request
     on stdout."""
 
-    def __init__(self, app, metrics: bool, json_log: bool):
+    def __init__(self, app: ASGIApp, metrics: bool, json_log: bool):
         self.app, self.metrics, self.json_log = app, metrics, json_log
-        self._series: dict[tuple, object] = {}
+        self._series: dict[tuple, Callable[[float], None]] = {}
         if json_log and not access_log.handlers:
             handler = logging.StreamHandler(sys.stdout)
             handler.setFormatter(logging.Formatter("%(message)s"))
@@ -68,7 +70,7 @@ class Observe:
             access_log.setLevel(logging.INFO)
             access_log.propagate = False
 
-    async def __call__(self, scope, receive, send):
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         t0 = time.perf_counter()
@@ -81,7 +83,7 @@ class Observe:
         scope.setdefault("state", {})["request_id"] = rid.decode()
         status = 500
 
-        async def answer(message):
+        async def answer(message: Message) -> None:
             nonlocal status
             if message["type"] == "http.response.start":
                 status = message["status"]

@@ -24,7 +24,7 @@ from service.http.schemas import USER_ID_RULE, Body, Num, Rows, is_user_id
 HEADER_LENGTH = "inference-header-content-length"
 # tritonclient sends binary bodies with no content type; a JSON header may say it is JSON.
 MEDIA = ("", "application/json", "application/octet-stream")
-DATATYPES = {"FP32": np.dtype("<f4"), "FP64": np.dtype("<f8")}
+DATATYPES: dict[str, np.dtype] = {"FP32": np.dtype("<f4"), "FP64": np.dtype("<f8")}
 
 Param = StrictBool | StrictInt | StrictFloat | Annotated[StrictStr, Field(max_length=256)]
 Params = Annotated[dict[Annotated[str, Field(max_length=64)], Param], Field(max_length=16)]

@@ -8,7 +8,7 @@ everything.
 A process answers a route of the other plane with 421 and says where it is served."""
 
 from fastapi import APIRouter, FastAPI, Request, WebSocket
-from fastapi.routing import APIWebSocketRoute
+from fastapi.routing import APIRoute, APIWebSocketRoute
 from starlette.routing import Route, WebSocketRoute
 
 from service.errors import WrongPlane
@@ -59,5 +59,5 @@ def refuse(app: FastAPI, routers: tuple[APIRouter, ...], plane: str, elsewhere: 
         for r in router.routes:
             if isinstance(r, APIWebSocketRoute):
                 app.router.routes.append(WebSocketRoute(r.path, ws(r.path)))
-            else:
-                app.router.routes.append(Route(r.path, http(r.path), methods=list(r.methods), include_in_schema=False))
+            elif isinstance(r, APIRoute):
+                app.router.routes.append(Route(r.path, http(r.path), methods=list(r.methods or ()), include_in_schema=False))

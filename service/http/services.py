@@ -2,11 +2,10 @@
 typed object: routes reach it through `ServicesDep` (service/http/deps.py), and the RawRoutes of
 the hot path and the stream through `services(request)`, which costs no dependency resolution."""
 
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from sqlalchemy import Engine
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, sessionmaker
 from starlette.requests import HTTPConnection
 
 from service.domain.access import KeyRing
@@ -31,8 +30,8 @@ class Services:
     stream_origins: frozenset[str]  # browser origins whose pages may open the stream
     runtime: Runtime  # the models and every person's folded vector
     engine: Engine
-    read_sessions: Callable[[], Session]
-    write_sessions: Callable[[], Session]
+    read_sessions: sessionmaker[Session]
+    write_sessions: sessionmaker[Session]
     keys: KeyRing
     quality: LiveQuality  # this process's live books
     books: Books  # every process's live summaries

@@ -131,7 +131,8 @@ def open_store(settings: Settings, pool_size: int | None = None, migrate: bool =
             upgrade_to_head(engine)
     except SQLAlchemyError as e:
         engine.dispose()
-        reason = str(e.orig if getattr(e, "orig", None) is not None else e).splitlines()[0][:200]
+        orig = getattr(e, "orig", None)
+        reason = str(orig if orig is not None else e).splitlines()[0][:200]
         raise StartupError(f"FASTADAPT_DATABASE_URL: cannot open the database ({type(e).__name__}: {reason})") from None
     return engine
 

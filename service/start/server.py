@@ -154,11 +154,17 @@ def _feed(settings, engine, read_sessions, write_sessions, runtime, keys, qualit
     listen = engine.url.set(drivername="postgresql") if engine.dialect.name == "postgresql" else None
     gauges = _every(5.0, lambda: metrics.update_gauges(runtime, quality))
 
-    def live() -> None:  # the live books expire and publish here, off the serving thread
+    prune = _every(settings.prune_interval_s, pruner(write_sessions, settings))
+    # The predict plane writes no housekeeping (only its live summary): the control plane prunes.
+    writes = settings.plane != "predict"
+
+    def on_sync() -> None:  # off the serving thread: the gauges, the live books' expiry and summary
+        gauges()
         quality.expire()
         books.publish()
+        if writes:
+            prune()
 
-    prune = _every(settings.prune_interval_s, pruner(write_sessions, settings))
     feed = ChangeFeed(
         engine,
         read_sessions,
@@ -166,8 +172,7 @@ def _feed(settings, engine, read_sessions, write_sessions, runtime, keys, qualit
         keys,
         settings.sync_interval_s,
         listen.render_as_string(hide_password=False) if listen is not None else None,
-        # The predict plane writes no housekeeping (only its live summary): the control plane prunes.
-        on_sync=(lambda: (gauges(), live())) if settings.plane == "predict" else lambda: (gauges(), live(), prune()),
+        on_sync=on_sync,
         on_error=metrics.STORE_ERRORS.labels("change_feed").inc,
         on_forget=quality.forget,
     )

@@ -12,7 +12,7 @@ from service.store.db import WRITE
 
 MIGRATION_LOCK = 7_241_002
 
-SCRIPTS = Path(find_spec("migrations").origin).parent
+SCRIPTS = Path(str(getattr(find_spec("migrations"), "origin", ""))).parent
 
 
 def alembic_config(url: str | None = None) -> Config:
@@ -38,7 +38,10 @@ def upgrade_to_head(engine: Engine) -> None:
 def head_revision() -> str:
     from alembic.script import ScriptDirectory
 
-    return ScriptDirectory.from_config(alembic_config()).get_current_head()
+    head = ScriptDirectory.from_config(alembic_config()).get_current_head()
+    if head is None:
+        raise RuntimeError(f"no migrations in {SCRIPTS}")
+    return head
 
 
 def new_revision(message: str, directory: Path = SCRIPTS / "versions") -> Path:
@@ -48,12 +51,11 @@ def new_revision(message: str, directory: Path = SCRIPTS / "versions") -> Path:
     import os
     import tempfile
 
-    from alembic.script import ScriptDirectory
+    from alembic.script import Script
 
     from service.store.db import make_engine
 
-    cfg = alembic_config()
-    head = ScriptDirectory.from_config(cfg).get_current_head()
+    cfg, head = alembic_config(), head_revision()
     cfg.set_main_option("path_separator", "os")
     cfg.set_main_option(
         "version_locations", os.pathsep.join(dict.fromkeys([str(SCRIPTS / "versions"), str(directory)]))
@@ -67,6 +69,8 @@ def new_revision(message: str, directory: Path = SCRIPTS / "versions") -> Path:
                 cfg, message, autogenerate=True, rev_id=f"{int(head) + 1:04d}", version_path=str(directory)
             )
         engine.dispose()
+    if not isinstance(script, Script):
+        raise RuntimeError(f"alembic wrote no single revision: {script!r}")
     return Path(script.path)
 
 

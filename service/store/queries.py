@@ -10,7 +10,20 @@ import logging
 from datetime import timedelta
 
 import numpy as np
-from sqlalchemy import Connection, Select, and_, bindparam, delete, func, or_, select, text
+from sqlalchemy import (
+    ColumnElement,
+    Connection,
+    CursorResult,
+    Result,
+    Select,
+    and_,
+    bindparam,
+    delete,
+    func,
+    or_,
+    select,
+    text,
+)
 from sqlalchemy.exc import IntegrityError, SQLAlchemyError
 from sqlalchemy.orm import Session, undefer
 
@@ -23,6 +36,10 @@ from service.values import Caller, Idempotency, NewEmbedding
 log = logging.getLogger("fastadapt.store")
 _WRITE_LOCK = 7_241_001  # any constant: the advisory lock id of the store's writers
 CHANNEL = "fastadapt_changes"  # PostgreSQL NOTIFY channel of the change feed
+
+
+def _rowcount(result: Result) -> int:
+    return result.rowcount if isinstance(result, CursorResult) else 0
 
 
 def _serialize(session: Session) -> None:
@@ -148,10 +165,10 @@ def add_embedding(
                     )
                 )
                 if idem is not None:
-                    made = {"user_id": user_id, "version": version}
+                    answer = {"user_id": user_id, "version": version}
                     session.add(
                         IdempotentAnswer(
-                            actor=caller.name, key=idem.key, request_sha256=idem.request_sha256, response=made
+                            actor=caller.name, key=idem.key, request_sha256=idem.request_sha256, response=answer
                         )
                     )
                 audit(session, caller.name, action, user_id, "ok", {"version": version, **(detail or {})})
@@ -245,7 +262,7 @@ def versions(session: Session, user_id: str, offset: int, limit: int) -> tuple[l
 
 
 def list_users(session: Session, offset: int, limit: int, q: str = "") -> tuple[list[User], int]:
-    live = User.deleted_at.is_(None)
+    live: ColumnElement[bool] = User.deleted_at.is_(None)
     if q:
         live = live & User.id.contains(q, autoescape=True)
     total = session.scalar(select(func.count()).select_from(User).where(live))
@@ -257,14 +274,14 @@ def serving_rows(session: Session, model_version: str, user_ids: list[str] | Non
     """What a server of `model_version` holds in memory, for every live user (or those of
     `user_ids`): their newest embedding of that model, and, for a user who has none, their newest
     of any model (to say which one they have)."""
-    ours = (
+    newest = (
         select(Embedding.user_id, func.max(Embedding.version).label("v"))
         .where(Embedding.model_version == model_version)
         .group_by(Embedding.user_id)
     )
     if user_ids is not None:
-        ours = ours.where(Embedding.user_id.in_(user_ids))
-    ours = ours.subquery()
+        newest = newest.where(Embedding.user_id.in_(user_ids))
+    ours = newest.subquery()
     live = User.deleted_at.is_(None)
     q = select(Embedding).join(User).join(ours, (ours.c.user_id == Embedding.user_id) & (ours.c.v == Embedding.version))
     rows = list(session.scalars(q.where(live)))
@@ -301,7 +318,7 @@ SERVING_OF = _serving_of()
 def serving_of(conn: Connection, model_version: str, user_ids: list[str]) -> list:
     """What serving_rows gives for `user_ids`, as rows of (user_id, version, model_version, vector,
     created_at, support_mse_after, window)."""
-    return conn.execute(SERVING_OF, {"model": model_version, "users": user_ids}).all()
+    return list(conn.execute(SERVING_OF, {"model": model_version, "users": user_ids}).all())
 
 
 def delete_user(session: Session, user_id: str, caller: Caller) -> int | None:
@@ -435,7 +452,7 @@ def prune(session: Session, change_retention_s: float, idempotency_ttl_s: float,
         upto = session.scalar(select(func.max(Change.seq)).where(old, Change.seq < newest)) if newest else None
         deleted = 0
         if upto is not None:
-            deleted = session.execute(delete(Change).where(Change.seq <= upto)).rowcount
+            deleted = _rowcount(session.execute(delete(Change).where(Change.seq <= upto)))
             _change(session, "pruned", "", upto)
         session.execute(
             delete(IdempotentAnswer).where(IdempotentAnswer.created_at < now - timedelta(seconds=idempotency_ttl_s))
@@ -466,7 +483,7 @@ _CHANGES_AFTER = text("SELECT seq, kind, subject, version FROM changes WHERE seq
 def changes_after(conn: Connection, seq: int) -> list:
     """The change feed's poll: (seq, kind, subject, version) after `seq`, oldest first, at most
     10,000 (one small query on a connection the feed keeps open)."""
-    return conn.execute(_CHANGES_AFTER, {"seq": seq}).all()
+    return list(conn.execute(_CHANGES_AFTER, {"seq": seq}).all())
 
 
 def last_change(session: Session) -> int:

@@ -10,6 +10,7 @@ import orjson
 from fastapi import APIRouter, Query
 from fastapi.responses import FileResponse, Response
 from starlette.concurrency import run_in_threadpool
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.domain.embedding_space import Snapshot, nearest
 from service.errors import StaleEmbedding, UnknownUser
@@ -44,12 +45,12 @@ PAGE_HEADERS = {
 class WithPageHeaders:
     """ASGI wrapper that adds PAGE_HEADERS to every answer of the app it wraps (the page's files)."""
 
-    def __init__(self, app):
+    def __init__(self, app: ASGIApp):
         self.app = app
         self.headers = [(k.lower().encode(), v.encode()) for k, v in PAGE_HEADERS.items()]
 
-    async def __call__(self, scope, receive, send):
-        async def send_with_headers(message):
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        async def send_with_headers(message: Message) -> None:
             if message["type"] == "http.response.start":
                 message["headers"] = [*message.get("headers", ()), *self.headers]
             await send(message)

@@ -8,6 +8,8 @@ import asyncio
 import struct
 import time
 from collections import deque
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 import orjson
@@ -33,7 +35,7 @@ from service.errors import (
 )
 from service.http import tasks
 from service.http.errors import error_response
-from service.http.inputs import stream_text
+from service.http.inputs import InputContract, stream_text
 from service.http.routes.predict import INLINE_BYTES
 from service.http.schemas import USER_ID_RULE, is_user_id
 from service.http.services import Services, services
@@ -255,7 +257,7 @@ class Pacer:
             await asyncio.sleep(max((1 - self.tokens) / self.rate, 0.001))
 
 
-def _row_of(message: dict, binary: bool, width: int, contract):
+def _row_of(message: Mapping[str, Any], binary: bool, width: int, contract: InputContract):
     """The message's checked row, and its plans (contract.plans) where a text message asks a forecast."""
     if binary:
         data = message["bytes"]
@@ -287,7 +289,7 @@ async def _send(ws: WebSocket, state: dict, text: bytes | None = None, data: byt
     if data is not None:
         await ws.send_bytes(data)
     else:
-        await ws.send_text(text.decode())
+        await ws.send_text(text.decode() if text is not None else "")
     state["sending_since"] = None
 
 
