@@ -11,12 +11,13 @@ registration's state); otherwise it serves this connection alone.
 
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from sqlalchemy.exc import SQLAlchemyError
 
 from models.online import OnlineHead, OnlineSettings
+from models.window import join_windows
 from service.domain.runtime import CachedUser, Runtime
 from service.store import queries
 from service.store.orm import utcnow
@@ -39,6 +40,21 @@ class ConnectionOnline:
         self.stored_updates = 0  # head.updates when last stored
         self.reported = [0, 0.0, 0]  # head.region_tally when last taken
         self.last_store = time.monotonic()
+
+    def predict(
+        self, user: CachedUser, past: Sequence[np.ndarray]
+    ) -> tuple[CachedUser, np.ndarray, dict | None, np.ndarray]:
+        """The answer to the connection's newest row, the last of `past` (its rows in order, one
+        episode): (the embedding that answered, the next position, its region, the row's W_h h for
+        live quality). The connection feeds a window: the window model answers a person who has
+        its embedding."""
+        user, folded, h = self.runtime.answering(user, fed=True)
+        assert user.bias is not None  # a stream answers only people this model serves
+        raw = past[-1]
+        x = join_windows(np.stack(list(past)[-h:]), self.runtime.model.dims, h, 1)[0] if h > 1 else raw
+        static, a = folded.predict_keeping(user.bias, x)
+        nxt, region = self.answer(user, folded, a, raw[-len(static) :], static)
+        return user, nxt, region, a
 
     def answer(self, user: CachedUser, folded, a: np.ndarray, human: np.ndarray, static: np.ndarray):
         """The answer for a row (static: the stored version's own) and its region, or None; the

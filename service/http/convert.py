@@ -1,6 +1,7 @@
 """ORM rows to response bodies."""
 
-from fastapi.encoders import jsonable_encoder
+import orjson
+from fastapi import Response
 
 from service.domain.runtime import NewVersion
 from service.http.schemas import AuditEventOut, EmbeddingOut, UserSummary, WindowEmbeddingOut
@@ -34,9 +35,28 @@ def _window_out(w: dict | None) -> WindowEmbeddingOut | None:
     )
 
 
-def embedding_json(row: Embedding | NewVersion) -> dict:
-    """The /adapt answer as plain JSON, as an Idempotency-Key stores it."""
-    return jsonable_encoder(embedding_out(row))
+def embedding_answer(row: Embedding | NewVersion) -> Response:
+    """The /adapt and re-adaptation answer, the EmbeddingOut it documents, encoded by orjson from the
+    version itself: building the pydantic model and encoding it held the serving thread ~0.45 ms."""
+    w = row.window
+    window = None
+    if w is not None:
+        rows = w["online"]["updates"] if "online" in w else None
+        window = {"model_version": w["model_version"], "embedding": w["vector"], "online_rows": rows}
+        window |= {"support_mse_before": w["support_mse_before"], "support_mse_after": w["support_mse_after"]}
+    body = {
+        "user_id": row.user_id,
+        "embedding": row.vector,
+        "version": row.version,
+        "model_version": row.model_version,
+        "support_mse_before": row.support_mse_before,
+        "support_mse_after": row.support_mse_after,
+        "n_support": row.n_support,
+        "created_at": row.created_at,
+        "created_by": row.created_by,
+        "window": window,
+    }
+    return Response(orjson.dumps(body, option=orjson.OPT_UTC_Z), media_type="application/json")
 
 
 def user_summary(u: User) -> UserSummary:

@@ -9,7 +9,6 @@ from sqlalchemy.orm import Session
 from service.domain.runtime import Runtime
 from service.http.access import get_caller
 from service.http.services import Services, services
-from service.settings import Settings
 from service.values import Caller
 
 
@@ -23,23 +22,12 @@ async def get_runtime(request: Request) -> Runtime:
     return services(request).runtime
 
 
-async def get_settings(request: Request) -> Settings:
-    return services(request).settings
-
-
 def get_session(request: Request) -> Iterator[Session]:
     with services(request).read_sessions() as session:
         yield session
 
 
-def get_write_session(request: Request) -> Iterator[Session]:
-    with services(request).write_sessions() as session:
-        yield session
-
-
 ServicesDep = Annotated[Services, Depends(get_services)]  # everything start-up made (service/http/services.py)
 RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
-SettingsDep = Annotated[Settings, Depends(get_settings)]
 SessionDep = Annotated[Session, Depends(get_session)]
-WriteSessionDep = Annotated[Session, Depends(get_write_session)]
 CallerDep = Annotated[Caller, Depends(get_caller)]  # set by the route's access.allowed(...) check

@@ -15,7 +15,6 @@ from service.errors import WrongPlane
 from service.http.errors import error_response
 from service.http.routes import adapt, audit, dashboard, health, oip, predict, quality, stream, users
 
-PLANES = ("all", "predict", "control")
 # /predict first: routers are matched in order, and every router tried costs the hot path.
 PREDICT: tuple[APIRouter, ...] = (predict.router, stream.router, oip.router)
 CONTROL: tuple[APIRouter, ...] = (adapt.router, dashboard.router, users.router, audit.router)
@@ -60,4 +59,6 @@ def refuse(app: FastAPI, routers: tuple[APIRouter, ...], plane: str, elsewhere: 
             if isinstance(r, APIWebSocketRoute):
                 app.router.routes.append(WebSocketRoute(r.path, ws(r.path)))
             elif isinstance(r, APIRoute):
-                app.router.routes.append(Route(r.path, http(r.path), methods=list(r.methods or ()), include_in_schema=False))
+                app.router.routes.append(
+                    Route(r.path, http(r.path), methods=list(r.methods or ()), include_in_schema=False)
+                )

@@ -76,7 +76,7 @@ def test_second_adapt_makes_version_two_and_keeps_history(client, small_dataset)
     hist = client.get("/users/dave/embeddings").json()["embeddings"]
     assert [h["version"] for h in hist] == [1, 2] and hist[0]["embedding"] == one["embedding"]
     detail = client.get("/users/dave").json()
-    assert detail["current_version"] == 2 and detail["current"]["embedding"] == two["embedding"]
+    assert detail["current_version"] == 2 and detail["current"] == two  # the same answer, however encoded
     p = client.post("/predict", json={"user_id": "dave", **_one(d, 3)}).json()
     assert p["embedding_version"] == 2
 

@@ -1,15 +1,14 @@
 from fastapi import APIRouter, Request
-from fastapi.responses import JSONResponse
 
 from service import metrics
 from service.http import binary, tasks
 from service.http.access import allowed
-from service.http.adapt_request import IDEMPOTENCY_KEY
-from service.http.convert import embedding_json
+from service.http.convert import embedding_answer
 from service.http.deps import CallerDep, RuntimeDep, ServicesDep
 from service.http.inputs import documented_body
 from service.http.observe import note_user
 from service.http.schemas import AdaptRequest, EmbeddingOut
+from service.http.tasks import IDEMPOTENCY_KEY
 
 router = APIRouter(tags=["adapt"])
 
@@ -53,4 +52,4 @@ async def adapt(request: Request, svc: ServicesDep, runtime: RuntimeDep, caller:
         raise outcome.error
     if outcome.new:
         runtime.remember(outcome.version)
-    return JSONResponse(embedding_json(outcome.version))
+    return embedding_answer(outcome.version)

@@ -17,7 +17,6 @@ from fastapi import APIRouter, WebSocket
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from models.contract import INPUTS
-from models.window import join_windows
 from service import metrics
 from service.domain.access import roles_for
 from service.domain.forecasting import forecast_for
@@ -125,24 +124,18 @@ async def _serve(ws: WebSocket, svc: Services, user_id: str, user, caller: Calle
                     ws, state, text=orjson.dumps({"seq": seq, "error": e.code, **e.detail, "message": e.message})
                 )
                 continue
-            raw = x
             past.append(x)  # this connection's last steps: one episode, from the first message on
             forecast = None
             if plans is not None:  # a forecast message: the rows before this one are its `recent`
                 try:
                     before = np.stack(list(past)[:-1]) if len(past) > 1 else None
                     # In its own process, as /predict/horizon's: the other streams' rows need the loop.
-                    forecast = await forecast_for(runtime, svc.rollouts, person, True, raw, before, *plans)
+                    forecast = await forecast_for(runtime, svc.rollouts, person, True, x, before, *plans)
                 except (NoForecasts, BadInput, Restarting, Busy) as e:  # the row stays in the window: a good row
                     error = {"seq": seq, "error": e.code, **e.detail, "message": e.message}
                     await _send(ws, state, text=orjson.dumps(error))
                     continue
-            # The connection feeds a window: the window model answers a person who has its embedding.
-            user, folded, h = runtime.answering(user, fed=True)
-            if h > 1:
-                x = join_windows(np.stack(list(past)[-h:]), runtime.model.dims, h, 1)[0]
-            static, a = folded.predict_keeping(user.bias, x)
-            nxt, region = online.answer(user, folded, a, raw[-len(static) :], static)
+            user, nxt, region, a = online.predict(user, past)
             switched = user.embedding_version != last_version
             last_version = user.embedding_version
             if binary:
@@ -166,7 +159,7 @@ async def _serve(ws: WebSocket, svc: Services, user_id: str, user, caller: Calle
                 if forecast is not None:  # its K × T rows were written as JSON where they were rolled out
                     text = text[:-1] + b"," + rolled.json_members + b"}"
                 await _send(ws, state, text=text)
-            scoring.add(raw, a, nxt, user)  # after the answer is out: its bookkeeping never delays it
+            scoring.add(x, a, nxt, user)  # after the answer is out: its bookkeeping never delays it
             if online.due():
                 store.now()
     except WebSocketDisconnect:

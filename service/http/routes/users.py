@@ -1,10 +1,9 @@
 from fastapi import APIRouter, Query, Request, Response
-from fastapi.responses import JSONResponse
 
 from service.domain.people import delete
 from service.errors import UnknownUser
 from service.http.access import allowed
-from service.http.convert import embedding_json, embedding_out, user_summary
+from service.http.convert import embedding_answer, embedding_out, user_summary
 from service.http.deps import CallerDep, RuntimeDep, ServicesDep, SessionDep
 from service.http.inputs import documented_body, parse_json
 from service.http.schemas import EmbeddingOut, ReadaptRequest, UserDetail, UserIdPath, UserPage, Versions
@@ -61,12 +60,12 @@ async def readapt_user(user_id: UserIdPath, request: Request, svc: ServicesDep, 
     their newest version (`source` stored, the default), or from the rows this process's streams
     buffered for them (`live`; they become the new version's support set). 422 names why it
     cannot be done (other widths, too few live rows, rows only of keys not allowed to supply the
-    person: service/values.py `Caller.may_supply`)."""
+    person: an operator allows a key with `fastadapt keys supplies`)."""
     raw = await request.body()
     # The strict parser of every body (one key once, no unknown keys), not the framework's.
     body = parse_json(request.headers.get("content-type", ""), raw, ReadaptRequest) if raw.strip() else None
     live = svc.quality if body is not None and body.source == "live" else None
-    return JSONResponse(embedding_json(await svc.readapting(user_id, caller, live_from=live)))
+    return embedding_answer(await svc.readapting(user_id, caller, live_from=live))
 
 
 @router.delete("/{user_id}", status_code=204, **allowed("operator", errors=(404,)))

@@ -1,4 +1,5 @@
-"""What a crash, a revocation at the wrong moment and a hostile page could leave behind."""
+"""What a crash, a revocation at the wrong moment and a hostile page could leave behind: nothing
+(end to end: real server processes, HTTP and WebSocket, a real SQLite file)."""
 
 import signal
 import time
