@@ -1,11 +1,42 @@
+import hashlib
 import os
+import shutil
 import uuid
+from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from research.simulated import simulate_dataset
 from tests.postgres import pg_schema_url
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def kept(request, name: str, make: Callable[[Path], None]) -> Path:
+    """A trained fixture's checkpoint stem, made once per version of the code that makes it: pytest's
+    cache keeps it between runs under a digest of `name`, torch's version and every source file of
+    the simulator, the core and research (an edit there trains again). Made in a folder of its own,
+    then renamed into place, so that two test processes never see half a checkpoint."""
+    import torch
+
+    digest = hashlib.sha256(f"{name} {torch.__version__}".encode())
+    for path in sorted(p for part in ("airhockey", "models", "research") for p in (ROOT / part).rglob("*.py")):
+        digest.update(path.read_bytes())
+    cache = getattr(request.config, "cache", None)  # None under `-p no:cacheprovider`: made for this run only
+    kept_in = cache.mkdir("trained") if cache is not None else request.getfixturevalue("tmp_path_factory").mktemp(name)
+    folder = kept_in / f"{name}-{digest.hexdigest()[:16]}"
+    if not folder.exists():
+        scratch = folder.with_name(f"{folder.name}.{os.getpid()}")
+        shutil.rmtree(scratch, ignore_errors=True)
+        scratch.mkdir()
+        make(scratch / name)
+        try:
+            scratch.rename(folder)
+        except OSError:  # another test process made it first
+            shutil.rmtree(scratch, ignore_errors=True)
+    return folder / name
 
 
 @pytest.fixture(scope="session")
@@ -36,74 +67,69 @@ def rng():
 
 
 @pytest.fixture(scope="session")
-def trained(small_dataset, tmp_path_factory):
+def trained(request, small_dataset):
     """A real (small) model of ours, meta-trained for a few seconds; returns its checkpoint stem."""
-    import torch
-
     from research.methods import make
     from research.training import train
 
-    torch.set_num_threads(2)
-    stem = tmp_path_factory.mktemp("ckpt") / "small"
-    train(
-        small_dataset,
-        make("ours", hidden=64),
-        steps=300,
-        seed=0,
-        val_users=[5],
-        val_every=300,
-        out=stem,
-        progress=False,
-    )
-    return stem
+    def make_it(stem: Path) -> None:
+        method = make("ours", hidden=64)
+        train(small_dataset, method, steps=300, seed=0, val_users=[5], val_every=300, out=stem, progress=False)
+
+    return kept(request, "small", make_it)
 
 
 @pytest.fixture(scope="session")
-def trained_again(small_dataset, tmp_path_factory):
+def trained_again(request, small_dataset):
     """A second small checkpoint (another seed): a new model version to switch to."""
     from research.methods import make
     from research.training import train
 
-    stem = tmp_path_factory.mktemp("ckpt2") / "again"
-    train(small_dataset, make("ours", hidden=64), steps=300, seed=1, out=stem, progress=False)
-    return stem
+    def make_it(stem: Path) -> None:
+        train(small_dataset, make("ours", hidden=64), steps=300, seed=1, out=stem, progress=False)
+
+    return kept(request, "again", make_it)
 
 
 @pytest.fixture(scope="session")
-def trained_window(small_dataset, tmp_path_factory):
+def trained_window(request, small_dataset):
     """A small model of ours that reads the last 4 steps of each input block."""
     from research.methods import make
     from research.training import train
 
-    stem = tmp_path_factory.mktemp("ckpt_window") / "window"
-    train(small_dataset, make("ours", hidden=32, window=4), steps=150, seed=0, out=stem, progress=False)
-    return stem
+    def make_it(stem: Path) -> None:
+        train(small_dataset, make("ours", hidden=32, window=4), steps=150, seed=0, out=stem, progress=False)
+
+    return kept(request, "window", make_it)
 
 
 @pytest.fixture(scope="session")
-def trained_reptile_bias(small_dataset, tmp_path_factory):
+def trained_reptile_bias(request, small_dataset):
     """Reptile with a 4-step window, served as reptile_bias: a person is an offset of a bias."""
     from research.methods import make
     from research.training import train
 
-    stem = tmp_path_factory.mktemp("ckpt_reptile_bias") / "reptile_bias"
-    method = make("reptile_bias_window", hidden=32, window=4)
-    train(small_dataset, method, steps=60, seed=0, out=stem, progress=False)
-    return stem
+    def make_it(stem: Path) -> None:
+        train(
+            small_dataset, make("reptile_bias_window", hidden=32, window=4), steps=60, seed=0, out=stem, progress=False
+        )
+
+    return kept(request, "reptile_bias", make_it)
 
 
 @pytest.fixture(scope="session")
-def trained_horizon(trained_reptile_bias, planned_dataset, paired_dataset, tmp_path_factory):
+def trained_horizon(request, trained_reptile_bias, planned_dataset, paired_dataset):
     """A plan forecaster trained for a few updates beside trained_reptile_bias (it reads that model's
     vectors), its regions calibrated on the same people (a test: no people of their own)."""
     from research.horizon.planned import calibrate, train_planned
 
-    stem = tmp_path_factory.mktemp("ckpt_horizon") / "horizon"
-    quiet = lambda m: None  # noqa: E731
-    small = dict(batch=32, pair_batch=8, width=64)
-    train_planned(trained_reptile_bias, planned_dataset, paired_dataset, 20, 0, stem, log=quiet, **small)
-    calibrate(stem, trained_reptile_bias, planned_dataset, 0)
-    return stem
+    def make_it(stem: Path) -> None:
+        quiet = lambda m: None  # noqa: E731
+        small = dict(batch=32, pair_batch=8, width=64)
+        train_planned(trained_reptile_bias, planned_dataset, paired_dataset, 20, 0, stem, log=quiet, **small)
+        calibrate(stem, trained_reptile_bias, planned_dataset, 0)
+
+    return kept(request, "horizon", make_it)
 
 
 # PostgreSQL: the real server of every machine of this project (127.0.0.1:5432, trust, database
@@ -150,18 +176,17 @@ def store_url(request, tmp_path):
 
 
 @pytest.fixture(scope="session")
-def calibrated_window(trained_reptile_bias, tmp_path_factory):
+def calibrated_window(request, trained_reptile_bias):
     """trained_reptile_bias (the kind of model the stream is answered by) with its region calibrated
     on 4 people it was not trained on (`fastadapt calibrate`): regions and online adaptation on."""
-    import shutil
-
     from models.checkpoint import update_info
     from research.online import Draw, calibrate
 
-    stem = tmp_path_factory.mktemp("ckpt_calibrated") / "calibrated"
-    for ext in (".json", ".safetensors"):
-        shutil.copy(str(trained_reptile_bias) + ext, str(stem) + ext)
-    others = simulate_dataset(n_users=4, seed=12, trials=(5, 5))
-    draw = Draw(support_trials=2, session_trials=3, later_trials=0)
-    update_info(stem, calibration=calibrate(stem, others, draw=draw))
-    return stem
+    def make_it(stem: Path) -> None:
+        for ext in (".json", ".safetensors"):
+            shutil.copy(str(trained_reptile_bias) + ext, str(stem) + ext)
+        others = simulate_dataset(n_users=4, seed=12, trials=(5, 5))
+        draw = Draw(support_trials=2, session_trials=3, later_trials=0)
+        update_info(stem, calibration=calibrate(stem, others, draw=draw))
+
+    return kept(request, "calibrated", make_it)

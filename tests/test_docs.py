@@ -62,7 +62,7 @@ def test_the_architecture_page_names_every_module_of_the_service_layers():
     without its line in the map fails here)."""
     lines = (ROOT / "docs" / "ARCHITECTURE.md").read_text().splitlines()
     rows = {line.split("|")[2].strip(" `"): line for line in lines if line.startswith("| ") and line.count("|") >= 4}
-    for folder in ("service/domain/", "service/store/"):
+    for folder in ("service/domain/", "service/store/", "service/http/", "service/start/"):
         named = set(re.findall(r"`([\w/]+\.py)`", rows[folder]))
         modules = {p.name for p in (ROOT / folder).glob("*.py") if p.name != "__init__.py"}
         assert modules <= {Path(n).name for n in named}, f"{folder}: {sorted(modules - named)} not on the page"

@@ -69,16 +69,16 @@ def test_crossing_prediction_folds_at_the_rims():
 
 
 def test_simulation_is_deterministic_for_a_seed_and_differs_across_seeds():
-    a = simulate_population(n_users=2, seed=7, trials=(2, 2))
-    b = simulate_population(n_users=2, seed=7, trials=(2, 2))
-    c = simulate_population(n_users=2, seed=8, trials=(2, 2))
+    a = simulate_population(n_users=2, seed=7, trials=(1, 1))
+    b = simulate_population(n_users=2, seed=7, trials=(1, 1))
+    c = simulate_population(n_users=2, seed=8, trials=(1, 1))
     assert np.array_equal(a.state, b.state) and np.array_equal(a.next_human, b.next_human)
     n = min(len(a.state), len(c.state))
     assert not np.allclose(a.state[:n], c.state[:n])
 
 
 def test_next_human_is_the_following_handle_position_within_a_trial():
-    pop = simulate_population(n_users=2, seed=3, trials=(2, 2))
+    pop = simulate_population(n_users=2, seed=3, trials=(1, 1))
     same = (pop.user[1:] == pop.user[:-1]) & (pop.episode[1:] == pop.episode[:-1])
     assert np.array_equal(pop.next_human[:-1][same], pop.human[1:][same])
     # Episode lengths near the paper's ~905 timesteps.

@@ -9,13 +9,17 @@ from models.api import Model
 from models.normalization import Normalizer
 from research.methods import make
 from research.training import train
+from tests.conftest import kept
 
 
 @pytest.fixture(scope="module")
-def reptile_bias(small_dataset, tmp_path_factory):
-    stem = tmp_path_factory.mktemp("bias") / "rb"
-    train(small_dataset.of_users([0, 1, 2, 3]), make("reptile_bias", hidden=24), 60, seed=0, out=stem, progress=False)
-    return stem
+def reptile_bias(request, small_dataset):
+    def make_it(stem):
+        train(
+            small_dataset.of_users([0, 1, 2, 3]), make("reptile_bias", hidden=24), 60, seed=0, out=stem, progress=False
+        )
+
+    return kept(request, "rb", make_it)
 
 
 def _rows(d, user, n, offset=0):

@@ -41,6 +41,13 @@ def make_client(trained, tmp_path, store_url):
         c.__exit__(None, None, None)
 
 
+@pytest.fixture(scope="module", params=[0, pytest.param(1, marks=pytest.mark.full)], ids=["threads", "process"])
+def adapt_processes(request) -> int:
+    """Where a module's live server does its adapt work: in its threads (the fast loop) and, in the
+    full suite, also in an adapt process (seconds to start: it imports torch)."""
+    return request.param
+
+
 @pytest.fixture
 def client(make_client):
     return make_client()

@@ -54,15 +54,11 @@ def test_a_key_revoked_during_a_lookup_is_refused_from_then_on():
 
 
 @pytest.fixture(scope="module")
-def live(trained, tmp_path_factory):
+def live(trained, tmp_path_factory, adapt_processes):
     """One server for the module's tests (each has its own people)."""
     db = f"sqlite:///{tmp_path_factory.mktemp('leftovers') / 's.db'}"
-    with live_server(
-        log_level="info", checkpoint=trained, database_url=db, stream_origins=["https://cell.example"]
-    ) as (
-        url,
-        keys,
-    ):
+    settings = {"stream_origins": ["https://cell.example"], "adapt_processes": adapt_processes}
+    with live_server(log_level="info", checkpoint=trained, database_url=db, **settings) as (url, keys):
         yield url, keys
 
 

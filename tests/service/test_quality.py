@@ -26,10 +26,11 @@ def _offline(pred, human, std):
 
 
 @pytest.fixture(scope="module")
-def server(trained, tmp_path_factory):
+def server(trained, tmp_path_factory, adapt_processes):
     """One server for the module's tests (each has its own people)."""
     db = f"sqlite:///{tmp_path_factory.mktemp('quality') / 'q.db'}"
     settings = {"quality_span_s": 60, "quality_min_rows": 50, "stream_max_rate_hz": 1e6}
+    settings["adapt_processes"] = adapt_processes
     with live_server(checkpoint=trained, database_url=db, **settings) as (url, keys):
         with Client(url, keys["operator"]) as c:
             yield url, keys, c

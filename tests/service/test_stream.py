@@ -19,15 +19,15 @@ from tests.service.servers import until
 
 
 @pytest.fixture(scope="module")
-def stream_db(tmp_path_factory):
+def stream_db(tmp_path_factory, adapt_processes):
     return f"sqlite:///{tmp_path_factory.mktemp('stream') / 's.db'}"
 
 
 @pytest.fixture(scope="module")
-def live(trained, stream_db):
+def live(trained, stream_db, adapt_processes):
     """One server for the module (each test has its own people)."""
-    db = stream_db
-    with live_server(checkpoint=trained, database_url=db, sync_interval_s=0.05, stream_send_timeout_s=1) as (url, keys):
+    settings = {"sync_interval_s": 0.05, "stream_send_timeout_s": 1, "adapt_processes": adapt_processes}
+    with live_server(checkpoint=trained, database_url=stream_db, **settings) as (url, keys):
         yield url, keys
 
 
