@@ -126,7 +126,7 @@ def log_ratio(adapted: float, population: float, rows: float) -> float:
     return float(np.log((adapted + 1e-30) / (population + 1e-30)))
 
 
-class PersonQuality:
+class UserQuality:
     """One person's live scores under one embedding version, and their drift state: in drift while
     the change test of `log_ratio` signals (re-adapting would help); `rose` is the change test of
     `log_mse` (the error rose, whatever the cause)."""

@@ -19,7 +19,7 @@ import numpy as np
 from airhockey import Drift, simulate_population
 from models.api import Model
 from models.contract import INPUTS
-from models.quality import PersonQuality, QualitySettings, RowBuffer, Scoring, Span
+from models.quality import QualitySettings, RowBuffer, Scoring, Span, UserQuality
 from models.window import join_windows
 
 DT = 0.01  # the simulator's step: rows arrive at 100 Hz
@@ -117,7 +117,7 @@ class OldRule:
 
 
 def _tests(settings: QualitySettings, support_mse: float) -> dict:
-    p = PersonQuality(1, support_mse, settings, 0.0)
+    p = UserQuality(1, support_mse, settings, 0.0)
     return {"helps": p.helps, "rose": p.rose, "old": OldRule(support_mse)}
 
 

@@ -1,3 +1,4 @@
+import fcntl
 import hashlib
 import os
 import shutil
@@ -17,8 +18,9 @@ ROOT = Path(__file__).resolve().parents[1]
 def kept(request, name: str, make: Callable[[Path], None]) -> Path:
     """A trained fixture's checkpoint stem, made once per version of the code that makes it: pytest's
     cache keeps it between runs under a digest of `name`, torch's version and every source file of
-    the simulator, the core and research (an edit there trains again). Made in a folder of its own,
-    then renamed into place, so that two test processes never see half a checkpoint."""
+    the simulator, the core and research (an edit there trains again). One test process makes it
+    while the others wait (a lock), in a folder renamed into place once whole: a run stopped halfway
+    leaves no half checkpoint."""
     import torch
 
     digest = hashlib.sha256(f"{name} {torch.__version__}".encode())
@@ -27,15 +29,14 @@ def kept(request, name: str, make: Callable[[Path], None]) -> Path:
     cache = getattr(request.config, "cache", None)  # None under `-p no:cacheprovider`: made for this run only
     kept_in = cache.mkdir("trained") if cache is not None else request.getfixturevalue("tmp_path_factory").mktemp(name)
     folder = kept_in / f"{name}-{digest.hexdigest()[:16]}"
-    if not folder.exists():
-        scratch = folder.with_name(f"{folder.name}.{os.getpid()}")
-        shutil.rmtree(scratch, ignore_errors=True)
-        scratch.mkdir()
-        make(scratch / name)
-        try:
-            scratch.rename(folder)
-        except OSError:  # another test process made it first
+    with open(kept_in / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not folder.exists():
+            scratch = folder.with_name(f"{folder.name}.partial")
             shutil.rmtree(scratch, ignore_errors=True)
+            scratch.mkdir()
+            make(scratch / name)
+            scratch.rename(folder)
     return folder / name
 
 

@@ -1,5 +1,5 @@
 """Adaptation as the use cases need it: a checked support set → the embedding of each served model,
-ready to store (service/domain/people.py registers it, service/domain/readapt.py re-adapts)."""
+ready to store (service/domain/users.py registers it, service/domain/readapt.py re-adapts)."""
 
 import logging
 import time

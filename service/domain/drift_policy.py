@@ -1,6 +1,6 @@
 """What live quality does when a person's drift test signals (service/domain/quality.py): count it,
 log it, audit it where this process writes (not on the predict plane) and, with
-FASTADAPT_AUTO_READAPT, re-adapt the person from their allowed live rows (service/domain/people.py
+FASTADAPT_AUTO_READAPT, re-adapt the person from their allowed live rows (service/domain/users.py
 `Readapting`, the route's use case): one attempt at a time, and at most one version per person per
 FASTADAPT_AUTO_READAPT_INTERVAL_S."""
 
@@ -13,8 +13,8 @@ from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from service import metrics
-from service.domain.people import Readapting
 from service.domain.quality import LiveQuality, record_drift
+from service.domain.users import Readapting
 from service.errors import ServiceError
 from service.settings import Settings
 from service.store.keys import AUTOMATIC

@@ -46,17 +46,17 @@ class Forecaster:
         folded = {m.version: f for m, f in models if m is not None and f is not None}
         return cls(runtime.horizon, folded, runtime.kinematics, runtime.kinematics_matrices, hand_bound)
 
-    def roll(self, version: str, person, scale: float, x, recent, reference, gains, single: bool) -> "Rolled":
+    def roll(self, version: str, vector, scale: float, x, recent, reference, gains, single: bool) -> "Rolled":
         region = None
         if self.planned is not None and version == self.planned.version:
             f = self.planned
             before = window_of(None if recent is None else recent[None], x[None], f.config.window)[0]
             window = np.concatenate([before, x[None]])
-            pos, vel = f.forecast(window, reference, gains, person)
+            pos, vel = f.forecast(window, reference, gains, vector)
             region = f.region(reference.shape[1], scale)
         else:
             folded = self.folded[version]
-            pos, vel = forecast(folded, person, self.kinematics, self.matrices, x, reference, gains, recent)
+            pos, vel = forecast(folded, vector, self.kinematics, self.matrices, x, reference, gains, recent)
         if not (np.isfinite(pos).all() and np.isfinite(vel).all() and (np.abs(pos) <= self.hand_bound).all()):
             why = f"the forecast leaves the hand's range (±{self.hand_bound:.6g}): the plan is far outside the data"
             raise BadInput("plan", why)
@@ -90,7 +90,7 @@ def in_process(forecaster: Forecaster, parent: int, nice: int, blas_threads: int
 async def forecast_for(
     runtime: "Runtime",
     rollouts: Offload[Forecaster | None],
-    person: "CachedUser",
+    cached: "CachedUser",
     fed: bool,
     x,
     recent,
@@ -100,7 +100,7 @@ async def forecast_for(
 ) -> tuple[Rolled, "CachedUser", str]:
     """A person's hand under K plans (Rolled), the embedding that answered and the version of the
     model that forecast (Runtime.forecaster says which)."""
-    version, reads, scale, user = runtime.forecaster(person, fed)
+    version, reads, scale, user = runtime.forecaster(cached, fed)
     return (
         await rollouts.run(Forecaster.roll, version, reads, scale, x, recent, reference, gains, single),
         user,

@@ -20,9 +20,11 @@ log = logging.getLogger("fastadapt.quality")
 
 
 class Books:
-    def __init__(self, quality: LiveQuality, read_sessions, write_sessions, plane: str, interval_s: float, people: int):
+    def __init__(
+        self, quality: LiveQuality, read_sessions, write_sessions, plane: str, interval_s: float, most: int
+    ):  # most: the users a summary holds
         self.quality, self.read_sessions, self.write_sessions = quality, read_sessions, write_sessions
-        self.plane, self.interval_s, self.people = plane, interval_s, people
+        self.plane, self.interval_s, self.most = plane, interval_s, most
         self.host, self.pid = socket.gethostname(), os.getpid()
         self.process = f"{self.host}:{self.pid}:{time.time_ns()}"  # a restarted pid is another process
         self._last = -float("inf")
@@ -35,14 +37,14 @@ class Books:
         if self.interval_s <= 0 or now - self._last < self.interval_s:
             return
         self._last = now
-        people, _ = self.quality.page(0, self.people)
-        if not people and not self._said:
+        rows, _ = self.quality.page(0, self.most)
+        if not rows and not self._said:
             return
         where = {"pid": self.pid, "plane": self.plane, "host": self.host}
         try:
             with self.write_sessions() as s:
-                queries.publish_book(s, self.process, self.plane, [{**r, "process": where} for r in people])
-            self._said, self._warned = bool(people), False
+                queries.publish_book(s, self.process, self.plane, [{**r, "process": where} for r in rows])
+            self._said, self._warned = bool(rows), False
         except SQLAlchemyError as e:  # a read-only store, or the store went away: say it once
             if not self._warned:
                 log.warning("live quality: could not publish this process's summary (%s)", type(e).__name__)
@@ -85,7 +87,7 @@ class Books:
         if not others:
             mine, total = self.quality.page(offset, limit)
             return [{**r, "process": where} for r in mine], total
-        mine, total = self.quality.page(0, self.people)
+        mine, total = self.quality.page(0, self.most)
         best: dict[str, dict] = {}
         for r in [{**r, "process": where} for r in mine] + others:
             held = best.get(r["user_id"])

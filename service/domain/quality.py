@@ -19,7 +19,7 @@ import numpy as np
 from sqlalchemy.exc import SQLAlchemyError
 
 from models.contract import INPUTS
-from models.quality import EpisodeScorer, PersonQuality, QualitySettings, RowBuffer, Scoring
+from models.quality import EpisodeScorer, QualitySettings, RowBuffer, Scoring, UserQuality
 from service.domain.runtime import CachedUser, Runtime
 from service.errors import CannotReadapt, ServiceError
 from service.store import queries
@@ -55,12 +55,12 @@ class LiveQuality:
         self.scorings = {runtime.model.version: Scoring.of(runtime.model, runtime.folded)}
         if runtime.window is not None:
             self.scorings[runtime.window.version] = Scoring.of(runtime.window, runtime.window_folded)
-        self.people: OrderedDict[str, PersonQuality] = OrderedDict()  # least recently scored first
+        self.users: OrderedDict[str, UserQuality] = OrderedDict()  # least recently scored first
         self.buffers: OrderedDict[str, RowBuffer] = OrderedDict()  # the same order
         self.implausible: dict[str, dict[int, int]] = {}  # person → source → rows refused as implausible
         self.drifting: set[str] = set()
         # Person → source → the live scores of a key that may not supply them: reported, never tested.
-        self.apart: OrderedDict[str, dict[int, PersonQuality]] = OrderedDict()  # least recently scored first
+        self.apart: OrderedDict[str, dict[int, UserQuality]] = OrderedDict()  # least recently scored first
         self._tombstones: OrderedDict[str, tuple[int, float]] = OrderedDict()  # person → (version, when)
         self._sources: dict[str, int] = {}  # key name → its number in the rings
         self._names: list[str] = []
@@ -96,18 +96,18 @@ class LiveQuality:
                 self._score_apart(user_id, user, source, now, adapted, population)
                 self._expire(now)
                 return
-            person = self.people.get(user_id)
-            if person is not None and _goes_on(person.version, user):
-                person.version = user.embedding_version
-            if person is None or person.version != user.embedding_version:
-                person = self.people[user_id] = PersonQuality(user.embedding_version, user.support_mse, self.s, now)
+            book = self.users.get(user_id)
+            if book is not None and _goes_on(book.version, user):
+                book.version = user.embedding_version
+            if book is None or book.version != user.embedding_version:
+                book = self.users[user_id] = UserQuality(user.embedding_version, user.support_mse, self.s, now)
                 self.buffers.pop(user_id, None)  # a new version starts the rows over too
                 self.implausible.pop(user_id, None)
-            self.people.move_to_end(user_id)
+            self.users.move_to_end(user_id)
             self._keep(user_id, now, raw, following, population, user.support_mse, episode, source)
-            event = person.add(now, adapted, population)
-            (self.drifting.add if person.in_drift else self.drifting.discard)(user_id)
-            live, _, rows = person.live(now)
+            event = book.add(now, adapted, population)
+            (self.drifting.add if book.in_drift else self.drifting.discard)(user_id)
+            live, _, rows = book.live(now)
             self._expire(now)
         ratio = (
             live / user.support_mse if live is not None and rows >= self.s.min_rows and user.support_mse > 0 else None
@@ -126,7 +126,7 @@ class LiveQuality:
         self.apart.move_to_end(user_id)
         book = by_source.get(source)
         if book is None or (book.version != user.embedding_version and not _goes_on(book.version, user)):
-            book = by_source[source] = PersonQuality(user.embedding_version, user.support_mse, self.s, now)
+            book = by_source[source] = UserQuality(user.embedding_version, user.support_mse, self.s, now)
         book.version = user.embedding_version
         book.add(now, adapted, population)
 
@@ -159,8 +159,8 @@ class LiveQuality:
 
     def _expire(self, now: float) -> None:
         old = now - self.s.retention_s
-        while self.people and next(iter(self.people.values())).last < old:
-            user_id, _ = self.people.popitem(last=False)
+        while self.users and next(iter(self.users.values())).last < old:
+            user_id, _ = self.users.popitem(last=False)
             self.buffers.pop(user_id, None)
             self.implausible.pop(user_id, None)
             self.drifting.discard(user_id)
@@ -177,7 +177,7 @@ class LiveQuality:
         """A delete: the book and rows go, and rows of a version up to `up_to_version` still in
         flight are never kept."""
         with self._lock:
-            self.people.pop(user_id, None)
+            self.users.pop(user_id, None)
             self.buffers.pop(user_id, None)
             self.implausible.pop(user_id, None)
             self.apart.pop(user_id, None)
@@ -189,22 +189,22 @@ class LiveQuality:
         """What GET /users/{id}/quality answers (the person must be served: the caller checks)."""
         now, user = self.clock(), self.streamed(user_id)
         with self._lock:
-            person, buffer = self.people.get(user_id), self.buffers.get(user_id)
-            if person is not None and person.version != user.embedding_version and not _goes_on(person.version, user):
-                person, buffer = None, None  # scored under an older version: nothing yet for this one
-            live, population, rows = person.live(now) if person else (None, None, 0)
-            state = person.state(now) if person else "no_data"
+            book, buffer = self.users.get(user_id), self.buffers.get(user_id)
+            if book is not None and book.version != user.embedding_version and not _goes_on(book.version, user):
+                book, buffer = None, None  # scored under an older version: nothing yet for this one
+            live, population, rows = book.live(now) if book else (None, None, 0)
+            state = book.state(now) if book else "no_data"
             by_source = {self._names[k]: n for k, n in buffer.source_counts().items()} if buffer else {}
-            implausible = {self._names[k]: n for k, n in self.implausible.get(user_id, {}).items()} if person else {}
+            implausible = {self._names[k]: n for k, n in self.implausible.get(user_id, {}).items()} if book else {}
             apart = {}
-            for k, book in self.apart.get(user_id, {}).items():
-                if book.version == user.embedding_version or _goes_on(book.version, user):
-                    mse, mse_population, n = book.live(now)
+            for k, theirs in self.apart.get(user_id, {}).items():
+                if theirs.version == user.embedding_version or _goes_on(theirs.version, user):
+                    mse, mse_population, n = theirs.live(now)
                     apart[self._names[k]] = {
                         "live_mse": mse,
                         "live_mse_population": mse_population,
                         "rows_in_span": n,
-                        "rows_scored": book.scored,
+                        "rows_scored": theirs.scored,
                     }
             return {
                 "user_id": user_id,
@@ -214,21 +214,21 @@ class LiveQuality:
                 "live_mse_population": population,
                 "live_gain": None if not population or live is None else 1 - live / population,
                 "rows_in_span": rows,
-                "rows_scored": person.scored if person else 0,
-                "scored_for_s": None if person is None or person.since is None else now - person.since,
-                "idle_s": None if person is None else now - person.last,
+                "rows_scored": book.scored if book else 0,
+                "scored_for_s": None if book is None or book.since is None else now - book.since,
+                "idle_s": None if book is None else now - book.last,
                 "drift": {
                     "state": state,
-                    "for_s": None if person is None or person.drift_since is None else now - person.drift_since,
-                    "readapt_helps": self._signal(person.helps if person else None),
-                    "error_rose": self._signal(person.rose if person else None),
+                    "for_s": None if book is None or book.drift_since is None else now - book.drift_since,
+                    "readapt_helps": self._signal(book.helps if book else None),
+                    "error_rose": self._signal(book.rose if book else None),
                 },
                 "span_s": self.s.span_s,
                 "buffered_rows": len(buffer) if buffer else 0,
                 "buffered_by": by_source,
                 "refused_implausible": implausible,
                 "live_apart": apart,
-                "region": person.region_live(now) if person else None,
+                "region": book.region_live(now) if book else None,
             }
 
     def add_region(self, user_id, version, level, covered, radius_sum, rows, source: int = 0) -> None:
@@ -237,9 +237,9 @@ class LiveQuality:
         if not self.may_supply(self._name(source), user_id):
             return
         with self._lock:
-            person = self.people.get(user_id)
-            if person is not None and person.version == version:
-                person.add_region(self.clock(), level, covered, radius_sum, rows)
+            book = self.users.get(user_id)
+            if book is not None and book.version == version:
+                book.add_region(self.clock(), level, covered, radius_sum, rows)
 
     def _signal(self, test) -> dict:
         learned = test is not None and test.mean is not None
@@ -256,9 +256,9 @@ class LiveQuality:
         and offset hold, not what the process holds."""
         with self._lock:
             drifting = sorted(self.drifting)
-            total = len(self.people)
+            total = len(self.users)
             rest = itertools.islice(
-                (u for u in reversed(self.people) if u not in self.drifting),
+                (u for u in reversed(self.users) if u not in self.drifting),
                 max(0, offset - len(drifting)),
                 max(0, offset + limit - len(drifting)),
             )
@@ -280,8 +280,8 @@ class LiveQuality:
         so a window model's windows restart there). A person in drift gives only the rows since
         it began (what they are like now). With the rows each key gave and each key refused."""
         with self._lock:
-            buffer, person = self.buffers.get(user_id), self.people.get(user_id)
-            since = person.onset if person is not None and person.in_drift and person.onset is not None else -np.inf
+            buffer, book = self.buffers.get(user_id), self.users.get(user_id)
+            since = book.onset if book is not None and book.in_drift and book.onset is not None else -np.inf
             x, following, episode, source = (buffer or RowBuffer(0)).rows(since)
             names = list(self._names)
             implausible = {names[k]: n for k, n in self.implausible.get(user_id, {}).items()}

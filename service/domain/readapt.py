@@ -1,5 +1,5 @@
 """Re-adaptation's core, wherever it runs: a person's new version from their stored support or from
-live rows (`readapt`; the server's use case around it is service/domain/people.py `Readapting`),
+live rows (`readapt`; the server's use case around it is service/domain/users.py `Readapting`),
 and everyone's after a new checkpoint (`readapt_all`, the CLI's), while servers of the old model
 keep serving the old ones (each server serves the newest embedding of its own model)."""
 

@@ -4,47 +4,19 @@ import orjson
 from fastapi import Response
 
 from service.domain.runtime import NewVersion
-from service.http.schemas import AuditEventOut, EmbeddingOut, UserSummary, WindowEmbeddingOut
+from service.http.schemas import AuditEventOut, EmbeddingOut, UserSummary
 from service.store.orm import AuditEvent, Embedding, User
 
 
-def embedding_out(row: Embedding | NewVersion) -> EmbeddingOut:
-    return EmbeddingOut(
-        user_id=row.user_id,
-        embedding=row.vector,
-        version=row.version,
-        model_version=row.model_version,
-        support_mse_before=row.support_mse_before,
-        support_mse_after=row.support_mse_after,
-        n_support=row.n_support,
-        created_at=row.created_at,
-        created_by=row.created_by,
-        window=_window_out(row.window),
-    )
-
-
-def _window_out(w: dict | None) -> WindowEmbeddingOut | None:
-    if w is None:
-        return None
-    return WindowEmbeddingOut(
-        model_version=w["model_version"],
-        embedding=w["vector"],
-        support_mse_before=w["support_mse_before"],
-        support_mse_after=w["support_mse_after"],
-        online_rows=w["online"]["updates"] if "online" in w else None,
-    )
-
-
-def embedding_answer(row: Embedding | NewVersion) -> Response:
-    """The /adapt and re-adaptation answer, the EmbeddingOut it documents, encoded by orjson from the
-    version itself: building the pydantic model and encoding it held the serving thread ~0.45 ms."""
+def embedding_fields(row: Embedding | NewVersion) -> dict:
+    """A stored version as the fields of EmbeddingOut (its window model's as WindowEmbeddingOut's)."""
     w = row.window
     window = None
     if w is not None:
         rows = w["online"]["updates"] if "online" in w else None
         window = {"model_version": w["model_version"], "embedding": w["vector"], "online_rows": rows}
         window |= {"support_mse_before": w["support_mse_before"], "support_mse_after": w["support_mse_after"]}
-    body = {
+    return {
         "user_id": row.user_id,
         "embedding": row.vector,
         "version": row.version,
@@ -56,7 +28,16 @@ def embedding_answer(row: Embedding | NewVersion) -> Response:
         "created_by": row.created_by,
         "window": window,
     }
-    return Response(orjson.dumps(body, option=orjson.OPT_UTC_Z), media_type="application/json")
+
+
+def embedding_out(row: Embedding | NewVersion) -> EmbeddingOut:
+    return EmbeddingOut(**embedding_fields(row))
+
+
+def embedding_answer(row: Embedding | NewVersion) -> Response:
+    """The /adapt and re-adaptation answer, the EmbeddingOut it documents, encoded by orjson from the
+    fields themselves: building the pydantic model and encoding it held the serving thread far longer."""
+    return Response(orjson.dumps(embedding_fields(row), option=orjson.OPT_UTC_Z), media_type="application/json")
 
 
 def user_summary(u: User) -> UserSummary:

@@ -14,9 +14,9 @@ from service.domain.feed import ChangeFeed
 from service.domain.forecasting import Forecaster
 from service.domain.live_books import Books
 from service.domain.offload import Offload
-from service.domain.people import Readapting
 from service.domain.quality import LiveQuality
 from service.domain.runtime import Runtime
+from service.domain.users import Readapting
 from service.http.inputs import InputContract
 from service.http.tasks import Context
 from service.settings import Settings

@@ -1,7 +1,7 @@
 """The tasks of the adapt processes (FASTADAPT_ADAPT_PROCESSES; behind the seam of
 service/domain/offload.py): /adapt (its body parsed and checked here) and the parsing of large bodies
 (/predict/batch, /predict/horizon, a stream's forecast messages, the Open Inference Protocol's).
-Re-adaptation's task is the domain's own (service/domain/people.py `new_version`). Each process has
+Re-adaptation's task is the domain's own (service/domain/users.py `new_version`). Each process has
 its own interpreter lock (and, where it adapts, its own model and store connection): on the event
 loop, or even in a thread of the server, that work would stall every /predict and stream message
 meanwhile.
@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from models.contract import GROUPS
-from service.domain.people import Worker, refuse_registration, register
 from service.domain.runtime import NewVersion
+from service.domain.users import Worker, refuse_registration, register
 from service.errors import BadInput, IdempotencyConflict, ServiceError
 from service.http import binary
 from service.http.inputs import InputContract, batch_body, horizon_body, parse_json

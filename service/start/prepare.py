@@ -162,13 +162,17 @@ def _has_schema(conn: Connection) -> bool:
     return inspect(conn).has_table("alembic_version")
 
 
-def check_realtime(priority: int) -> None:
-    """The real-time class needs CAP_SYS_NICE: find out now rather than after loading everything."""
+def realtime(priority: int, keep: bool = False) -> None:
+    """Run this thread, the event loop's, in the real-time class (`keep`; else only find out now
+    that it may, rather than after loading everything): the kernel then hands it a core as soon as
+    a message arrives instead of after another task's time slice. RESET_ON_FORK keeps every
+    thread and process started later (adapt processes, the thread pool) in the normal class."""
     if not priority:
         return
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
+        if not keep:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except PermissionError:
         raise StartupError(
             f"FASTADAPT_REALTIME_PRIORITY={priority} needs CAP_SYS_NICE (root, or setcap cap_sys_nice on python)"
@@ -178,14 +182,14 @@ def check_realtime(priority: int) -> None:
 def prepare(settings: Settings | None = None) -> Prepared:
     """Everything a server needs before it builds its services (service/start/server.py)."""
     settings = settings or load_settings()
-    check_realtime(settings.realtime_priority)
+    realtime(settings.realtime_priority)
     models = load_models(settings)
     return Prepared(settings, models, InputContract.of(models, settings), open_store(settings))
 
 
 def preflight(settings: Settings) -> None:
     """`prepare`'s checks alone, for a supervisor whose worker processes prepare for themselves."""
-    check_realtime(settings.realtime_priority)
+    realtime(settings.realtime_priority)
     load_models(settings)
     open_store(settings, pool_size=1).dispose()
 

@@ -19,14 +19,14 @@ from service.domain.feed import ChangeFeed, pruner
 from service.domain.forecasting import Forecaster, in_process
 from service.domain.live_books import Books
 from service.domain.offload import SUPERVISOR, Offload, die_with
-from service.domain.people import Readapting
 from service.domain.quality import LiveQuality
 from service.domain.runtime import Runtime
+from service.domain.users import Readapting
 from service.http.services import Services
 from service.http.tasks import Context
 from service.settings import Settings
 from service.start import worker
-from service.start.prepare import Prepared, StartupError, write_key_file
+from service.start.prepare import Prepared, realtime, write_key_file
 from service.store import queries
 from service.store.db import session_factory
 from service.store.keys import FIRST_START, ROLES
@@ -91,8 +91,7 @@ def build(prepared: Prepared) -> Services:
     # Everything loaded so far lives as long as the process. Freezing it keeps the collector's
     # full passes from walking torch's and the model's objects: they cost /adapt 150 ms spikes.
     gc.freeze()
-    if settings.realtime_priority:
-        realtime(settings.realtime_priority)
+    realtime(settings.realtime_priority, keep=True)
     return services
 
 
@@ -192,15 +191,3 @@ def _every(seconds: float, fn: Callable[[], object]) -> Callable[[], None]:
             fn()
 
     return call
-
-
-def realtime(priority: int) -> None:
-    """Run this thread, the event loop's, in the real-time class: the kernel then hands it a core as
-    soon as a message arrives instead of after another task's time slice. RESET_ON_FORK keeps
-    every thread and process started later (adapt processes, the thread pool) in the normal class."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
-    except PermissionError:
-        raise StartupError(
-            f"FASTADAPT_REALTIME_PRIORITY={priority} needs CAP_SYS_NICE (root, or setcap cap_sys_nice on python)"
-        ) from None

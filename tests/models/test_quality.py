@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from models.quality import EpisodeScorer, PersonQuality, QualitySettings, RowBuffer, Span
+from models.quality import EpisodeScorer, QualitySettings, RowBuffer, Span, UserQuality
 
 
 def test_the_window_forgets_rows_older_than_its_span():
@@ -23,7 +23,7 @@ def _noisy(rng, ratio: float, rows: int = 20):
 
 def test_the_ratio_test_learns_the_persons_level_then_signals_a_rise_and_its_onset():
     s = QualitySettings(slice_s=0.5, learn_s=5.0, cusum_k=0.5, cusum_h=5.0, min_rows=10)
-    p, rng = PersonQuality(1, support_mse=123.0, settings=s, now=0.0), np.random.default_rng(0)
+    p, rng = UserQuality(1, support_mse=123.0, settings=s, now=0.0), np.random.default_rng(0)
     events = []
     for t in np.arange(0.1, 30.0, 0.1):  # 0.6 × the population model's error; from t = 20 on, 1.2 ×
         events.append((round(t, 1), p.add(t, *_noisy(rng, 0.6 if t < 20 else 1.2))))
@@ -37,7 +37,7 @@ def test_the_ratio_test_learns_the_persons_level_then_signals_a_rise_and_its_ons
 
 def test_a_task_that_gets_harder_for_everyone_raises_the_error_not_the_ratio():
     s = QualitySettings(slice_s=0.5, learn_s=5.0, cusum_k=0.5, cusum_h=5.0, min_rows=10)
-    p, rng = PersonQuality(1, 1.0, s, 0.0), np.random.default_rng(1)
+    p, rng = UserQuality(1, 1.0, s, 0.0), np.random.default_rng(1)
     for t in np.arange(0.1, 40.0, 0.1):
         a, pop = _noisy(rng, 0.6)
         scale = 1.0 if t < 20 else 4.0  # both predictions 4× worse: the puck got faster

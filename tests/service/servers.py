@@ -25,6 +25,7 @@ def server_processes(n: int, store_url: str, checkpoint, key_file, workers: int 
         "FASTADAPT_CHECKPOINT": str(checkpoint),
         "FASTADAPT_KEY_FILE": str(key_file),
         "FASTADAPT_FORECAST_PROCESSES": "0",  # their children are the adapt processes alone, as tests count them
+        "FASTADAPT_ADAPT_SPARE": "false",  # seconds of start-up each (torch): the tests of the spare ask for it
         **{f"FASTADAPT_{k.upper()}": str(v) for k, v in settings.items()},
     }
     procs, urls = [], []

@@ -25,7 +25,8 @@ def store_url(tmp_path):
 @pytest.mark.full
 def test_a_killed_server_leaves_no_process_behind(trained, tmp_path):
     db = f"sqlite:///{tmp_path / 'k.db'}"
-    with server_processes(1, db, trained, tmp_path / "keys.json", adapt_processes=1) as (_, _, procs):
+    spare = {"adapt_processes": 1, "adapt_spare": True}
+    with server_processes(1, db, trained, tmp_path / "keys.json", **spare) as (_, _, procs):
         server = procs[0]
         children = descendants(server.pid)
         assert children, "the server runs its adapt process"

@@ -47,7 +47,11 @@ def _kill_under_load(call, victims, url):
 
 def test_a_killed_adapt_process_is_replaced_and_no_write_answers_500(trained, small_dataset, tmp_path):
     db = f"sqlite:///{tmp_path / 'k.db'}"
-    with server_processes(1, db, trained, tmp_path / "keys.json", adapt_processes=1) as (urls, keys, procs):
+    with server_processes(1, db, trained, tmp_path / "keys.json", adapt_processes=1, adapt_spare=True) as (
+        urls,
+        keys,
+        procs,
+    ):
         url, op = urls[0], {"Authorization": f"Bearer {keys['operator']}"}
         body = {"user_id": "u", "support": support_of(small_dataset, 0)}
         until(lambda: len(spawned_children(procs[0].pid)) == 2, timeout=60)  # the pool and its spare
@@ -90,7 +94,8 @@ def test_a_killed_batch_parser_of_the_predict_plane_is_replaced(trained, small_d
         op = {"Authorization": f"Bearer {keys['operator']}"}
         body = {"user_id": "u", "support": support_of(small_dataset, 0)}
         assert httpx.post(urls[0] + "/adapt", json=body, headers=op, timeout=30).status_code == 200
-        with server_processes(1, db, trained, tmp_path / "keys.json", adapt_processes=1, plane="predict") as (
+        spare = {"adapt_processes": 1, "adapt_spare": True}
+        with server_processes(1, db, trained, tmp_path / "keys.json", plane="predict", **spare) as (
             purls,
             _,
             pprocs,

@@ -139,9 +139,9 @@ async def _forecast(request: Request, svc: Services, inference: oip.Inference) -
     contract, runtime, tensors = svc.contract, svc.runtime, inference.tensors
     x, recent = _rows(contract, tensors, 1, ("reference", "gains"))
     reference, gains = contract.plan_tensors(tensors.get("reference"), tensors.get("gains"))
-    person = runtime.cached(inference.user_id)
+    cached = runtime.cached(inference.user_id)
     rolled, user, version = await forecast_for(
-        runtime, svc.rollouts, person, recent is not None, x[0], recent, reference, gains
+        runtime, svc.rollouts, cached, recent is not None, x[0], recent, reference, gains
     )
     outputs = {"positions": rolled.positions, "velocities": rolled.velocities}
     parameters = {"embedding_version": user.embedding_version}

@@ -88,9 +88,9 @@ async def predict_horizon(request: Request) -> Response:
     else:
         user_id, x, recent, reference, gains, single = await svc.offload.run(tasks.horizon, raw, content_type)
     note_user(request, user_id)
-    person, fed = svc.runtime.cached(user_id), recent is not None
+    cached, fed = svc.runtime.cached(user_id), recent is not None
     rolled, user, version = await forecast_for(
-        svc.runtime, svc.rollouts, person, fed, x, recent, reference, gains, single
+        svc.runtime, svc.rollouts, cached, fed, x, recent, reference, gains, single
     )
     head = orjson.dumps(
         {"embedding_version": user.embedding_version, "model_version": version, "region": rolled.region},

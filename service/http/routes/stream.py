@@ -115,7 +115,7 @@ async def _serve(ws: WebSocket, svc: Services, user_id: str, user, caller: Calle
                     x, plans = await svc.offload.run(tasks.stream_text, text.encode())
                 else:
                     x, plans = _row_of(message, binary, width, contract)
-                person = user = runtime.cached(user_id)
+                cached = user = runtime.cached(user_id)
             except (UnknownUser, StaleEmbedding) as e:
                 code = CLOSE_DELETED if isinstance(e, UnknownUser) else CLOSE_STALE
                 return await ws.close(code, e.message[:120])
@@ -130,7 +130,7 @@ async def _serve(ws: WebSocket, svc: Services, user_id: str, user, caller: Calle
                 try:
                     before = np.stack(list(past)[:-1]) if len(past) > 1 else None
                     # In its own process, as /predict/horizon's: the other streams' rows need the loop.
-                    forecast = await forecast_for(runtime, svc.rollouts, person, True, x, before, *plans)
+                    forecast = await forecast_for(runtime, svc.rollouts, cached, True, x, before, *plans)
                 except (NoForecasts, BadInput, Restarting, Busy) as e:  # the row stays in the window: a good row
                     error = {"seq": seq, "error": e.code, **e.detail, "message": e.message}
                     await _send(ws, state, text=orjson.dumps(error))

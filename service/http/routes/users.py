@@ -1,6 +1,6 @@
 from fastapi import APIRouter, Query, Request, Response
 
-from service.domain.people import delete
+from service.domain.users import delete
 from service.errors import UnknownUser
 from service.http.access import allowed
 from service.http.convert import embedding_answer, embedding_out, user_summary

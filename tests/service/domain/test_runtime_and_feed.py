@@ -13,9 +13,9 @@ from service.domain import forecasting
 from service.domain.access import KeyRing
 from service.domain.feed import ChangeFeed
 from service.domain.offload import Offload
-from service.domain.people import Worker, delete, register
 from service.domain.quality import LiveQuality
 from service.domain.runtime import Models, NewVersion, Runtime
+from service.domain.users import Worker, delete, register
 from service.errors import StaleEmbedding, UnknownUser
 from service.settings import Settings
 from service.start.prepare import open_store
