@@ -114,7 +114,7 @@ def population_memory(d, people: int, rows: int = 20) -> tuple[list[tuple[str, f
     gc.collect()
     release(0)
     out.append(("after the retention (books and rings dropped)", _rss_mb()))
-    assert not book.people and not book.buffers
+    assert not book.users and not book.buffers
     return out, page_ms
 
 

@@ -91,7 +91,7 @@ def test_a_delete_during_a_send_leaves_no_rows(book):
     runtime.forget("p", 1)  # the delete lands between the send and its scoring (the feed tells both)
     live.forget("p", 1)
     live.score("p", user, scoring.episode, scoring.scorer, scoring.source)  # the batch still in flight
-    assert "p" not in live.people and "p" not in live.buffers
+    assert "p" not in live.users and "p" not in live.buffers
     _register(runtime, "p", 2)  # registered again: a new version starts clean, and is scored
     assert live.report("p")["buffered_rows"] == 0
     _stream(runtime, live, "p", 6)
@@ -117,7 +117,7 @@ def test_ten_thousand_people_streamed_once_leave_nothing_after_the_retention(boo
         _register(runtime, f"p{i}", 1)
         _stream(runtime, live, f"p{i}", 3, seed=i)
         clock.now += 0.001
-    assert len(live.people) == 10_000
+    assert len(live.users) == 10_000
     held = sum(b.nbytes for b in live.buffers.values())
     assert len(live.buffers) * live.s.buffer_rows <= live.s.process_rows  # the per-process bound
     assert held <= live.s.process_rows * 200  # ring bytes: the bound's rows of this model's width
@@ -125,4 +125,4 @@ def test_ten_thousand_people_streamed_once_leave_nothing_after_the_retention(boo
     assert total == 10_000 and [q["user_id"] for q in page] == [f"p{i}" for i in range(9_999, 9_994, -1)]
     clock.now += 61
     live.expire()
-    assert not live.people and not live.buffers and not live.implausible and not live.drifting
+    assert not live.users and not live.buffers and not live.implausible and not live.drifting
