@@ -1,21 +1,40 @@
 import json
+import shutil
+from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
 
 from service.app import create_app
 from service.settings import Settings
+from service.store.db import make_engine
+from service.store.migrate import upgrade_to_head
 from tests.service.data import support_of
 
 
+@pytest.fixture(scope="session")
+def migrated_store(tmp_path_factory) -> Path:
+    """An empty SQLite store at this code's schema: copied where a test's store does not exist yet,
+    rather than migrated again at each start (tests/migrations/ and the first starts of
+    tests/service/test_startup.py migrate empty stores)."""
+    path = tmp_path_factory.mktemp("migrated") / "store.db"
+    engine = make_engine(f"sqlite:///{path}")
+    upgrade_to_head(engine)
+    engine.dispose()
+    return path
+
+
 @pytest.fixture
-def make_client(trained, tmp_path, store_url):
+def make_client(trained, tmp_path, store_url, migrated_store):
     """Start the real app (lifespan included) on the store (a SQLite file, a PostgreSQL schema);
     call again to 'restart' it.
 
     The client sends the operator key of the key file that the first start wrote; `client.keys`
     holds all three (robot, dashboard, operator)."""
     clients = []
+    sqlite_file = Path(store_url.removeprefix("sqlite:///")) if store_url.startswith("sqlite:///") else None
+    if sqlite_file is not None and not sqlite_file.exists():
+        shutil.copy(migrated_store, sqlite_file)
 
     def start(**overrides):
         options = {
