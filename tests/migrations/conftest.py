@@ -1,1 +1,1 @@
-from tests.service.conftest import client, make_client, support  # noqa: F401
+from tests.service.conftest import client, make_client, migrated_store, support  # noqa: F401

@@ -33,10 +33,10 @@ def make_client(trained, tmp_path, store_url, migrated_store):
     holds all three (robot, dashboard, operator)."""
     clients = []
     sqlite_file = Path(store_url.removeprefix("sqlite:///")) if store_url.startswith("sqlite:///") else None
-    if sqlite_file is not None and not sqlite_file.exists():
-        shutil.copy(migrated_store, sqlite_file)
 
     def start(**overrides):
+        if sqlite_file is not None and not sqlite_file.exists():  # a test may have made its own before
+            shutil.copy(migrated_store, sqlite_file)
         options = {
             "checkpoint": trained,
             "database_url": store_url,
