@@ -18,7 +18,7 @@ def asyncapi(contract: InputContract) -> dict:
         for g in INPUTS
     }
     dh = dims["human"]
-    gain = {"type": "number", "minimum": 0, "maximum": 1e6}
+    gains = dict(zip(("stiffness", "damping", "force_limit"), contract.max_gains, strict=True))
     plan = {
         "type": "object",
         "additionalProperties": False,
@@ -35,7 +35,7 @@ def asyncapi(contract: InputContract) -> dict:
                 "type": "object",
                 "additionalProperties": False,
                 "required": ["stiffness", "damping", "force_limit"],
-                "properties": {"stiffness": gain, "damping": gain, "force_limit": gain},
+                "properties": {k: {"type": "number", "minimum": 0, "maximum": most} for k, most in gains.items()},
             },
         },
     }

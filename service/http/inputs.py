@@ -225,10 +225,12 @@ class InputContract:
                 _same_rows(props["support"], [*GROUPS, "episode"], "a 422 names the first that differs")
                 continue
             if kind == "horizon":
-                _rows(props["plan"]["anyOf"][0]["properties"]["reference"], self, "human", 1, self.max_horizon)
                 plans = props["plans"]["anyOf"][0]
+                for plan in (props["plan"]["anyOf"][0], plans["items"]):
+                    _rows(plan["properties"]["reference"], self, "human", 1, self.max_horizon)
+                    for name, most in zip(("stiffness", "damping", "force_limit"), self.max_gains, strict=True):
+                        plan["properties"]["gains"]["properties"][name]["maximum"] = most
                 plans.update(minItems=1, maxItems=self.max_plans)
-                _rows(plans["items"]["properties"]["reference"], self, "human", 1, self.max_horizon)
                 plans["description"] = f"{plans.get('description', '')} (all of one T)".strip()
             for g in INPUTS:
                 if kind == "batch":

@@ -124,6 +124,10 @@ def test_limits_and_bad_plans_get_their_4xx(served, person):
     neither = {k: v for k, v in _body(now, plan).items() if k != "plan"}
     negative = _body(now, Plan(plan.reference, -1.0, plan.damping, plan.force_limit))
     most = client.model()["horizon"]["max_gains"]
+    documented = httpx.get(url + "/openapi.json").json()["paths"]["/predict/horizon"]["post"]["requestBody"]
+    plan_schema = documented["content"]["application/json"]["schema"]["properties"]["plan"]["anyOf"][0]
+    gains = plan_schema["properties"]["gains"]["properties"]
+    assert [gains[k]["maximum"] for k in ("stiffness", "damping", "force_limit")] == most  # the limit a client reads
     stiff = _body(now, Plan(plan.reference, most[0] * 2, plan.damping, plan.force_limit))
     strong = _body(now, Plan(plan.reference, plan.stiffness, plan.damping, most[2] + 1))
     far = _body(now, Plan(np.full((T, 2), 1e9), plan.stiffness, plan.damping, plan.force_limit))
