@@ -113,9 +113,8 @@ def _load(stem: str | Path, variable: str) -> Model:
         raise StartupError(f"{variable}: {e}") from None
 
 
-def open_store(settings: Settings, pool_size: int | None = None, migrate: bool = True) -> Engine:
-    """The store, reachable and (with `migrate`, where this process may write the schema) migrated
-    to this code's schema."""
+def open_store(settings: Settings, pool_size: int | None = None) -> Engine:
+    """The store, reachable and migrated to this code's schema."""
     engine = make_engine(
         settings.database_url,
         pool_size or settings.db_pool_size,
@@ -127,7 +126,7 @@ def open_store(settings: Settings, pool_size: int | None = None, migrate: bool =
             conn.execute(text("SELECT 1"))
         if settings.plane == "predict":
             await_schema(engine, settings.schema_wait_s)
-        elif migrate:
+        else:
             upgrade_to_head(engine)
     except SQLAlchemyError as e:
         engine.dispose()

@@ -72,16 +72,15 @@ _encoded: dict[tuple[int, float], bytes] = {}  # GET /dashboard/map's answer, by
 
 
 def map_json(snap: Snapshot, model_version: str) -> bytes:
-    """The map's answer, encoded once per snapshot (the space cache makes one per change)."""
-    key = (snap.map.generation, snap.made_at)
-    if key not in _encoded:
-        m, keep = snap.map, snap.shown.tolist()
-        xy = m.xy[snap.shown].tolist()
-        points = [{"user_id": m.user_ids[i], "x": x, "y": y} for i, (x, y) in zip(keep, xy, strict=True)]
-        body = {"model_version": model_version, "people": len(m.user_ids), "explained_variance": m.explained_variance}
-        _encoded.clear()  # the snapshot before is answered no more
-        _encoded[key] = orjson.dumps({**body, "points": points})
-    return _encoded[key]
+    """The map's answer for a snapshot, kept until the next one (the space cache makes one per change)."""
+    m, keep = snap.map, snap.shown.tolist()
+    xy = m.xy[snap.shown].tolist()
+    points = [{"user_id": m.user_ids[i], "x": x, "y": y} for i, (x, y) in zip(keep, xy, strict=True)]
+    body = {"model_version": model_version, "people": len(m.user_ids), "explained_variance": m.explained_variance}
+    encoded = orjson.dumps({**body, "points": points})
+    _encoded.clear()  # the snapshot before is answered no more
+    _encoded[(m.generation, snap.made_at)] = encoded
+    return encoded
 
 
 # The two below answer from the space cache, on the event loop for a small population: in the
@@ -92,7 +91,11 @@ def map_json(snap: Snapshot, model_version: str) -> bytes:
 async def embedding_map(svc: ServicesDep):
     """Every served person on the first two principal components of the served embeddings;
     recomputed when they change."""
-    return Response(map_json(svc.embedding_space.get(), svc.runtime.model.version), media_type="application/json")
+    snap = svc.embedding_space.get()
+    encoded = _encoded.get((snap.map.generation, snap.made_at))
+    if encoded is None:  # up to FASTADAPT_MAP_POINTS points: encoded in the thread pool, off the robots' loop
+        encoded = await run_in_threadpool(map_json, snap, svc.runtime.model.version)
+    return Response(encoded, media_type="application/json")
 
 
 @router.get("/users/{user_id}/similar", response_model=SimilarOut, **allowed("dashboard", errors=(404,)))
