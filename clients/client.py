@@ -17,6 +17,7 @@ import time
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 from urllib.parse import quote
 
 import httpx
@@ -72,12 +73,8 @@ class Plan:
     force_limit: float
 
     def body(self) -> dict:
-        gains = {
-            "stiffness": float(self.stiffness),
-            "damping": float(self.damping),
-            "force_limit": float(self.force_limit),
-        }
-        return {"reference": _rows(self.reference), "gains": gains}
+        gains = {"stiffness": self.stiffness, "damping": self.damping, "force_limit": self.force_limit}
+        return {"reference": _rows(self.reference), "gains": {k: float(v) for k, v in gains.items()}}
 
 
 @dataclass(frozen=True)
@@ -244,21 +241,8 @@ class _API:
         return self._get("/audit", {"offset": offset, "limit": limit})
 
 
-CALLS = (
-    "adapt",
-    "predict",
-    "predict_batch",
-    "predict_horizon",
-    "users",
-    "user",
-    "versions",
-    "delete",
-    "readapt",
-    "quality",
-    "qualities",
-    "model",
-    "audit",
-)
+# Every public method of _API, in the order it defines them.
+CALLS = tuple(name for name in vars(_API) if not name.startswith("_"))
 
 
 def _made_from_api(cls):
@@ -279,16 +263,24 @@ def _made_from_api(cls):
     return cls
 
 
-@_made_from_api
-class Client:
-    """The API's calls (see CALLS; each one's documentation is on _API) and `stream`."""
+class _Connection:
+    """What both clients hold: the server, the key, the retry policy and one httpx pool."""
+
+    _http_class: Any
 
     def __init__(
         self, base_url: str, key: str, timeouts: Timeouts = Timeouts(), retries: int = 3, backoff_s: float = 0.05
     ):
         self.base_url, self.key, self.retries, self.backoff_s = base_url.rstrip("/"), key, retries, backoff_s
         self.timeouts, self._api = timeouts, _API(timeouts)
-        self._http = httpx.Client(base_url=self.base_url, headers={"Authorization": f"Bearer {key}"})
+        self._http = self._http_class(base_url=self.base_url, headers={"Authorization": f"Bearer {key}"})
+
+
+@_made_from_api
+class Client(_Connection):
+    """The API's calls (see CALLS; each one's documentation is on _API) and `stream`."""
+
+    _http_class = httpx.Client
 
     def _send(self, call: Call):
         for attempt in range(self.retries + 1 if call.retry else 1):
@@ -411,15 +403,10 @@ class Stream:
 
 
 @_made_from_api
-class AsyncClient:
+class AsyncClient(_Connection):
     """The same calls as Client, awaited."""
 
-    def __init__(
-        self, base_url: str, key: str, timeouts: Timeouts = Timeouts(), retries: int = 3, backoff_s: float = 0.05
-    ):
-        self.base_url, self.key, self.retries, self.backoff_s = base_url.rstrip("/"), key, retries, backoff_s
-        self.timeouts, self._api = timeouts, _API(timeouts)
-        self._http = httpx.AsyncClient(base_url=self.base_url, headers={"Authorization": f"Bearer {key}"})
+    _http_class = httpx.AsyncClient
 
     async def _send(self, call: Call):
         for attempt in range(self.retries + 1 if call.retry else 1):

@@ -133,7 +133,7 @@ class UserQuality:
 
     __slots__ = (
         *("version", "support_mse", "s", "span", "scored", "since"),
-        *("helps", "rose", "drift_since", "created", "last", "region", "region_level"),
+        *("helps", "rose", "drift_since", "last", "region", "region_level"),
     )
 
     def __init__(self, version: int, support_mse: float, settings: QualitySettings, now: float):
@@ -143,7 +143,7 @@ class UserQuality:
         self.since: float | None = None  # when the first of them was scored
         self.helps, self.rose = ChangeTest(log_ratio, settings), ChangeTest(log_mse, settings)
         self.drift_since: float | None = None  # when the current state began
-        self.created = self.last = now  # made, and last scored
+        self.last = now  # last scored
         self.region: Span | None = None  # the stream's regions: covered, radii's sum, outcomes (made at the first)
         self.region_level: float | None = None
 

@@ -20,12 +20,8 @@ from service.settings import Settings
 from service.start import prepare, server
 
 Lifespan = Callable[[FastAPI], AbstractAsyncContextManager[None]]
-BODIES = {
-    "/adapt": "adapt",
-    "/predict": "row",
-    "/predict/batch": "batch",
-    "/predict/horizon": "horizon",
-}  # what the OpenAPI document states
+# What the OpenAPI document states of each body (InputContract.limit).
+BODIES = {"/adapt": "adapt", "/predict": "row", "/predict/batch": "batch", "/predict/horizon": "row"}
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

@@ -12,7 +12,7 @@ from service.start.prepare import StartupError, load_models, load_settings, open
 
 
 def add_commands(sub) -> None:
-    for add in (_add_serve, _add_openapi, _add_asyncapi, _add_readapt, _add_keys):
+    for add in (_add_serve, _add_documents, _add_readapt, _add_keys):
         add(sub)
 
 
@@ -49,14 +49,8 @@ def _serve(a) -> None:
     from service.app import create_app
     from service.domain.offload import SUPERVISOR
 
-    overrides = _given(
-        host=a.host,
-        port=a.port,
-        database_url=a.database_url,
-        checkpoint=a.checkpoint,
-        access_log=a.access_log or None,
-        plane=a.plane,
-    )
+    overrides = _given(host=a.host, port=a.port, database_url=a.database_url, checkpoint=a.checkpoint)
+    overrides |= _given(access_log=a.access_log or None, plane=a.plane)
     settings = load_settings(overrides)
     # On SIGTERM uvicorn stops accepting, lets requests in flight finish (an /adapt is one
     # transaction: stored whole or not at all) for up to shutdown_timeout_s, then exits.
@@ -81,38 +75,27 @@ def _serve(a) -> None:
     uvicorn.run("service.app:create_app", factory=True, workers=a.workers, **run)
 
 
-def _add_openapi(sub) -> None:
-    s = sub.add_parser("openapi", help="write the service's OpenAPI document")
-    s.add_argument("--out", default="openapi.json")
-    s.set_defaults(run=_openapi)
+def _add_documents(sub) -> None:
+    for name, what in (("openapi", "the service's OpenAPI document"), ("asyncapi", "the stream's AsyncAPI document")):
+        s = sub.add_parser(name, help=f"write {what} ('-': to stdout)")
+        s.add_argument("--out", default=f"{name}.json")
+        s.set_defaults(run=_document, document=name)
 
 
-def _openapi(a) -> None:
+def _document(a) -> None:
     from service.app import build_app
-    from service.settings import Settings
-
-    settings = Settings.model_construct()
-    spec = json.dumps(build_app(settings, _contract(settings)).openapi(), indent=2) + "\n"
-    if a.out == "-":
-        sys.stdout.write(spec)
-    else:
-        Path(a.out).write_text(spec)
-        print(f"wrote {a.out}")
-
-
-def _add_asyncapi(sub) -> None:
-    s = sub.add_parser("asyncapi", help="write the streaming route's AsyncAPI document")
-    s.add_argument("--out", default="asyncapi.json")
-    s.set_defaults(run=_asyncapi)
-
-
-def _asyncapi(a) -> None:
     from service.http.asyncapi import asyncapi
     from service.settings import Settings
 
-    spec = json.dumps(asyncapi(_contract(Settings.model_construct())), indent=2) + "\n"
-    Path(a.out).write_text(spec)
-    print(f"wrote {a.out}")
+    settings = Settings.model_construct()
+    contract = _contract(settings)
+    spec = build_app(settings, contract).openapi() if a.document == "openapi" else asyncapi(contract)
+    text = json.dumps(spec, indent=2) + "\n"
+    if a.out == "-":
+        sys.stdout.write(text)
+    else:
+        Path(a.out).write_text(text)
+        print(f"wrote {a.out}")
 
 
 def _contract(settings):

@@ -53,13 +53,8 @@ class ChangeFeed:
         """`listen_url`: a libpq URL to LISTEN on (PostgreSQL); None polls only. `on_sync()` runs
         after every successful read of the feed, `on_error()` after a failed one, `on_forget(user
         id, version)` after the cache forgot a person deleted (live quality's books forget them too)."""
-        self.engine, self.sessions, self.runtime, self.keys, self.interval_s = (
-            engine,
-            sessions,
-            runtime,
-            keys,
-            interval_s,
-        )
+        self.engine, self.sessions, self.runtime, self.keys = engine, sessions, runtime, keys
+        self.interval_s = interval_s
         self._conn: Connection | None = None  # the connection the polls use, opened on the first one
         self._last = 0
         self.listen_url, self.on_sync, self.on_error, self.on_forget = listen_url, on_sync, on_error, on_forget
@@ -78,9 +73,7 @@ class ChangeFeed:
             rows = queries.serving_rows(s, self.runtime.model.version)
             for row in rows:
                 self.runtime.remember(row)
-            for user_id, version in self.runtime.keep_only(
-                {row.user_id for row in rows}
-            ):  # a reload forgets the deleted
+            for user_id, version in self.runtime.keep_only({row.user_id for row in rows}):  # the deleted
                 self.on_forget(user_id, version)
             self.keys.replace(queries.active_keys(s))
 

@@ -160,14 +160,17 @@ class LiveQuality:
     def _expire(self, now: float) -> None:
         old = now - self.s.retention_s
         while self.users and next(iter(self.users.values())).last < old:
-            user_id, _ = self.users.popitem(last=False)
-            self.buffers.pop(user_id, None)
-            self.implausible.pop(user_id, None)
-            self.drifting.discard(user_id)
+            self._drop(next(iter(self.users)))
         while self.apart and max(b.last for b in next(iter(self.apart.values())).values()) < old:
             self.apart.popitem(last=False)
         while self._tombstones and next(iter(self._tombstones.values()))[1] < old:
             self._tombstones.popitem(last=False)
+
+    def _drop(self, user_id: str) -> None:
+        self.users.pop(user_id, None)
+        self.buffers.pop(user_id, None)
+        self.implausible.pop(user_id, None)
+        self.drifting.discard(user_id)
 
     def streamed(self, user_id: str) -> CachedUser:
         """The embedding a stream answers a person with (the window model's, where they have one)."""
@@ -177,11 +180,8 @@ class LiveQuality:
         """A delete: the book and rows go, and rows of a version up to `up_to_version` still in
         flight are never kept."""
         with self._lock:
-            self.users.pop(user_id, None)
-            self.buffers.pop(user_id, None)
-            self.implausible.pop(user_id, None)
+            self._drop(user_id)
             self.apart.pop(user_id, None)
-            self.drifting.discard(user_id)
             self._tombstones[user_id] = (up_to_version, self.clock())
             self._tombstones.move_to_end(user_id)
 
@@ -200,12 +200,8 @@ class LiveQuality:
             for k, theirs in self.apart.get(user_id, {}).items():
                 if theirs.version == user.embedding_version or _goes_on(theirs.version, user):
                     mse, mse_population, n = theirs.live(now)
-                    apart[self._names[k]] = {
-                        "live_mse": mse,
-                        "live_mse_population": mse_population,
-                        "rows_in_span": n,
-                        "rows_scored": theirs.scored,
-                    }
+                    apart[self._names[k]] = {"live_mse": mse, "live_mse_population": mse_population}
+                    apart[self._names[k]] |= {"rows_in_span": n, "rows_scored": theirs.scored}
             return {
                 "user_id": user_id,
                 "embedding_version": user.embedding_version,
@@ -357,14 +353,11 @@ def _goes_on(version: int, user: CachedUser) -> bool:
 class NoScoring:
     """FASTADAPT_LIVE_QUALITY=false: the stream scores nothing."""
 
-    def add(self, raw, a, prediction, user) -> None:
-        pass
+    def add(self, raw, a, prediction, user) -> None: ...
 
-    def region(self, tally) -> None:
-        pass
+    def region(self, tally) -> None: ...
 
-    def flush(self) -> None:
-        pass
+    def flush(self) -> None: ...
 
 
 async def allowed_live_support(quality: LiveQuality, keys, sessions, user_id: str) -> tuple[dict, dict]:

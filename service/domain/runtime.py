@@ -52,18 +52,7 @@ class NewVersion(NamedTuple):
 
     @classmethod
     def of(cls, row: Embedding) -> "NewVersion":
-        return cls(
-            row.user_id,
-            row.version,
-            row.model_version,
-            list(row.vector),
-            row.created_at,
-            row.support_mse_after,
-            row.window,
-            row.support_mse_before,
-            row.n_support,
-            row.created_by,
-        )
+        return cls(**{name: getattr(row, name) for name in cls._fields})._replace(vector=list(row.vector))
 
 
 @dataclass(frozen=True)
@@ -95,15 +84,10 @@ class Runtime:
         self.longest_window = max(self.model.window, self.window.window if self.window is not None else 1)
         self.horizon = models.horizon
         self.horizon_base = self.horizon.base_version if self.horizon is not None else None
-        kin = next(
-            (m.info["kinematics"] for m in (self.horizon, self.model, self.window) if m and "kinematics" in m.info),
-            None,
-        )
-        self.kinematics = Kinematics.from_dict(kin) if kin is not None else None
+        kin = [m.info["kinematics"] for m in (self.horizon, self.model, self.window) if m and "kinematics" in m.info]
+        self.kinematics = Kinematics.from_dict(kin[0]) if kin else None
         d = self.model.dims
-        self.kinematics_matrices = (
-            self.kinematics.matrices(d["state"], d["human"]) if self.kinematics is not None else None
-        )
+        self.kinematics_matrices = self.kinematics.matrices(d["state"], d["human"]) if self.kinematics else None
         self._users: dict[str, CachedUser] = {}
         self._space = ServedSpace(self.model.embedding_dim)  # the served embeddings, for the dashboard
         # The last version of each deleted user: an embedding at or below it is never served again,

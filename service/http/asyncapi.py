@@ -1,60 +1,22 @@
 """The machine-readable description of /predict/stream (AsyncAPI 3.0), from the same constants and
 model widths the route uses. `fastadapt asyncapi` writes asyncapi.json; a test keeps it current."""
 
-from models.contract import INPUTS
-from service.http.inputs import InputContract
+from service.http.inputs import InputContract, inlined_schema
 from service.http.routes import stream
+from service.http.schemas import ForecastRegion, Region, StreamRow
 
 
 def asyncapi(contract: InputContract) -> dict:
-    dims, width = contract.dims, sum(contract.dims.values())
-    row = {
-        g: {
-            "type": "array",
-            "minItems": dims[g],
-            "maxItems": dims[g],
-            "items": {"type": "number", "minimum": -contract.bounds[g], "maximum": contract.bounds[g]},
-        }
-        for g in INPUTS
-    }
-    dh = dims["human"]
-    gains = dict(zip(("stiffness", "damping", "force_limit"), contract.max_gains, strict=True))
-    plan = {
-        "type": "object",
-        "additionalProperties": False,
-        "required": ["reference", "gains"],
-        "properties": {
-            "reference": {
-                "type": "array",
-                "minItems": 1,
-                "maxItems": contract.max_horizon,
-                "items": {**row["human"]},
-                "description": "the reference at this step and each of the next T - 1 (POST /predict/horizon)",
-            },
-            "gains": {
-                "type": "object",
-                "additionalProperties": False,
-                "required": ["stiffness", "damping", "force_limit"],
-                "properties": {k: {"type": "number", "minimum": 0, "maximum": most} for k, most in gains.items()},
-            },
-        },
-    }
+    dims, width, dh = contract.dims, sum(contract.dims.values()), contract.dims["human"]
+    region, forecast_region = inlined_schema(Region), inlined_schema(ForecastRegion)
+    forecast_region["properties"]["radius"]["maxItems"] = contract.max_horizon
     trajectory = {"type": "array", "description": "T rows for `plan`, K lists of T rows for `plans`"}
     messages = {
         "rowJson": {
             "contentType": "application/json",
             "summary": "one input row, as a text frame; with `plan` or `plans` also a forecast over the plan's "
             "steps, the rows sent before it on this connection being its `recent`",
-            "payload": {
-                "type": "object",
-                "additionalProperties": False,
-                "required": list(INPUTS),
-                "properties": {
-                    **row,
-                    "plan": plan,
-                    "plans": {"type": "array", "minItems": 1, "maxItems": contract.max_plans, "items": plan},
-                },
-            },
+            "payload": contract.limit(inlined_schema(StreamRow), "row"),
         },
         "rowBinary": {
             "contentType": "application/octet-stream",
@@ -78,14 +40,7 @@ def asyncapi(contract: InputContract) -> dict:
                         "description": "how sure next_human is: the next position lies within `radius` (raw units) of "
                         "it with probability `level`, kept calibrated on this connection's own rows; null where the "
                         "answering model has no calibration (GET /model `calibration`)",
-                        "oneOf": [
-                            {
-                                "type": "object",
-                                "required": ["level", "radius"],
-                                "properties": {"level": {"type": "number"}, "radius": {"type": "number"}},
-                            },
-                            {"type": "null"},
-                        ],
+                        "oneOf": [region, {"type": "null"}],
                     },
                     "positions": {**trajectory, "description": "a forecast message's hand at t+1 … t+T"},
                     "velocities": {**trajectory, "description": "its velocity over each step"},
@@ -94,21 +49,7 @@ def asyncapi(contract: InputContract) -> dict:
                         "description": "a forecast message's region at each step: the hand at step k lies within "
                         "`radius[k]` (raw units) of positions[k] with probability `level`, under every plan; null "
                         "where the model that forecast has no calibration (a one-step model rolled out)",
-                        "oneOf": [
-                            {
-                                "type": "object",
-                                "required": ["level", "radius"],
-                                "properties": {
-                                    "level": {"type": "number"},
-                                    "radius": {
-                                        "type": "array",
-                                        "items": {"type": "number"},
-                                        "maxItems": contract.max_horizon,
-                                    },
-                                },
-                            },
-                            {"type": "null"},
-                        ],
+                        "oneOf": [forecast_region, {"type": "null"}],
                     },
                 },
             },

@@ -212,36 +212,42 @@ class InputContract:
     def document(self, spec: dict, bodies: dict[str, str]) -> dict:
         """Write widths, row counts and ranges into the request bodies of `spec` ({path: kind})."""
         for path, kind in bodies.items():
-            if path not in spec["paths"]:  # a route of another plane
-                continue
-            schema = spec["paths"][path]["post"]["requestBody"]["content"]["application/json"]["schema"]
-            props = schema["properties"]
-            if kind == "adapt":
-                for g in GROUPS:
-                    _rows(props["support"]["properties"][g], self, g, self.min_support, self.max_support)
-                props["support"]["properties"]["episode"]["anyOf"][0].update(
-                    minItems=self.min_support, maxItems=self.max_support
-                )
-                _same_rows(props["support"], [*GROUPS, "episode"], "a 422 names the first that differs")
-                continue
-            if kind == "horizon":
-                plans = props["plans"]["anyOf"][0]
-                for plan in (props["plan"]["anyOf"][0], plans["items"]):
-                    _rows(plan["properties"]["reference"], self, "human", 1, self.max_horizon)
-                    for name, most in zip(("stiffness", "damping", "force_limit"), self.max_gains, strict=True):
-                        plan["properties"]["gains"]["properties"][name]["maximum"] = most
-                plans.update(minItems=1, maxItems=self.max_plans)
-                plans["description"] = f"{plans.get('description', '')} (all of one T)".strip()
-            for g in INPUTS:
-                if kind == "batch":
-                    _rows(props[g], self, g, 1, self.max_batch)
-                else:
-                    _row(props[g], self, g)
-                _rows(props["recent"]["anyOf"][0]["properties"][g], self, g, 0, self.max_recent)
-            _same_rows(props["recent"]["anyOf"][0], INPUTS, "a 422 names the first that differs")
-            if kind == "batch":
-                _same_rows(schema, INPUTS, "a 422 names the first that differs")
+            if path in spec["paths"]:  # else a route of another plane
+                self.limit(spec["paths"][path]["post"]["requestBody"]["content"]["application/json"]["schema"], kind)
         return spec
+
+    def limit(self, schema: dict, kind: str) -> dict:
+        """Write widths, row counts and ranges into a body's JSON Schema: `kind` adapt, batch, or
+        one row (with `plan` and `plans` where the body has them, and `recent`)."""
+        props = schema["properties"]
+        if kind == "adapt":
+            for g in GROUPS:
+                _rows(props["support"]["properties"][g], self, g, self.min_support, self.max_support)
+            props["support"]["properties"]["episode"]["anyOf"][0].update(
+                minItems=self.min_support, maxItems=self.max_support
+            )
+            _same_rows(props["support"], [*GROUPS, "episode"], "a 422 names the first that differs")
+            return schema
+        if "plans" in props:
+            plans = props["plans"]["anyOf"][0]
+            for plan in (props["plan"]["anyOf"][0], plans["items"]):
+                _rows(plan["properties"]["reference"], self, "human", 1, self.max_horizon)
+                for name, most in zip(("stiffness", "damping", "force_limit"), self.max_gains, strict=True):
+                    plan["properties"]["gains"]["properties"][name]["maximum"] = most
+            plans.update(minItems=1, maxItems=self.max_plans)
+            plans["description"] = f"{plans.get('description', '')} (all of one T)".strip()
+        for g in INPUTS:
+            if kind == "batch":
+                _rows(props[g], self, g, 1, self.max_batch)
+            else:
+                _row(props[g], self, g)
+            if "recent" in props:
+                _rows(props["recent"]["anyOf"][0]["properties"][g], self, g, 0, self.max_recent)
+        if "recent" in props:
+            _same_rows(props["recent"]["anyOf"][0], INPUTS, "a 422 names the first that differs")
+        if kind == "batch":
+            _same_rows(schema, INPUTS, "a 422 names the first that differs")
+        return schema
 
 
 def _same_rows(node: dict, names, then: str) -> None:
@@ -384,8 +390,13 @@ async def parse_body(request: Request, model: type[M]) -> M:
 
 
 def documented_body(model: type[BaseModel]) -> dict:
-    """`openapi_extra` that documents `model` as the JSON body, nested models written out in place
-    (pydantic's `#/$defs/...` references would not resolve inside the OpenAPI document)."""
+    """`openapi_extra` that documents `model` as the JSON body."""
+    return {"requestBody": {"required": True, "content": {"application/json": {"schema": inlined_schema(model)}}}}
+
+
+def inlined_schema(model: type[BaseModel]) -> dict:
+    """`model`'s JSON Schema with its nested models written out in place (pydantic's `#/$defs/...`
+    references would not resolve inside the OpenAPI or AsyncAPI document)."""
     schema = model.model_json_schema()
     defs = schema.pop("$defs", {})
 
@@ -396,4 +407,4 @@ def documented_body(model: type[BaseModel]) -> dict:
             return {k: inline(v) for k, v in node.items()}
         return [inline(v) for v in node] if isinstance(node, list) else node
 
-    return {"requestBody": {"required": True, "content": {"application/json": {"schema": inline(schema)}}}}
+    return inline(schema)

@@ -235,25 +235,25 @@ class UserSummary(BaseModel):
     updated_at: datetime
 
 
-class UserPage(BaseModel):
-    users: list[UserSummary]
+class Page(BaseModel):
     total: int
     offset: int
     limit: int
+
+
+class UserPage(Page):
+    users: list[UserSummary]
 
 
 class UserDetail(UserSummary):
     current: EmbeddingOut
 
 
-class Versions(BaseModel):
+class Versions(Page):
     """A page of a user's versions, oldest first; `total` counts the versions kept."""
 
     user_id: str
     embeddings: list[EmbeddingOut]
-    total: int
-    offset: int
-    limit: int
 
 
 class AuditEventOut(BaseModel):
@@ -266,13 +266,10 @@ class AuditEventOut(BaseModel):
     detail: dict | None
 
 
-class AuditPage(BaseModel):
+class AuditPage(Page):
     """Newest first."""
 
     events: list[AuditEventOut]
-    total: int
-    offset: int
-    limit: int
 
 
 PERSONAL = Field(
@@ -421,14 +418,12 @@ class QualityOut(BaseModel):
     )
 
 
-class QualityPage(BaseModel):
+class QualityPage(Page):
     """A page of the people this process has scored and still serves: those in drift first, then the
     most recently scored."""
 
     people: list[QualityOut]
     total: int = Field(description="people with a book in this process or in a fresh summary of another")
-    offset: int
-    limit: int
     process: dict
 
 
@@ -499,12 +494,9 @@ class AdaptationReport(BaseModel):
     created_at: datetime
 
 
-class ReportsOut(BaseModel):
+class ReportsOut(Page):
     user_id: str
     reports: list[AdaptationReport]
-    total: int
-    offset: int
-    limit: int
 
 
 class DayCount(BaseModel):

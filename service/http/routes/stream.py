@@ -53,7 +53,6 @@ WATCH_S = 0.1  # how often a stream checks that its person is still served
 @router.websocket("/predict/stream")
 async def predict_stream(ws: WebSocket):
     svc = services(ws)
-    runtime = svc.runtime
     user_id = ws.query_params.get("user_id", "")
     held = svc.streams_by_key
     try:
@@ -63,7 +62,7 @@ async def predict_stream(ws: WebSocket):
             raise ForeignOrigin(origin)  # a browser page of another site, with a key it was given
         if not is_user_id(user_id):
             raise BadInput("user_id", f"a query parameter of {USER_ID_RULE}")
-        user = runtime.cached(user_id)
+        user = svc.runtime.cached(user_id)
         limit = svc.settings.streams_per_key
         if held.get(caller.name, 0) >= limit:  # each stream has its own rate budget: bound them per key
             metrics.STREAMS_REFUSED.inc()
@@ -87,16 +86,14 @@ async def _serve(ws: WebSocket, svc: Services, user_id: str, user, caller: Calle
     version_bytes = {m.version: bytes.fromhex(m.version) for m in filter(None, (runtime.model, runtime.window))}
     last_version = user.embedding_version
     state = {"sending_since": None}
-    send_timeout = svc.settings.stream_send_timeout_s
-    main = asyncio.current_task()
-    key_name = caller.name
-    scoring = svc.quality.connection(user_id, user, key_name)  # live quality (service/domain/quality.py)
+    scoring = svc.quality.connection(user_id, user, caller.name)  # live quality (service/domain/quality.py)
     online = ConnectionOnline(runtime, svc.settings.online, svc.settings.online_store_s)
-    watcher = asyncio.create_task(_watch(ws, svc, user_id, caller, state, send_timeout, main, scoring, online))
-    window = runtime.longest_window  # the longest window either model reads
-    past: deque[np.ndarray] = deque(maxlen=window)  # this connection's last rows; stacked only for a window
+    watcher = asyncio.create_task(_watch(ws, svc, user_id, caller, state, asyncio.current_task(), scoring, online))
+    # This connection's last rows, as many as the longest window either model reads.
+    past: deque[np.ndarray] = deque(maxlen=runtime.longest_window)
     seq = -1
-    pace = Pacer(svc.settings.stream_max_rate_hz, svc.settings.stream_max_bytes_per_s, max_message_bytes(contract))
+    largest = max_message_bytes(contract)
+    pace = Pacer(svc.settings.stream_max_rate_hz, svc.settings.stream_max_bytes_per_s, largest)
     store = _Storing(svc, user_id, caller, online)
     try:
         while True:
@@ -109,20 +106,17 @@ async def _serve(ws: WebSocket, svc: Services, user_id: str, user, caller: Calle
             binary = message.get("bytes") is not None
             try:
                 text = message.get("text") or ""
-                if not binary and INLINE_BYTES < len(text) <= max_message_bytes(contract):
+                if not binary and INLINE_BYTES < len(text) <= largest:
                     # A forecast's message of many plans: parsed in an adapt process, as a large
                     # /predict/horizon body is (one pydantic call holds the interpreter for ms).
                     x, plans = await svc.offload.run(tasks.stream_text, text.encode())
                 else:
-                    x, plans = _row_of(message, binary, width, contract)
+                    x, plans = _row_of(message, binary, width, contract, largest)
                 cached = user = runtime.cached(user_id)
             except (UnknownUser, StaleEmbedding) as e:
-                code = CLOSE_DELETED if isinstance(e, UnknownUser) else CLOSE_STALE
-                return await ws.close(code, e.message[:120])
+                return await _close_for(ws, e)
             except (BadInput, Restarting, Busy) as e:  # the row is answered with the error; the stream goes on
-                await _send(
-                    ws, state, text=orjson.dumps({"seq": seq, "error": e.code, **e.detail, "message": e.message})
-                )
+                await _send(ws, state, text=_error(seq, e))
                 continue
             past.append(x)  # this connection's last steps: one episode, from the first message on
             forecast = None
@@ -132,8 +126,7 @@ async def _serve(ws: WebSocket, svc: Services, user_id: str, user, caller: Calle
                     # In its own process, as /predict/horizon's: the other streams' rows need the loop.
                     forecast = await forecast_for(runtime, svc.rollouts, cached, True, x, before, *plans)
                 except (NoForecasts, BadInput, Restarting, Busy) as e:  # the row stays in the window: a good row
-                    error = {"seq": seq, "error": e.code, **e.detail, "message": e.message}
-                    await _send(ws, state, text=orjson.dumps(error))
+                    await _send(ws, state, text=_error(seq, e))
                     continue
             user, nxt, region, a = online.predict(user, past)
             switched = user.embedding_version != last_version
@@ -144,14 +137,8 @@ async def _serve(ws: WebSocket, svc: Services, user_id: str, user, caller: Calle
                 tail = REGION_TAIL.pack(region["radius"], region["level"]) if region is not None else b""
                 await _send(ws, state, data=head + nxt.astype("<f4").tobytes() + tail)
             else:
-                answer = {
-                    "seq": seq,
-                    "next_human": nxt,
-                    "embedding_version": user.embedding_version,
-                    "model_version": user.model_version,
-                    "switched": switched,
-                    "region": region,
-                }
+                answer = {"seq": seq, "next_human": nxt, "embedding_version": user.embedding_version}
+                answer |= {"model_version": user.model_version, "switched": switched, "region": region}
                 if forecast is not None:
                     rolled, _, answer["forecast_model_version"] = forecast
                     answer["forecast_region"] = rolled.region
@@ -195,17 +182,15 @@ class _Storing:
         self.running: asyncio.Future | None = None
 
     def now(self) -> None:
-        svc = self.svc
         if not self.allowed or (self.running is not None and not self.running.done()):
             return
         taken = self.online.snapshot()
-        if taken is None or not svc.keys.may_supply(self.caller.name, self.user_id):
+        if taken is None or not self.svc.keys.may_supply(self.caller.name, self.user_id):
             return  # nothing new, or what it learned serves this connection alone
         self.running = asyncio.get_running_loop().run_in_executor(None, self._store, *taken)
 
     def _store(self, base, state, rows) -> None:
-        svc = self.svc
-        s = svc.settings
+        svc, s = self.svc, self.svc.settings
         row = store_online(
             svc.write_sessions, self.user_id, base, state, rows, self.caller, s.keep_versions, s.online_store_s
         )
@@ -250,24 +235,20 @@ class Pacer:
             await asyncio.sleep(max((1 - self.tokens) / self.rate, 0.001))
 
 
-def _row_of(message: Mapping[str, Any], binary: bool, width: int, contract: InputContract):
+def _row_of(message: Mapping[str, Any], binary: bool, width: int, contract: InputContract, largest: int):
     """The message's checked row, and its plans (contract.plans) where a text message asks a forecast."""
     if binary:
         data = message["bytes"]
         if len(data) != 4 * width:
-            raise BadInput(
-                "frame",
-                f"a binary frame is {width} little-endian float32 (state, robot, human): "
-                f"{4 * width} bytes, got {len(data)}",
-            )
+            why = f"a binary frame is {width} little-endian float32 (state, robot, human): {4 * width} bytes"
+            raise BadInput("frame", f"{why}, got {len(data)}")
         x = np.frombuffer(data, "<f4").astype(np.float32)
         if not (np.abs(x) <= contract.joined_bound).all():  # NaN and inf fail this too
             raise BadInput("frame", "holds NaN, infinity or a value outside the model's range (GET /model)")
         return x, None
     text = message.get("text") or ""
-    limit = max_message_bytes(contract)
-    if len(text) > limit:
-        raise BadInput("frame", f"over {limit} bytes")
+    if len(text) > largest:
+        raise BadInput("frame", f"over {largest} bytes")
     return stream_text(contract, text.encode())
 
 
@@ -275,6 +256,15 @@ def max_message_bytes(contract) -> int:
     """A text message's limit: a row's, and room for the most plans of the most steps (a number
     written in under 32 bytes)."""
     return MAX_MESSAGE_BYTES + 32 * contract.max_plans * contract.max_horizon * contract.dims["human"]
+
+
+def _error(seq: int, e: ServiceError) -> bytes:
+    return orjson.dumps({"seq": seq, "error": e.code, **e.detail, "message": e.message})
+
+
+async def _close_for(ws: WebSocket, e: UnknownUser | StaleEmbedding) -> None:
+    """The person was deleted, or moved to another model than this server's."""
+    await ws.close(CLOSE_DELETED if isinstance(e, UnknownUser) else CLOSE_STALE, e.message[:120])
 
 
 async def _send(ws: WebSocket, state: dict, text: bytes | None = None, data: bytes | None = None) -> None:
@@ -286,14 +276,12 @@ async def _send(ws: WebSocket, state: dict, text: bytes | None = None, data: byt
     state["sending_since"] = None
 
 
-async def _watch(
-    ws: WebSocket, svc: Services, user_id: str, caller: Caller, state: dict, send_timeout: float, main, scoring, online
-) -> None:
+async def _watch(ws: WebSocket, svc: Services, user_id: str, caller: Caller, state, main, scoring, online) -> None:
     """Close the stream when its person is deleted (or moves to another model) or its key is
     revoked, even while the client sends nothing, drop a client whose answers have stopped
     draining, and score the rows held (a slow control loop's rows are scored within WATCH_S, not
     only every batch)."""
-    loop, runtime = asyncio.get_running_loop(), svc.runtime
+    loop, runtime, send_timeout = asyncio.get_running_loop(), svc.runtime, svc.settings.stream_send_timeout_s
     while True:
         await asyncio.sleep(WATCH_S)
         scoring.flush()
@@ -309,6 +297,4 @@ async def _watch(
         try:
             runtime.cached(user_id)
         except (UnknownUser, StaleEmbedding) as e:
-            code = CLOSE_DELETED if isinstance(e, UnknownUser) else CLOSE_STALE
-            await ws.close(code, e.message[:120])
-            return
+            return await _close_for(ws, e)
