@@ -1,6 +1,9 @@
 # Setup installs torch==2.13.0 (the CPU build) before anything that could pull another torch.
 VENV ?= .venv
 BIN := $(VENV)/bin
+# Compiled modules kept (where the environment says not to write them): pytest's assertion rewriting
+# of the test modules alone takes seconds a run, and every server process a test starts compiles ours.
+PYTEST := PYTHONDONTWRITEBYTECODE= $(BIN)/python -m pytest
 
 .PHONY: setup serve test test-fast lint results migration
 
@@ -23,15 +26,15 @@ test: setup
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
 	$(BIN)/mypy
-	$(BIN)/python -m pytest -n auto --maxprocesses 4 --dist loadfile
+	$(PYTEST) -n auto --maxprocesses 4 --dist loadfile
 
 # The edit-test loop: no server processes, no PostgreSQL, no browser (the tests marked `full`). In one
-# process: these tests keep the cores busy, and a second process would train its own fixtures.
+# process: a second would collect, import and load every session fixture again (seconds each).
 test-fast: setup
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
 	$(BIN)/mypy
-	$(BIN)/python -m pytest -q -m "not full"
+	$(PYTEST) -q -m "not full"
 
 lint: setup
 	$(BIN)/ruff check .

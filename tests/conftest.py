@@ -1,6 +1,7 @@
 import fcntl
 import hashlib
 import os
+import pickle
 import shutil
 import uuid
 from collections.abc import Callable
@@ -40,26 +41,40 @@ def kept(request, name: str, make: Callable[[Path], None]) -> Path:
     return folder / name
 
 
+def simulated(request, name: str, make: Callable[[], object]):
+    """What `make()` simulates, kept like a trained fixture (`kept`): a test of the simulator itself
+    simulates; one that only needs simulated people reads them from the last run."""
+
+    def write(path: Path) -> None:
+        with open(path, "wb") as f:
+            pickle.dump(make(), f, protocol=pickle.HIGHEST_PROTOCOL)
+
+    with open(kept(request, f"data-{name}", write), "rb") as f:
+        return pickle.load(f)
+
+
 @pytest.fixture(scope="session")
-def small_dataset():
+def small_dataset(request):
     """6 simulated users x 6 trials: enough for protocol and smoke tests, seconds to make."""
-    return simulate_dataset(n_users=6, seed=11, trials=(6, 6))
+    return simulated(request, "small", lambda: simulate_dataset(n_users=6, seed=11, trials=(6, 6)))
 
 
 @pytest.fixture(scope="session")
-def planned_dataset():
+def planned_dataset(request):
     """The same 6 people with planned segments of 20 steps in every trial."""
     from airhockey import Plans
 
-    return simulate_dataset(n_users=6, seed=11, trials=(6, 6), plans=Plans(horizon=20, gap=(20, 60)))
+    plans = Plans(horizon=20, gap=(20, 60))
+    return simulated(request, "planned", lambda: simulate_dataset(n_users=6, seed=11, trials=(6, 6), plans=plans))
 
 
 @pytest.fixture(scope="session")
-def paired_dataset():
+def paired_dataset(request):
     """The same 6 people, 4 counterfactual pairs each (episodes 2j and 2j + 1 are twins)."""
     from airhockey import Plans
 
-    return simulate_dataset(n_users=6, seed=11, trials=(4, 4), plans=Plans(horizon=20, pairs=True))
+    plans = Plans(horizon=20, pairs=True)
+    return simulated(request, "paired", lambda: simulate_dataset(n_users=6, seed=11, trials=(4, 4), plans=plans))
 
 
 @pytest.fixture(scope="session")

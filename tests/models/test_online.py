@@ -3,11 +3,13 @@
 import numpy as np
 import pytest
 
-from airhockey import Drift
+from airhockey import Drift, simulate_population
 from models.api import Model
 from models.online import OnlineHead, OnlineSettings
+from research.data import Dataset
 from research.online import Session, register, stream
 from research.simulated import simulate_dataset
+from tests.conftest import simulated
 
 
 def _person(model, data, user, support_trials, stream_trials):
@@ -25,10 +27,9 @@ def _mse(s, answers, rows):
 
 
 @pytest.fixture(scope="module")
-def person(calibrated_window):
-    model = Model(calibrated_window)
-    data = simulate_dataset(n_users=2, seed=31, trials=(8, 8))
-    return model, data
+def person(request, calibrated_window):
+    data = simulated(request, "online-person", lambda: simulate_dataset(n_users=2, seed=31, trials=(8, 8)))
+    return Model(calibrated_window), data
 
 
 def test_online_updates_lower_the_error_on_the_same_persons_rows(person):
@@ -54,15 +55,15 @@ def test_the_region_covers_its_level_over_a_long_stream(person):
     assert (out["radius"] > 0).all()
 
 
-def test_the_region_covers_its_level_after_a_switch(calibrated_window):
+def test_the_region_covers_its_level_after_a_switch(request, calibrated_window):
     model = Model(calibrated_window)
-    # From trial 4 on, person 0 moves as person 1 (airhockey.Drift): their errors change at once.
-    data = simulate_dataset(n_users=2, seed=31, trials=(9, 9))
-    from airhockey import simulate_population
-    from research.data import Dataset
 
-    pop = simulate_population(2, 31, (9, 9), drift=Drift((0,), 4, "switch"))
-    switched = Dataset(pop.state, pop.robot, pop.human, pop.next_human, pop.user, pop.episode, meta=data.meta)
+    def make():  # from trial 4 on, person 0 moves as person 1 (airhockey.Drift): their errors change at once
+        meta = simulate_dataset(n_users=2, seed=31, trials=(9, 9)).meta
+        pop = simulate_population(2, 31, (9, 9), drift=Drift((0,), 4, "switch"))
+        return Dataset(pop.state, pop.robot, pop.human, pop.next_human, pop.user, pop.episode, meta=meta)
+
+    switched = simulated(request, "online-switch", make)
     folded, bias, support_mse, s = _person(model, switched, 0, 2, 7)
     out = stream(OnlineHead(folded, bias, support_mse, model.calibration, OnlineSettings()), s)
     ep = switched.episode[(switched.user == 0) & np.isin(switched.episode, np.arange(2, 9))]
