@@ -3,7 +3,9 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 # Compiled modules kept (where the environment says not to write them): pytest's assertion rewriting
 # of the test modules alone takes seconds a run, and every server process a test starts compiles ours.
-PYTEST := PYTHONDONTWRITEBYTECODE= $(BIN)/python -m pytest
+# OpenMP's threads sleep while they wait rather than spin: a test's torch spinning on a core that
+# another test process needs slowed some tests twentyfold (a 0.3 s training took 19 s).
+PYTEST := PYTHONDONTWRITEBYTECODE= OMP_WAIT_POLICY=PASSIVE $(BIN)/python -m pytest
 
 .PHONY: setup serve test test-fast lint results migration
 

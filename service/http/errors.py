@@ -8,59 +8,37 @@ from fastapi import Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.responses import JSONResponse, Response
 
-from service.errors import (
-    RETRY_AFTER_S,
-    BadInput,
-    BodyTooLarge,
-    Busy,
-    Conflict,
-    Forbidden,
-    ForeignOrigin,
-    IdempotencyConflict,
-    Internal,
-    InvalidBody,
-    MethodNotAllowed,
-    NoForecasts,
-    NotFound,
-    Restarting,
-    ServiceError,
-    StaleEmbedding,
-    StoreUnavailable,
-    TooManyStreams,
-    Unauthorized,
-    UnknownUser,
-    UnsupportedMediaType,
-    WrongPlane,
-)
+from service import errors
+from service.errors import InvalidBody, ServiceError
 
 STATUS: dict[type[ServiceError], int] = {
-    BadInput: 422,
-    InvalidBody: 422,
-    Unauthorized: 401,
-    Forbidden: 403,
-    ForeignOrigin: 403,
-    UnknownUser: 404,
-    NotFound: 404,
-    MethodNotAllowed: 405,
-    StaleEmbedding: 409,
-    Conflict: 409,
-    IdempotencyConflict: 409,
-    BodyTooLarge: 413,
-    UnsupportedMediaType: 415,
-    WrongPlane: 421,
-    Internal: 500,
-    NoForecasts: 501,
-    StoreUnavailable: 503,
-    Restarting: 503,
-    Busy: 503,
-    TooManyStreams: 429,
+    errors.BadInput: 422,
+    errors.InvalidBody: 422,
+    errors.Unauthorized: 401,
+    errors.Forbidden: 403,
+    errors.ForeignOrigin: 403,
+    errors.UnknownUser: 404,
+    errors.NotFound: 404,
+    errors.MethodNotAllowed: 405,
+    errors.StaleEmbedding: 409,
+    errors.Conflict: 409,
+    errors.IdempotencyConflict: 409,
+    errors.BodyTooLarge: 413,
+    errors.UnsupportedMediaType: 415,
+    errors.WrongPlane: 421,
+    errors.Internal: 500,
+    errors.NoForecasts: 501,
+    errors.StoreUnavailable: 503,
+    errors.Restarting: 503,
+    errors.Busy: 503,
+    errors.TooManyStreams: 429,
 }
 PROTOCOL_PREFIX = "/v2"  # the Open Inference Protocol's routes (service/http/routes/oip.py)
-_RETRY = {"Retry-After": str(RETRY_AFTER_S)}
+_RETRY = {"Retry-After": str(errors.RETRY_AFTER_S)}
 HEADERS: dict[type[ServiceError], dict[str, str]] = {
-    Unauthorized: {"WWW-Authenticate": "Bearer"},
-    Restarting: _RETRY,
-    Busy: _RETRY,
+    errors.Unauthorized: {"WWW-Authenticate": "Bearer"},
+    errors.Restarting: _RETRY,
+    errors.Busy: _RETRY,
 }
 
 DESCRIPTIONS = {

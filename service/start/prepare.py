@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pydantic import ValidationError
-from sqlalchemy import Connection, Engine, inspect, text
+from sqlalchemy import Engine, inspect, text
 from sqlalchemy.exc import SQLAlchemyError
 
 from models import planned
@@ -115,12 +115,8 @@ def _load(stem: str | Path, variable: str) -> Model:
 
 def open_store(settings: Settings, pool_size: int | None = None) -> Engine:
     """The store, reachable and migrated to this code's schema."""
-    engine = make_engine(
-        settings.database_url,
-        pool_size or settings.db_pool_size,
-        settings.db_pool_timeout_s,
-        settings.db_connect_timeout_s,
-    )
+    pool = (pool_size or settings.db_pool_size, settings.db_pool_timeout_s, settings.db_connect_timeout_s)
+    engine = make_engine(settings.database_url, *pool)
     try:
         with engine.connect() as conn:
             conn.execute(text("SELECT 1"))
@@ -142,9 +138,8 @@ def await_schema(engine: Engine, wait_s: float) -> None:
     head, deadline = head_revision(), time.monotonic() + wait_s
     while True:
         with engine.connect() as conn:
-            revision = (
-                conn.execute(text("SELECT version_num FROM alembic_version")).scalar() if _has_schema(conn) else None
-            )
+            migrated = inspect(conn).has_table("alembic_version")
+            revision = conn.execute(text("SELECT version_num FROM alembic_version")).scalar() if migrated else None
         if revision == head:
             return
         if time.monotonic() >= deadline:
@@ -155,10 +150,6 @@ def await_schema(engine: Engine, wait_s: float) -> None:
                 "of this version on the store first"
             )
         time.sleep(0.5)
-
-
-def _has_schema(conn: Connection) -> bool:
-    return inspect(conn).has_table("alembic_version")
 
 
 def realtime(priority: int, keep: bool = False) -> None:

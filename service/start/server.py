@@ -56,14 +56,8 @@ def build(prepared: Prepared) -> Services:
     policy = DriftPolicy(readapting, write_sessions, settings)
     quality = LiveQuality(runtime, settings.quality(), policy.on_drift, policy.on_scored, may_supply=keys.may_supply)
     quality.enabled = settings.live_quality
-    books = Books(
-        quality,
-        read_sessions,
-        write_sessions,
-        settings.plane,
-        settings.quality_publish_s,
-        settings.quality_publish_people,
-    )
+    publish = (settings.plane, settings.quality_publish_s, settings.quality_publish_people)
+    books = Books(quality, read_sessions, write_sessions, *publish)
     feed = _feed(settings, engine, read_sessions, write_sessions, runtime, keys, quality, books)
     for role, model in (("model", runtime.model), ("window", runtime.window), ("horizon", runtime.horizon)):
         if model is not None:
@@ -164,16 +158,10 @@ def _feed(settings, engine, read_sessions, write_sessions, runtime, keys, qualit
         if writes:
             prune()
 
+    listen_url = listen.render_as_string(hide_password=False) if listen is not None else None
+    on_error = metrics.STORE_ERRORS.labels("change_feed").inc
     feed = ChangeFeed(
-        engine,
-        read_sessions,
-        runtime,
-        keys,
-        settings.sync_interval_s,
-        listen.render_as_string(hide_password=False) if listen is not None else None,
-        on_sync=on_sync,
-        on_error=metrics.STORE_ERRORS.labels("change_feed").inc,
-        on_forget=quality.forget,
+        engine, read_sessions, runtime, keys, settings.sync_interval_s, listen_url, on_sync, on_error, quality.forget
     )
     feed.load()
     feed.start()
