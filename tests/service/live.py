@@ -36,10 +36,11 @@ def live_server(log_level: str = "warning", port: int | None = None, **settings)
     """Yields (url, keys) of a running server (on `port`, or a free one); `keys` are the first
     start's, by role."""
     port = port or free_port()
-    # Forecasts in the server's threads unless a test asks for their process, and the adapt process
-    # without its warm spare unless a test asks for it: seconds of start-up each (and a server stopped
-    # while its spare starts waits for it). tests/service/test_recovery.py runs the spare.
-    s = Settings(port=port, **{"forecast_processes": 0, "adapt_spare": False, **settings})
+    # Adapts and forecasts in the server's threads unless a test asks for their processes: seconds of
+    # start-up each (torch), and a server stopped while its spare starts waits for it. The modules
+    # that take the `adapt_processes` fixture run both; tests/service/test_recovery.py runs the spare.
+    defaults = {"adapt_processes": 0, "forecast_processes": 0, "adapt_spare": False}
+    s = Settings(port=port, **{**defaults, **settings})
     server = uvicorn.Server(
         uvicorn.Config(create_app(s), host="127.0.0.1", port=port, log_level=log_level, log_config=None)
     )

@@ -25,7 +25,10 @@ def server_processes(n: int, store_url: str, checkpoint, key_file, workers: int 
         "FASTADAPT_CHECKPOINT": str(checkpoint),
         "FASTADAPT_KEY_FILE": str(key_file),
         "FASTADAPT_FORECAST_PROCESSES": "0",  # their children are the adapt processes alone, as tests count them
-        "FASTADAPT_ADAPT_SPARE": "false",  # seconds of start-up each (torch): the tests of the spare ask for it
+        # Adapts in the server's threads, and no spare: an adapt process costs seconds of start-up
+        # (torch). The tests of the processes, their spare and what they leave behind ask for them.
+        "FASTADAPT_ADAPT_PROCESSES": "0",
+        "FASTADAPT_ADAPT_SPARE": "false",
         **{f"FASTADAPT_{k.upper()}": str(v) for k, v in settings.items()},
     }
     procs, urls = [], []

@@ -127,7 +127,7 @@ def test_without_metrics_answers_still_carry_a_request_id(make_client):
 def test_sigterm_in_the_middle_of_adapts_loses_nothing_acknowledged(store_url, trained, tmp_path, small_dataset):
     from tests.service.data import support_of
 
-    servers = server_processes(1, store_url, trained, tmp_path / "keys.json", shutdown_timeout_s=10)
+    servers = server_processes(1, store_url, trained, tmp_path / "keys.json", shutdown_timeout_s=10, adapt_processes=1)
     with servers as (urls, keys, procs):
         url, auth, server = urls[0], {"Authorization": f"Bearer {keys['operator']}"}, procs[0]
         acked, lock = [], threading.Lock()

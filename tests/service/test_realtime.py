@@ -28,7 +28,8 @@ def test_only_the_serving_loop_runs_in_the_real_time_class(store_url, trained, t
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except PermissionError:
         pytest.skip("the real-time class needs CAP_SYS_NICE")
-    with server_processes(1, store_url, trained, tmp_path / "keys.json", realtime_priority=5) as (urls, keys, procs):
+    settings = {"realtime_priority": 5, "adapt_processes": 1}
+    with server_processes(1, store_url, trained, tmp_path / "keys.json", **settings) as (urls, keys, procs):
         auth = {"Authorization": f"Bearer {keys['operator']}"}
         r = httpx.post(urls[0] + "/adapt", json={"user_id": "rt", "support": support}, headers=auth, timeout=60)
         assert r.status_code == 200
