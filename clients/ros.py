@@ -252,8 +252,11 @@ def main(ros_args: list[str]) -> int:
     rclpy.init(args=["fastadapt", *ros_args])
     node = FastadaptNode()
     try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):  # SIGINT, SIGTERM: rclpy ends the context
+        # SIGINT and SIGTERM end the context (rclpy's handlers). A wait that missed its wake-up would
+        # block on: each spin has a timeout, so the loop sees the context ended within 0.1 s.
+        while rclpy.ok():
+            rclpy.spin_once(node, timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
         node.destroy_node()

@@ -16,18 +16,8 @@ def embedding_fields(row: Embedding | NewVersion) -> dict:
         rows = w["online"]["updates"] if "online" in w else None
         window = {"model_version": w["model_version"], "embedding": w["vector"], "online_rows": rows}
         window |= {"support_mse_before": w["support_mse_before"], "support_mse_after": w["support_mse_after"]}
-    return {
-        "user_id": row.user_id,
-        "embedding": row.vector,
-        "version": row.version,
-        "model_version": row.model_version,
-        "support_mse_before": row.support_mse_before,
-        "support_mse_after": row.support_mse_after,
-        "n_support": row.n_support,
-        "created_at": row.created_at,
-        "created_by": row.created_by,
-        "window": window,
-    }
+    named = {"embedding": row.vector, "window": window}  # the rest are the version's own attributes
+    return {k: named[k] if k in named else getattr(row, k) for k in EmbeddingOut.model_fields}
 
 
 def embedding_out(row: Embedding | NewVersion) -> EmbeddingOut:
@@ -47,6 +37,4 @@ def user_summary(u: User) -> UserSummary:
 
 
 def audit_out(e: AuditEvent) -> AuditEventOut:
-    return AuditEventOut(
-        id=e.id, at=e.at, actor=e.actor, action=e.action, target=e.target, outcome=e.outcome, detail=e.detail
-    )
+    return AuditEventOut.model_validate(e, from_attributes=True)

@@ -127,19 +127,9 @@ def reports(
     if queries.get_user(session, user_id) is None:
         raise UnknownUser(user_id)
     rows, total = queries.versions(session, user_id, offset, limit)
-    out = [
-        AdaptationReport(
-            version=r.version,
-            model_version=r.model_version,
-            support_mse_before=r.support_mse_before,
-            support_mse_after=r.support_mse_after,
-            gain=gain(r.support_mse_before, r.support_mse_after),
-            n_support=r.n_support,
-            created_by=r.created_by,
-            created_at=r.created_at,
-        )
-        for r in rows
-    ]
+    stored = AdaptationReport.model_fields.keys() - {"gain"}  # the version's own columns
+    gains = [gain(r.support_mse_before, r.support_mse_after) for r in rows]
+    out = [AdaptationReport(**{k: getattr(r, k) for k in stored}, gain=g) for r, g in zip(rows, gains, strict=True)]
     return ReportsOut(user_id=user_id, reports=out, total=total, offset=offset, limit=limit)
 
 
