@@ -25,7 +25,7 @@ import os
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Future, InvalidStateError, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Generic, TypeVar
 
@@ -34,6 +34,7 @@ from service.errors import Busy, Restarting
 log = logging.getLogger("fastadapt")
 SUPERVISOR = "FA_SUPERVISOR_PID"  # set by `serve --workers N` for its server processes
 WATCH_S = 0.25  # how often the keeper looks at the processes of the pool and of its spare
+DRAIN_S = 2.0  # how long a killed pool's manager thread may take to answer its calls
 C = TypeVar("C")  # what the tasks work with
 _context: Any = None  # a process's, made by its `make_context` as the process starts
 
@@ -58,6 +59,7 @@ class Offload(Generic[C]):
         self._pool: ProcessPoolExecutor | None = None
         self._spare: ProcessPoolExecutor | None = None
         self._dead: list[ProcessPoolExecutor] = []  # pools to kill, in the keeper's thread
+        self._calls: dict[ProcessPoolExecutor, set[Future]] = {}  # each pool's calls not answered yet
         self._generation = 0  # which pool a call was handed to: only the first to see it fail replaces it
         self._lock = threading.Lock()
         self._wake = threading.Event()
@@ -105,6 +107,7 @@ class Offload(Generic[C]):
             call = None
             try:
                 call = pool.submit(_call, task, args)
+                self._track(pool, call)
                 return await asyncio.wait_for(asyncio.wrap_future(call), self.deadline_s)
             except BrokenProcessPool:
                 why = "a process died"
@@ -153,7 +156,12 @@ class Offload(Generic[C]):
             with self._lock:
                 dead, self._dead = self._dead, []
             for pool in dead:
+                # Its manager thread answers the pool's calls as it ends (typeshed has it mistyped).
+                manager: threading.Thread | None = getattr(pool, "_executor_manager_thread", None)
                 _kill(pool)
+                if manager is not None:
+                    manager.join(DRAIN_S)
+                self._fail_calls_of(pool)
             if self._closed:
                 return
             try:
@@ -174,6 +182,28 @@ class Offload(Generic[C]):
                 log.error("%s could not start (%s); retrying", self.name, e)
                 time.sleep(1.0)
                 self._wake.set()
+
+    def _track(self, pool: ProcessPoolExecutor, call: Future) -> None:
+        with self._lock:
+            self._calls.setdefault(pool, set()).add(call)
+        call.add_done_callback(lambda done: self._untrack(pool, done))
+
+    def _untrack(self, pool: ProcessPoolExecutor, call: Future) -> None:
+        with self._lock:
+            self._calls.get(pool, set()).discard(call)
+
+    def _fail_calls_of(self, pool: ProcessPoolExecutor) -> None:
+        """The calls a killed pool left unanswered once its manager thread ended (or DRAIN_S passed)
+        fail as a broken pool's do. The standard pool answers them itself, but not always when a
+        child dies as the pool shuts down: under load, two /predict/batch calls of a killed pool
+        hung until the server stopped."""
+        with self._lock:
+            calls = self._calls.pop(pool, set())
+        for call in calls:
+            try:
+                call.set_exception(BrokenProcessPool("the pool was killed"))
+            except InvalidStateError:  # answered meanwhile
+                pass
 
     def _watch(self) -> None:
         with self._lock:
