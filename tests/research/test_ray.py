@@ -83,7 +83,9 @@ def test_a_failing_cell_is_retried_then_reported_and_the_others_finish(cluster, 
 
 def test_a_killed_run_resumes_without_redoing_written_cells(cluster, data, tmp_path):
     out = tmp_path / "killed"
-    args = [sys.executable, "-m", "fastadapt", "evaluate", "--data", str(data), "--config", "test", "--steps", "400"]
+    # Cells of 150 steps: enough that the run is killed (within a poll of its second cell) before all
+    # eight are written, and a short rerun.
+    args = [sys.executable, "-m", "fastadapt", "evaluate", "--data", str(data), "--config", "test", "--steps", "150"]
     args += ["--methods", METHODS, "--out", str(out), "--executor", "ray", "--address", cluster]
     proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     deadline = time.monotonic() + 120
