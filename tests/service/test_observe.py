@@ -16,7 +16,7 @@ from sqlalchemy import text
 
 from service.store.db import make_engine
 from tests.service.live import free_port
-from tests.service.servers import ROOT, server_processes, wait_ready
+from tests.service.servers import ROOT, server_processes, until, wait_ready
 
 
 def _families(text_: str) -> dict:
@@ -92,7 +92,11 @@ def test_metrics_of_all_workers_meet_in_one_scrape(store_url, trained, tmp_path,
     ):
         auth = {"Authorization": f"Bearer {keys['operator']}"}
         httpx.post(urls[0] + "/adapt", json={"user_id": "w", "support": support}, headers=auth, timeout=60)
-        time.sleep(0.5)  # both workers know "w"
+        batch = {"user_id": "w", **{k: [v] for k, v in _row(support).items()}}
+        # Both workers know "w": new connections land on either (a route of its own, not counted below).
+        until(
+            lambda: all(httpx.post(urls[0] + "/predict/batch", json=batch, headers=auth).is_success for _ in range(10))
+        )
         for _ in range(30):  # new connections land on both workers
             assert httpx.post(urls[0] + "/predict", json={"user_id": "w", **_row(support)}, headers=auth).is_success
         f = _families(httpx.get(urls[0] + "/metrics").text)
