@@ -7,6 +7,8 @@ from service.domain.runtime import NewVersion
 from service.http.schemas import AuditEventOut, EmbeddingOut, UserSummary
 from service.store.orm import AuditEvent, Embedding, User
 
+EMBEDDING_FIELDS = tuple(EmbeddingOut.model_fields)  # in the answer's order
+
 
 def embedding_fields(row: Embedding | NewVersion) -> dict:
     """A stored version as the fields of EmbeddingOut (its window model's as WindowEmbeddingOut's)."""
@@ -17,7 +19,7 @@ def embedding_fields(row: Embedding | NewVersion) -> dict:
         window = {"model_version": w["model_version"], "embedding": w["vector"], "online_rows": rows}
         window |= {"support_mse_before": w["support_mse_before"], "support_mse_after": w["support_mse_after"]}
     named = {"embedding": row.vector, "window": window}  # the rest are the version's own attributes
-    return {k: named[k] if k in named else getattr(row, k) for k in EmbeddingOut.model_fields}
+    return {k: named[k] if k in named else getattr(row, k) for k in EMBEDDING_FIELDS}
 
 
 def embedding_out(row: Embedding | NewVersion) -> EmbeddingOut:

@@ -137,8 +137,14 @@ async def _serve(ws: WebSocket, svc: Services, user_id: str, user, caller: Calle
                 tail = REGION_TAIL.pack(region["radius"], region["level"]) if region is not None else b""
                 await _send(ws, state, data=head + nxt.astype("<f4").tobytes() + tail)
             else:
-                answer = {"seq": seq, "next_human": nxt, "embedding_version": user.embedding_version}
-                answer |= {"model_version": user.model_version, "switched": switched, "region": region}
+                answer = {
+                    "seq": seq,
+                    "next_human": nxt,
+                    "embedding_version": user.embedding_version,
+                    "model_version": user.model_version,
+                    "switched": switched,
+                    "region": region,
+                }
                 if forecast is not None:
                     rolled, _, answer["forecast_model_version"] = forecast
                     answer["forecast_region"] = rolled.region
