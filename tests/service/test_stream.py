@@ -115,10 +115,10 @@ def test_every_bad_frame_is_answered_and_the_stream_lives_on(live, operator, sma
 @pytest.mark.full
 def test_the_handshake_refuses_with_the_apis_errors(live, operator):
     url, keys = live
-    with pytest.raises(NotAuthorized):
-        Client(url, "fa_wrong").stream("x")
-    with pytest.raises(Forbidden):
-        Client(url, keys["dashboard"]).stream("x")
+    with Client(url, "fa_wrong") as stranger, pytest.raises(NotAuthorized):
+        stranger.stream("x")
+    with Client(url, keys["dashboard"]) as dashboard, pytest.raises(Forbidden):
+        dashboard.stream("x")
     with pytest.raises(UnknownUser):
         operator.stream("nobody")
     with pytest.raises(BadInput):
@@ -223,10 +223,10 @@ def test_a_flooding_connection_is_paced_and_the_others_are_answered_meanwhile(li
 def test_client_errors_for_every_documented_status(live, operator, small_dataset):
     url, keys = live
     s = support_of(small_dataset, 5)
-    with pytest.raises(NotAuthorized):
-        Client(url, "fa_nope").users()
-    with pytest.raises(Forbidden) as e:
-        Client(url, keys["robot"]).users()
+    with Client(url, "fa_nope") as stranger, pytest.raises(NotAuthorized):
+        stranger.users()
+    with Client(url, keys["robot"]) as robot, pytest.raises(Forbidden) as e:
+        robot.users()
     assert e.value.required_roles == ["dashboard", "operator"]
     with pytest.raises(UnknownUser) as e:
         operator.predict("nobody", s["state"][0], s["robot"][0], s["human"][0])
