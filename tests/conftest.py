@@ -54,6 +54,19 @@ def simulated(request, name: str, make: Callable[[], object]):
 
 
 @pytest.fixture(scope="session")
+def population(request):
+    """`population(**kw)`: `simulate_population(**kw)` kept like `simulated`, for a simulator test
+    that reads what a population holds (one about the simulation itself simulates)."""
+    from airhockey import simulate_population
+
+    def read(**kw):
+        key = hashlib.sha256(repr(sorted(kw.items())).encode()).hexdigest()[:16]
+        return simulated(request, f"population-{key}", lambda: simulate_population(**kw))
+
+    return read
+
+
+@pytest.fixture(scope="session")
 def small_dataset(request):
     """6 simulated users x 6 trials: enough for protocol and smoke tests, seconds to make."""
     return simulated(request, "small", lambda: simulate_dataset(n_users=6, seed=11, trials=(6, 6)))

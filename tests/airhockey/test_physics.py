@@ -5,8 +5,8 @@ from airhockey import table as T
 from airhockey.physics import collide_mallet, collide_rim, crossing_y
 
 
-def test_puck_stays_on_table_in_a_whole_population():
-    pop = simulate_population(n_users=3, seed=5, trials=(3, 3))
+def test_puck_stays_on_table_in_a_whole_population(population):
+    pop = population(n_users=3, seed=5, trials=(3, 3))
     puck = pop.state[:, 8:10]
     assert np.all(np.abs(puck[:, 0]) <= T.LENGTH / 2 + 1e-6)
     assert np.all(np.abs(puck[:, 1]) <= T.WIDTH / 2 - T.PUCK_RADIUS + 1e-6)
@@ -15,10 +15,10 @@ def test_puck_stays_on_table_in_a_whole_population():
     assert np.all(pop.state[:, 4] >= T.MALLET_RADIUS - 1e-6)
 
 
-def test_a_gliding_puck_loses_speed_at_its_trials_damping_rate():
+def test_a_gliding_puck_loses_speed_at_its_trials_damping_rate(population):
     """Between contacts the puck keeps its direction and its speed falls by exp(−rate·dt) a step,
     with the rate of T.PUCK_DAMPING."""
-    pop = simulate_population(n_users=2, seed=4, trials=(3, 3))
+    pop = population(n_users=2, seed=4, trials=(3, 3))
     same = (pop.user[1:] == pop.user[:-1]) & (pop.episode[1:] == pop.episode[:-1])
     v0, v1 = pop.state[:-1, 10:12][same], pop.state[1:, 10:12][same]
     speed0, speed1 = np.linalg.norm(v0, axis=1), np.linalg.norm(v1, axis=1)
@@ -68,17 +68,18 @@ def test_crossing_prediction_folds_at_the_rims():
     assert np.isclose(y[1], 0.0, atol=1e-9)  # up to the top rim and back down to the centre line
 
 
-def test_simulation_is_deterministic_for_a_seed_and_differs_across_seeds():
+def test_simulation_is_deterministic_for_a_seed_and_differs_across_seeds(population):
+    # Against the kept population: made in this process on a first run, in an earlier one after.
     a = simulate_population(n_users=2, seed=7, trials=(1, 1))
-    b = simulate_population(n_users=2, seed=7, trials=(1, 1))
-    c = simulate_population(n_users=2, seed=8, trials=(1, 1))
+    b = population(n_users=2, seed=7, trials=(1, 1))
+    c = population(n_users=2, seed=8, trials=(1, 1))
     assert np.array_equal(a.state, b.state) and np.array_equal(a.next_human, b.next_human)
     n = min(len(a.state), len(c.state))
     assert not np.allclose(a.state[:n], c.state[:n])
 
 
-def test_next_human_is_the_following_handle_position_within_a_trial():
-    pop = simulate_population(n_users=2, seed=3, trials=(1, 1))
+def test_next_human_is_the_following_handle_position_within_a_trial(population):
+    pop = population(n_users=2, seed=3, trials=(1, 1))
     same = (pop.user[1:] == pop.user[:-1]) & (pop.episode[1:] == pop.episode[:-1])
     assert np.array_equal(pop.next_human[:-1][same], pop.human[1:][same])
     # Episode lengths near the paper's ~905 timesteps.

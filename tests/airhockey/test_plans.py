@@ -3,15 +3,15 @@
 import numpy as np
 import pytest
 
-from airhockey import Plans, simulate_population
+from airhockey import Plans
 from airhockey import table as T
 
 PLANS = Plans(horizon=30, gap=(20, 60))
 
 
 @pytest.fixture(scope="module")
-def planned():
-    return simulate_population(n_users=2, seed=5, trials=(3, 3), plans=PLANS)
+def planned(population):
+    return population(n_users=2, seed=5, trials=(3, 3), plans=PLANS)
 
 
 def _segments(pop):
@@ -58,8 +58,8 @@ def test_a_plan_is_fixed_in_advance(planned):
             assert np.ptp(ref, axis=0).max() < 1e-7
 
 
-def test_the_trials_up_to_the_first_segment_are_those_without_plans(planned):
-    plain = simulate_population(n_users=2, seed=5, trials=(3, 3))
+def test_the_trials_up_to_the_first_segment_are_those_without_plans(planned, population):
+    plain = population(n_users=2, seed=5, trials=(3, 3))
     assert np.array_equal(plain.user, planned.user) and np.array_equal(plain.episode, planned.episode)
     for u, e in {(0, 0), (1, 2)}:
         rows = np.flatnonzero((planned.user == u) & (planned.episode == e))
@@ -67,8 +67,8 @@ def test_the_trials_up_to_the_first_segment_are_those_without_plans(planned):
         np.testing.assert_array_equal(plain.human[rows[0] : first + 1], planned.human[rows[0] : first + 1])
 
 
-def test_twins_share_every_draw_until_their_plans_differ():
-    pop = simulate_population(n_users=2, seed=3, trials=(3, 3), plans=Plans(horizon=30, pairs=True))
+def test_twins_share_every_draw_until_their_plans_differ(population):
+    pop = population(n_users=2, seed=3, trials=(3, 3), plans=Plans(horizon=30, pairs=True))
     for u in range(2):
         for pair in range(3):
             a = np.flatnonzero((pop.user == u) & (pop.episode == 2 * pair))

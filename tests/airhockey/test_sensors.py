@@ -3,7 +3,7 @@ import hashlib
 import numpy as np
 import pytest
 
-from airhockey import Sensors, simulate_population
+from airhockey import Sensors
 from airhockey import table as T
 from airhockey.sensors import measure
 from research.simulated import hidden_intent, simulate_dataset
@@ -26,9 +26,9 @@ def digest(pop) -> str:
 
 
 @pytest.fixture(scope="module")
-def exact_and_measured():
+def exact_and_measured(population):
     kw = {"n_users": 3, "seed": 5, "trials": (2, 3)}
-    return simulate_population(**kw), simulate_population(**kw, sensors=Sensors())
+    return population(**kw), population(**kw, sensors=Sensors())
 
 
 def test_without_sensors_the_population_is_bit_for_bit_the_old_one(exact_and_measured):

@@ -29,12 +29,12 @@ def test_records_round_trip():
 
 
 @pytest.mark.full  # seconds of simulation: not in make test-fast
-def test_a_drifting_person_changes_only_from_the_trial_of_the_change():
-    from airhockey import Drift, simulate_population
+def test_a_drifting_person_changes_only_from_the_trial_of_the_change(population):
+    from airhockey import Drift
 
-    base = simulate_population(n_users=3, seed=5, trials=(3, 3))
+    base = population(n_users=3, seed=5, trials=(3, 3))
     for kind in ("fatigue", "switch"):
-        drifting = simulate_population(n_users=3, seed=5, trials=(3, 3), drift=Drift(users=(0,), after=1, kind=kind))
+        drifting = population(n_users=3, seed=5, trials=(3, 3), drift=Drift(users=(0,), after=1, kind=kind))
         same = (base.user != 0) | (base.episode < 1)
         assert len(drifting.state) == len(base.state) and drifting.drift.kind == kind
         assert np.array_equal(drifting.state[same], base.state[same])  # before the change, and everyone else
