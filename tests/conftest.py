@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from research.simulated import simulate_dataset
-from tests.postgres import pg_schema_url
+from tests.postgres import store_url_of
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -199,9 +199,7 @@ def pytest_collection_modifyitems(items):
 @pytest.fixture(params=["sqlite", "postgresql"])
 def store_url(request, tmp_path):
     """The store every service test runs against: a SQLite file, and a real PostgreSQL server."""
-    if request.param == "sqlite":
-        return f"sqlite:///{tmp_path / 'store.db'}"
-    return pg_schema_url(request.getfixturevalue("pg_database"))
+    return store_url_of(request, tmp_path)
 
 
 @pytest.fixture(scope="session")

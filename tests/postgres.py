@@ -11,3 +11,11 @@ def pg_schema_url(database_url: str) -> str:
     with psycopg.connect(database_url.replace("+psycopg", ""), autocommit=True) as conn:
         conn.execute(f"CREATE SCHEMA {schema}")
     return f"{database_url}?options=-csearch_path%3D{schema}"
+
+
+def store_url_of(request, folder) -> str:
+    """The store of a fixture parametrized by "sqlite" and "postgresql": a SQLite file in `folder`,
+    or a schema of the run's PostgreSQL database."""
+    if request.param == "sqlite":
+        return f"sqlite:///{folder / 'store.db'}"
+    return pg_schema_url(request.getfixturevalue("pg_database"))

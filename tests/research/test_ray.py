@@ -83,10 +83,10 @@ def test_a_failing_cell_is_retried_then_reported_and_the_others_finish(cluster, 
 
 def test_a_killed_run_resumes_without_redoing_written_cells(cluster, data, tmp_path):
     out = tmp_path / "killed"
-    # Cells of 150 steps: enough that the run is killed (within a poll of its second cell) before all
-    # eight are written, and a short rerun.
+    # Four cells, two untrained and two trained for 150 steps: the run is killed (within a poll of its
+    # second cell) before all four are written, and the rerun is short.
     args = [sys.executable, "-m", "fastadapt", "evaluate", "--data", str(data), "--config", "test", "--steps", "150"]
-    args += ["--methods", METHODS, "--out", str(out), "--executor", "ray", "--address", cluster]
+    args += ["--methods", "zero_velocity,ours", "--out", str(out), "--executor", "ray", "--address", cluster]
     proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     deadline = time.monotonic() + 120
     while len(list((out / "cells").glob("*.json"))) < 2:
@@ -95,12 +95,12 @@ def test_a_killed_run_resumes_without_redoing_written_cells(cluster, data, tmp_p
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     written = {p.name: p.stat().st_mtime_ns for p in (out / "cells").glob("*.json")}
-    assert 2 <= len(written) < 8
+    assert 2 <= len(written) < 4
     again = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stderr
-    assert f"{len(written)} cells done, {8 - len(written)} to run" in again.stdout
+    assert f"{len(written)} cells done, {4 - len(written)} to run" in again.stdout
     assert all((out / "cells" / name).stat().st_mtime_ns == t for name, t in written.items())
-    assert len(list((out / "cells").glob("*.json"))) == 8
+    assert len(list((out / "cells").glob("*.json"))) == 4
 
 
 def test_an_unreachable_cluster_is_one_line(data, tmp_path, capsys):

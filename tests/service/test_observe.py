@@ -84,8 +84,10 @@ def test_metrics_scrape_and_json_logs_from_a_real_server(trained, tmp_path, supp
 
 
 @pytest.mark.full
-def test_metrics_of_all_workers_meet_in_one_scrape(store_url, trained, tmp_path, support):
-    with server_processes(1, store_url, trained, tmp_path / "keys.json", workers=2, sync_interval_s=0.1) as (
+def test_metrics_of_all_workers_meet_in_one_scrape(trained, tmp_path, support):
+    # One store: the scrape does not read it (the workers' agreeing on each store is test_replicas's).
+    db = f"sqlite:///{tmp_path / 'm.db'}"
+    with server_processes(1, db, trained, tmp_path / "keys.json", workers=2, sync_interval_s=0.1) as (
         urls,
         keys,
         _,

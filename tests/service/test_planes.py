@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from websockets.sync.client import connect
 
+from tests.postgres import store_url_of
 from tests.service.servers import server_processes, until
 
 pytestmark = pytest.mark.full  # real server processes: not in make test-fast
@@ -18,9 +19,12 @@ PUBLISH_S = 0.5
 ROW = {"state": [0.0] * 12, "robot": [0.0, 0.0], "human": [0.0, 0.0]}
 
 
-@pytest.fixture
-def planes(store_url, trained, tmp_path):
-    keys_file = tmp_path / "keys.json"
+@pytest.fixture(scope="module", params=["sqlite", "postgresql"])
+def planes(request, trained, tmp_path_factory):
+    """The two planes on one store, shared by the tests of this module (each its own people)."""
+    tmp = tmp_path_factory.mktemp("planes")
+    store_url = store_url_of(request, tmp)
+    keys_file = tmp / "keys.json"
     # The predict plane with a worker process (it parses large batches); the control plane adapts in
     # its threads here, which saves the test a process start.
     common = {"sync_interval_s": 0.1, "quality_publish_s": PUBLISH_S, "stream_max_rate_hz": 1e6}

@@ -5,7 +5,7 @@ import threading
 import httpx
 import pytest
 
-from tests.postgres import pg_schema_url
+from tests.postgres import store_url_of
 from tests.service.servers import server_processes, until
 
 pytestmark = pytest.mark.full  # real server processes: not in make test-fast
@@ -17,10 +17,7 @@ BOUND_S = 2.0  # generous against the 0.1 s interval used here: CI machines stal
 def two(request, trained, tmp_path_factory):
     """Two server processes on one store, shared by the tests of this module (each its own people)."""
     tmp = tmp_path_factory.mktemp("replicas")
-    if request.param == "sqlite":
-        store_url = f"sqlite:///{tmp / 'store.db'}"
-    else:
-        store_url = pg_schema_url(request.getfixturevalue("pg_database"))
+    store_url = store_url_of(request, tmp)
     with server_processes(2, store_url, trained, tmp / "keys.json", sync_interval_s=0.1) as (urls, keys, _):
         auth = {"Authorization": f"Bearer {keys['operator']}"}
         a, b = (httpx.Client(base_url=u, headers=auth, timeout=30) for u in urls)
