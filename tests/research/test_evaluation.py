@@ -1,4 +1,6 @@
 import json
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,6 +11,7 @@ from research.data import save_npz
 from research.evaluation import folds_of
 from research.methods import TABLE_I
 from research.sampling import UserBatches
+from tests.conftest import kept
 
 
 def test_folds_partition_the_users_without_overlap():
@@ -35,10 +38,17 @@ def test_support_and_query_never_share_an_episode(small_dataset):
 
 
 @pytest.fixture(scope="module")
-def evaluated(small_dataset, tmp_path_factory):
-    out = tmp_path_factory.mktemp("eval")
-    save_npz(small_dataset, out / "d.npz")
-    assert main(["evaluate", "--data", str(out / "d.npz"), "--config", "test", "--out", str(out / "run")]) == 0
+def evaluated(request, small_dataset, tmp_path_factory):
+    """`fastadapt evaluate` of every method on the small dataset, kept like a trained fixture (its
+    code's digest) and copied here, where the analysis adds to it."""
+
+    def make_it(out: Path) -> None:
+        out.mkdir()
+        save_npz(small_dataset, out / "d.npz")
+        assert main(["evaluate", "--data", str(out / "d.npz"), "--config", "test", "--out", str(out / "run")]) == 0
+
+    out = tmp_path_factory.mktemp("eval") / "evaluated"
+    shutil.copytree(kept(request, "evaluated", make_it), out)
     return out
 
 
