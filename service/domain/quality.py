@@ -200,8 +200,12 @@ class LiveQuality:
             for k, theirs in self.apart.get(user_id, {}).items():
                 if theirs.version == user.embedding_version or _goes_on(theirs.version, user):
                     mse, mse_population, n = theirs.live(now)
-                    apart[self._names[k]] = {"live_mse": mse, "live_mse_population": mse_population}
-                    apart[self._names[k]] |= {"rows_in_span": n, "rows_scored": theirs.scored}
+                    apart[self._names[k]] = {
+                        "live_mse": mse,
+                        "live_mse_population": mse_population,
+                        "rows_in_span": n,
+                        "rows_scored": theirs.scored,
+                    }
             return {
                 "user_id": user_id,
                 "embedding_version": user.embedding_version,
