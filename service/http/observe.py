@@ -107,10 +107,16 @@ class Observe:
                 observe = self._series[key] = request_series(*key)
             observe(seconds)
         if self.json_log:
-            user_id = scope["state"].get("user_id") or scope.get("path_params", {}).get("user_id")
-            ts = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime()) + "Z"
-            line = {"ts": ts, "request_id": rid.decode(), "method": scope["method"], "route": path, "status": status}
-            access_log.info(json.dumps(line | {"duration_ms": round(seconds * 1e3, 3), "user_id": user_id}))
+            line = {
+                "ts": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime()) + "Z",
+                "request_id": rid.decode(),
+                "method": scope["method"],
+                "route": path,
+                "status": status,
+                "duration_ms": round(seconds * 1e3, 3),
+                "user_id": scope["state"].get("user_id") or scope.get("path_params", {}).get("user_id"),
+            }
+            access_log.info(json.dumps(line))
 
 
 class WithholdQueries(logging.Filter):
