@@ -83,9 +83,9 @@ def test_a_failing_cell_is_retried_then_reported_and_the_others_finish(cluster, 
 
 def test_a_killed_run_resumes_without_redoing_written_cells(cluster, data, tmp_path):
     out = tmp_path / "killed"
-    # Four cells, two untrained and two trained for 150 steps: the run is killed (within a poll of its
-    # second cell) before all four are written, and the rerun is short.
-    args = [sys.executable, "-m", "fastadapt", "evaluate", "--data", str(data), "--config", "test", "--steps", "150"]
+    # Four cells, two untrained and two trained for 30 steps (seconds each): the run is killed (within
+    # a poll of its second cell) before all four are written, and the rerun is short.
+    args = [sys.executable, "-m", "fastadapt", "evaluate", "--data", str(data), "--config", "test", "--steps", "30"]
     args += ["--methods", "zero_velocity,ours", "--out", str(out), "--executor", "ray", "--address", cluster]
     proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     deadline = time.monotonic() + 120
