@@ -89,11 +89,13 @@ def test_every_way_to_start_fails_with_the_same_one_line():
         "uvicorn": [sys.executable, "-m", "uvicorn", "--factory", "service.app:create_app"],
         "factory": [sys.executable, "-c", "from service.app import create_app; create_app()"],
     }
+    pipes = {"stdout": subprocess.DEVNULL, "stderr": subprocess.PIPE, "text": True}
+    running = {name: subprocess.Popen(c, cwd=ROOT, env=env, **pipes) for name, c in starts.items()}
     lines = {}
-    for name, command in starts.items():
-        out = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
-        assert out.returncode != 0, name
-        lines[name] = out.stderr.strip().splitlines()
+    for name, proc in running.items():  # started together: each spends seconds importing
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode != 0, name
+        lines[name] = err.strip().splitlines()
     assert all(len(v) == 1 for v in lines.values()), lines
     assert lines["serve"] == lines["uvicorn"] == lines["factory"]
     assert lines["serve"][0].startswith("error: FASTADAPT_DATABASE_URL: cannot open the database")
