@@ -90,7 +90,7 @@ def test_the_answer_during_a_restart_says_why_and_when_to_retry(trained, small_d
 
 def test_a_killed_batch_parser_of_the_predict_plane_is_replaced(trained, small_dataset, tmp_path):
     db = f"sqlite:///{tmp_path / 'p.db'}"
-    with server_processes(1, db, trained, tmp_path / "keys.json", adapt_processes=1) as (urls, keys, _):
+    with server_processes(1, db, trained, tmp_path / "keys.json") as (urls, keys, _):  # registers "u" in its threads
         op = {"Authorization": f"Bearer {keys['operator']}"}
         body = {"user_id": "u", "support": support_of(small_dataset, 0)}
         assert httpx.post(urls[0] + "/adapt", json=body, headers=op, timeout=30).status_code == 200
