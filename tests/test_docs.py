@@ -1,5 +1,6 @@
 """The docs and the docstrings name only paths that exist, and every relative link of a doc resolves."""
 
+import ast
 import re
 from pathlib import Path
 
@@ -8,6 +9,7 @@ from models.files import RENAMED
 ROOT = Path(__file__).parent.parent
 TOP = ("models", "service", "research", "bench", "tests", "docs", "airhockey", "clients", "migrations", "scripts")
 PATH = re.compile(r"(?<![\w./-])((?:" + "|".join(TOP) + r")/[\w./*{}-]*[\w*}])")
+FILE_TYPES = {"py", "json", "toml", "md", "db", "png", "html", "js"}  # `x.py` is a file, not a name
 LINK = re.compile(r"\]\(([^)#\s]+)(?:#[^)]*)?\)")
 
 
@@ -66,3 +68,24 @@ def test_the_architecture_page_names_every_module_of_the_service_layers():
         named = set(re.findall(r"`([\w/]+\.py)`", rows[folder]))
         modules = {p.name for p in (ROOT / folder).glob("*.py") if p.name != "__init__.py"}
         assert modules <= {Path(n).name for n in named}, f"{folder}: {sorted(modules - named)} not on the page"
+
+
+def test_every_module_name_on_the_architecture_page_is_defined_there():
+    """A `module.name` of docs/ARCHITECTURE.md (`queries.add_embedding`) names a module of the
+    project and what it defines (a function, a class, a method, a constant, or a submodule): a
+    rename leaves no old name on the page."""
+    defined: dict[str, set[str]] = {}
+    for src in _sources():
+        module = src.parent if src.name == "__init__.py" else src.with_suffix("")
+        defined.setdefault(module.parent.name, set()).add(module.name)  # a package's modules
+        names = defined.setdefault(module.name, set())
+        for node in ast.walk(ast.parse(src.read_text())):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef | ast.ClassDef):
+                names.add(node.name)
+            elif isinstance(node, ast.Assign | ast.AnnAssign):
+                targets = node.targets if isinstance(node, ast.Assign) else [node.target]
+                names |= {t.id for t in targets if isinstance(t, ast.Name)}
+    spans = [s for s in re.findall(r"`([^`]+)`", (ROOT / "docs" / "ARCHITECTURE.md").read_text()) if s[0] != "["]
+    named = {m.groups() for s in spans for m in re.finditer(r"(?<![\w./])([a-z_]\w*)\.([A-Za-z_]\w*)\b(?!\.\w)", s)}
+    wrong = {f"{a}.{b}" for a, b in named if b not in FILE_TYPES and b not in defined.get(a, ())}
+    assert not wrong, sorted(wrong)
