@@ -1,6 +1,8 @@
-"""PostgreSQL helpers of the tests: a schema of its own per test."""
+"""The tests' stores: a PostgreSQL schema of its own per test, and engines that close what they open."""
 
 import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 
 def pg_schema_url(database_url: str) -> str:
@@ -19,3 +21,16 @@ def store_url_of(request, folder) -> str:
     if request.param == "sqlite":
         return f"sqlite:///{folder / 'store.db'}"
     return pg_schema_url(request.getfixturevalue("pg_database"))
+
+
+@contextmanager
+def store_engine(url: str) -> Iterator:
+    """An engine on a test's store, disposed at the end: its pooled connections are closed, not
+    left to the garbage collector (a PostgreSQL connection warns then)."""
+    from service.store.db import make_engine
+
+    engine = make_engine(url)
+    try:
+        yield engine
+    finally:
+        engine.dispose()

@@ -10,18 +10,19 @@ from sqlalchemy import inspect, text
 from service.store.db import make_engine
 from service.store.migrate import alembic_config, upgrade_to_head
 from service.store.orm import Base
+from tests.postgres import store_engine
 
 
 def test_upgrading_an_empty_database_gives_the_orm_schema(store_url):
-    engine = make_engine(store_url)
-    upgrade_to_head(engine)
-    with engine.connect() as conn:
-        diff = compare_metadata(MigrationContext.configure(conn), Base.metadata)
-        assert diff == []
-        tables = set(inspect(conn).get_table_names())
-        assert {"users", "embeddings", "alembic_version"} <= tables
-        head = ScriptDirectory.from_config(alembic_config()).get_current_head()
-        assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == head
+    with store_engine(store_url) as engine:
+        upgrade_to_head(engine)
+        with engine.connect() as conn:
+            diff = compare_metadata(MigrationContext.configure(conn), Base.metadata)
+            assert diff == []
+            tables = set(inspect(conn).get_table_names())
+            assert {"users", "embeddings", "alembic_version"} <= tables
+            head = ScriptDirectory.from_config(alembic_config()).get_current_head()
+            assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == head
 
 
 def _upgrade_to(engine, revision: str) -> None:
@@ -62,7 +63,7 @@ def test_a_database_of_the_first_revision_keeps_its_rows_through_the_upgrade(mak
             )
     engine.dispose()
     client = make_client()  # the start-up upgrades 0001 -> head
-    with make_engine(store_url).connect() as conn:
+    with store_engine(store_url) as engine, engine.connect() as conn:
         head = ScriptDirectory.from_config(alembic_config()).get_current_head()
         assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == head
         assert conn.execute(text("SELECT count(*) FROM embeddings")).scalar() == 2

@@ -87,7 +87,7 @@ def test_a_killed_run_resumes_without_redoing_written_cells(cluster, data, tmp_p
     # a poll of its second cell) before all four are written, and the rerun is short.
     args = [sys.executable, "-m", "fastadapt", "evaluate", "--data", str(data), "--config", "test", "--steps", "30"]
     args += ["--methods", "zero_velocity,ours", "--out", str(out), "--executor", "ray", "--address", cluster]
-    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 120
     while len(list((out / "cells").glob("*.json"))) < 2:
         assert time.monotonic() < deadline and proc.poll() is None, "no cell written"

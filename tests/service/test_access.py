@@ -9,7 +9,8 @@ import pytest
 from fastadapt import main
 from service.settings import Settings
 from service.store import queries
-from service.store.db import make_engine, session_factory
+from service.store.db import session_factory
+from tests.postgres import store_engine
 
 KINDS = ("none", "unknown", "revoked", "robot", "dashboard", "operator")
 
@@ -27,11 +28,12 @@ def _request(client, method, path, key):
 @pytest.fixture
 def keyed(make_client, store_url):
     client = make_client()
-    sessions = session_factory(make_engine(store_url), write=True)
-    with sessions() as s:
-        revoked = queries.create_key(s, "old-robot", "robot", "test")
-    with sessions() as s:
-        assert queries.revoke_key(s, "old-robot", "test")
+    with store_engine(store_url) as engine:
+        sessions = session_factory(engine, write=True)
+        with sessions() as s:
+            revoked = queries.create_key(s, "old-robot", "robot", "test")
+        with sessions() as s:
+            assert queries.revoke_key(s, "old-robot", "test")
     client.app.state.services.feed.catch_up()  # what the feed thread does within its interval
     keys = {**client.keys, "none": None, "unknown": "fa_" + "x" * 43, "revoked": revoked}
     return client, keys
@@ -117,15 +119,14 @@ def test_a_revoked_key_stops_working_in_a_running_server_within_the_feed_interva
     import time
 
     client = make_client(sync_interval_s=0.05)
-    sessions = session_factory(make_engine(store_url), write=True)
-    with sessions() as s:
+    with store_engine(store_url) as engine, session_factory(engine, write=True)() as s:
         key = queries.create_key(s, "cell-3", "robot", "test")
     auth = {"Authorization": f"Bearer {key}"}
     deadline = time.monotonic() + 120  # a ceiling for the key ring's reload, on a slow machine
     while client.post("/predict", json={}, headers=auth).status_code == 401 and time.monotonic() < deadline:
         time.sleep(0.02)
     assert client.post("/predict", json={}, headers=auth).status_code == 422  # admitted, then bad input
-    with sessions() as s:
+    with store_engine(store_url) as engine, session_factory(engine, write=True)() as s:
         queries.revoke_key(s, "cell-3", "test")
     while client.post("/predict", json={}, headers=auth).status_code != 401 and time.monotonic() < deadline:
         time.sleep(0.02)

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from models import checkpoint
+from tests.postgres import store_engine
 
 
 def _predict_body(user="zed", state=None):
@@ -143,14 +144,12 @@ def test_unsafe_settings_fail_fast(tmp_path, trained):
 
 
 def test_support_set_is_kept_exactly(client, support, store_url):
-    from sqlalchemy import create_engine
     from sqlalchemy.orm import Session
 
     from service.store import queries
 
     client.post("/adapt", json={"user_id": "kept", "support": support})
-    engine = create_engine(store_url)
-    with Session(engine) as s:
+    with store_engine(store_url) as engine, Session(engine) as s:
         row = queries.current_embedding(s, "kept")
         back = queries.unpack_support(row)
     for k in support:

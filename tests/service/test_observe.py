@@ -14,7 +14,7 @@ import pytest
 from prometheus_client.parser import text_string_to_metric_families
 from sqlalchemy import text
 
-from service.store.db import make_engine
+from tests.postgres import store_engine
 from tests.service.live import free_port
 from tests.service.servers import ROOT, server_processes, until, wait_ready
 
@@ -162,8 +162,7 @@ def test_sigterm_in_the_middle_of_adapts_loses_nothing_acknowledged(store_url, t
         exited_after = time.monotonic() - t0
     assert exited_after < 15  # the graceful-shutdown bound, 10 s, and a margin
     assert acked
-    engine = make_engine(store_url)
-    with engine.connect() as conn:
+    with store_engine(store_url) as engine, engine.connect() as conn:
         stored = {
             (u, v): (json.loads(vec) if isinstance(vec, str) else vec, n, len(blob))
             for u, v, vec, n, blob in conn.execute(

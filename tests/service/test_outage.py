@@ -14,7 +14,8 @@ import httpx
 import pytest
 
 from service.store import queries
-from service.store.db import make_engine, session_factory
+from service.store.db import session_factory
+from tests.postgres import store_engine
 from tests.service.live import free_port
 from tests.service.servers import server_processes, until
 
@@ -89,7 +90,7 @@ def test_the_service_rides_out_a_database_outage(cluster, trained, tmp_path, sup
         assert r.status_code == 200 and r.json()["version"] == 1  # the refused write left nothing behind
         assert c.post("/predict", json={"user_id": "p", **row}).status_code == 200  # p was never deleted
         # The change feed is back too: a key made by another process is accepted within the bound.
-        with session_factory(make_engine(cluster.url), write=True)() as s:
+        with store_engine(cluster.url) as engine, session_factory(engine, write=True)() as s:
             new = queries.create_key(s, "after-outage", "robot", "test")
         robot = {"Authorization": f"Bearer {new}"}
         assert until(lambda: c.post("/predict", json={"user_id": "p", **row}, headers=robot).status_code == 200) < 5

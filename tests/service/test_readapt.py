@@ -6,8 +6,9 @@ import pytest
 from fastadapt import main
 from models.api import Model
 from service.store import queries
-from service.store.db import make_engine, session_factory
+from service.store.db import session_factory
 from service.values import Caller, NewEmbedding
+from tests.postgres import store_engine
 from tests.service.data import support_of
 
 PEOPLE = (0, 1, 2)
@@ -27,7 +28,7 @@ def test_readapt_moves_everyone_to_the_new_model_and_both_models_keep_serving(
         assert old.post("/adapt", json={"user_id": user, "support": s}).status_code == 200
     # One stored support from another task (3 state columns): it cannot be re-adapted.
     odd = {k: np.ones((20, 3 if k == "state" else 2), np.float32) for k in ("state", "robot", "human", "next_human")}
-    with session_factory(make_engine(store_url), write=True)() as s:
+    with store_engine(store_url) as engine, session_factory(engine, write=True)() as s:
         new = NewEmbedding(np.zeros(32), "other-task", 1.0, 1.0, odd)
         queries.add_embedding(s, "odd", new, Caller("test", "operator"), 100)
 

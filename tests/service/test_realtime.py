@@ -2,6 +2,7 @@
 thread and the adapt process in the normal one, and the server answers as before."""
 
 import os
+from pathlib import Path
 
 import httpx
 import pytest
@@ -18,7 +19,7 @@ def _policies(pid: int) -> dict[int, int]:
 def _children(pid: int) -> list[int]:
     kids = []
     for t in os.listdir(f"/proc/{pid}/task"):
-        kids += [int(c) for c in open(f"/proc/{pid}/task/{t}/children").read().split()]
+        kids += [int(c) for c in Path(f"/proc/{pid}/task/{t}/children").read_text().split()]
     return kids
 
 

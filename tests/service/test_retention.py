@@ -6,13 +6,14 @@ import time
 import pytest
 from sqlalchemy import func, select
 
-from service.store.db import make_engine, session_factory
+from service.store.db import session_factory
 from service.store.orm import AuditEvent, Change
+from tests.postgres import store_engine
 from tests.service.servers import until
 
 
 def _count(url: str, table) -> int:
-    with session_factory(make_engine(url))() as s:
+    with store_engine(url) as engine, session_factory(engine)() as s:
         return s.scalar(select(func.count()).select_from(table))
 
 
